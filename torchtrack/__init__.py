@@ -1,0 +1,1 @@
+"""torchtrack: batched multi-hypothesis multi-view body tracking from silhouettes."""

@@ -1,0 +1,86 @@
+"""Sizing the model and setting its pose from the 17 named joints (``--init groundtruth``,
+the paper's protocol of §4.6: limb lengths and first pose fitted to the first frame)."""
+from __future__ import annotations
+
+
+import torch
+
+from .kinematics import forward_kinematics, point_jacobian
+from .model import DOF_INDEX, JOINT_INDEX, NUM_DOFS, BodyModel, default_shape
+from ..checks import check_shape
+from ..solver import compute_delta, limit_penalty, normal_equations
+
+
+def _dist(j: torch.Tensor, a: str, b: str) -> torch.Tensor:
+    return (j[..., JOINT_INDEX[a], :] - j[..., JOINT_INDEX[b], :]).norm(dim=-1)
+
+
+def _mean(*values: torch.Tensor) -> float:
+    v = torch.cat([x.reshape(-1) for x in values]).double()
+    v = v[torch.isfinite(v)]
+    if v.numel() == 0:
+        raise ValueError("no finite joint positions to size the model from")
+    return float(v.mean())
+
+
+def shape_from_joints(joints: torch.Tensor) -> dict[str, float]:
+    """Segment dimensions from joint positions averaged over frames (NaN = unknown).
+
+    joints: (17, 3) or (F, 17, 3) world metres -> shape dictionary (see ``default_shape``);
+    girths and head size scale with the height implied by the leg length."""
+    if joints.dim() == 2:
+        joints = joints[None]
+    check_shape(joints, ("F", 17, 3), "joints")
+    j = joints.double()
+    lengths = {
+        "thigh_length": _mean(_dist(j, "l_hip", "l_knee"), _dist(j, "r_hip", "r_knee")),
+        "calf_length": _mean(_dist(j, "l_knee", "l_ankle"), _dist(j, "r_knee", "r_ankle")),
+        "upper_arm_length": _mean(_dist(j, "l_shoulder", "l_elbow"), _dist(j, "r_shoulder", "r_elbow")),
+        "lower_arm_length": _mean(_dist(j, "l_elbow", "l_wrist"), _dist(j, "r_elbow", "r_wrist")),
+        "ankle_to_toe": _mean(_dist(j, "l_ankle", "l_toe"), _dist(j, "r_ankle", "r_toe")),
+        "hip_half_width": 0.5 * _mean(_dist(j, "l_hip", "r_hip")),
+        "shoulder_half_width": 0.5 * _mean(_dist(j, "l_shoulder", "r_shoulder")),
+        "neck_to_head": _mean(_dist(j, "neck", "head")),
+    }
+    pelvis, neck = j[:, JOINT_INDEX["pelvis"]], j[:, JOINT_INDEX["neck"]]
+    mid_sh = 0.5 * (j[:, JOINT_INDEX["l_shoulder"]] + j[:, JOINT_INDEX["r_shoulder"]])
+    torso = neck - pelvis
+    lengths["torso_length"] = _mean(torso.norm(dim=-1))
+    axis = torso / torso.norm(dim=-1, keepdim=True)
+    lengths["shoulder_drop"] = _mean(((neck - mid_sh) * axis).sum(-1))
+    height = (lengths["thigh_length"] + lengths["calf_length"]) / (0.245 + 0.246)
+    shape = default_shape(height)
+    shape.update(lengths)
+    shape["pelvis_height"] = lengths["thigh_length"] + lengths["calf_length"] + 0.039 * height
+    return shape
+
+
+def pose_from_joints(model: BodyModel, joints: torch.Tensor, iterations: int = 60) -> torch.Tensor:
+    """The full pose whose joints best fit the given ones (damped Gauss-Newton, joint limits).
+
+    joints: (B, 17, 3) world metres, NaN where unknown -> pose (B, 29)"""
+    check_shape(joints, ("B", 17, 3), "joints")
+    joints = joints.to(model.dtype)
+    B = joints.shape[0]
+    known = torch.isfinite(joints).all(-1)                                     # (B, 17)
+    target = torch.nan_to_num(joints)
+    pose = model.rest_pose(B)
+    pelvis = target[:, JOINT_INDEX["pelvis"]]
+    pose[:, :3] = torch.where(known[:, JOINT_INDEX["pelvis"], None], pelvis, pose[:, :3])
+    left = target[:, JOINT_INDEX["l_hip"]] - target[:, JOINT_INDEX["r_hip"]]
+    has_hips = known[:, JOINT_INDEX["l_hip"]] & known[:, JOINT_INDEX["r_hip"]]
+    pose[:, DOF_INDEX["rz"]] = torch.where(has_hips, torch.atan2(-left[:, 0], left[:, 1]), pose[:, DOF_INDEX["rz"]])
+    w = known.to(model.dtype)[:, :, None].expand(-1, -1, 3).reshape(B, -1)
+    for _ in range(iterations):
+        kin = forward_kinematics(model, pose)
+        J = point_jacobian(kin, model, kin.joints, model.joint_part).reshape(B, -1, NUM_DOFS)
+        d = (target - kin.joints).reshape(B, -1)
+        H, g = normal_equations(J, d, w)
+        mu, gp = limit_penalty(pose, model.lower, model.upper, H, stiffness=10.0)
+        step = compute_delta(H + torch.diag_embed(mu), g + gp, damping=1e-3)
+        pose = pose + step
+        if float(step.abs().max()) < 1e-7:
+            break
+    pose = model.clamp_to_limits(pose)
+    pose[:, 3:6] = torch.atan2(torch.sin(pose[:, 3:6]), torch.cos(pose[:, 3:6]))
+    return pose

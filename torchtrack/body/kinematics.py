@@ -1,0 +1,79 @@
+"""Batched forward kinematics by the product of exponentials, and point Jacobians
+(paper eq. 5-8). Conventions: ``torchtrack.body.model``.
+
+For DOF k with rest twist xi_k, the motion of everything below it is
+``G_k = G_parent(k) exp(hat(xi_k) theta_k)``; a part moves by the ``G`` of its last DOF.
+The world twist of DOF k is ``Ad(G_parent(k)) xi_k`` (eq. 7), and a point x on a part that
+descends from k moves with velocity ``w'_k x x + v'_k`` per unit of theta_k (eq. 6).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .model import NUM_DOFS, BodyModel
+from .twists import adjoint_apply, prismatic_twist, revolute_twist, twist_exp
+from ..checks import check_shape
+
+
+@dataclass
+class Kinematics:
+    """Result of ``forward_kinematics`` for B poses.
+
+    motions: (B, P, 4, 4) rest-to-current rigid motion of each part
+    frames:  (B, P, 4, 4) current shape frame of each part (``motions @ rest_frames``)
+    joints:  (B, 17, 3) the named joints of ``JOINT_NAMES``
+    twists:  (B, 29, 6) world twist of every DOF, (v, w)
+    """
+    motions: torch.Tensor
+    frames: torch.Tensor
+    joints: torch.Tensor
+    twists: torch.Tensor
+
+
+def rest_twists(model: BodyModel) -> torch.Tensor:
+    """Twists of all DOFs at rest: (29, 6)."""
+    rev = revolute_twist(model.axes, model.axis_points)
+    pri = prismatic_twist(model.axes)
+    return torch.where(model.prismatic[:, None], pri, rev)
+
+
+def forward_kinematics(model: BodyModel, pose: torch.Tensor) -> Kinematics:
+    """pose: (B, 29) -> Kinematics. Level by level over the DOF tree, one batched matmul each."""
+    check_shape(pose, ("B", NUM_DOFS), "pose")
+    B = pose.shape[0]
+    xi = rest_twists(model)                                   # (29, 6)
+    E = twist_exp(xi.expand(B, -1, -1), pose)                 # (B, 29, 4, 4)
+    eye = torch.eye(4, dtype=pose.dtype, device=pose.device)
+    parent = torch.empty(B, NUM_DOFS, 4, 4, dtype=pose.dtype, device=pose.device)
+    G = torch.empty_like(parent)
+    for level in model.levels:
+        par = model.parent_dof[level]
+        prev = torch.where((par >= 0)[None, :, None, None], G[:, par.clamp(min=0)], eye)
+        parent[:, level] = prev
+        G[:, level] = prev @ E[:, level]
+    motions = G[:, model.part_dof]                                         # (B, P, 4, 4)
+    frames = motions @ model.rest_frames
+    jm = motions[:, model.joint_part]                                      # (B, 17, 4, 4)
+    joints = (jm[..., :3, :3] @ model.rest_joints[None, :, :, None])[..., 0] + jm[..., :3, 3]
+    twists = adjoint_apply(parent, xi.expand(B, -1, -1))
+    return Kinematics(motions, frames, joints, twists)
+
+
+def point_jacobian(kin: Kinematics, model: BodyModel, points: torch.Tensor, parts: torch.Tensor,
+                   dofs: list[int] | torch.Tensor | None = None) -> torch.Tensor:
+    """Velocity of world points per unit change of each DOF (paper eq. 6).
+
+    points: (B, N, 3) current world positions;  parts: (N,) or (B, N) part index of each point;
+    dofs: D DOF indices (default all 29)  ->  (B, N, 3, D)
+    """
+    tw = kin.twists if dofs is None else kin.twists[:, dofs]              # (B, D, 6)
+    anc = model.ancestors if dofs is None else model.ancestors[:, dofs]   # (P, D)
+    v, w = tw[:, None, :, :3], tw[:, None, :, 3:]                        # (B, 1, D, 3)
+    vel = torch.cross(w.expand(-1, points.shape[1], -1, -1), points[:, :, None, :].expand_as(v.expand(
+        -1, points.shape[1], -1, -1)), dim=-1) + v                        # (B, N, D, 3)
+    mask = anc[parts]                                                     # (N, D) or (B, N, D)
+    if mask.dim() == 2:
+        mask = mask[None]
+    return (vel * mask[..., None].to(vel.dtype)).transpose(-1, -2)

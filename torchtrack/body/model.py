@@ -1,0 +1,308 @@
+"""The body model of the paper (§3): 14 rigid parts on a tree of revolute joints.
+
+Frames and conventions (stated once; every other module refers here):
+
+* World: metres, right-handed, z up, floor at z = 0; the subject faces +x, its left is +y.
+* Rest pose: standing upright, facing +x, arms hanging, pelvis at the world origin. At rest
+  every joint axis is a world axis through the joint's rest position, so each joint is a
+  twist built from those two vectors (paper eq. 3).
+* Pose: a tensor ``(B, 29)`` of all degrees of freedom in ``DOF_NAMES`` order (angles in
+  radians, translations in metres). A ``DofSet`` picks the columns that are optimized; the
+  others keep their values.
+* Root: ``tx ty tz`` are prismatic along world x, y, z; ``rz ry rx`` rotate about axes
+  through the pelvis (product order T(tx) T(ty) T(tz) R_z R_y R_x).
+* Three-DOF joints are three revolute twists in the order flexion, abduction, rotation
+  (the paper limits each of these Euler angles separately). Signs: flexion brings a limb
+  forward (knee and elbow: bends them; ankle: toes up), abduction takes a limb away from
+  the midline, rotation is internal for the hips.
+* Shapes: each part is drawn in its *shape frame* ``M_p`` (rest, world) whose z axis runs
+  along the part. A frustum spans z in [0, h] with semi-axes (a, b) along x and y at z = 0,
+  scaled by the magnification m at z = h; the head is an ellipsoid with semi-axes
+  (a, b, c) centred at the shape-frame origin.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+PART_NAMES = [
+    "torso", "head",
+    "l_upper_arm", "r_upper_arm", "l_lower_arm", "r_lower_arm", "l_hand", "r_hand",
+    "l_thigh", "r_thigh", "l_calf", "r_calf", "l_foot", "r_foot",
+]
+PART_INDEX = {n: i for i, n in enumerate(PART_NAMES)}
+ELLIPSOID_PARTS = ("head",)
+
+JOINT_NAMES = [
+    "pelvis", "l_hip", "r_hip", "l_knee", "r_knee", "l_ankle", "r_ankle", "l_toe", "r_toe",
+    "neck", "head", "l_shoulder", "r_shoulder", "l_elbow", "r_elbow", "l_wrist", "r_wrist",
+]
+JOINT_INDEX = {n: i for i, n in enumerate(JOINT_NAMES)}
+LIMB_JOINTS = ["l_hip", "r_hip", "l_knee", "r_knee", "l_ankle", "r_ankle",
+               "l_shoulder", "r_shoulder", "l_elbow", "r_elbow", "l_wrist", "r_wrist"]
+
+_X, _Y, _Z = (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)
+_NX, _NY, _NZ = (-1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0)
+_INF = math.inf
+
+
+@dataclass(frozen=True)
+class Joint:
+    """A joint of the tree: the part it moves, its parent joint, its rest position (given by
+    a joint name of ``JOINT_NAMES``) and its degrees of freedom (name, axis, lower, upper)."""
+    name: str
+    part: str
+    parent: str | None
+    at: str
+    dofs: tuple
+
+
+def _side(s: str, left_axis, right_axis):
+    return left_axis if s == "l" else right_axis
+
+
+def _build_joints() -> list[Joint]:
+    joints = [
+        Joint("root", "torso", None, "pelvis", (
+            ("tx", ("prismatic", _X), -_INF, _INF), ("ty", ("prismatic", _Y), -_INF, _INF),
+            ("tz", ("prismatic", _Z), -_INF, _INF), ("rz", ("revolute", _Z), -_INF, _INF),
+            ("ry", ("revolute", _Y), -_INF, _INF), ("rx", ("revolute", _X), -_INF, _INF))),
+        Joint("neck", "head", "root", "neck", (
+            ("neck_flex", ("revolute", _Y), -0.8, 0.8), ("neck_lat", ("revolute", _X), -0.6, 0.6),
+            ("neck_rot", ("revolute", _Z), -1.2, 1.2))),
+    ]
+    for s in "lr":
+        joints += [
+            Joint(f"{s}_shoulder", f"{s}_upper_arm", "root", f"{s}_shoulder", (
+                (f"{s}_shoulder_flex", ("revolute", _NY), -1.2, 3.0),
+                (f"{s}_shoulder_abd", ("revolute", _side(s, _X, _NX)), -0.3, 3.0),
+                (f"{s}_shoulder_rot", ("revolute", _side(s, _NZ, _Z)), -1.5, 1.5))),
+            Joint(f"{s}_elbow", f"{s}_lower_arm", f"{s}_shoulder", f"{s}_elbow", (
+                (f"{s}_elbow_flex", ("revolute", _NY), 0.0, 2.6),)),
+            Joint(f"{s}_wrist", f"{s}_hand", f"{s}_elbow", f"{s}_wrist", (
+                (f"{s}_wrist_flex", ("revolute", _NY), -1.2, 1.2),)),
+        ]
+    for s in "lr":
+        joints += [
+            Joint(f"{s}_hip", f"{s}_thigh", "root", f"{s}_hip", (
+                (f"{s}_hip_flex", ("revolute", _NY), -0.7, 2.1),
+                (f"{s}_hip_abd", ("revolute", _side(s, _X, _NX)), -0.5, 0.8),
+                (f"{s}_hip_rot", ("revolute", _side(s, _NZ, _Z)), -0.8, 0.8))),
+            Joint(f"{s}_knee", f"{s}_calf", f"{s}_hip", f"{s}_knee", (
+                (f"{s}_knee_flex", ("revolute", _Y), 0.0, 2.6),)),
+            Joint(f"{s}_ankle", f"{s}_foot", f"{s}_knee", f"{s}_ankle", (
+                (f"{s}_ankle_flex", ("revolute", _NY), -0.9, 0.7),)),
+        ]
+    return joints
+
+
+JOINTS = _build_joints()
+DOF_NAMES = [d[0] for j in JOINTS for d in j.dofs]
+DOF_INDEX = {n: i for i, n in enumerate(DOF_NAMES)}
+NUM_DOFS = len(DOF_NAMES)
+
+#: Which joint of ``JOINT_NAMES`` moves with which part.
+JOINT_PART = {
+    "pelvis": "torso", "l_hip": "l_thigh", "r_hip": "r_thigh", "l_knee": "l_calf",
+    "r_knee": "r_calf", "l_ankle": "l_foot", "r_ankle": "r_foot", "l_toe": "l_foot",
+    "r_toe": "r_foot", "neck": "head", "head": "head", "l_shoulder": "l_upper_arm",
+    "r_shoulder": "r_upper_arm", "l_elbow": "l_lower_arm", "r_elbow": "r_lower_arm",
+    "l_wrist": "l_hand", "r_wrist": "r_hand",
+}
+
+
+@dataclass(frozen=True)
+class DofSet:
+    """The degrees of freedom that are optimized, and the parts that are fitted.
+
+    ``walk`` is the paper's 7-DOF model of §6 (translation, hip and knee flexion) with its six
+    components (torso, head, thighs, calves); ``full`` frees every DOF and uses all 14 parts.
+    """
+    name: str
+    dofs: tuple
+    parts: tuple
+
+    @property
+    def indices(self) -> list[int]:
+        return [DOF_INDEX[d] for d in self.dofs]
+
+    @property
+    def part_indices(self) -> list[int]:
+        return [PART_INDEX[p] for p in self.parts]
+
+    @staticmethod
+    def named(name: str) -> "DofSet":
+        if name == "walk":
+            return DofSet("walk", ("tx", "ty", "tz", "l_hip_flex", "r_hip_flex", "l_knee_flex", "r_knee_flex"),
+                          ("torso", "head", "l_thigh", "r_thigh", "l_calf", "r_calf"))
+        if name == "full":
+            return DofSet("full", tuple(DOF_NAMES), tuple(PART_NAMES))
+        raise ValueError(f"unknown DOF set {name!r} (expected 'walk' or 'full')")
+
+
+# Anthropometric ratios of body height H (after Drillis & Contini / Winter, "Biomechanics and
+# Motor Control of Human Movement", Fig. 4.1), and girths as fractions of H.
+_LENGTH_RATIOS = {
+    "pelvis_height": 0.53, "torso_length": 0.28, "hip_half_width": 0.052,
+    "shoulder_half_width": 0.105, "shoulder_drop": 0.0, "neck_to_head": 0.10,
+    "upper_arm_length": 0.172, "lower_arm_length": 0.157, "hand_length": 0.09,
+    "thigh_length": 0.245, "calf_length": 0.246, "ankle_to_toe": 0.085,
+}
+_GIRTH_RATIOS = {  # (a: front-back, b: lateral, m: far-end magnification)
+    "torso": (0.06, 0.085, 1.1), "upper_arm": (0.026, 0.026, 0.8), "lower_arm": (0.022, 0.022, 0.7),
+    "hand": (0.012, 0.026, 0.8), "thigh": (0.045, 0.043, 0.62), "calf": (0.031, 0.029, 0.6),
+    "foot": (0.02, 0.025, 0.7),
+}
+_HEAD_RATIOS = (0.058, 0.05, 0.068)
+
+
+def default_shape(height: float = 1.75) -> dict[str, float]:
+    """Segment dimensions (metres) of a body of the given height from anthropometric ratios.
+
+    Keys: the lengths of ``_LENGTH_RATIOS``, ``<part>_a``, ``<part>_b``, ``<part>_m`` for
+    each frustum part type, ``head_a``, ``head_b``, ``head_c`` and ``height``."""
+    shape = {k: r * height for k, r in _LENGTH_RATIOS.items()}
+    for part, (a, b, m) in _GIRTH_RATIOS.items():
+        shape[f"{part}_a"], shape[f"{part}_b"], shape[f"{part}_m"] = a * height, b * height, m
+    shape["head_a"], shape["head_b"], shape["head_c"] = (r * height for r in _HEAD_RATIOS)
+    shape["height"] = height
+    return shape
+
+
+def _rest_joints(shape: dict[str, float]) -> dict[str, tuple[float, float, float]]:
+    """Rest positions (pelvis at the origin) of the 17 named joints."""
+    s = shape
+    pts = {"pelvis": (0.0, 0.0, 0.0), "neck": (0.0, 0.0, s["torso_length"])}
+    pts["head"] = (0.0, 0.0, s["torso_length"] + s["neck_to_head"])
+    toe_dir = (math.cos(0.28), 0.0, -math.sin(0.28))  # the toe tip sits ~16 deg below the ankle
+    for side, sign in (("l", 1.0), ("r", -1.0)):
+        y_hip, y_sh = sign * s["hip_half_width"], sign * s["shoulder_half_width"]
+        z_sh = s["torso_length"] - s["shoulder_drop"]
+        pts[f"{side}_hip"] = (0.0, y_hip, 0.0)
+        pts[f"{side}_knee"] = (0.0, y_hip, -s["thigh_length"])
+        z_ankle = -s["thigh_length"] - s["calf_length"]
+        pts[f"{side}_ankle"] = (0.0, y_hip, z_ankle)
+        pts[f"{side}_toe"] = (s["ankle_to_toe"] * toe_dir[0], y_hip, z_ankle + s["ankle_to_toe"] * toe_dir[2])
+        pts[f"{side}_shoulder"] = (0.0, y_sh, z_sh)
+        pts[f"{side}_elbow"] = (0.0, y_sh, z_sh - s["upper_arm_length"])
+        pts[f"{side}_wrist"] = (0.0, y_sh, z_sh - s["upper_arm_length"] - s["lower_arm_length"])
+    return pts
+
+
+def _frame(origin, z_axis, x_hint) -> torch.Tensor:
+    """A rest shape frame (4, 4) with the given origin, z along ``z_axis``, x near ``x_hint``."""
+    z = torch.tensor(z_axis, dtype=torch.float64)
+    z = z / z.norm()
+    x = torch.tensor(x_hint, dtype=torch.float64)
+    x = x - (x @ z) * z
+    x = x / x.norm()
+    y = torch.cross(z, x, dim=0)
+    m = torch.eye(4, dtype=torch.float64)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, z, torch.tensor(origin, dtype=torch.float64)
+    return m
+
+
+def _shape_frames(shape: dict[str, float], pts) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rest shape frames (P, 4, 4) and shape parameters (P, 4) = (h, a, b, m) per part; for the
+    head (an ellipsoid) the row holds (c, a, b, 1) with c the vertical semi-axis."""
+    s = shape
+    frames, params = [], []
+    for name in PART_NAMES:
+        kind = name[2:] if name[1] == "_" else name
+        if name == "torso":
+            below = 0.25 * s["torso_length"]  # the pelvis and buttocks reach below the hip joints
+            o, tip = (0.0, 0.0, -below), pts["neck"]
+            h = tip[2] - o[2]
+            frames.append(_frame(o, _Z, _X))
+        elif name == "head":
+            o = pts["head"]
+            h = s["head_c"]
+            frames.append(_frame(o, _Z, _X))
+        elif kind == "foot":
+            ank, toe = pts[f"{name[0]}_ankle"], pts[f"{name[0]}_toe"]
+            heel = 0.35 * s["ankle_to_toe"]
+            o = (ank[0] - heel, ank[1], toe[2])  # heel, at the height of the toe tip
+            h = math.hypot(toe[0] - o[0], toe[2] - o[2])
+            frames.append(_frame(o, (toe[0] - o[0], 0.0, toe[2] - o[2]), (0.0, 0.0, -1.0)))
+        else:
+            start, end = {"upper_arm": ("shoulder", "elbow"), "lower_arm": ("elbow", "wrist"),
+                          "hand": ("wrist", None), "thigh": ("hip", "knee"), "calf": ("knee", "ankle")}[kind]
+            o = pts[f"{name[0]}_{start}"]
+            h = s["hand_length"] if end is None else math.dist(o, pts[f"{name[0]}_{end}"])
+            frames.append(_frame(o, _NZ, _X))
+        if name == "head":
+            params.append((s["head_c"], s["head_a"], s["head_b"], 1.0))
+        else:
+            params.append((h, s[f"{kind}_a"], s[f"{kind}_b"], s[f"{kind}_m"]))
+    return torch.stack(frames), torch.tensor(params, dtype=torch.float64)
+
+
+class BodyModel:
+    """The articulated model: tree, twists, rest frames and shapes as tensors.
+
+    Everything derived from the shape dictionary is compiled once into index tensors here
+    (cf. pytorch_kinematics ``Chain.__init__``); ``torchtrack.body.kinematics`` does the math.
+    """
+
+    def __init__(self, shape: dict[str, float] | None = None, dtype=torch.float32, device="cpu"):
+        self.shape = dict(default_shape() if shape is None else shape)
+        self.dtype, self.device = dtype, torch.device(device)
+        pts = _rest_joints(self.shape)
+        axes, points, prismatic, parent_dof, lower, upper = [], [], [], [], [], []
+        last_dof = {}
+        for j in JOINTS:
+            prev = last_dof[j.parent] if j.parent else -1
+            for name, (kind, axis), lo, hi in j.dofs:
+                axes.append(axis)
+                points.append(pts[j.at])
+                prismatic.append(kind == "prismatic")
+                parent_dof.append(prev)
+                lower.append(lo)
+                upper.append(hi)
+                prev = DOF_INDEX[name]
+            last_dof[j.name] = prev
+        depth = []
+        for p in parent_dof:
+            depth.append(0 if p < 0 else depth[p] + 1)
+        part_dof = [last_dof[next(j.name for j in JOINTS if j.part == p)] for p in PART_NAMES]
+        ancestors = torch.zeros(len(PART_NAMES), NUM_DOFS, dtype=torch.bool)
+        for i, d in enumerate(part_dof):
+            while d >= 0:
+                ancestors[i, d] = True
+                d = parent_dof[d]
+        frames, params = _shape_frames(self.shape, pts)
+
+        f = dict(dtype=dtype, device=self.device)
+        self.axes = torch.tensor(axes, **f)                 # (29, 3) unit axes at rest
+        self.axis_points = torch.tensor(points, **f)        # (29, 3) a rest point on each axis
+        self.prismatic = torch.tensor(prismatic, device=self.device)   # (29,)
+        self.parent_dof = torch.tensor(parent_dof, device=self.device)  # (29,) -1 for the first
+        self.dof_depth = torch.tensor(depth, device=self.device)        # (29,)
+        self.lower = torch.tensor(lower, **f)               # (29,) joint-angle limits
+        self.upper = torch.tensor(upper, **f)
+        self.part_dof = torch.tensor(part_dof, device=self.device)      # (P,) last DOF of each part
+        self.ancestors = ancestors.to(self.device)          # (P, 29) DOF k moves part p
+        self.rest_frames = frames.to(**f)                   # (P, 4, 4) shape frames M_p at rest
+        self.part_params = params.to(**f)                   # (P, 4) (h, a, b, m) / head (c, a, b, 1)
+        self.is_ellipsoid = torch.tensor([p in ELLIPSOID_PARTS for p in PART_NAMES], device=self.device)
+        self.joint_part = torch.tensor([PART_INDEX[JOINT_PART[n]] for n in JOINT_NAMES], device=self.device)
+        self.rest_joints = torch.tensor([pts[n] for n in JOINT_NAMES], **f)   # (17, 3)
+        self.levels = [torch.nonzero(self.dof_depth == d)[:, 0] for d in range(int(max(depth)) + 1)]
+
+    def to(self, dtype=None, device=None) -> "BodyModel":
+        return BodyModel(self.shape, dtype or self.dtype, device or self.device)
+
+    def with_shape(self, shape: dict[str, float]) -> "BodyModel":
+        return BodyModel(shape, self.dtype, self.device)
+
+    def rest_pose(self, batch: int = 1) -> torch.Tensor:
+        """The zero pose with the pelvis at its standing height: (batch, 29)."""
+        pose = torch.zeros(batch, NUM_DOFS, dtype=self.dtype, device=self.device)
+        pose[:, DOF_INDEX["tz"]] = self.shape["pelvis_height"]
+        return pose
+
+    def clamp_to_limits(self, pose: torch.Tensor) -> torch.Tensor:
+        """pose: (B, 29) -> (B, 29) with every angle inside its limits."""
+        return torch.maximum(torch.minimum(pose, self.upper), self.lower)

@@ -1,0 +1,223 @@
+"""Occluding contours of the model's ellipsoid and elliptic frusta (paper §4.1, Figure 3).
+
+Geometry in a part's shape frame (see ``torchtrack.body.model``): a frustum surface is
+``P(s, phi) = ((1 + k s) a cos(phi), (1 + k s) b sin(phi), s h)`` with ``k = m - 1``. Its
+outward normal ``n(phi) = (h b cos(phi), h a sin(phi), -k a b)`` is constant along each
+ruling, so a ruling is either front- or back-facing to a camera at C (shape frame), with
+
+    f(phi) = n(phi) . (C - P(0, phi)) = R cos(phi - phi0) - c,
+    R cos(phi0) = h b C_x,  R sin(phi0) = h a C_y,  c = a b (h + k C_z).
+
+The two contour generators (the "curved sides", always tracked) are the rulings at
+``phi0 +- alpha`` with ``alpha = acos(c / R)``. A rim (end ellipse) point is on the contour
+where its cap and the side disagree in facing: the back-facing arc of a front-facing cap or
+the front-facing arc of a back-facing cap. The head's contour is the ellipsoid cut by the
+polar plane of the camera centre. Rims are sampled only for parts flagged in ``END_FLAGS``.
+
+Image normals point out of the part: perpendicular to the projected tangent, oriented away
+from the projection of the part's axis (which lies inside its projected outline).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from .body.kinematics import Kinematics
+from .body.model import PART_INDEX, BodyModel
+from .camera import Cameras
+
+GEN0, GEN1, RIM0, RIM1, ELLIPSOID = range(5)
+
+#: Parts whose (near end, far end) rims are tracked (paper §4.1: "individual body parts are
+#: flagged if either end should be tracked"). The others end inside a neighbour.
+END_FLAGS = {"l_hand": (False, True), "r_hand": (False, True), "l_foot": (True, True), "r_foot": (True, True)}
+
+
+@dataclass
+class ContourTemplate:
+    """Where samples sit on the model, independent of pose: N samples.
+
+    part: (N,) part index;  kind: (N,) one of GEN0, GEN1, RIM0, RIM1, ELLIPSOID;
+    u: (N,) position in [0, 1] along its curve;  segments: (S, 2) sample pairs joined into
+    polyline segments (only built for coarse templates, else empty)
+    """
+    part: torch.Tensor
+    kind: torch.Tensor
+    u: torch.Tensor
+    segments: torch.Tensor
+
+    @staticmethod
+    def build(model: BodyModel, parts: list[int], samples_per_metre: float, spacing: float = 1.0,
+              polyline: bool = False, min_samples: int = 3) -> "ContourTemplate":
+        """About one sample per ``spacing`` pixels given the image scale ``samples_per_metre``
+        (pixels per metre at the subject). With ``polyline`` the curve ends are included and
+        consecutive samples form segments (used for distances to predicted edges)."""
+        names = list(PART_INDEX)
+        part, kind, u, segs = [], [], [], []
+
+        def add(p, k, length):
+            n = max(min_samples, math.ceil(length * samples_per_metre / spacing))
+            t = torch.linspace(0, 1, n + 1, dtype=torch.float64) if polyline else (torch.arange(n) + 0.5) / n
+            start = len(part)
+            part.extend([p] * len(t))
+            kind.extend([k] * len(t))
+            u.extend(t.tolist())
+            if polyline:
+                segs.extend([(start + i, start + i + 1) for i in range(len(t) - 1)])
+
+        frusta = [p for p in parts if not bool(model.is_ellipsoid[p])]
+        for p in frusta:
+            h, a, b, m = model.part_params[p].tolist()
+            add(p, GEN0, h)
+            add(p, GEN1, h)
+            near, far = END_FLAGS.get(names[p], (False, False))
+            perimeter = math.pi * (a + b)                      # a half ellipse: the visible arc at most
+            if near:
+                add(p, RIM0, perimeter)
+            if far:
+                add(p, RIM1, perimeter * m)
+        for p in parts:
+            if bool(model.is_ellipsoid[p]):
+                c, a, b, _ = model.part_params[p].tolist()
+                add(p, ELLIPSOID, 2 * math.pi * max(a, b, c))
+        return ContourTemplate(torch.tensor(part), torch.tensor(kind), torch.tensor(u, dtype=torch.float64),
+                               torch.tensor(segs, dtype=torch.long).reshape(-1, 2))
+
+
+@dataclass
+class Contours:
+    """Contour samples of B poses in V views (N samples of a template).
+
+    points: (B, V, N, 3) world positions;  uv: (B, V, N, 2) pixels;  normals: (B, V, N, 2) unit
+    outward image normals;  jac: (B, V, N, 2, 3) d(uv)/d(points);  valid: (B, V, N) bool
+    """
+    points: torch.Tensor
+    uv: torch.Tensor
+    normals: torch.Tensor
+    jac: torch.Tensor
+    valid: torch.Tensor
+
+
+def _camera_in_shape_frames(kin: Kinematics, cams: Cameras) -> torch.Tensor:
+    """Camera centres in every part's shape frame: (B, V, P, 3)."""
+    R, o = kin.frames[..., :3, :3], kin.frames[..., :3, 3]               # (B, P, 3, 3), (B, P, 3)
+    d = cams.centers[None, :, None, :] - o[:, None]                      # (B, V, P, 3)
+    return (R.transpose(-1, -2)[:, None] @ d[..., None])[..., 0]
+
+
+def _frustum_local(tpl_part, kind, u, params, C):
+    """Shape-frame sample points, tangents and axis points of frustum samples.
+
+    params: (P, 4);  C: (B, V, P, 3) -> point, tangent, axis point: (B, V, n, 3); valid (B, V, n)
+    """
+    h, a, b, m = (params[tpl_part, i] for i in range(4))                 # (n,)
+    k = m - 1
+    Cs = C[:, :, tpl_part]                                               # (B, V, n, 3)
+    A = h * b * Cs[..., 0]
+    Bq = h * a * Cs[..., 1]
+    R = torch.sqrt(A * A + Bq * Bq).clamp(min=1e-12)
+    c = a * b * (h + k * Cs[..., 2])
+    ratio = c / R
+    alpha = torch.acos(ratio.clamp(-1.0, 1.0))
+    phi0 = torch.atan2(Bq, A)
+    is_gen = kind <= GEN1
+    s = torch.where(is_gen, u, (kind == RIM1).to(u.dtype)).expand_as(alpha)
+    cap_front = torch.where(kind == RIM1, Cs[..., 2] > h, Cs[..., 2] < 0)
+    # rims: the back-facing arc of a front-facing cap, else the front-facing arc
+    arc_start = torch.where(cap_front, phi0 + alpha, phi0 - alpha)
+    arc_len = torch.where(cap_front, 2 * math.pi - 2 * alpha, 2 * alpha)
+    phi_gen = phi0 + torch.where(kind == GEN0, alpha, -alpha)
+    phi = torch.where(is_gen, phi_gen, arc_start + u * arc_len)
+    valid = torch.where(is_gen, ratio.abs() < 1 - 1e-6, arc_len > 1e-6)
+    scale = 1 + k * s
+    cos, sin = torch.cos(phi), torch.sin(phi)
+    point = torch.stack([scale * a * cos, scale * b * sin, s * h], -1)
+    t_gen = torch.stack([k * a * cos, k * b * sin, h.expand_as(cos)], -1)
+    t_rim = torch.stack([-scale * a * sin, scale * b * cos, torch.zeros_like(cos)], -1)
+    tangent = torch.where(is_gen[..., None], t_gen, t_rim)
+    axis = torch.stack([torch.zeros_like(s), torch.zeros_like(s), s * h], -1)
+    return point, tangent, axis, valid
+
+
+def _ellipsoid_local(tpl_part, u, params, C):
+    """Shape-frame contour points of ellipsoid samples (polar-plane construction).
+
+    -> point, tangent, centre (B, V, n, 3); valid (B, V, n)
+    """
+    c, a, b = params[tpl_part, 0], params[tpl_part, 1], params[tpl_part, 2]
+    S = torch.stack([a, b, c], -1)                                       # (n, 3)
+    y = C[:, :, tpl_part] / S                                            # camera in unit-sphere coords
+    r2 = (y * y).sum(-1, keepdim=True).clamp(min=1e-12)
+    valid = r2[..., 0] > 1 + 1e-9
+    centre = y / r2
+    radius = torch.sqrt((1 - 1 / r2).clamp(min=0))
+    d = y / torch.sqrt(r2)
+    helper = torch.where(d[..., 2:].abs() < 0.9, torch.tensor([0.0, 0.0, 1.0], dtype=y.dtype, device=y.device),
+                         torch.tensor([1.0, 0.0, 0.0], dtype=y.dtype, device=y.device))
+    e1 = torch.cross(d, helper, dim=-1)
+    e1 = e1 / e1.norm(dim=-1, keepdim=True)
+    e2 = torch.cross(d, e1, dim=-1)
+    phi = (2 * math.pi * u)[..., None]
+    point = S * (centre + radius * (e1 * torch.cos(phi) + e2 * torch.sin(phi)))
+    tangent = S * radius * (-e1 * torch.sin(phi) + e2 * torch.cos(phi))
+    return point, tangent, torch.zeros_like(point), valid
+
+
+def occluding_contours(model: BodyModel, kin: Kinematics, cams: Cameras, tpl: ContourTemplate) -> Contours:
+    """Sample the occluding contours of the template's parts for B poses in all V views."""
+    dev, dt = kin.frames.device, kin.frames.dtype
+    part, kind, u = tpl.part.to(dev), tpl.kind.to(dev), tpl.u.to(device=dev, dtype=dt)
+    C = _camera_in_shape_frames(kin, cams)                                # (B, V, P, 3)
+    ell = kind == ELLIPSOID
+    n_fr = int((~ell).sum())  # templates list frusta first, then ellipsoids
+    pieces = []
+    if n_fr:
+        pieces.append(_frustum_local(part[:n_fr], kind[:n_fr], u[:n_fr], model.part_params, C))
+    if n_fr < len(part):
+        pieces.append(_ellipsoid_local(part[n_fr:], u[n_fr:], model.part_params, C))
+    local, tangent, axis, valid = (torch.cat(x, dim=2) for x in zip(*pieces))
+    F = kin.frames[:, None, part]                                         # (B, 1, N, 4, 4)
+    Rf, of = F[..., :3, :3], F[..., :3, 3]
+    world = (Rf @ local[..., None])[..., 0] + of
+    world_axis = (Rf @ axis[..., None])[..., 0] + of
+    t_world = (Rf @ tangent[..., None])[..., 0]
+    uv, J = cams.project(world, jacobian=True)
+    uv_axis = cams.project(world_axis)
+    t_img = (J @ t_world[..., None])[..., 0]
+    nrm = torch.stack([-t_img[..., 1], t_img[..., 0]], -1)
+    nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    flip = ((uv - uv_axis) * nrm).sum(-1, keepdim=True) < 0
+    nrm = torch.where(flip, -nrm, nrm)
+    # in front of the camera
+    depth = ((cams.R[:, None] @ world[..., None])[..., 0] + cams.T[:, None])[..., 2]
+    valid = valid & (depth > 1e-2)
+    return Contours(world, uv, nrm, J, valid)
+
+
+def outline_points(model: BodyModel, kin: Kinematics, cams: Cameras, parts: list[int], n: int = 24) -> torch.Tensor:
+    """Points whose convex hull is each part's projected outline (for rendering).
+
+    Frusta: both end ellipses (n points each); ellipsoids: the contour (2n points).
+    -> pixels (B, V, len(parts), 2n, 2)
+    """
+    dev, dt = kin.frames.device, kin.frames.dtype
+    phi = torch.arange(n, device=dev, dtype=dt) * (2 * math.pi / n)
+    out = []
+    C = None
+    for p in parts:
+        if bool(model.is_ellipsoid[p]):
+            if C is None:
+                C = _camera_in_shape_frames(kin, cams)
+            t = torch.full((2 * n,), p, device=dev, dtype=torch.long)
+            local, _, _, _ = _ellipsoid_local(t, torch.arange(2 * n, device=dev, dtype=dt) / (2 * n),
+                                              model.part_params, C)        # (B, V, 2n, 3)
+        else:
+            h, a, b, m = model.part_params[p]
+            ring = torch.stack([a * torch.cos(phi), b * torch.sin(phi), torch.zeros_like(phi)], -1)
+            far = ring * torch.stack([m, m, torch.ones_like(m)]) + torch.stack([0 * h, 0 * h, h])
+            local = torch.cat([ring, far])[None, None].expand(kin.frames.shape[0], len(cams), -1, -1)
+        F = kin.frames[:, None, p, None]                                  # (B, 1, 1, 4, 4)
+        out.append((F[..., :3, :3] @ local[..., None])[..., 0] + F[..., :3, 3])
+    return cams.project(torch.stack(out, 2).flatten(2, 3)).unflatten(2, (len(parts), 2 * n))

@@ -1,0 +1,50 @@
+"""Model silhouettes and the silhouette error E_S (paper eq. 12), batched over poses.
+
+Each part's projected outline is convex (the convex hull of its projected end ellipses for a
+frustum, the projected contour for the ellipsoid), so it is filled exactly with
+``cv2.fillConvexPoly`` at 1/16 pixel vertex precision; a pixel is foreground when its centre
+is inside. Lens distortion bends the outlines by far less than a pixel over one part.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+from .body.kinematics import forward_kinematics
+from .body.model import BodyModel
+from .camera import Cameras
+from .contour import outline_points
+
+_SHIFT = 4
+
+
+def render_silhouettes(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int],
+                       size: tuple[int, int] | None = None) -> torch.Tensor:
+    """Binary model silhouettes. pose: (B, 29) -> (B, V, H, W) uint8 in {0, 1}.
+
+    ``size`` (H, W) defaults to the cameras' image size (all views must share it)."""
+    kin = forward_kinematics(model, pose)
+    uv = outline_points(model, kin, cams, parts).detach().cpu().double().numpy()  # (B, V, P, M, 2)
+    H, W = size or tuple(int(x) for x in cams.sizes[0])
+    B, V, P = uv.shape[:3]
+    out = np.zeros((B, V, H, W), np.uint8)
+    pts = np.round(np.nan_to_num(uv, nan=-1e4).clip(-1e5, 1e5) * (1 << _SHIFT)).astype(np.int32)
+    for b in range(B):
+        for v in range(V):
+            canvas = out[b, v]
+            for p in range(P):
+                cv2.fillConvexPoly(canvas, cv2.convexHull(pts[b, v, p]), 1, lineType=cv2.LINE_8, shift=_SHIFT)
+    return torch.from_numpy(out).to(pose.device)
+
+
+def silhouette_error(model_masks: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
+    """E_S = |model XOR observed| / |observed| per view (a fraction, not %).
+
+    model_masks: (B, V, H, W);  observed: (V, H, W)  ->  (B, V); views with an empty
+    observed mask score the model's area over one pixel.
+    """
+    m, o = model_masks.bool(), observed.bool()[None]
+    xor = (m ^ o).flatten(2).sum(-1).to(torch.float64)
+    area = o.flatten(2).sum(-1).clamp(min=1).to(torch.float64)
+    return xor / area
