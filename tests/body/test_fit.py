@@ -1,0 +1,73 @@
+"""Sizing the model and setting its pose from the 17 named joints (``--init groundtruth``)."""
+import math
+
+import torch
+
+from torchtrack.body.fit import pose_from_joints, shape_from_joints
+from torchtrack.body.kinematics import forward_kinematics
+from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, LIMB_JOINTS, NUM_DOFS, BodyModel, default_shape
+
+LIMB = [JOINT_INDEX[n] for n in LIMB_JOINTS]
+LENGTHS = ["thigh_length", "calf_length", "upper_arm_length", "lower_arm_length", "ankle_to_toe",
+           "hip_half_width", "shoulder_half_width", "neck_to_head", "torso_length", "shoulder_drop"]
+
+
+def _subject():
+    shape = default_shape(1.68)
+    shape.update(thigh_length=0.43, calf_length=0.40, upper_arm_length=0.27, shoulder_drop=0.02,
+                 hip_half_width=0.095, shoulder_half_width=0.19)
+    return shape
+
+
+def _poses(model, B, seed):
+    """B poses inside the limits: every angle within 0.5 rad of rest, knees and elbows clearly
+    bent (0.2..1.2 rad), any heading, tilts within 0.3 rad."""
+    gen = torch.Generator().manual_seed(seed)
+    lo = model.lower.double().clamp(min=-0.5)
+    hi = model.upper.double().clamp(max=0.5)
+    for n in ("l_knee_flex", "r_knee_flex", "l_elbow_flex", "r_elbow_flex"):
+        lo[DOF_INDEX[n]], hi[DOF_INDEX[n]] = 0.2, 1.2
+    lo[:6] = torch.tensor([-1.0, -1.0, 0.8, -math.pi, -0.3, -0.3], dtype=torch.float64)
+    hi[:6] = torch.tensor([1.0, 1.0, 1.0, math.pi, 0.3, 0.3], dtype=torch.float64)
+    pose = lo + (hi - lo) * torch.rand(B, NUM_DOFS, generator=gen, dtype=torch.float64)
+    assert bool((pose >= model.lower.double()).all() and (pose <= model.upper.double()).all())
+    return pose.to(model.dtype)
+
+
+def test_shape_from_joints_recovers_segment_lengths():
+    truth = BodyModel(_subject(), dtype=torch.float64)
+    joints = forward_kinematics(truth, _poses(truth, 10, seed=0)).joints
+    joints[3, JOINT_INDEX["l_knee"]] = float("nan")                    # unknown joints are skipped
+    shape = shape_from_joints(joints)
+    for k in LENGTHS:
+        assert abs(shape[k] - truth.shape[k]) < 1e-6, k
+    single = shape_from_joints(joints[0])                               # (17, 3) works too
+    assert abs(single["thigh_length"] - truth.shape["thigh_length"]) < 1e-6
+
+
+def test_pose_from_joints_recovers_limb_joints(dtype):
+    truth = BodyModel(_subject(), dtype=dtype)
+    pose = _poses(truth, 32, seed=1)
+    joints = forward_kinematics(truth, pose).joints
+    model = BodyModel(shape_from_joints(joints), dtype=dtype)
+    fitted = pose_from_joints(model, joints)
+    assert fitted.shape == (32, NUM_DOFS) and fitted.dtype == dtype
+    assert bool(torch.isfinite(fitted).all())
+    assert bool((fitted >= model.lower).all() and (fitted <= model.upper).all())
+    err = (forward_kinematics(model, fitted).joints - joints).norm(dim=-1)   # (B, 17) metres
+    worst = float(err[:, LIMB].max())
+    assert worst < 5e-3, f"limb joint error up to {worst * 1000:.1f} mm"
+
+
+def test_pose_from_joints_with_unknown_joints():
+    truth = BodyModel(_subject(), dtype=torch.float64)
+    pose = _poses(truth, 4, seed=2)
+    joints = forward_kinematics(truth, pose).joints
+    partial = joints.clone()
+    partial[:, JOINT_INDEX["head"]] = float("nan")
+    partial[1, JOINT_INDEX["pelvis"]] = float("nan")
+    model = BodyModel(shape_from_joints(joints), dtype=torch.float64)
+    fitted = pose_from_joints(model, partial)
+    assert bool(torch.isfinite(fitted).all())
+    err = (forward_kinematics(model, fitted).joints - joints).norm(dim=-1)
+    assert float(err[:, LIMB].max()) < 5e-3

@@ -1,0 +1,111 @@
+"""Model silhouettes and the silhouette error E_S."""
+import pytest
+import torch
+
+from torchtrack.body.fit import pose_from_joints, shape_from_joints
+from torchtrack.body.kinematics import forward_kinematics
+from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, PART_NAMES, BodyModel
+from torchtrack.render import render_silhouettes, silhouette_error
+
+ALL = list(range(len(PART_NAMES)))
+
+
+def _pose(model, B=1):
+    pose = model.rest_pose(B)
+    pose[:, DOF_INDEX["l_hip_flex"]] = 0.4
+    pose[:, DOF_INDEX["r_knee_flex"]] = 0.5
+    pose[:, DOF_INDEX["l_shoulder_abd"]] = 0.3
+    return pose
+
+
+@pytest.fixture
+def cams(make_cameras, dtype):
+    # two side views (along -y and +y), an oblique and a frontal one; 100 px per metre
+    return make_cameras(azimuths_deg=(90.0, -90.0, 30.0, 0.0), focal=400.0, size=(240, 320),
+                        dist=(-0.1, 0.01, 0.0, 0.0, 0.0), dtype=dtype)
+
+
+def test_own_rendering_scores_zero(cams, dtype):
+    model = BodyModel(dtype=dtype)
+    pose = _pose(model)
+    masks = render_silhouettes(model, pose, cams, ALL)
+    assert masks.shape == (1, 4, 240, 320) and masks.dtype == torch.uint8
+    assert set(masks.unique().tolist()) == {0, 1}
+    area = masks.flatten(2).sum(-1).double()
+    assert bool((area > 500).all() and (area < 0.2 * 240 * 320).all())
+    es = silhouette_error(masks, masks[0])
+    assert es.shape == (1, 4) and es.dtype == torch.float64
+    assert float(es.abs().max()) == 0.0
+
+
+def test_shifted_pose_scores_worse(cams, dtype):
+    model = BodyModel(dtype=dtype)
+    pose = _pose(model)
+    observed = render_silhouettes(model, pose, cams, ALL)[0]
+    up = pose.clone()
+    up[0, DOF_INDEX["tz"]] += 0.05
+    assert bool((silhouette_error(render_silhouettes(model, up, cams, ALL), observed) > 0.05).all())
+    forward = pose.clone()
+    forward[0, DOF_INDEX["tx"]] += 0.05
+    es = silhouette_error(render_silhouettes(model, forward, cams, ALL), observed)[0]
+    assert bool((es[:3] > 0.05).all())           # across the side and oblique views
+    assert float(es[3]) < float(es[:2].min())    # the frontal view barely sees a step towards it
+
+
+def test_rendering_is_where_the_model_projects(cams):
+    model = BodyModel(dtype=cams.K.dtype)
+    pose = _pose(model)
+    masks = render_silhouettes(model, pose, cams, ALL)[0]
+    joints = forward_kinematics(model, pose).joints[0]
+    uv = cams.project(joints[None]).round().long()                         # (V, 17, 2)
+    for name in ("pelvis", "l_knee", "r_knee", "neck", "head"):
+        for v in range(len(cams)):
+            u, w = uv[v, JOINT_INDEX[name]].tolist()
+            assert masks[v, w, u] == 1, f"{name} is not inside the silhouette in view {v}"
+    # the silhouette spans the body's height: from the head's top to the soles (~1.75 m = 175 px)
+    rows = masks[0].any(-1).nonzero()[:, 0]
+    assert 160 < int(rows.max() - rows.min()) < 190
+
+
+def test_batch_equals_one_at_a_time(cams):
+    model = BodyModel(dtype=cams.K.dtype)
+    pose = _pose(model, 3)
+    pose[1, DOF_INDEX["tx"]] = 0.3
+    pose[2, DOF_INDEX["rz"]] = 1.0
+    pose[2, DOF_INDEX["r_elbow_flex"]] = 1.2
+    batch = render_silhouettes(model, pose, cams, ALL)
+    for b in range(3):
+        assert torch.equal(batch[b], render_silhouettes(model, pose[b:b + 1], cams, ALL)[0])
+    assert not torch.equal(batch[0], batch[1]) and not torch.equal(batch[0], batch[2])
+    # a part subset renders a subset of the pixels
+    legs = [PART_NAMES.index(p) for p in ("l_thigh", "r_thigh", "l_calf", "r_calf")]
+    sub = render_silhouettes(model, pose, cams, legs)
+    assert bool((sub <= batch).all()) and int(sub.sum()) < int(batch.sum())
+    # at another size
+    assert render_silhouettes(model, pose[:1], cams.scaled(0.5), ALL, size=(120, 160)).shape == (1, 4, 120, 160)
+
+
+def test_silhouette_error_by_hand():
+    observed = torch.tensor([[[1, 1], [0, 0]], [[0, 0], [0, 0]]], dtype=torch.uint8)   # (V=2, 2, 2)
+    model = torch.tensor([[[[1, 0], [1, 0]], [[1, 1], [1, 0]]],
+                          [[[1, 1], [0, 0]], [[0, 0], [0, 0]]]], dtype=torch.uint8)    # (B=2, V=2, 2, 2)
+    es = silhouette_error(model, observed)
+    # view 0: XOR of {(0,0),(0,1)} and {(0,0),(1,0)} is 2 pixels over an area of 2;
+    # view 1: empty observation, the model's 3 pixels count over one pixel
+    torch.testing.assert_close(es, torch.tensor([[1.0, 3.0], [0.0, 0.0]], dtype=torch.float64))
+
+
+def test_dev_walk1_ground_truth_pose_fits(dev_seq):
+    gt = dev_seq.groundtruth[0]
+    model = BodyModel(shape_from_joints(gt), dtype=torch.float64)
+    pose = pose_from_joints(model, gt[None].double())
+    cams = dev_seq.cameras.to(dtype=torch.float64)
+    masks = render_silhouettes(model, pose, cams, ALL)
+    es = silhouette_error(masks, dev_seq.masks(0))[0]
+    for view, e in zip(dev_seq.views, es.tolist()):
+        assert e < 0.35, f"E_S {e:.1%} in view {view}"
+    # a pose 20 cm off is clearly worse everywhere
+    off = pose.clone()
+    off[0, DOF_INDEX["ty"]] += 0.14
+    off[0, DOF_INDEX["tx"]] += 0.14
+    assert bool((silhouette_error(render_silhouettes(model, off, cams, ALL), dev_seq.masks(0))[0] > es).all())
