@@ -14,8 +14,8 @@ where its cap and the side disagree in facing: the back-facing arc of a front-fa
 the front-facing arc of a back-facing cap. The head's contour is the ellipsoid cut by the
 polar plane of the camera centre. Rims are sampled only for parts flagged in ``END_FLAGS``.
 
-Image normals point out of the part: perpendicular to the projected tangent, oriented away
-from the projection of the part's axis (which lies inside its projected outline).
+Image normals point out of the part: perpendicular to the projected tangent, on the side of
+the projected radial direction (from the part's axis to the sample).
 """
 from __future__ import annotations
 
@@ -86,6 +86,22 @@ class ContourTemplate:
                                torch.tensor(segs, dtype=torch.long).reshape(-1, 2))
 
 
+    @staticmethod
+    def cat(*tpls: "ContourTemplate") -> tuple["ContourTemplate", list[torch.Tensor]]:
+        """One template holding several (evaluated in one pass), frusta before ellipsoids, and
+        for each input the indices of its samples in the result."""
+        part = torch.cat([t.part for t in tpls])
+        kind = torch.cat([t.kind for t in tpls])
+        u = torch.cat([t.u for t in tpls])
+        offsets = torch.tensor([0] + [len(t.part) for t in tpls]).cumsum(0)
+        order = torch.argsort((kind == ELLIPSOID).to(torch.int8), stable=True)
+        where = torch.empty_like(order)
+        where[order] = torch.arange(len(order))
+        segs = torch.cat([where[t.segments + o] for t, o in zip(tpls, offsets)]).reshape(-1, 2)
+        index = [where[o:o + len(t.part)] for t, o in zip(tpls, offsets)]
+        return ContourTemplate(part[order], kind[order], u[order], segs), index
+
+
 @dataclass
 class Contours:
     """Contour samples of B poses in V views (N samples of a template).
@@ -98,6 +114,11 @@ class Contours:
     normals: torch.Tensor
     jac: torch.Tensor
     valid: torch.Tensor
+
+    def take(self, index: torch.Tensor) -> "Contours":
+        """The samples at ``index`` (M,) of the N."""
+        return Contours(self.points[:, :, index], self.uv[:, :, index], self.normals[:, :, index],
+                        self.jac[:, :, index], self.valid[:, :, index])
 
 
 def _camera_in_shape_frames(kin: Kinematics, cams: Cameras) -> torch.Tensor:
@@ -171,7 +192,7 @@ def occluding_contours(model: BodyModel, kin: Kinematics, cams: Cameras, tpl: Co
     part, kind, u = tpl.part.to(dev), tpl.kind.to(dev), tpl.u.to(device=dev, dtype=dt)
     C = _camera_in_shape_frames(kin, cams)                                # (B, V, P, 3)
     ell = kind == ELLIPSOID
-    n_fr = int((~ell).sum())  # templates list frusta first, then ellipsoids
+    n_fr = int((~ell).sum())  # templates hold frusta first, then ellipsoids
     pieces = []
     if n_fr:
         pieces.append(_frustum_local(part[:n_fr], kind[:n_fr], u[:n_fr], model.part_params, C))
@@ -181,15 +202,13 @@ def occluding_contours(model: BodyModel, kin: Kinematics, cams: Cameras, tpl: Co
     F = kin.frames[:, None, part]                                         # (B, 1, N, 4, 4)
     Rf, of = F[..., :3, :3], F[..., :3, 3]
     world = (Rf @ local[..., None])[..., 0] + of
-    world_axis = (Rf @ axis[..., None])[..., 0] + of
-    t_world = (Rf @ tangent[..., None])[..., 0]
     uv, J = cams.project(world, jacobian=True)
-    uv_axis = cams.project(world_axis)
-    t_img = (J @ t_world[..., None])[..., 0]
+    # image tangent and radial (axis -> point) directions through the projection Jacobian
+    t_img = (J @ (Rf @ tangent[..., None]))[..., 0]
+    radial = (J @ (Rf @ (local - axis)[..., None]))[..., 0]
     nrm = torch.stack([-t_img[..., 1], t_img[..., 0]], -1)
     nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp(min=1e-12)
-    flip = ((uv - uv_axis) * nrm).sum(-1, keepdim=True) < 0
-    nrm = torch.where(flip, -nrm, nrm)
+    nrm = torch.where((radial * nrm).sum(-1, keepdim=True) < 0, -nrm, nrm)
     # in front of the camera
     depth = ((cams.R[:, None] @ world[..., None])[..., 0] + cams.T[:, None])[..., 2]
     valid = valid & (depth > 1e-2)

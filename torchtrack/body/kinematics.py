@@ -77,3 +77,16 @@ def point_jacobian(kin: Kinematics, model: BodyModel, points: torch.Tensor, part
     if mask.dim() == 2:
         mask = mask[None]
     return (vel * mask[..., None].to(vel.dtype)).transpose(-1, -2)
+
+
+def directional_jacobian(kin: Kinematics, model: BodyModel, points: torch.Tensor, directions: torch.Tensor,
+                         parts: torch.Tensor, dofs: list[int] | torch.Tensor) -> torch.Tensor:
+    """``directions^T @ point_jacobian`` without forming the (B, N, 3, D) tensor:
+    a . (w x x + v) = (x x a) . w + a . v.
+
+    points, directions: (B, N, 3);  parts: (N,);  dofs: D DOF indices  ->  (B, N, D)
+    """
+    tw = kin.twists[:, dofs]                                              # (B, D, 6)
+    xa = torch.cross(points, directions, dim=-1)
+    rows = xa @ tw[..., 3:].transpose(1, 2) + directions @ tw[..., :3].transpose(1, 2)
+    return rows * model.ancestors[:, dofs][parts].to(rows.dtype)

@@ -118,7 +118,9 @@ class DofSet:
     """The degrees of freedom that are optimized, and the parts that are fitted.
 
     ``walk`` is the paper's 7-DOF model of §6 (translation, hip and knee flexion) with its six
-    components (torso, head, thighs, calves); ``full`` frees every DOF and uses all 14 parts.
+    components (torso, head, thighs, calves). ``gait`` (the default) adds hip ab/adduction,
+    which walks that place the feet off straight lines need (9 DOFs, the same six parts);
+    ``full`` frees every DOF and uses all 14 parts.
     """
     name: str
     dofs: tuple
@@ -134,12 +136,15 @@ class DofSet:
 
     @staticmethod
     def named(name: str) -> "DofSet":
+        walk = ("tx", "ty", "tz", "l_hip_flex", "r_hip_flex", "l_knee_flex", "r_knee_flex")
+        six = ("torso", "head", "l_thigh", "r_thigh", "l_calf", "r_calf")
         if name == "walk":
-            return DofSet("walk", ("tx", "ty", "tz", "l_hip_flex", "r_hip_flex", "l_knee_flex", "r_knee_flex"),
-                          ("torso", "head", "l_thigh", "r_thigh", "l_calf", "r_calf"))
+            return DofSet("walk", walk, six)
+        if name == "gait":
+            return DofSet("gait", walk + ("l_hip_abd", "r_hip_abd"), six)
         if name == "full":
             return DofSet("full", tuple(DOF_NAMES), tuple(PART_NAMES))
-        raise ValueError(f"unknown DOF set {name!r} (expected 'walk' or 'full')")
+        raise ValueError(f"unknown DOF set {name!r} (expected 'walk', 'gait' or 'full')")
 
 
 # Anthropometric ratios of body height H (after Drillis & Contini / Winter, "Biomechanics and
