@@ -70,7 +70,11 @@ def pose_from_joints(model: BodyModel, joints: torch.Tensor, iterations: int = 6
     left = target[:, JOINT_INDEX["l_hip"]] - target[:, JOINT_INDEX["r_hip"]]
     has_hips = known[:, JOINT_INDEX["l_hip"]] & known[:, JOINT_INDEX["r_hip"]]
     pose[:, DOF_INDEX["rz"]] = torch.where(has_hips, torch.atan2(-left[:, 0], left[:, 1]), pose[:, DOF_INDEX["rz"]])
+    # start knees and elbows slightly bent: on their 0 limit the fit can get stuck there
+    for name in ("l_knee_flex", "r_knee_flex", "l_elbow_flex", "r_elbow_flex"):
+        pose[:, DOF_INDEX[name]] = 0.2
     w = known.to(model.dtype)[:, :, None].expand(-1, -1, 3).reshape(B, -1)
+    tol = 1e-7 if model.dtype == torch.float64 else 1e-5
     for _ in range(iterations):
         kin = forward_kinematics(model, pose)
         J = point_jacobian(kin, model, kin.joints, model.joint_part).reshape(B, -1, NUM_DOFS)
@@ -79,7 +83,7 @@ def pose_from_joints(model: BodyModel, joints: torch.Tensor, iterations: int = 6
         mu, gp = limit_penalty(pose, model.lower, model.upper, H, stiffness=10.0)
         step = compute_delta(H + torch.diag_embed(mu), g + gp, damping=1e-3)
         pose = pose + step
-        if float(step.abs().max()) < 1e-7:
+        if float(step.abs().max()) < tol:
             break
     pose = model.clamp_to_limits(pose)
     pose[:, 3:6] = torch.atan2(torch.sin(pose[:, 3:6]), torch.cos(pose[:, 3:6]))

@@ -1,0 +1,170 @@
+"""Command line: ``torchtrack demo | synth | track | evaluate | view | experiment`` (SPEC §4).
+
+Exit codes: 0 success, 2 bad input (one line on stderr naming the file or option),
+1 internal error, 130 interrupted (what was computed is saved first).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from .checks import InputError
+
+log = logging.getLogger("torchtrack")
+
+
+def _add_tracker_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--views", help="comma-separated views (default vr03,vr05,vr07,vr13 when present, else all)")
+    p.add_argument("--init", default="auto", choices=["auto", "groundtruth"],
+                   help="auto: hypothesize and test poses; groundtruth: size and pose from frame A (paper's protocol)")
+    p.add_argument("--scales", type=int, default=2, help="pyramid levels, a factor 2 apart (default 2)")
+    p.add_argument("--iterations", type=int, default=3, help="Gauss-Newton iterations per level (default 3)")
+    p.add_argument("--finest", type=float, default=0.5,
+                   help="resolution of the finest level relative to the images (default 0.5, as the paper)")
+    p.add_argument("--no-ambiguity", action="store_true", help="switch off ambiguous-edge de-weighting (§4.4)")
+    p.add_argument("--dof", default="gait", choices=["walk", "gait", "full"],
+                   help="walk: the paper's 7 DOFs; gait (default): walk + hip ab/adduction; full: 29 DOFs, 14 parts")
+    p.add_argument("--residual", default="line", choices=["line", "point"],
+                   help="line: distance along the normal (default); point: the paper's two rows per edgel")
+    p.add_argument("--hypotheses", type=int, default=1, help="poses fitted in parallel per frame, best E_S kept")
+    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.add_argument("--frames", help="A:B, the frames to track (default all)")
+
+
+def _tracker_config(args):
+    from .tracker import TrackerConfig
+    for name in ("scales", "iterations", "hypotheses"):
+        if getattr(args, name) < 1:
+            raise InputError(f"--{name}: must be at least 1, got {getattr(args, name)}")
+    if not 0 < args.finest <= 1:
+        raise InputError(f"--finest: must be in (0, 1], got {args.finest}")
+    return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=args.finest,
+                         ambiguity=not args.no_ambiguity, dof=args.dof, residual=args.residual,
+                         hypotheses=args.hypotheses)
+
+
+def _check_device(name: str) -> str:
+    import torch
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError(f"--device {name}: CUDA is not available in this PyTorch build")
+    if not (name == "cpu" or name.startswith("cuda")):
+        raise InputError(f"--device {name!r}: expected cpu or cuda[:N]")
+    return name
+
+
+def _out_dir(path: str) -> Path:
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"{out}: cannot create the output folder ({e.strerror})") from None
+    return out
+
+
+def cmd_track(args) -> int:
+    from .data.sequence import Sequence
+    from .pipeline import parse_frames, track_sequence
+    seq = Sequence.open(args.seq)
+    views = seq.parse_views(args.views)
+    config = _tracker_config(args)
+    out = _out_dir(args.out)
+    frames = parse_frames(args.frames, seq.num_frames)
+    log.info("tracking %s: frames %d-%d, views %s, %s DOFs", seq.path, frames[0], frames[-1], ",".join(views),
+             config.dof)
+    try:
+        track = track_sequence(seq, views, config, args.init, frames, _check_device(args.device), out)
+    except KeyboardInterrupt:
+        log.warning("interrupted: the frames tracked so far are in %s", out / "track.json")
+        return 130
+    log.info("%d frames, %.1f ms/frame, E_S %.1f%% (tracking views); wrote %s and %s", track.num_frames,
+             1000 * track.seconds_per_frame, 100 * float(track.es.mean()), out / "track.json", out / "track.bvh")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from .data.sequence import Sequence
+    from .export import read_track, write_json_atomic
+    from .metrics import evaluate
+    from .pipeline import Progress
+    seq = Sequence.open(args.seq)
+    track = read_track(args.dir)
+    views = seq.parse_views(args.views) if args.views else seq.views
+    if track.first_frame + track.num_frames > seq.num_frames:
+        raise InputError(f"{args.dir}: the track has frames beyond the {seq.num_frames} of {seq.path}")
+    metrics = evaluate(seq, track, views, Progress("evaluating", track.num_frames))
+    out = Path(args.dir) / "metrics.json" if Path(args.dir).is_dir() else Path(args.dir).with_name("metrics.json")
+    write_json_atomic(out, metrics)
+    print(json.dumps(metrics, indent=2))
+    return 0
+
+
+def cmd_synth(args) -> int:
+    from .data.synth import synthesize
+    views = [v.strip() for v in args.views.split(",")] if args.views else None
+    path = synthesize(args.out, motion=args.motion, views=views, frames=args.frames, noise=args.noise,
+                      seed=args.seed, layout=args.layout, gait=args.gait, unit=args.unit,
+                      distortion=not args.no_distortion)
+    log.info("wrote %s", path)
+    print(path)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress messages")
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="debug logging and tracebacks")
+    parser = argparse.ArgumentParser(prog="torchtrack", description=__doc__.splitlines()[0], parents=[common])
+    sub = parser.add_subparsers(dest="command", required=True)
+    add = lambda name, **kw: sub.add_parser(name, parents=[common], **kw)
+
+    p = add("track", help="track a sequence; writes DIR/track.json and DIR/track.bvh")
+    p.add_argument("seq", help="sequence folder (native layout or a MoBo condition folder)")
+    p.add_argument("--out", required=True, help="output folder")
+    _add_tracker_options(p)
+    p.set_defaults(func=cmd_track)
+
+    p = add("evaluate", help="metrics of a track against the sequence (SPEC §5)")
+    p.add_argument("seq")
+    p.add_argument("dir", help="folder with track.json")
+    p.add_argument("--views", help="views for E_S (default all views of the sequence)")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = add("synth", help="write a MoBo-like synthetic sequence with ground truth")
+    p.add_argument("--out", required=True)
+    p.add_argument("--motion", default="gait", help="gait (built-in) or a BVH file")
+    p.add_argument("--gait", default="slow", choices=["slow", "normal", "fast"], help="preset of the built-in gait")
+    p.add_argument("--views", help="comma-separated, of vr03 vr05 vr07 vr13 vr16 vr17 (default all)")
+    p.add_argument("--frames", type=int, default=120)
+    p.add_argument("--noise", type=float, default=1.0, help="background-subtraction artefact level (0 = clean)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--layout", default="native", choices=["native", "mobo"])
+    p.add_argument("--unit", choices=["m", "cm", "mm", "in", "cmu"], help="length unit of the BVH (default: detect)")
+    p.add_argument("--no-distortion", action="store_true")
+    p.set_defaults(func=cmd_synth)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    args.quiet, args.debug = getattr(args, "quiet", False), getattr(args, "debug", False)
+    level = logging.DEBUG if args.debug else logging.WARNING if args.quiet else logging.INFO
+    logging.basicConfig(level=level, format="%(message)s", stream=sys.stderr)
+    try:
+        return args.func(args)
+    except InputError as e:
+        print(f"torchtrack {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"torchtrack {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # an internal error: one line, the traceback with --debug
+        if args.debug:
+            raise
+        print(f"torchtrack {args.command}: internal error: {type(e).__name__}: {e} (rerun with --debug for the "
+              f"traceback)", file=sys.stderr)
+        return 1

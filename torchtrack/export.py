@@ -1,0 +1,103 @@
+"""The track file ``DIR/track.json`` (SPEC §4.1) and ``DIR/track.bvh``.
+
+``track.json`` is always replaced atomically (written to a temporary file in the same folder,
+then renamed), so a crash or Ctrl-C leaves the last complete version. Poses are stored with
+all 29 DOFs in ``DOF_NAMES`` order (the ones a DOF set does not optimize keep their values).
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from .body.model import DOF_NAMES, JOINT_NAMES, BodyModel
+from .checks import InputError
+
+FORMAT = "torchtrack-track/1"
+
+
+@dataclass
+class Track:
+    """A tracked sequence. poses: (F, 29);  joints: (F, 17, 3);  es: (F, V) fractions;
+    first_frame: index in the sequence of the first tracked frame."""
+    sequence: str
+    views: list
+    fps: float
+    body: dict
+    poses: torch.Tensor
+    joints: torch.Tensor
+    es: torch.Tensor
+    first_frame: int = 0
+    seconds_per_frame: float = 0.0
+    config: dict = field(default_factory=dict)
+
+    @property
+    def num_frames(self) -> int:
+        return self.poses.shape[0]
+
+    def model(self, dtype=torch.float64) -> BodyModel:
+        return BodyModel(self.body, dtype=dtype)
+
+    def to_json(self) -> dict:
+        r = lambda t, n: [[round(float(x), n) for x in row] for row in t.tolist()]
+        return {
+            "format": FORMAT, "sequence": self.sequence, "views": list(self.views), "fps": self.fps,
+            "joint_names": JOINT_NAMES,
+            "joints3d": [[[round(float(c), 5) for c in j] for j in frame] for frame in self.joints.tolist()],
+            "dof_names": DOF_NAMES, "poses": r(self.poses, 6),
+            "body": {k: round(float(v), 5) for k, v in self.body.items()},
+            "es": r(100 * self.es, 3),
+            "first_frame": self.first_frame,
+            "seconds_per_frame": round(self.seconds_per_frame, 5), "config": self.config,
+        }
+
+
+def write_json_atomic(path: str | Path, data: dict) -> None:
+    """Write JSON to ``path`` through a temporary file and a rename."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, separators=(",", ":"))
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_track(out_dir: str | Path, track: Track, bvh: bool = True) -> None:
+    """Write ``track.json`` (and ``track.bvh``) into ``out_dir``."""
+    out_dir = Path(out_dir)
+    write_json_atomic(out_dir / "track.json", track.to_json())
+    if bvh and track.num_frames:
+        from .data.bvh import write_bvh
+        tmp = out_dir / "track.bvh.tmp"
+        write_bvh(tmp, track.model(), track.poses.double(), track.fps)
+        os.replace(tmp, out_dir / "track.bvh")
+
+
+def read_track(path: str | Path) -> Track:
+    """Read a track.json (or the track.json in a folder); InputError if it is not one."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "track.json"
+    if not path.is_file():
+        raise InputError(f"{path}: track file not found")
+    try:
+        d = json.loads(path.read_text())
+        if d.get("format") != FORMAT:
+            raise InputError(f"{path}: not a {FORMAT} file (format: {d.get('format')!r})")
+        if d["dof_names"] != DOF_NAMES:
+            raise InputError(f"{path}: its dof_names differ from this version's model")
+        poses = torch.tensor(d["poses"], dtype=torch.float64).reshape(-1, len(DOF_NAMES))
+        return Track(d["sequence"], d["views"], float(d["fps"]), d["body"], poses,
+                     torch.tensor(d["joints3d"], dtype=torch.float64).reshape(-1, len(JOINT_NAMES), 3),
+                     torch.tensor(d["es"], dtype=torch.float64).reshape(poses.shape[0], -1) / 100,
+                     int(d.get("first_frame", 0)), float(d.get("seconds_per_frame", 0.0)), d.get("config", {}))
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise InputError(f"{path}: not a readable track file ({type(e).__name__}: {e})") from None

@@ -1,0 +1,93 @@
+"""Evaluation metrics of SPEC §5 (definitions from the paper §5).
+
+* E_S per view: |model XOR observed| / |observed|, the model rendered at the mask's
+  resolution, in %, averaged over frames, for every view of the sequence.
+* Ankle error: 2D distance in pixels at full resolution between projected tracked and
+  ground-truth ankles, over both feet, all frames and the tracking views; mean and RMS.
+* MPJPE (mm) over the 12 limb joints; leg swaps (frames where exchanging the legs fits the
+  ground truth better); failures (frames whose mean ankle error exceeds 40 px).
+"""
+from __future__ import annotations
+
+import logging
+
+import torch
+
+from .body.model import JOINT_INDEX, LIMB_JOINTS, DofSet
+from .data.sequence import Sequence
+from .export import Track
+from .render import render_silhouettes, silhouette_error
+
+log = logging.getLogger(__name__)
+
+FAILURE_PX = 40.0
+_LEGS = [("l_hip", "r_hip"), ("l_knee", "r_knee"), ("l_ankle", "r_ankle"), ("l_toe", "r_toe")]
+
+
+def ankle_errors(cams, joints: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """Pixel distances of projected ankles. joints, truth: (F, 17, 3) -> (F, V, 2), NaN where
+    the truth is unknown."""
+    idx = [JOINT_INDEX["l_ankle"], JOINT_INDEX["r_ankle"]]
+    a = cams.project(joints[:, None, idx].to(cams.K))
+    b = cams.project(truth[:, None, idx].to(cams.K).nan_to_num())
+    err = (a - b).norm(dim=-1)
+    return torch.where(torch.isfinite(truth[:, None, idx]).all(-1), err, torch.nan)
+
+
+def leg_swaps(joints: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """(F,) True where the legs exchanged fit the ground truth better. joints, truth: (F, 17, 3)"""
+    li = [JOINT_INDEX[a] for a, _ in _LEGS]
+    ri = [JOINT_INDEX[b] for _, b in _LEGS]
+    same = (joints[:, li] - truth[:, li]).norm(dim=-1).nansum(-1) + (joints[:, ri] - truth[:, ri]).norm(dim=-1).nansum(-1)
+    swap = (joints[:, li] - truth[:, ri]).norm(dim=-1).nansum(-1) + (joints[:, ri] - truth[:, li]).norm(dim=-1).nansum(-1)
+    return swap < same
+
+
+def silhouette_errors(seq: Sequence, track: Track, views: list[str], progress=None) -> torch.Tensor:
+    """E_S (fractions) of every tracked frame in the given views: (F, V).
+    ``progress(i, n)`` is called after each frame."""
+    model = track.model(torch.float64)
+    parts = DofSet.named(track.config.get("dof", "gait")).part_indices
+    cams = seq.cameras.select(views).to(dtype=torch.float64)
+    out = torch.zeros(track.num_frames, len(views), dtype=torch.float64)
+    for i in range(track.num_frames):
+        obs = seq.masks(track.first_frame + i, views)
+        out[i] = silhouette_error(render_silhouettes(model, track.poses[i:i + 1].double(), cams, parts), obs)[0]
+        if progress:
+            progress(i + 1, track.num_frames)
+    return out
+
+
+def evaluate(seq: Sequence, track: Track, views: list[str] | None = None, progress=None) -> dict:
+    """All metrics of SPEC §5 as a JSON-ready dict. ``views``: views for E_S (default all of
+    the sequence); the ankle error uses the track's views. ``progress(i, n)`` is called per frame."""
+    views = views or seq.views
+    F = track.num_frames
+    es = silhouette_errors(seq, track, views, progress) * 100
+    result = {
+        "sequence": track.sequence, "frames": F, "first_frame": track.first_frame,
+        "tracking_views": list(track.views), "es_views": list(views),
+        "es_percent": round(float(es.mean()), 3) if F else None,
+        "es_percent_per_view": {v: round(float(es[:, i].mean()), 3) for i, v in enumerate(views)} if F else {},
+        "seconds_per_frame": track.seconds_per_frame,
+    }
+    if seq.groundtruth is None:
+        log.info("%s has no groundtruth.json: joint metrics skipped", seq.path)
+        return result
+    truth = seq.groundtruth[track.first_frame:track.first_frame + F].double()
+    joints = track.joints.double()
+    ank = ankle_errors(seq.cameras.select(track.views).to(dtype=torch.float64), joints, truth)  # (F, V, 2)
+    valid = torch.isfinite(ank)
+    per_frame = ank.nanmean(dim=(1, 2))
+    limb = [JOINT_INDEX[n] for n in LIMB_JOINTS]
+    jerr = (joints[:, limb] - truth[:, limb]).norm(dim=-1)
+    result.update({
+        "ankle_px_mean": round(float(ank[valid].mean()), 3),
+        "ankle_px_rms": round(float(ank[valid].pow(2).mean().sqrt()), 3),
+        "ankle_px_per_view": {v: round(float(ank[:, i][valid[:, i]].mean()), 3) for i, v in enumerate(track.views)},
+        "mpjpe_mm": round(float(jerr[torch.isfinite(jerr)].mean() * 1000), 2),
+        "leg_swaps": int(leg_swaps(joints, truth).sum()),
+        "failures": int((per_frame > FAILURE_PX).sum()),
+        "failure_threshold_px": FAILURE_PX,
+    })
+    return result
