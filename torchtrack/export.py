@@ -87,7 +87,7 @@ def read_track(path: str | Path) -> Track:
     if path.is_dir():
         path = path / "track.json"
     if not path.is_file():
-        raise InputError(f"{path}: track file not found")
+        raise InputError(f"{path}: not found (expected a track.json or a folder holding one)")
     try:
         d = json.loads(path.read_text())
         if d.get("format") != FORMAT:

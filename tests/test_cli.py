@@ -1,0 +1,107 @@
+"""The command line: track / evaluate outputs (SPEC §4, §4.1), errors (exit 2, one line),
+Ctrl-C keeping what was tracked, and the metrics of SPEC §5."""
+import json
+
+import pytest
+import torch
+
+from torchtrack.cli import main
+from torchtrack.data.sequence import Sequence
+from torchtrack.data.synth import synthesize
+from torchtrack.export import read_track
+from torchtrack.metrics import ankle_errors, leg_swaps
+
+TRACK_KEYS = {"format", "sequence", "views", "fps", "joint_names", "joints3d", "dof_names", "poses", "body", "es",
+              "seconds_per_frame", "config"}
+
+
+@pytest.fixture(scope="module")
+def seq_dir(tmp_path_factory):
+    return synthesize(tmp_path_factory.mktemp("seq"), frames=6, views=["vr03", "vr05", "vr13"], noise=0.5, seed=1)
+
+
+@pytest.fixture(scope="module")
+def tracked(seq_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("track")
+    rc = main(["track", str(seq_dir), "--out", str(out), "--init", "groundtruth", "--frames", "1:5", "--quiet"])
+    assert rc == 0
+    return out
+
+
+def test_track_writes_spec_outputs(tracked):
+    data = json.loads((tracked / "track.json").read_text())
+    assert TRACK_KEYS <= set(data)
+    assert data["format"] == "torchtrack-track/1"
+    assert data["views"] == ["vr03", "vr05", "vr13"]                  # all views: the default four are absent
+    assert len(data["joints3d"]) == 4 and len(data["joints3d"][0]) == 17
+    assert len(data["es"]) == 4 and len(data["es"][0]) == 3
+    assert data["first_frame"] == 1 and data["seconds_per_frame"] > 0
+    assert (tracked / "track.bvh").read_text().startswith("HIERARCHY")
+    track = read_track(tracked)
+    assert track.poses.shape == (4, 29)
+
+
+def test_evaluate_prints_and_writes_metrics(seq_dir, tracked, capsys):
+    assert main(["evaluate", str(seq_dir), str(tracked), "--quiet"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    saved = json.loads((tracked / "metrics.json").read_text())
+    assert printed == saved
+    assert set(saved["es_percent_per_view"]) == {"vr03", "vr05", "vr13"}
+    for key in ("ankle_px_mean", "ankle_px_rms", "mpjpe_mm", "leg_swaps", "failures"):
+        assert key in saved
+    assert saved["ankle_px_mean"] < 6 and saved["leg_swaps"] == 0 and saved["failures"] == 0
+    assert saved["ankle_px_rms"] >= saved["ankle_px_mean"]
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["track", "{missing}", "--out", "{out}"], "sequence folder not found"),
+    (["track", "{seq}", "--out", "{out}", "--views", "vr03,vr99"], "vr99"),
+    (["track", "{seq}", "--out", "{out}", "--frames", "9:20"], "--frames"),
+    (["track", "{seq}", "--out", "{out}", "--frames", "a:b"], "--frames"),
+    (["track", "{seq}", "--out", "{out}", "--iterations", "0"], "--iterations"),
+    (["evaluate", "{seq}", "{out}"], "track.json"),
+])
+def test_bad_input_is_one_line_and_exit_2(seq_dir, tmp_path, capsys, argv, needle):
+    fill = {"missing": str(tmp_path / "nope"), "out": str(tmp_path / "o"), "seq": str(seq_dir)}
+    assert main([a.format(**fill) for a in argv] + ["--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_groundtruth_init_without_groundtruth_is_bad_input(seq_dir, tmp_path, capsys):
+    import shutil
+    copy = tmp_path / "nogt"
+    shutil.copytree(seq_dir, copy)
+    (copy / "groundtruth.json").unlink()
+    assert main(["track", str(copy), "--out", str(tmp_path / "o"), "--init", "groundtruth", "--quiet"]) == 2
+    assert "groundtruth.json" in capsys.readouterr().err
+
+
+def test_ctrl_c_keeps_the_frames_tracked(seq_dir, tmp_path, monkeypatch):
+    from torchtrack import tracker
+    calls = {"n": 0}
+    real_fit = tracker.Tracker.fit
+
+    def fit(self, pose, masks):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+        return real_fit(self, pose, masks)
+
+    monkeypatch.setattr(tracker.Tracker, "fit", fit)
+    out = tmp_path / "t"
+    assert main(["track", str(seq_dir), "--out", str(out), "--init", "groundtruth", "--quiet"]) == 130
+    assert read_track(out).num_frames == 3
+    assert (out / "track.bvh").is_file()
+    assert not list(out.glob("*.tmp"))
+
+
+def test_metrics_detect_swaps_and_zero_error_for_the_truth(seq_dir):
+    seq = Sequence.open(seq_dir)
+    gt = seq.groundtruth.double()
+    assert float(ankle_errors(seq.cameras.to(dtype=torch.float64), gt, gt).abs().max()) < 1e-6
+    swapped = gt.clone()
+    for a, b in ((1, 2), (3, 4), (5, 6), (7, 8)):
+        swapped[:, [a, b]] = gt[:, [b, a]]
+    assert not leg_swaps(gt, gt).any()
+    assert leg_swaps(swapped, gt).all()

@@ -1,0 +1,138 @@
+"""The fit (paper §4): recovery of perturbed poses on model-rendered masks, batched vs loop,
+degenerate inputs, hypotheses."""
+import math
+
+import pytest
+import torch
+
+from torchtrack.body.model import DOF_INDEX, BodyModel
+from torchtrack.render import render_silhouettes
+from torchtrack.tracker import Tracker, TrackerConfig, mask_pyramid
+
+
+@pytest.fixture(scope="module")
+def scene(make_cameras):
+    """A default body mid-stride seen by four cameras about 5 m away (side, front oblique,
+    front, rear oblique), and its rendered silhouettes."""
+    cams = make_cameras(azimuths_deg=(-90.0, -45.0, 0.0, -135.0), distance=5.0, focal=1000.0, size=(486, 640),
+                        dist=(-0.12, 0.05, 0.0, 0.0, 0.0), dtype=torch.float32)
+    model = BodyModel(dtype=torch.float64)
+    truth = model.rest_pose(1)
+    for name, value in (("l_hip_flex", 0.35), ("r_hip_flex", -0.2), ("l_knee_flex", 0.3), ("r_knee_flex", 0.6),
+                        ("l_hip_abd", 0.05)):
+        truth[0, DOF_INDEX[name]] = value
+    parts = Tracker(model.to(torch.float32), cams, TrackerConfig(), truth[0, :3].float()).parts
+    masks = render_silhouettes(model, truth, cams.to(dtype=torch.float64), parts)[0]
+    return cams, truth.float(), masks
+
+
+def _tracker(scene, **kw):
+    cams, truth, _ = scene
+    return Tracker(BodyModel(dtype=torch.float32), cams, TrackerConfig(**kw), truth[0, :3])
+
+
+def test_recovers_knee_and_translation_perturbation(scene):
+    _, truth, masks = scene
+    start = truth.clone()
+    start[0, DOF_INDEX["r_knee_flex"]] += math.radians(10)
+    start[0, DOF_INDEX["tx"]] += 0.05
+    start[0, DOF_INDEX["ty"]] -= 0.03
+    fitted, info = _tracker(scene).fit(start, masks)
+    err = (fitted - truth)[0]
+    assert abs(math.degrees(float(err[DOF_INDEX["r_knee_flex"]]))) < 1.5
+    assert float(err[:3].norm()) < 0.01
+    assert all(float(e.min()) > 50 for e in info.edgels)            # every view found edges
+    # the start was really off: the same check fails on it
+    assert abs(math.degrees(float((start - truth)[0, DOF_INDEX["r_knee_flex"]]))) > 9
+
+
+def test_one_scale_two_row_residual_and_no_ambiguity_also_converge(scene):
+    _, truth, masks = scene
+    start = truth.clone()
+    start[0, DOF_INDEX["l_hip_flex"]] -= math.radians(8)
+    start[0, DOF_INDEX["tz"]] += 0.03
+    # the paper's two-row form also asks for no motion along the contour, so it slides the
+    # (vertical) leg contours up and down reluctantly: it only has to halve the height error
+    for kw, tz_tol in (({"scales": 1, "iterations": 6}, 0.01), ({"residual": "point"}, 0.015),
+                       ({"ambiguity": False}, 0.01)):
+        fitted, _ = _tracker(scene, **kw).fit(start, masks)
+        assert abs(math.degrees(float((fitted - truth)[0, DOF_INDEX["l_hip_flex"]]))) < 2, kw
+        assert abs(float((fitted - truth)[0, DOF_INDEX["tz"]])) < tz_tol, kw
+
+
+def test_batched_fit_equals_per_hypothesis_loop(scene):
+    _, truth, masks = scene
+    g = torch.Generator().manual_seed(3)
+    starts = truth.repeat(3, 1)
+    tr = _tracker(scene)
+    starts[:, tr.dofs] += 0.05 * torch.randn(3, len(tr.dofs), generator=g)
+    batched, _ = tr.fit(starts, masks)
+    for b in range(3):
+        alone, _ = tr.fit(starts[b:b + 1], masks)
+        assert torch.allclose(batched[b], alone[0], atol=2e-5), b
+
+
+def test_inactive_dofs_are_untouched(scene):
+    _, truth, masks = scene
+    start = truth.clone()
+    start[0, DOF_INDEX["l_shoulder_flex"]] = 0.4
+    start[0, DOF_INDEX["tx"]] += 0.03
+    tr = _tracker(scene)
+    fitted, _ = tr.fit(start, masks)
+    inactive = torch.ones(29, dtype=torch.bool)
+    inactive[tr.dofs] = False
+    assert torch.equal(fitted[0, inactive], start[0, inactive])
+
+
+def test_no_edges_leave_the_pose_unchanged(scene):
+    _, truth, masks = scene
+    tr = _tracker(scene)
+    start = truth.repeat(2, 1)
+    start[1, DOF_INDEX["tx"]] += 0.02
+    fitted, info = tr.fit(start, torch.zeros_like(masks))              # all background
+    assert torch.equal(fitted, start)
+    assert all(int(e.sum()) == 0 for e in info.edgels)
+    far = truth.clone()
+    far[0, DOF_INDEX["tx"]] += 3.0                                      # the model is far from the person
+    fitted, _ = tr.fit(far, masks)
+    assert torch.isfinite(fitted).all()
+
+
+def test_one_empty_view_still_fits_without_nan(scene):
+    _, truth, masks = scene
+    m = masks.clone()
+    m[2] = 0
+    start = truth.clone()
+    start[0, DOF_INDEX["tx"]] += 0.04
+    fitted, _ = _tracker(scene).fit(start, m)
+    assert torch.isfinite(fitted).all()
+    assert abs(float((fitted - truth)[0, DOF_INDEX["tx"]])) < 0.015
+
+
+def test_hypotheses_include_prediction_and_leg_swap(scene):
+    _, truth, _ = scene
+    tr = _tracker(scene, hypotheses=5)
+    h = tr.hypotheses(truth, torch.Generator().manual_seed(0))
+    assert h.shape == (5, 29)
+    assert torch.equal(h[0], truth[0])
+    assert h[1, DOF_INDEX["l_knee_flex"]] == truth[0, DOF_INDEX["r_knee_flex"]]
+    assert h[1, DOF_INDEX["r_hip_flex"]] == truth[0, DOF_INDEX["l_hip_flex"]]
+    assert not torch.equal(h[2], h[3])
+
+
+def test_score_prefers_the_truth(scene):
+    _, truth, masks = scene
+    tr = _tracker(scene)
+    off = truth.clone()
+    off[0, DOF_INDEX["tx"]] += 0.06
+    es = tr.score(torch.cat([truth, off]), masks)
+    assert float(es[0]) < 0.08 and float(es[0]) + 0.05 < float(es[1])   # half-res rasterization costs ~6%
+
+
+def test_mask_pyramid_area_averages():
+    m = torch.zeros(1, 8, 8)
+    m[0, :4, :4] = 1
+    m[0, 4, 4] = 1
+    half, quarter = mask_pyramid(m, [0.5, 0.25])
+    assert half.shape == (1, 4, 4) and quarter.shape == (1, 2, 2)
+    assert float(half[0, 2, 2]) == 0.25 and float(quarter[0, 0, 0]) == 1.0
