@@ -1,7 +1,7 @@
 """Edge search along normals and ambiguity weights (paper §4.1, §4.4)."""
 import torch
 
-from torchtrack.edges import ambiguity_weights, point_segment_distance, search_edges
+from torchtrack.edges import ambiguity_weights, point_segment_distance2, search_edges
 
 
 def _step_mask(edge_col: float, H=40, W=60):
@@ -58,8 +58,8 @@ def test_point_segment_distance():
     a = torch.tensor([[0.0, 0.0]])[None]
     b = torch.tensor([[10.0, 0.0]])[None]
     p = torch.tensor([[5.0, 3.0], [-4.0, 3.0], [13.0, -4.0]])[:, None]
-    d = point_segment_distance(p, a, b)[:, 0]
-    assert torch.allclose(d, torch.tensor([3.0, 5.0, 5.0]))
+    d2 = point_segment_distance2(p, a, b)[:, 0]
+    assert torch.allclose(d2, torch.tensor([9.0, 25.0, 25.0]))
 
 
 def test_ambiguity_weight_is_the_papers_formula():

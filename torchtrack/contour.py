@@ -41,7 +41,7 @@ class ContourTemplate:
 
     part: (N,) part index;  kind: (N,) one of GEN0, GEN1, RIM0, RIM1, ELLIPSOID;
     u: (N,) position in [0, 1] along its curve;  segments: (S, 2) sample pairs joined into
-    polyline segments (only built for coarse templates, else empty)
+    polyline segments (``polylines`` templates; empty for ``build``)
     """
     part: torch.Tensor
     kind: torch.Tensor
@@ -50,15 +50,28 @@ class ContourTemplate:
 
     @staticmethod
     def build(model: BodyModel, parts: list[int], samples_per_metre: float, spacing: float = 1.0,
-              polyline: bool = False, min_samples: int = 3) -> "ContourTemplate":
-        """About one sample per ``spacing`` pixels given the image scale ``samples_per_metre``
-        (pixels per metre at the subject). With ``polyline`` the curve ends are included and
-        consecutive samples form segments (used for distances to predicted edges)."""
+              min_samples: int = 3) -> "ContourTemplate":
+        """Samples about ``spacing`` pixels apart at an image scale of ``samples_per_metre``
+        (pixels per metre at the subject), at the middles of equal steps along each curve."""
+        count = lambda kind, length: max(min_samples, math.ceil(length * samples_per_metre / spacing))
+        return ContourTemplate._make(model, parts, count, polyline=False)
+
+    @staticmethod
+    def polylines(model: BodyModel, parts: list[int], arc_segments: int = 12) -> "ContourTemplate":
+        """The predicted edges as polylines (for distances to them): a contour generator is
+        one segment (a straight line in 3D), an arc or the head's contour ``arc_segments``."""
+        count = lambda kind, length: 1 if kind in (GEN0, GEN1) else arc_segments
+        return ContourTemplate._make(model, parts, count, polyline=True)
+
+    @staticmethod
+    def _make(model: BodyModel, parts: list[int], count, polyline: bool) -> "ContourTemplate":
+        """count(kind, length in metres) -> steps along that curve; with ``polyline`` the curve
+        ends are included and consecutive samples form segments."""
         names = list(PART_INDEX)
         part, kind, u, segs = [], [], [], []
 
         def add(p, k, length):
-            n = max(min_samples, math.ceil(length * samples_per_metre / spacing))
+            n = count(k, length)
             t = torch.linspace(0, 1, n + 1, dtype=torch.float64) if polyline else (torch.arange(n) + 0.5) / n
             start = len(part)
             part.extend([p] * len(t))
@@ -67,8 +80,9 @@ class ContourTemplate:
             if polyline:
                 segs.extend([(start + i, start + i + 1) for i in range(len(t) - 1)])
 
-        frusta = [p for p in parts if not bool(model.is_ellipsoid[p])]
-        for p in frusta:
+        for p in parts:
+            if bool(model.is_ellipsoid[p]):
+                continue
             h, a, b, m = model.part_params[p].tolist()
             add(p, GEN0, h)
             add(p, GEN1, h)
@@ -78,28 +92,12 @@ class ContourTemplate:
                 add(p, RIM0, perimeter)
             if far:
                 add(p, RIM1, perimeter * m)
-        for p in parts:
+        for p in parts:                                        # ellipsoids after all frusta
             if bool(model.is_ellipsoid[p]):
                 c, a, b, _ = model.part_params[p].tolist()
                 add(p, ELLIPSOID, 2 * math.pi * max(a, b, c))
         return ContourTemplate(torch.tensor(part), torch.tensor(kind), torch.tensor(u, dtype=torch.float64),
                                torch.tensor(segs, dtype=torch.long).reshape(-1, 2))
-
-
-    @staticmethod
-    def cat(*tpls: "ContourTemplate") -> tuple["ContourTemplate", list[torch.Tensor]]:
-        """One template holding several (evaluated in one pass), frusta before ellipsoids, and
-        for each input the indices of its samples in the result."""
-        part = torch.cat([t.part for t in tpls])
-        kind = torch.cat([t.kind for t in tpls])
-        u = torch.cat([t.u for t in tpls])
-        offsets = torch.tensor([0] + [len(t.part) for t in tpls]).cumsum(0)
-        order = torch.argsort((kind == ELLIPSOID).to(torch.int8), stable=True)
-        where = torch.empty_like(order)
-        where[order] = torch.arange(len(order))
-        segs = torch.cat([where[t.segments + o] for t, o in zip(tpls, offsets)]).reshape(-1, 2)
-        index = [where[o:o + len(t.part)] for t, o in zip(tpls, offsets)]
-        return ContourTemplate(part[order], kind[order], u[order], segs), index
 
 
 @dataclass
@@ -115,10 +113,6 @@ class Contours:
     jac: torch.Tensor
     valid: torch.Tensor
 
-    def take(self, index: torch.Tensor) -> "Contours":
-        """The samples at ``index`` (M,) of the N."""
-        return Contours(self.points[:, :, index], self.uv[:, :, index], self.normals[:, :, index],
-                        self.jac[:, :, index], self.valid[:, :, index])
 
 
 def _camera_in_shape_frames(kin: Kinematics, cams: Cameras) -> torch.Tensor:

@@ -26,8 +26,10 @@ def search_edges(masks: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor, w
     B, V, N, _ = uv.shape
     H, W = masks.shape[-2:]
     k = torch.arange(-window, window + 1, dtype=uv.dtype, device=uv.device)
-    pix = uv[..., None, :] + k[:, None] * normals[..., None, :]          # (B, V, N, K, 2)
-    grid = normalize_pixel_coordinates(pix.permute(1, 0, 2, 3, 4).reshape(V, B * N, len(k), 2), H, W)
+    centre = normalize_pixel_coordinates(uv, H, W)                       # the map is affine:
+    step = normalize_pixel_coordinates(uv + normals, H, W) - centre      # normalize p + k n term by term
+    grid = centre.transpose(0, 1)[..., None, :] + k[:, None] * step.transpose(0, 1)[..., None, :]
+    grid = grid.reshape(V, B * N, len(k), 2)                             # (V, B*N, K, 2)
     vals = F.grid_sample(masks[:, None].to(uv.dtype), grid, mode="bilinear", padding_mode="zeros",
                          align_corners=True)[:, 0]                        # (V, B*N, K)
     vals = vals.reshape(V, B, N, -1).transpose(0, 1)                     # (B, V, N, K)
@@ -49,11 +51,12 @@ def search_edges(masks: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor, w
     return torch.where(found, disp, torch.zeros_like(disp)), found
 
 
-def point_segment_distance(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Distance of points to segments. p: (..., N, 1, 2);  a, b: (..., 1, S, 2) -> (..., N, S)"""
+def point_segment_distance2(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Squared distance of points to segments. p: (..., N, 1, 2);  a, b: (..., 1, S, 2) -> (..., N, S)"""
     ab = b - a
-    t = (((p - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp(min=1e-12)).clamp(0, 1)
-    return (p - (a + t[..., None] * ab)).norm(dim=-1)
+    ap = p - a
+    t = ((ap * ab).sum(-1) / (ab * ab).sum(-1).clamp(min=1e-12)).clamp(0, 1)
+    return (ap - t[..., None] * ab).square().sum(-1)
 
 
 def ambiguity_weights(edgels: torch.Tensor, disp: torch.Tensor, sample_part: torch.Tensor,
@@ -68,10 +71,10 @@ def ambiguity_weights(edgels: torch.Tensor, disp: torch.Tensor, sample_part: tor
     edgels: (B, V, N, 2);  disp: (B, V, N);  sample_part: (N,);  seg_a, seg_b: (B, V, S, 2)
     segment ends;  seg_part: (S,);  seg_valid: (B, V, S)  ->  (B, V, N)
     """
-    dist = point_segment_distance(edgels[..., :, None, :], seg_a[..., None, :, :], seg_b[..., None, :, :])
+    dist2 = point_segment_distance2(edgels[..., :, None, :], seg_a[..., None, :, :], seg_b[..., None, :, :])
     other = (sample_part[:, None] != seg_part[None, :])                  # (N, S)
-    dist = dist.masked_fill(~(other & seg_valid[..., None, :]), float("inf"))
-    d_b = dist.min(-1).values
+    dist2 = dist2.masked_fill(~(other & seg_valid[..., None, :]), float("inf"))
+    d_b = dist2.min(-1).values.sqrt()
     d_a = disp.abs()
     w = d_b / (2 * (d_a + d_b)).clamp(min=1e-9)
     return torch.where(d_b <= reach, w, torch.ones_like(w))

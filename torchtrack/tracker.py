@@ -51,14 +51,11 @@ class TrackerConfig:
 
 @dataclass
 class _Level:
-    """One pyramid level: its cameras and one template holding the ~1 px contour samples and
-    the coarse polylines of the predicted edges (for ambiguity), evaluated in one pass."""
+    """One pyramid level: its cameras, the ~1 px contour samples and their parts (N,)."""
     factor: float
     cams: Cameras
-    contour: ContourTemplate
-    samples: torch.Tensor       # (N,) indices of the search samples in ``contour``
-    edges: torch.Tensor         # (M,) indices of the polyline vertices in ``contour``
-    segments: torch.Tensor      # (S, 2) polyline segments, indices into ``contour``
+    samples: ContourTemplate
+    sample_part: torch.Tensor
 
 
 def mask_pyramid(masks: torch.Tensor, factors: list[float]) -> list[torch.Tensor]:
@@ -94,14 +91,12 @@ class Tracker:
         px_per_m = float((self.cams.K[:, 0, 0] / dist).max())
         self.levels = []
         for f in config.levels():
-            spm = px_per_m * f
-            samples = ContourTemplate.build(model, self.parts, spm, config.spacing)
-            edges = ContourTemplate.build(model, self.parts, spm, config.window, polyline=True)
-            tpl, (i_s, i_e) = ContourTemplate.cat(samples, edges)
-            dev = model.device
-            self.levels.append(_Level(f, self.cams.scaled(f), tpl, i_s.to(dev), i_e.to(dev),
-                                      tpl.segments.to(dev)))
-        self._part = [lv.contour.part.to(model.device) for lv in self.levels]
+            samples = ContourTemplate.build(model, self.parts, px_per_m * f, config.spacing)
+            self.levels.append(_Level(f, self.cams.scaled(f), samples, samples.part.to(model.device)))
+        # the predicted edges of every part, for the ambiguity test (the same at every level)
+        self.edges = ContourTemplate.polylines(model, self.parts)
+        self.edge_segments = self.edges.segments.to(model.device)
+        self.edge_part = self.edges.part.to(model.device)[self.edge_segments[:, 0]]
 
     def fit(self, pose: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, FitInfo]:
         """Coarse-to-fine fit. pose: (B, 29) prediction;  masks: (V, H, W) full-size silhouettes
@@ -121,17 +116,16 @@ class Tracker:
         -> new pose (B, 29) and the number of edgels used per hypothesis and view (B, V)."""
         cfg, model = self.config, self.model
         kin = forward_kinematics(model, pose)
-        allc = occluding_contours(model, kin, level.cams, level.contour)
-        c = allc.take(level.samples)
+        c = occluding_contours(model, kin, level.cams, level.samples)
         disp, found = search_edges(masks, c.uv, c.normals, cfg.window)
         w = (found & c.valid).to(pose.dtype)
-        part = self._part[self.levels.index(level)]
-        parts = part[level.samples]
+        parts = level.sample_part
         if cfg.ambiguity:
-            s0, s1 = level.segments[:, 0], level.segments[:, 1]
+            e = occluding_contours(model, kin, level.cams, self.edges)
+            s0, s1 = self.edge_segments[:, 0], self.edge_segments[:, 1]
             edgels = c.uv + disp[..., None] * c.normals
-            w = w * ambiguity_weights(edgels, disp, parts, allc.uv[:, :, s0], allc.uv[:, :, s1], part[s0],
-                                      allc.valid[:, :, s0] & allc.valid[:, :, s1], reach=float(cfg.window))
+            w = w * ambiguity_weights(edgels, disp, parts, e.uv[:, :, s0], e.uv[:, :, s1], self.edge_part,
+                                      e.valid[:, :, s0] & e.valid[:, :, s1], reach=float(cfg.window))
         V, N = disp.shape[1], disp.shape[2]
         all_parts = parts.repeat(V)
         points = c.points.flatten(1, 2)
