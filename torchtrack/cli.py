@@ -112,6 +112,39 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def cmd_demo(args) -> int:
+    from .demo import format_files, format_summary, run_demo
+    views = [v.strip() for v in args.views.split(",") if v.strip()] if args.views else None
+    summary = run_demo(args.out, frames=args.frames, seed=args.seed, report=False, threads=None,
+                       **({"views": views} if views else {}))
+    print(format_summary(summary))
+    print(format_files(summary))
+    return 0
+
+
+def cmd_view(args) -> int:
+    from . import viz
+    from .data.sequence import Sequence
+    from .export import read_track
+    seq = Sequence.open(args.seq)
+    track = read_track(args.dir)
+    views = seq.parse_views(args.views) if args.views else list(track.views)
+    out = Path(args.dir) if Path(args.dir).is_dir() else Path(args.dir).parent
+    written = viz.write_overlays(seq, track, out, frame=args.frame, views=views)
+    if not args.no_video:
+        written.append(viz.write_video(seq, track, out / "track.mp4", views=views))
+    if seq.groundtruth is not None:
+        try:
+            written.append(viz.plot_feet_x(seq, track, out / "feet_x.png"))
+        except ImportError as e:
+            log.warning("%s; skipping feet_x.png", e)
+    else:
+        log.info("%s has no groundtruth.json: no feet plot", seq.path)
+    for path in written:
+        print(path)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress messages")
@@ -145,6 +178,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--unit", choices=["m", "cm", "mm", "in", "cmu"], help="length unit of the BVH (default: detect)")
     p.add_argument("--no-distortion", action="store_true")
     p.set_defaults(func=cmd_synth)
+
+    p = add("demo", help="synthesize a walk, track it (automatic init), write track, overlays, plots, metrics")
+    p.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
+    p.add_argument("--frames", type=int, default=120, help="frames to synthesize and track (default 120)")
+    p.add_argument("--views", help="comma-separated views of the synthetic rig (default vr03,vr05,vr07,vr13)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_demo)
+
+    p = add("view", help="draw a track: overlays (Figure 3), a video and the feet plot (Figure 6) into DIR")
+    p.add_argument("seq")
+    p.add_argument("dir", help="folder with track.json (the pictures are written there)")
+    p.add_argument("--views", help="views to draw (default the tracking views)")
+    p.add_argument("--frame", type=int, help="sequence frame of the overlays (default the middle tracked frame)")
+    p.add_argument("--no-video", action="store_true", help="skip the video")
+    p.set_defaults(func=cmd_view)
     return parser
 
 
