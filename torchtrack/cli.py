@@ -145,11 +145,22 @@ def cmd_view(args) -> int:
     return 0
 
 
+def cmd_experiment(args) -> int:
+    from .experiments import run_experiment
+    if args.workers < 1:
+        raise InputError(f"--workers: must be at least 1, got {args.workers}")
+    print(run_experiment(args.name, args.data, _out_dir(args.out), args.workers, args.ray), end="")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress messages")
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help="debug logging and tracebacks")
+    common.add_argument("--threads", type=int, default=argparse.SUPPRESS,
+                        help="PyTorch CPU threads (default 1: the per-frame tensors are small, and more threads "
+                             "slow it down many times over when other work shares the cores)")
     parser = argparse.ArgumentParser(prog="torchtrack", description=__doc__.splitlines()[0], parents=[common])
     sub = parser.add_subparsers(dest="command", required=True)
     add = lambda name, **kw: sub.add_parser(name, parents=[common], **kw)
@@ -193,6 +204,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame", type=int, help="sequence frame of the overlays (default the middle tracked frame)")
     p.add_argument("--no-video", action="store_true", help="skip the video")
     p.set_defaults(func=cmd_view)
+    p = add("experiment", help="batched evaluation over every sequence under a folder (the paper's tables)")
+    p.add_argument("name", help="table1: views x ambiguity x scales (+ iterations, 7-DOF rows)")
+    p.add_argument("--data", required=True, help="folder holding sequences (native or MoBo layout)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--workers", type=int, default=1, help="parallel processes (one PyTorch thread each)")
+    p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster at ADDRESS (needs the ray package)")
+    p.set_defaults(func=cmd_experiment)
     return parser
 
 
@@ -200,6 +218,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     args.quiet, args.debug = getattr(args, "quiet", False), getattr(args, "debug", False)
+    import torch
+    torch.set_num_threads(max(1, getattr(args, "threads", 1)))
     level = logging.DEBUG if args.debug else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, format="%(message)s", stream=sys.stderr)
     try:
