@@ -136,3 +136,12 @@ def test_mask_pyramid_area_averages():
     half, quarter = mask_pyramid(m, [0.5, 0.25])
     assert half.shape == (1, 4, 4) and quarter.shape == (1, 2, 2)
     assert float(half[0, 2, 2]) == 0.25 and float(quarter[0, 0, 0]) == 1.0
+
+
+def test_cpu_pyramid_equals_avg_pool():
+    import torch.nn.functional as F
+    m = (torch.rand(3, 37, 50, generator=torch.Generator().manual_seed(0)) > 0.5).to(torch.uint8)
+    half, quarter = mask_pyramid(m, [0.5, 0.25])
+    ref = F.avg_pool2d(m.float()[:, None], 2)
+    assert torch.allclose(half, ref[:, 0], atol=1e-6)
+    assert torch.allclose(quarter, F.avg_pool2d(ref, 2)[:, 0], atol=1e-6)

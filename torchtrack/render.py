@@ -45,6 +45,6 @@ def silhouette_error(model_masks: torch.Tensor, observed: torch.Tensor) -> torch
     observed mask score the model's area over one pixel.
     """
     m, o = model_masks.bool(), observed.bool()[None]
-    xor = (m ^ o).flatten(2).sum(-1).to(torch.float64)
-    area = o.flatten(2).sum(-1).clamp(min=1).to(torch.float64)
+    xor = torch.count_nonzero(m != o, dim=(-2, -1)).to(torch.float64)
+    area = torch.count_nonzero(o, dim=(-2, -1)).clamp(min=1).to(torch.float64)
     return xor / area
