@@ -22,8 +22,8 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                    help="auto: hypothesize and test poses; groundtruth: size and pose from frame A (paper's protocol)")
     p.add_argument("--scales", type=int, default=2, help="pyramid levels, a factor 2 apart (default 2)")
     p.add_argument("--iterations", type=int, default=3, help="Gauss-Newton iterations per level (default 3)")
-    p.add_argument("--finest", type=float, default=0.5,
-                   help="resolution of the finest level relative to the images (default 0.5, as the paper)")
+    p.add_argument("--finest", type=float, default=1.0,
+                   help="resolution of the finest level relative to the images (default 1: full size, then 1/2)")
     p.add_argument("--no-ambiguity", action="store_true", help="switch off ambiguous-edge de-weighting (§4.4)")
     p.add_argument("--dof", default="gait", choices=["walk", "gait", "full"],
                    help="walk: the paper's 7 DOFs; gait (default): walk + hip ab/adduction; full: 29 DOFs, 14 parts")

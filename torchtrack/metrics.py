@@ -17,6 +17,7 @@ from .body.model import JOINT_INDEX, LIMB_JOINTS, DofSet
 from .data.sequence import Sequence
 from .export import Track
 from .render import render_silhouettes, silhouette_error
+from .tracker import TrackerConfig
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +48,7 @@ def silhouette_errors(seq: Sequence, track: Track, views: list[str], progress=No
     """E_S (fractions) of every tracked frame in the given views: (F, V).
     ``progress(i, n)`` is called after each frame."""
     model = track.model(torch.float64)
-    parts = DofSet.named(track.config.get("dof", "gait")).part_indices
+    parts = DofSet.named(track.config.get("dof", TrackerConfig.dof)).part_indices
     cams = seq.cameras.select(views).to(dtype=torch.float64)
     out = torch.zeros(track.num_frames, len(views), dtype=torch.float64)
     for i in range(track.num_frames):

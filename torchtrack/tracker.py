@@ -28,20 +28,23 @@ class TrackerConfig:
     """Settings of the fit; defaults are the paper's (2 scales a factor 2 apart, 3 iterations
     each, an 8-pixel search window at every scale, ambiguity de-weighting on).
 
-    finest: resolution of the finest level relative to the images (the paper tracked
-    MoBo's 640x486 at half size);  residual: "line" (one row per sample, along the normal)
-    or "point" (the paper's two rows per sample, eq. 9);  hypotheses: poses fitted in
-    parallel each frame, the best E_S kept.
+    finest: resolution of the finest level relative to the images. The paper tracked MoBo's
+    640x486 masks at half size, i.e. at 1/2 and 1/4; here the default is the full size and
+    1/2, because at 1/4 a calf is 2-3 pixels wide and with two views the legs were confused
+    where they cross (dev_walk1: 15 swapped frames against none). ``spacing``: pixels between
+    contour samples at each level (2 at full size costs what 1 at half size does);
+    residual: "line" (one row per sample, along the normal) or "point" (the paper's two rows
+    per sample, eq. 9);  hypotheses: poses fitted in parallel each frame, the best E_S kept.
     """
     scales: int = 2
     iterations: int = 3
-    finest: float = 0.5
+    finest: float = 1.0
     window: int = 8
     ambiguity: bool = True
     residual: str = "line"
     dof: str = "gait"
     hypotheses: int = 1
-    spacing: float = 1.0
+    spacing: float = 2.0
     damping: float = 1e-2
     limit_stiffness: float = 10.0
     seed: int = 0
@@ -58,6 +61,13 @@ class _Level:
     cams: Cameras
     samples: ContourTemplate
     sample_part: torch.Tensor
+
+
+def pixels_per_metre(cams: Cameras, reference: torch.Tensor) -> float:
+    """Image scale at a world point (3,): the largest focal length / distance over the views,
+    which sets the contour sample density."""
+    dist = (cams.centers - reference.to(cams.K)).norm(dim=-1)
+    return float((cams.K[:, 0, 0] / dist).max())
 
 
 def _halve(m: torch.Tensor) -> torch.Tensor:
@@ -98,8 +108,7 @@ class Tracker:
         self.dofset = DofSet.named(config.dof)
         self.dofs = torch.tensor(self.dofset.indices, device=model.device)
         self.parts = self.dofset.part_indices
-        dist = (self.cams.centers - reference.to(self.cams.K)).norm(dim=-1)          # (V,)
-        px_per_m = float((self.cams.K[:, 0, 0] / dist).max())
+        px_per_m = pixels_per_metre(self.cams, reference)
         self.levels = []
         for f in config.levels():
             samples = ContourTemplate.build(model, self.parts, px_per_m * f, config.spacing)

@@ -28,6 +28,7 @@ from .checks import InputError
 from .contour import ContourTemplate, occluding_contours
 from .data.sequence import Sequence
 from .export import Track
+from .tracker import TrackerConfig, pixels_per_metre
 
 log = logging.getLogger(__name__)
 
@@ -118,13 +119,13 @@ class TrackContours:
         finest factor, the configured spacing)."""
         cfg = track.config or {}
         model = track.model(torch.float64)
-        parts = DofSet.named(cfg.get("dof", "gait")).part_indices
+        parts = DofSet.named(cfg.get("dof", TrackerConfig.dof)).part_indices
         cams = seq.cameras.select(views).to(dtype=torch.float64)
         track_cams = seq.cameras.select(list(track.views) or views).to(dtype=torch.float64)
         ref = track.poses[0, :3].double() if track.num_frames else torch.zeros(3, dtype=torch.float64)
-        px_per_m = float((track_cams.K[:, 0, 0] / (track_cams.centers - ref).norm(dim=-1)).max())
-        finest = float(cfg.get("finest", 0.5))
-        tpl = ContourTemplate.build(model, parts, px_per_m * finest, float(cfg.get("spacing", 1.0)))
+        px_per_m = pixels_per_metre(track_cams, ref)
+        finest = float(cfg.get("finest", TrackerConfig.finest))
+        tpl = ContourTemplate.build(model, parts, px_per_m * finest, float(cfg.get("spacing", TrackerConfig.spacing)))
         return TrackContours(model, cams, tpl)
 
     def contours(self, poses: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
