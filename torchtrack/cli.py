@@ -105,7 +105,7 @@ def cmd_synth(args) -> int:
     from .data.synth import synthesize
     views = [v.strip() for v in args.views.split(",")] if args.views else None
     path = synthesize(args.out, motion=args.motion, views=views, frames=args.frames, noise=args.noise,
-                      seed=args.seed, layout=args.layout, gait=args.gait, unit=args.unit,
+                      seed=args.seed, layout=args.layout, gait=args.gait, unit=args.unit, start=args.start,
                       distortion=not args.no_distortion)
     log.info("wrote %s", path)
     print(path)
@@ -161,7 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--threads", type=int, default=argparse.SUPPRESS,
                         help="PyTorch CPU threads (default 1: the per-frame tensors are small, and more threads "
                              "slow it down many times over when other work shares the cores)")
-    parser = argparse.ArgumentParser(prog="torchtrack", description=__doc__.splitlines()[0], parents=[common])
+    parser = argparse.ArgumentParser(prog="torchtrack", parents=[common],
+                                     description="Multi-view body tracking from silhouettes (batched, PyTorch).")
     sub = parser.add_subparsers(dest="command", required=True)
     add = lambda name, **kw: sub.add_parser(name, parents=[common], **kw)
 
@@ -183,6 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gait", default="slow", choices=["slow", "normal", "fast"], help="preset of the built-in gait")
     p.add_argument("--views", help="comma-separated, of vr03 vr05 vr07 vr13 vr16 vr17 (default all)")
     p.add_argument("--frames", type=int, default=120)
+    p.add_argument("--start", type=int, default=0, help="first BVH frame used (after resampling to 30 fps)")
     p.add_argument("--noise", type=float, default=1.0, help="background-subtraction artefact level (0 = clean)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--layout", default="native", choices=["native", "mobo"])

@@ -20,7 +20,7 @@ the projected radial direction (from the part's axis to the sample).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -47,6 +47,11 @@ class ContourTemplate:
     kind: torch.Tensor
     u: torch.Tensor
     segments: torch.Tensor
+
+    num_frusta: int = field(init=False)  # samples on frusta; they come first, the ellipsoids' after
+
+    def __post_init__(self):
+        self.num_frusta = int((self.kind != ELLIPSOID).sum())
 
     @staticmethod
     def build(model: BodyModel, parts: list[int], samples_per_metre: float, spacing: float = 1.0,
@@ -106,6 +111,7 @@ class Contours:
 
     points: (B, V, N, 3) world positions;  uv: (B, V, N, 2) pixels;  normals: (B, V, N, 2) unit
     outward image normals;  jac: (B, V, N, 2, 3) d(uv)/d(points);  valid: (B, V, N) bool
+    (normals and jac are None when not asked for)
     """
     points: torch.Tensor
     uv: torch.Tensor
@@ -180,13 +186,14 @@ def _ellipsoid_local(tpl_part, u, params, C):
     return point, tangent, torch.zeros_like(point), valid
 
 
-def occluding_contours(model: BodyModel, kin: Kinematics, cams: Cameras, tpl: ContourTemplate) -> Contours:
-    """Sample the occluding contours of the template's parts for B poses in all V views."""
+def occluding_contours(model: BodyModel, kin: Kinematics, cams: Cameras, tpl: ContourTemplate,
+                       normals: bool = True) -> Contours:
+    """Sample the occluding contours of the template's parts for B poses in all V views.
+    Without ``normals`` only points, pixels and validity are computed (normals, jac: None)."""
     dev, dt = kin.frames.device, kin.frames.dtype
     part, kind, u = tpl.part.to(dev), tpl.kind.to(dev), tpl.u.to(device=dev, dtype=dt)
     C = _camera_in_shape_frames(kin, cams)                                # (B, V, P, 3)
-    ell = kind == ELLIPSOID
-    n_fr = int((~ell).sum())  # templates hold frusta first, then ellipsoids
+    n_fr = tpl.num_frusta  # templates hold frusta first, then ellipsoids
     pieces = []
     if n_fr:
         pieces.append(_frustum_local(part[:n_fr], kind[:n_fr], u[:n_fr], model.part_params, C))
@@ -196,6 +203,10 @@ def occluding_contours(model: BodyModel, kin: Kinematics, cams: Cameras, tpl: Co
     F = kin.frames[:, None, part]                                         # (B, 1, N, 4, 4)
     Rf, of = F[..., :3, :3], F[..., :3, 3]
     world = (Rf @ local[..., None])[..., 0] + of
+    depth = ((cams.R[:, None] @ world[..., None])[..., 0] + cams.T[:, None])[..., 2]
+    valid = valid & (depth > 1e-2)                                        # in front of the camera
+    if not normals:
+        return Contours(world, cams.project(world), None, None, valid)
     uv, J = cams.project(world, jacobian=True)
     # image tangent and radial (axis -> point) directions through the projection Jacobian
     t_img = (J @ (Rf @ tangent[..., None]))[..., 0]
@@ -203,9 +214,6 @@ def occluding_contours(model: BodyModel, kin: Kinematics, cams: Cameras, tpl: Co
     nrm = torch.stack([-t_img[..., 1], t_img[..., 0]], -1)
     nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp(min=1e-12)
     nrm = torch.where((radial * nrm).sum(-1, keepdim=True) < 0, -nrm, nrm)
-    # in front of the camera
-    depth = ((cams.R[:, None] @ world[..., None])[..., 0] + cams.T[:, None])[..., 2]
-    valid = valid & (depth > 1e-2)
     return Contours(world, uv, nrm, J, valid)
 
 

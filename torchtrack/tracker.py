@@ -141,7 +141,7 @@ class Tracker:
         w = (found & c.valid).to(pose.dtype)
         parts = level.sample_part
         if cfg.ambiguity:
-            e = occluding_contours(model, kin, level.cams, self.edges)
+            e = occluding_contours(model, kin, level.cams, self.edges, normals=False)
             s0, s1 = self.edge_segments[:, 0], self.edge_segments[:, 1]
             edgels = c.uv + disp[..., None] * c.normals
             w = w * ambiguity_weights(edgels, disp, parts, e.uv[:, :, s0], e.uv[:, :, s1], self.edge_part,
