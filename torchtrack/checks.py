@@ -6,6 +6,8 @@ checked for the number of dimensions.
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 
 
@@ -21,3 +23,13 @@ def check_shape(t: torch.Tensor, shape: tuple, name: str) -> None:
     ok = t.dim() == len(shape) and all(not isinstance(s, int) or s == n for s, n in zip(shape, t.shape))
     if not ok:
         raise ValueError(f"{name}: expected shape {tuple(shape)}, got {tuple(t.shape)}")
+
+
+def output_folder(path: str | Path) -> Path:
+    """Create (if needed) and return an output folder; InputError if that is impossible."""
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"{out}: cannot create the output folder ({e.strerror})") from None
+    return out

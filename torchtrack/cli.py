@@ -11,7 +11,7 @@ import logging
 import sys
 from pathlib import Path
 
-from .checks import InputError
+from .checks import InputError, output_folder
 
 log = logging.getLogger("torchtrack")
 
@@ -55,22 +55,13 @@ def _check_device(name: str) -> str:
     return name
 
 
-def _out_dir(path: str) -> Path:
-    out = Path(path)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"{out}: cannot create the output folder ({e.strerror})") from None
-    return out
-
-
 def cmd_track(args) -> int:
     from .data.sequence import Sequence
     from .pipeline import parse_frames, track_sequence
     seq = Sequence.open(args.seq)
     views = seq.parse_views(args.views)
     config = _tracker_config(args)
-    out = _out_dir(args.out)
+    out = output_folder(args.out)
     frames = parse_frames(args.frames, seq.num_frames)
     log.info("tracking %s: frames %d-%d, views %s, %s DOFs", seq.path, frames[0], frames[-1], ",".join(views),
              config.dof)
@@ -149,7 +140,7 @@ def cmd_experiment(args) -> int:
     from .experiments import run_experiment
     if args.workers < 1:
         raise InputError(f"--workers: must be at least 1, got {args.workers}")
-    print(run_experiment(args.name, args.data, _out_dir(args.out), args.workers, args.ray), end="")
+    print(run_experiment(args.name, args.data, output_folder(args.out), args.workers, args.ray), end="")
     return 0
 
 

@@ -15,7 +15,7 @@ import logging
 import time
 from pathlib import Path
 
-from .checks import InputError
+from .checks import InputError, output_folder
 
 log = logging.getLogger(__name__)
 
@@ -90,11 +90,7 @@ def _run_demo(out_dir, frames, views, seed, report) -> dict:
     views = list(views)
     t_start = time.perf_counter()
     stages = {}
-    out = Path(out_dir)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"{out}: cannot create the output folder ({e.strerror})") from None
+    out = output_folder(out_dir)
 
     t = time.perf_counter()
     seq_dir = synthesize(out / "sequence", motion="gait", views=views, frames=frames, noise=1.0, seed=seed)
