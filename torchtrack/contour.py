@@ -53,6 +53,11 @@ class ContourTemplate:
     def __post_init__(self):
         self.num_frusta = int((self.kind != ELLIPSOID).sum())
 
+    def to(self, device) -> "ContourTemplate":
+        """The template with its tensors on ``device`` (done once, not per evaluation)."""
+        return ContourTemplate(self.part.to(device), self.kind.to(device), self.u.to(device),
+                               self.segments.to(device))
+
     @staticmethod
     def build(model: BodyModel, parts: list[int], samples_per_metre: float, spacing: float = 1.0,
               min_samples: int = 3) -> "ContourTemplate":

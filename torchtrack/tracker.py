@@ -102,7 +102,7 @@ class Tracker:
     """
 
     def __init__(self, model: BodyModel, cams: Cameras, config: TrackerConfig, reference: torch.Tensor):
-        """reference: (3,) a world point near the subject, for sampling ~1 px apart."""
+        """reference: (3,) a world point near the subject; sets the sample spacing in pixels."""
         self.model, self.config = model, config
         self.cams = cams.to(dtype=model.dtype, device=model.device)
         self.dofset = DofSet.named(config.dof)
@@ -111,12 +111,12 @@ class Tracker:
         px_per_m = pixels_per_metre(self.cams, reference)
         self.levels = []
         for f in config.levels():
-            samples = ContourTemplate.build(model, self.parts, px_per_m * f, config.spacing)
-            self.levels.append(_Level(f, self.cams.scaled(f), samples, samples.part.to(model.device)))
+            samples = ContourTemplate.build(model, self.parts, px_per_m * f, config.spacing).to(model.device)
+            self.levels.append(_Level(f, self.cams.scaled(f), samples, samples.part))
         # the predicted edges of every part, for the ambiguity test (the same at every level)
-        self.edges = ContourTemplate.polylines(model, self.parts)
-        self.edge_segments = self.edges.segments.to(model.device)
-        self.edge_part = self.edges.part.to(model.device)[self.edge_segments[:, 0]]
+        self.edges = ContourTemplate.polylines(model, self.parts).to(model.device)
+        self.edge_segments = self.edges.segments
+        self.edge_part = self.edges.part[self.edge_segments[:, 0]]
 
     def fit(self, pose: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, FitInfo]:
         """Coarse-to-fine fit. pose: (B, 29) prediction;  masks: (V, H, W) full-size silhouettes
