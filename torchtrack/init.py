@@ -5,7 +5,8 @@ hypothesized and tested"), batched.
 Automatic: the silhouette centroids of all views are triangulated to place the body; then
 for each body height of a grid, a batch of leg poses (hip and knee flexion of both legs) is
 rendered at the coarsest tracking level and scored by E_S; the best hypotheses of the best
-height are refined by the tracker itself, and the refined pose with the lowest E_S wins.
+height are refined by the tracker itself, each at a few forward torso leans, and the
+refined pose with the lowest E_S wins.
 """
 from __future__ import annotations
 
@@ -29,6 +30,7 @@ log = logging.getLogger(__name__)
 HEIGHTS = tuple(np.round(np.arange(1.50, 1.96, 0.05), 2))
 HIP_FLEX = (-0.4, -0.2, 0.0, 0.2, 0.4)
 KNEE_FLEX = (0.05, 0.45, 0.9)
+LEAN = (0.0, 0.08, 0.16)  # torso pitch forwards (rad) tried when refining
 
 
 @dataclass
@@ -105,6 +107,11 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
             best = (float(es[order[0]]), model, poses[order[:refine]])
         log.debug("init: height %.2f m best coarse E_S %.1f%%", height, 100 * float(es[order[0]]))
     _, model, starts = best
+    # walkers lean forwards a little; the leg grid was scored upright, so refine each start
+    # at a few torso pitches too (the gait DOF set keeps the pitch it starts with)
+    n = len(starts)
+    starts = starts.repeat(len(LEAN), 1)
+    starts[:, DOF_INDEX["ry"]] = torch.tensor(LEAN, dtype=dtype, device=device).repeat_interleave(n)
     tracker = Tracker(model, cams, config, centre.to(dtype))
     fitted, _ = tracker.fit(starts, masks)
     es = tracker.score(fitted, masks.to(device))

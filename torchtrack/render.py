@@ -41,10 +41,16 @@ def render_silhouettes(model: BodyModel, pose: torch.Tensor, cams: Cameras, part
 def silhouette_error(model_masks: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
     """E_S = |model XOR observed| / |observed| per view (a fraction, not %).
 
-    model_masks: (B, V, H, W);  observed: (V, H, W)  ->  (B, V); views with an empty
+    model_masks: (B, V, H, W);  observed: (V, H, W), uint8 in {0, 1} or any dtype (nonzero =
+    foreground)  ->  (B, V); views with an empty
     observed mask score the model's area over one pixel.
     """
-    m, o = model_masks.bool(), observed.bool()[None]
-    xor = torch.count_nonzero(m != o, dim=(-2, -1)).to(torch.float64)
-    area = torch.count_nonzero(o, dim=(-2, -1)).clamp(min=1).to(torch.float64)
+    m, o = _binary(model_masks), _binary(observed)[None]
+    xor = (m ^ o).flatten(2).sum(-1, dtype=torch.int32).to(torch.float64)   # uint8 xor, int32 sums:
+    area = o.flatten(2).sum(-1, dtype=torch.int32).clamp(min=1).to(torch.float64)  # the fast path
     return xor / area
+
+
+def _binary(mask: torch.Tensor) -> torch.Tensor:
+    """uint8 in {0, 1}: uint8 masks are taken to be 0/1 already (as rendered and as read)."""
+    return mask if mask.dtype == torch.uint8 else (mask != 0).to(torch.uint8)
