@@ -105,3 +105,17 @@ def test_metrics_detect_swaps_and_zero_error_for_the_truth(seq_dir):
         swapped[:, [a, b]] = gt[:, [b, a]]
     assert not leg_swaps(gt, gt).any()
     assert leg_swaps(swapped, gt).all()
+
+
+@pytest.mark.parametrize("extra", [["--dof", "full"], ["--dof", "walk", "--no-ambiguity"], ["--residual", "point"],
+                                   ["--scales", "1", "--iterations", "2", "--finest", "0.5"]])
+def test_track_options(seq_dir, tmp_path, extra):
+    out = tmp_path / "t"
+    assert main(["track", str(seq_dir), "--out", str(out), "--init", "groundtruth", "--frames", ":2", "--quiet",
+                 *extra]) == 0
+    track = read_track(out)
+    assert track.num_frames == 2 and torch.isfinite(track.poses).all()
+    for flag, key in (("--dof", "dof"), ("--residual", "residual")):
+        if flag in extra:
+            assert track.config[key] == extra[extra.index(flag) + 1]
+    assert track.config["ambiguity"] == ("--no-ambiguity" not in extra)
