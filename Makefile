@@ -1,5 +1,9 @@
 # The two commands of the README: `make demo` and `make test`. Each creates .venv when missing.
 PYTHON ?= python3
+# Where the CPU build of torch comes from. Empty: pip's configured indexes (this project's
+# machines serve 2.13.0+cpu from a local wheel). Elsewhere on Linux, PyPI's torch is a CUDA
+# build: `make test TORCH_INDEX=https://download.pytorch.org/whl/cpu` keeps it CPU-sized.
+TORCH_INDEX ?=
 VENV := .venv
 BIN := $(VENV)/bin
 
@@ -8,8 +12,8 @@ BIN := $(VENV)/bin
 $(BIN)/torchtrack: pyproject.toml
 	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	# torch first, pinned: the CPU build of 2.13.0 (a plain `torch` would pull a CUDA build).
-	$(BIN)/pip install -q "torch==2.13.0"
+	# torch first, pinned to the tested release, so the project install adds nothing to it
+	$(BIN)/pip install -q "torch==2.13.0" $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(BIN)/pip install -q -e ".[test,plot]"
 	touch $(BIN)/torchtrack
 

@@ -60,6 +60,10 @@ def test_evaluate_prints_and_writes_metrics(seq_dir, tracked, capsys):
     (["track", "{seq}", "--out", "{out}", "--frames", "a:b"], "--frames"),
     (["track", "{seq}", "--out", "{out}", "--iterations", "0"], "--iterations"),
     (["evaluate", "{seq}", "{out}"], "track.json"),
+    (["track", "{seq}", "--out", "{out}", "--finest", "0.75"], "--finest"),
+    (["track", "{seq}", "--out", "{out}", "--device", "cuda:abc"], "--device"),
+    (["track", "{seq}", "--out", "{out}", "--device", "tpu"], "--device"),
+    (["synth", "--out", "{out}", "--start", "-3"], "--start"),
 ])
 def test_bad_input_is_one_line_and_exit_2(seq_dir, tmp_path, capsys, argv, needle):
     fill = {"missing": str(tmp_path / "nope"), "out": str(tmp_path / "o"), "seq": str(seq_dir)}
@@ -119,3 +123,32 @@ def test_track_options(seq_dir, tmp_path, extra):
         if flag in extra:
             assert track.config[key] == extra[extra.index(flag) + 1]
     assert track.config["ambiguity"] == ("--no-ambiguity" not in extra)
+
+
+def test_a_track_interrupted_before_its_first_frame_reads_back(seq_dir, tmp_path, monkeypatch):
+    from torchtrack import tracker
+    monkeypatch.setattr(tracker.Tracker, "fit", lambda self, pose, masks: (_ for _ in ()).throw(KeyboardInterrupt))
+    out = tmp_path / "t"
+    assert main(["track", str(seq_dir), "--out", str(out), "--init", "groundtruth", "--quiet"]) == 130
+    assert read_track(out).num_frames == 0
+
+
+@pytest.mark.parametrize("text, needle", [("[]", "not a torchtrack-track/1"), ("{", "not a readable"),
+                                          ('{"format": "torchtrack-track/1", "dof_names": [], "body": {}}', "lacks")])
+def test_broken_track_files_are_input_errors(tmp_path, text, needle):
+    from torchtrack.checks import InputError
+    (tmp_path / "track.json").write_text(text)
+    with pytest.raises(InputError, match=needle):
+        read_track(tmp_path)
+
+
+def test_broken_groundtruth_is_an_input_error(seq_dir, tmp_path):
+    import shutil
+    from torchtrack.checks import InputError
+    copy = tmp_path / "s"
+    shutil.copytree(seq_dir, copy)
+    gt = json.loads((copy / "groundtruth.json").read_text())
+    gt["joints3d"][0][0] = [1.0, 2.0]                                    # two coordinates
+    (copy / "groundtruth.json").write_text(json.dumps(gt))
+    with pytest.raises(InputError, match="groundtruth.json"):
+        Sequence.open(copy)

@@ -79,7 +79,7 @@ class Cameras:
         K = self.K.clone()
         K[:, :2, :2] *= factor
         K[:, :2, 2] = (K[:, :2, 2] + 0.5) * factor - 0.5
-        sizes = torch.round(self.sizes.double() * factor).to(self.sizes.dtype)
+        sizes = torch.floor(self.sizes.double() * factor).to(self.sizes.dtype)  # as the pyramid crops
         return Cameras(list(self.names), K, self.dist, self.R, self.T, sizes)
 
     def project(self, points: torch.Tensor, jacobian: bool = False):
@@ -124,12 +124,15 @@ class Cameras:
             if d is None:
                 d = _mat(fi, intri, f"D_{n}", None)
             d = d.reshape(-1)
+            if d.size > 5 and np.any(d[5:] != 0):
+                raise InputError(f"{intri}: dist_{n} has {d.size} coefficients; only (k1, k2, p1, p2, k3) "
+                                 f"are supported")
             Ds.append(np.pad(d, (0, max(0, 5 - d.size)))[:5])
             rot = _mat(fe, extri, f"Rot_{n}", (3, 3), required=False)
             if rot is None:
-                rot = cv2.Rodrigues(_mat(fe, extri, f"R_{n}", None).reshape(3, 1))[0]
+                rot = cv2.Rodrigues(_mat(fe, extri, f"R_{n}", None, size=3).reshape(3, 1))[0]
             Rs.append(rot)
-            Ts.append(_mat(fe, extri, f"T_{n}", None).reshape(3))
+            Ts.append(_mat(fe, extri, f"T_{n}", None, size=3).reshape(3))
             h, w = fi.getNode(f"H_{n}"), fi.getNode(f"W_{n}")
             if not h.empty() and not w.empty():
                 sizes.append((int(h.real()), int(w.real())))
@@ -182,7 +185,7 @@ def _read_names(fs: cv2.FileStorage, path) -> list[str]:
     return [node.at(i).string() for i in range(node.size())]
 
 
-def _mat(fs, path, key, shape, required=True):
+def _mat(fs, path, key, shape, required=True, size=None):
     node = fs.getNode(key)
     m = None if node.empty() else node.mat()
     if m is None:
@@ -191,5 +194,7 @@ def _mat(fs, path, key, shape, required=True):
         return None
     if shape is not None and m.shape != shape:
         raise InputError(f"{path}: {key} has shape {m.shape}, expected {shape}")
+    if size is not None and m.size != size:
+        raise InputError(f"{path}: {key} has {m.size} values, expected {size}")
     return m.astype(np.float64)
 

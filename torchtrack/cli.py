@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 
@@ -39,8 +40,8 @@ def _tracker_config(args):
     for name in ("scales", "iterations", "hypotheses"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name}: must be at least 1, got {getattr(args, name)}")
-    if not 0 < args.finest <= 1:
-        raise InputError(f"--finest: must be in (0, 1], got {args.finest}")
+    if args.finest not in (1.0, 0.5, 0.25, 0.125):
+        raise InputError(f"--finest: must be 1, 0.5, 0.25 or 0.125 (the pyramid halves), got {args.finest}")
     return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=args.finest,
                          ambiguity=not args.no_ambiguity, dof=args.dof, residual=args.residual,
                          hypotheses=args.hypotheses)
@@ -48,10 +49,16 @@ def _tracker_config(args):
 
 def _check_device(name: str) -> str:
     import torch
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError(f"--device {name}: CUDA is not available in this PyTorch build")
-    if not (name == "cpu" or name.startswith("cuda")):
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        raise InputError(f"--device {name!r}: expected cpu or cuda[:N]") from None
+    if dev.type not in ("cpu", "cuda"):
         raise InputError(f"--device {name!r}: expected cpu or cuda[:N]")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise InputError(f"--device {name}: CUDA is not available in this PyTorch build or machine")
+    if dev.type == "cuda" and (dev.index or 0) >= torch.cuda.device_count():
+        raise InputError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s)")
     return name
 
 
@@ -94,6 +101,8 @@ def cmd_evaluate(args) -> int:
 
 def cmd_synth(args) -> int:
     from .data.synth import synthesize
+    if args.start < 0:
+        raise InputError(f"--start: must be >= 0, got {args.start}")
     views = [v.strip() for v in args.views.split(",")] if args.views else None
     path = synthesize(args.out, motion=args.motion, views=views, frames=args.frames, noise=args.noise,
                       seed=args.seed, layout=args.layout, gait=args.gait, unit=args.unit, start=args.start,
@@ -207,12 +216,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _terminate(signum, frame):
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     args.quiet, args.debug = getattr(args, "quiet", False), getattr(args, "debug", False)
     import torch
     torch.set_num_threads(max(1, getattr(args, "threads", 1)))
+    signal.signal(signal.SIGTERM, _terminate)  # so that a killed run saves its frames like Ctrl-C
     level = logging.DEBUG if args.debug else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, format="%(message)s", stream=sys.stderr)
     try:

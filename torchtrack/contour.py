@@ -53,9 +53,9 @@ class ContourTemplate:
     def __post_init__(self):
         self.num_frusta = int((self.kind != ELLIPSOID).sum())
 
-    def to(self, device) -> "ContourTemplate":
-        """The template with its tensors on ``device`` (done once, not per evaluation)."""
-        return ContourTemplate(self.part.to(device), self.kind.to(device), self.u.to(device),
+    def to(self, device, dtype=None) -> "ContourTemplate":
+        """The template on ``device``, ``u`` in ``dtype`` (done once, not per evaluation)."""
+        return ContourTemplate(self.part.to(device), self.kind.to(device), self.u.to(device, dtype or self.u.dtype),
                                self.segments.to(device))
 
     @staticmethod
@@ -193,7 +193,8 @@ def _ellipsoid_local(tpl_part, u, params, C):
 
 def occluding_contours(model: BodyModel, kin: Kinematics, cams: Cameras, tpl: ContourTemplate,
                        normals: bool = True) -> Contours:
-    """Sample the occluding contours of the template's parts for B poses in all V views.
+    """Sample the occluding contours of the template's N samples for the B poses of ``kin``
+    in the V views of ``cams`` -> Contours with (B, V, N, ...) tensors (see ``Contours``).
     Without ``normals`` only points, pixels and validity are computed (normals, jac: None)."""
     dev, dt = kin.frames.device, kin.frames.dtype
     part, kind, u = tpl.part.to(dev), tpl.kind.to(dev), tpl.u.to(device=dev, dtype=dt)

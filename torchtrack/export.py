@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from .body.model import DOF_NAMES, JOINT_NAMES, BodyModel
+from .body.model import DOF_NAMES, JOINT_NAMES, BodyModel, default_shape
 from .checks import InputError
 
 FORMAT = "torchtrack-track/1"
@@ -63,6 +63,8 @@ def write_json_atomic(path: str | Path, data: dict) -> None:
     try:
         with os.fdopen(fd, "w") as f:
             json.dump(data, f, separators=(",", ":"))
+            f.flush()
+            os.fsync(f.fileno())
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
@@ -75,10 +77,8 @@ def write_track(out_dir: str | Path, track: Track, bvh: bool = True) -> None:
     out_dir = Path(out_dir)
     write_json_atomic(out_dir / "track.json", track.to_json())
     if bvh and track.num_frames:
-        from .data.bvh import write_bvh
-        tmp = out_dir / "track.bvh.tmp"
-        write_bvh(tmp, track.model(), track.poses.double(), track.fps)
-        os.replace(tmp, out_dir / "track.bvh")
+        from .data.bvh import write_bvh  # writes through a temporary file and a rename too
+        write_bvh(out_dir / "track.bvh", track.model(), track.poses.double(), track.fps)
 
 
 def read_track(path: str | Path) -> Track:
@@ -90,14 +90,17 @@ def read_track(path: str | Path) -> Track:
         raise InputError(f"{path}: not found (expected a track.json or a folder holding one)")
     try:
         d = json.loads(path.read_text())
-        if d.get("format") != FORMAT:
-            raise InputError(f"{path}: not a {FORMAT} file (format: {d.get('format')!r})")
+        if not isinstance(d, dict) or d.get("format") != FORMAT:
+            raise InputError(f"{path}: not a {FORMAT} file")
+        missing = sorted(set(default_shape()) - set(d["body"]))
+        if missing:
+            raise InputError(f"{path}: its body lacks {', '.join(missing)}")
         if d["dof_names"] != DOF_NAMES:
             raise InputError(f"{path}: its dof_names differ from this version's model")
         poses = torch.tensor(d["poses"], dtype=torch.float64).reshape(-1, len(DOF_NAMES))
         return Track(d["sequence"], d["views"], float(d["fps"]), d["body"], poses,
                      torch.tensor(d["joints3d"], dtype=torch.float64).reshape(-1, len(JOINT_NAMES), 3),
-                     torch.tensor(d["es"], dtype=torch.float64).reshape(poses.shape[0], -1) / 100,
+                     torch.tensor(d["es"], dtype=torch.float64).reshape(poses.shape[0], len(d["views"])) / 100,
                      int(d.get("first_frame", 0)), float(d.get("seconds_per_frame", 0.0)), d.get("config", {}))
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError, RuntimeError) as e:
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
         raise InputError(f"{path}: not a readable track file ({type(e).__name__}: {e})") from None

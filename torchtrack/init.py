@@ -45,7 +45,11 @@ def from_groundtruth(joints: torch.Tensor, dtype=torch.float32, device="cpu") ->
     """Size the model from frame-0 joints and fit its pose to them. joints: (17, 3)"""
     if not torch.isfinite(joints).all(-1).sum() >= 10:
         raise InputError("groundtruth.json: frame 0 has too few known joints to size the model")
-    model = BodyModel(shape_from_joints(joints), dtype=dtype, device=device)
+    try:
+        shape = shape_from_joints(joints)
+    except ValueError as e:
+        raise InputError(f"groundtruth.json: cannot size the model from frame 0 ({e})") from None
+    model = BodyModel(shape, dtype=dtype, device=device)
     return Initialization(model, pose_from_joints(model, joints[None].to(dtype)), float("nan"))
 
 

@@ -7,6 +7,7 @@ one damped Gauss-Newton step on the active DOFs with joint-limit penalties.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -15,12 +16,15 @@ import torch
 import torch.nn.functional as F
 
 from .body.kinematics import directional_jacobian, forward_kinematics
-from .body.model import DOF_INDEX, BodyModel, DofSet
+from .body.model import DOF_INDEX, DOF_NAMES, BodyModel, DofSet
 from .camera import Cameras
 from .contour import ContourTemplate, occluding_contours
 from .edges import ambiguity_weights, search_edges
 from .render import render_silhouettes, silhouette_error
 from .solver import compute_delta, limit_penalty, normal_equations
+
+
+_LEG = ("hip", "knee", "ankle")
 
 
 @dataclass
@@ -50,17 +54,18 @@ class TrackerConfig:
     seed: int = 0
 
     def levels(self) -> list[float]:
-        """Pyramid factors, coarse to fine."""
+        """Pyramid factors, coarse to fine (``finest`` must be 1, 1/2, 1/4, ...)."""
+        if self.finest <= 0 or not math.log2(self.finest).is_integer() or self.finest > 1:
+            raise ValueError(f"finest must be 1, 1/2, 1/4, ... (the pyramid halves), got {self.finest}")
         return [self.finest * 0.5 ** i for i in reversed(range(self.scales))]
 
 
 @dataclass
 class _Level:
-    """One pyramid level: its cameras, the ~1 px contour samples and their parts (N,)."""
+    """One pyramid level: its cameras and contour samples."""
     factor: float
     cams: Cameras
     samples: ContourTemplate
-    sample_part: torch.Tensor
 
 
 def pixels_per_metre(cams: Cameras, reference: torch.Tensor) -> float:
@@ -111,10 +116,11 @@ class Tracker:
         px_per_m = pixels_per_metre(self.cams, reference)
         self.levels = []
         for f in config.levels():
-            samples = ContourTemplate.build(model, self.parts, px_per_m * f, config.spacing).to(model.device)
-            self.levels.append(_Level(f, self.cams.scaled(f), samples, samples.part))
+            samples = ContourTemplate.build(model, self.parts, px_per_m * f, config.spacing).to(model.device,
+                                                                                                 model.dtype)
+            self.levels.append(_Level(f, self.cams.scaled(f), samples))
         # the predicted edges of every part, for the ambiguity test (the same at every level)
-        self.edges = ContourTemplate.polylines(model, self.parts).to(model.device)
+        self.edges = ContourTemplate.polylines(model, self.parts).to(model.device, model.dtype)
         self.edge_segments = self.edges.segments
         self.edge_part = self.edges.part[self.edge_segments[:, 0]]
 
@@ -139,7 +145,7 @@ class Tracker:
         c = occluding_contours(model, kin, level.cams, level.samples)
         disp, found = search_edges(masks, c.uv, c.normals, cfg.window)
         w = (found & c.valid).to(pose.dtype)
-        parts = level.sample_part
+        parts = level.samples.part
         if cfg.ambiguity:
             e = occluding_contours(model, kin, level.cams, self.edges, normals=False)
             s0, s1 = self.edge_segments[:, 0], self.edge_segments[:, 1]
@@ -169,7 +175,8 @@ class Tracker:
         return pose, (w > 0).sum(-1)
 
     def hypotheses(self, pose: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-        """K starting poses around a prediction: itself, the legs swapped, then random
+        """K starting poses around a prediction: itself, the legs swapped (every hip, knee and
+        ankle DOF exchanged between the sides), then random
         perturbations of the active angles (0.15 rad) and translation (3 cm).
 
         pose: (1, 29) -> (K, 29)"""
@@ -178,9 +185,9 @@ class Tracker:
             return pose
         hyps = [pose]
         swapped = pose.clone()
-        for a, b in (("l_hip_flex", "r_hip_flex"), ("l_knee_flex", "r_knee_flex")):
-            ia, ib = DOF_INDEX[a], DOF_INDEX[b]
-            swapped[:, [ia, ib]] = pose[:, [ib, ia]]
+        left = [i for i, n in enumerate(DOF_NAMES) if n.startswith("l_") and n[2:].split("_")[0] in _LEG]
+        right = [DOF_INDEX["r_" + DOF_NAMES[i][2:]] for i in left]
+        swapped[:, left], swapped[:, right] = pose[:, right], pose[:, left]
         hyps.append(swapped)
         rest = K - 2
         if rest > 0:
@@ -193,9 +200,10 @@ class Tracker:
         return torch.cat(hyps)[:K]
 
     def score(self, pose: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
-        """E_S at the finest tracking level, averaged over views. pose: (B, 29) -> (B,)"""
+        """E_S at the finest tracking level, averaged over views.
+        pose: (B, 29);  masks: (V, H, W) full-size silhouettes  ->  (B,)"""
         level = self.levels[-1]
-        m = mask_pyramid(masks, [level.factor])[0]
+        m = mask_pyramid(masks.to(self.model.device), [level.factor])[0]
         h, w = m.shape[-2:]
         sil = render_silhouettes(self.model, pose, level.cams, self.parts, size=(h, w))
         return silhouette_error(sil, m > 0.5).mean(-1)

@@ -60,7 +60,7 @@ def pose_from_joints(model: BodyModel, joints: torch.Tensor, iterations: int = 6
 
     joints: (B, 17, 3) world metres, NaN where unknown -> pose (B, 29)"""
     check_shape(joints, ("B", 17, 3), "joints")
-    joints = joints.to(model.dtype)
+    joints = joints.to(device=model.device, dtype=model.dtype)
     B = joints.shape[0]
     known = torch.isfinite(joints).all(-1)                                     # (B, 17)
     target = torch.nan_to_num(joints)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 
 from .model import NUM_DOFS, BodyModel
-from .twists import adjoint_apply, prismatic_twist, revolute_twist, twist_exp
+from .twists import adjoint_apply, twist_exp
 from ..checks import check_shape
 
 
@@ -32,18 +32,11 @@ class Kinematics:
     twists: torch.Tensor
 
 
-def rest_twists(model: BodyModel) -> torch.Tensor:
-    """Twists of all DOFs at rest: (29, 6)."""
-    rev = revolute_twist(model.axes, model.axis_points)
-    pri = prismatic_twist(model.axes)
-    return torch.where(model.prismatic[:, None], pri, rev)
-
-
 def forward_kinematics(model: BodyModel, pose: torch.Tensor) -> Kinematics:
     """pose: (B, 29) -> Kinematics. Level by level over the DOF tree, one batched matmul each."""
     check_shape(pose, ("B", NUM_DOFS), "pose")
     B = pose.shape[0]
-    xi = rest_twists(model)                                   # (29, 6)
+    xi = model.twists                                         # (29, 6) rest twists
     E = twist_exp(xi.expand(B, -1, -1), pose)                 # (B, 29, 4, 4)
     eye = torch.eye(4, dtype=pose.dtype, device=pose.device)
     parent = torch.empty(B, NUM_DOFS, 4, 4, dtype=pose.dtype, device=pose.device)

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import torch
 
+from .twists import prismatic_twist, revolute_twist
+
 PART_NAMES = [
     "torso", "head",
     "l_upper_arm", "r_upper_arm", "l_lower_arm", "r_lower_arm", "l_hand", "r_hand",
@@ -295,12 +297,11 @@ class BodyModel:
         self.joint_part = torch.tensor([PART_INDEX[JOINT_PART[n]] for n in JOINT_NAMES], device=self.device)
         self.rest_joints = torch.tensor([pts[n] for n in JOINT_NAMES], **f)   # (17, 3)
         self.levels = [torch.nonzero(self.dof_depth == d)[:, 0] for d in range(int(max(depth)) + 1)]
+        self.twists = torch.where(self.prismatic[:, None], prismatic_twist(self.axes),   # (29, 6) at rest
+                                  revolute_twist(self.axes, self.axis_points))
 
     def to(self, dtype=None, device=None) -> "BodyModel":
         return BodyModel(self.shape, dtype or self.dtype, device or self.device)
-
-    def with_shape(self, shape: dict[str, float]) -> "BodyModel":
-        return BodyModel(shape, self.dtype, self.device)
 
     def rest_pose(self, batch: int = 1) -> torch.Tensor:
         """The zero pose with the pelvis at its standing height: (batch, 29)."""

@@ -76,6 +76,10 @@ class Sequence:
     def masks(self, frame: int, views: list[str] | None = None) -> torch.Tensor:
         """Binary silhouettes of one frame: (V, H, W) uint8 in {0, 1} (views must share a size)."""
         views = views or self.views
+        sizes = {tuple(self.cameras.sizes[self.cameras.names.index(v)].tolist()) for v in views}
+        if len(sizes) > 1:
+            raise InputError(f"{self.path}: views {', '.join(views)} have different image sizes; track them "
+                             f"in groups of one size")
         return torch.from_numpy(np.stack([self.mask(frame, v) for v in views]))
 
     def mask(self, frame: int, view: str) -> np.ndarray:
@@ -168,17 +172,18 @@ def _read_groundtruth(path: Path, num_frames: int, dtype) -> tuple[float, torch.
         data = json.loads(path.read_text())
         names = data["joint_names"]
         rows = data["joints3d"]
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        missing = [n for n in JOINT_NAMES if n not in names]
+        if missing:
+            raise InputError(f"{path}: joint_names lacks {', '.join(missing)}")
+        if len(rows) != num_frames:
+            raise InputError(f"{path}: has {len(rows)} frames, the masks have {num_frames}")
+        order = [names.index(n) for n in JOINT_NAMES]
+        out = np.full((len(rows), len(JOINT_NAMES), 3), np.nan)
+        for f, row in enumerate(rows):
+            for j, src in enumerate(order):
+                if src < len(row) and row[src] is not None:
+                    out[f, j] = row[src]
+        fps = float(data.get("fps") or 30.0)
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as e:
         raise InputError(f"{path}: not a groundtruth file ({type(e).__name__}: {e})") from None
-    missing = [n for n in JOINT_NAMES if n not in names]
-    if missing:
-        raise InputError(f"{path}: joint_names lacks {', '.join(missing)}")
-    if len(rows) != num_frames:
-        raise InputError(f"{path}: has {len(rows)} frames, the masks have {num_frames}")
-    order = [names.index(n) for n in JOINT_NAMES]
-    out = np.full((len(rows), len(JOINT_NAMES), 3), np.nan)
-    for f, row in enumerate(rows):
-        for j, src in enumerate(order):
-            if src < len(row) and row[src] is not None:
-                out[f, j] = row[src]
-    return float(data.get("fps", 30.0)), torch.tensor(out, dtype=dtype)
+    return fps, torch.tensor(out, dtype=dtype)
