@@ -176,7 +176,7 @@ def _bvh_motion(path: Path, frames: int, start: int, fps: float, rng, unit: str 
     if available <= 0:
         raise InputError(f"{path}: has {joints.shape[0]} frames at {fps:g} fps, cannot start at frame {start}")
     if frames > available:
-        logger.warning("%s: only %d frames from frame %d at %g fps; writing those", path, available, start)
+        logger.warning("%s: only %d frames from frame %d at %g fps; writing those", path, available, start, fps)
         frames = available
     joints = _fill_missing(treadmill(joints, fps), str(path))[start:start + frames]
     fit_model = BodyModel(shape_from_joints(torch.tensor(joints)), dtype=torch.float64)
