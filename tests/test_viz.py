@@ -5,7 +5,6 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-import torch
 
 from torchtrack import viz
 from torchtrack.body.model import PART_INDEX

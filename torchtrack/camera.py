@@ -107,6 +107,12 @@ class Cameras:
         J = K[..., :2, :2] @ Jd @ Jn @ R
         return uv, J
 
+    def project_known(self, points: torch.Tensor) -> torch.Tensor:
+        """Project points that may be unknown: (F, M, 3) world, NaN where unknown
+        -> (F, V, M, 2) pixels, NaN where the point is unknown."""
+        uv = self.project(points[:, None].nan_to_num().to(self.K))
+        return torch.where(torch.isfinite(points).all(-1)[:, None, :, None], uv, torch.nan)
+
     # ---- I/O ---------------------------------------------------------------------------
 
     @staticmethod

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from .body.model import DOF_NAMES, JOINT_NAMES, BodyModel, default_shape
+from .body.model import DEFAULT_DOF_SET, DOF_NAMES, JOINT_NAMES, BodyModel, DofSet, default_shape
 from .checks import InputError
 
 FORMAT = "torchtrack-track/1"
@@ -41,6 +41,11 @@ class Track:
 
     def model(self, dtype=torch.float64) -> BodyModel:
         return BodyModel(self.body, dtype=dtype)
+
+    @property
+    def parts(self) -> list[int]:
+        """Indices of the parts the track's DOF set fitted (what E_S renders)."""
+        return DofSet.named(self.config.get("dof", DEFAULT_DOF_SET)).part_indices
 
     def to_json(self) -> dict:
         r = lambda t, n: [[round(float(x), n) for x in row] for row in t.tolist()]

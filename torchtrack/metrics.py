@@ -13,11 +13,10 @@ import logging
 
 import torch
 
-from .body.model import JOINT_INDEX, LIMB_JOINTS, DofSet
+from .body.model import JOINT_INDEX, LIMB_JOINTS
 from .data.sequence import Sequence
 from .export import Track
 from .render import render_silhouettes, silhouette_error
-from .tracker import TrackerConfig
 
 log = logging.getLogger(__name__)
 
@@ -29,10 +28,7 @@ def ankle_errors(cams, joints: torch.Tensor, truth: torch.Tensor) -> torch.Tenso
     """Pixel distances of projected ankles. joints, truth: (F, 17, 3) -> (F, V, 2), NaN where
     the truth is unknown."""
     idx = [JOINT_INDEX["l_ankle"], JOINT_INDEX["r_ankle"]]
-    a = cams.project(joints[:, None, idx].to(cams.K))
-    b = cams.project(truth[:, None, idx].to(cams.K).nan_to_num())
-    err = (a - b).norm(dim=-1)
-    return torch.where(torch.isfinite(truth[:, None, idx]).all(-1), err, torch.nan)
+    return (cams.project_known(joints[:, idx]) - cams.project_known(truth[:, idx])).norm(dim=-1)
 
 
 def leg_swaps(joints: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
@@ -48,7 +44,7 @@ def silhouette_errors(seq: Sequence, track: Track, views: list[str], progress=No
     """E_S (fractions) of every tracked frame in the given views: (F, V).
     ``progress(i, n)`` is called after each frame."""
     model = track.model(torch.float64)
-    parts = DofSet.named(track.config.get("dof", TrackerConfig.dof)).part_indices
+    parts = track.parts
     cams = seq.cameras.select(views).to(dtype=torch.float64)
     out = torch.zeros(track.num_frames, len(views), dtype=torch.float64)
     for i in range(track.num_frames):

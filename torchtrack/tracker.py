@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from .body.kinematics import directional_jacobian, forward_kinematics
-from .body.model import DOF_INDEX, DOF_NAMES, BodyModel, DofSet
+from .body.model import DEFAULT_DOF_SET, DOF_INDEX, DOF_NAMES, BodyModel, DofSet
 from .camera import Cameras
 from .contour import ContourTemplate, occluding_contours
 from .edges import ambiguity_weights, search_edges
@@ -46,7 +46,7 @@ class TrackerConfig:
     window: int = 8
     ambiguity: bool = True
     residual: str = "line"
-    dof: str = "gait"
+    dof: str = DEFAULT_DOF_SET
     hypotheses: int = 1
     spacing: float = 2.0
     damping: float = 1e-2
@@ -152,7 +152,7 @@ class Tracker:
             edgels = c.uv + disp[..., None] * c.normals
             w = w * ambiguity_weights(edgels, disp, parts, e.uv[:, :, s0], e.uv[:, :, s1], self.edge_part,
                                       e.valid[:, :, s0] & e.valid[:, :, s1], reach=float(cfg.window))
-        V, N = disp.shape[1], disp.shape[2]
+        V = disp.shape[1]
         all_parts = parts.repeat(V)
         points = c.points.flatten(1, 2)
         if cfg.residual == "line":

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from .body.kinematics import forward_kinematics
-from .body.model import JOINT_INDEX, PART_NAMES, BodyModel, DofSet
+from .body.model import JOINT_INDEX, PART_NAMES, BodyModel
 from .camera import Cameras
 from .checks import InputError
 from .contour import ContourTemplate, occluding_contours
@@ -119,7 +119,7 @@ class TrackContours:
         finest factor, the configured spacing)."""
         cfg = track.config or {}
         model = track.model(torch.float64)
-        parts = DofSet.named(cfg.get("dof", TrackerConfig.dof)).part_indices
+        parts = track.parts
         cams = seq.cameras.select(views).to(dtype=torch.float64)
         track_cams = seq.cameras.select(list(track.views) or views).to(dtype=torch.float64)
         ref = track.poses[0, :3].double() if track.num_frames else torch.zeros(3, dtype=torch.float64)
@@ -137,9 +137,7 @@ class TrackContours:
 
     def project(self, points: torch.Tensor) -> np.ndarray:
         """World points (F, M, 3) -> pixels (F, V, M, 2), NaN where a point is unknown."""
-        pts = points.double()
-        uv = self.cams.project(pts[:, None].nan_to_num()).numpy()
-        return np.where(torch.isfinite(pts).all(-1)[:, None, :, None].numpy(), uv, np.nan)
+        return self.cams.project_known(points.double()).numpy()
 
 
 def _check(seq: Sequence, track: Track, views: list[str] | None) -> list[str]:
@@ -299,9 +297,7 @@ def plot_feet_x(seq: Sequence, track: Track, path: str | Path, view: str | None 
     frames = np.arange(track.first_frame, track.first_frame + track.num_frames)
 
     def feet_x(joints: torch.Tensor) -> np.ndarray:          # (F, 17, 3) -> (F, 2) u of the ankles
-        pts = joints[:, _ANKLES].double()
-        u = cams.project(pts[:, None].nan_to_num())[:, 0, :, 0].numpy()
-        return np.where(torch.isfinite(pts).all(-1).numpy(), u, np.nan)
+        return cams.project_known(joints[:, _ANKLES].double())[:, 0, :, 0].numpy()
 
     est = feet_x(track.joints)
     truth = feet_x(seq.groundtruth[frames]) if seq.groundtruth is not None else None

@@ -6,7 +6,8 @@ from __future__ import annotations
 import torch
 
 from .kinematics import forward_kinematics, point_jacobian
-from .model import DOF_INDEX, JOINT_INDEX, NUM_DOFS, BodyModel, default_shape
+from .model import (DOF_INDEX, JOINT_INDEX, NUM_DOFS, BodyModel, default_shape, height_from_legs,
+                    standing_pelvis_height)
 from ..checks import check_shape
 from ..solver import compute_delta, limit_penalty, normal_equations
 
@@ -48,10 +49,9 @@ def shape_from_joints(joints: torch.Tensor) -> dict[str, float]:
     lengths["torso_length"] = _mean(torso.norm(dim=-1))
     axis = torso / torso.norm(dim=-1, keepdim=True)
     lengths["shoulder_drop"] = _mean(((neck - mid_sh) * axis).sum(-1))
-    height = (lengths["thigh_length"] + lengths["calf_length"]) / (0.245 + 0.246)
-    shape = default_shape(height)
+    shape = default_shape(height_from_legs(lengths["thigh_length"], lengths["calf_length"]))
     shape.update(lengths)
-    shape["pelvis_height"] = lengths["thigh_length"] + lengths["calf_length"] + 0.039 * height
+    shape["pelvis_height"] = standing_pelvis_height(shape)
     return shape
 
 

@@ -115,6 +115,9 @@ JOINT_PART = {
 }
 
 
+DEFAULT_DOF_SET = "gait"
+
+
 @dataclass(frozen=True)
 class DofSet:
     """The degrees of freedom that are optimized, and the parts that are fitted.
@@ -152,7 +155,7 @@ class DofSet:
 # Anthropometric ratios of body height H (after Drillis & Contini / Winter, "Biomechanics and
 # Motor Control of Human Movement", Fig. 4.1), and girths as fractions of H.
 _LENGTH_RATIOS = {
-    "pelvis_height": 0.53, "torso_length": 0.28, "hip_half_width": 0.052,
+    "pelvis_height": 0.245 + 0.246 + 0.039, "torso_length": 0.28, "hip_half_width": 0.052,
     "shoulder_half_width": 0.105, "shoulder_drop": 0.0, "neck_to_head": 0.10,
     "upper_arm_length": 0.172, "lower_arm_length": 0.157, "hand_length": 0.09,
     "thigh_length": 0.245, "calf_length": 0.246, "ankle_to_toe": 0.085,
@@ -163,6 +166,19 @@ _GIRTH_RATIOS = {  # (a: front-back, b: lateral, m: far-end magnification)
     "foot": (0.02, 0.025, 0.7),
 }
 _HEAD_RATIOS = (0.058, 0.05, 0.068)
+
+
+ANKLE_HEIGHT_RATIO = 0.039   # ankle joint above the floor, of H
+
+
+def standing_pelvis_height(shape: dict[str, float]) -> float:
+    """Height of the hip joints when standing: the legs plus the ankle's height above the floor."""
+    return shape["thigh_length"] + shape["calf_length"] + ANKLE_HEIGHT_RATIO * shape["height"]
+
+
+def height_from_legs(thigh: float, calf: float) -> float:
+    """Body height whose anthropometric thigh and calf lengths add up to thigh + calf."""
+    return (thigh + calf) / (_LENGTH_RATIOS["thigh_length"] + _LENGTH_RATIOS["calf_length"])
 
 
 def default_shape(height: float = 1.75) -> dict[str, float]:

@@ -27,7 +27,8 @@ from .bvh import motion_joints, read_bvh
 from .gait import PRESETS, foot_heights, gait_poses
 from ..body.fit import pose_from_joints, shape_from_joints
 from ..body.kinematics import forward_kinematics
-from ..body.model import DOF_INDEX, DOF_NAMES, JOINT_INDEX, JOINT_NAMES, PART_NAMES, BodyModel, default_shape
+from ..body.model import (DOF_INDEX, DOF_NAMES, JOINT_INDEX, JOINT_NAMES, PART_NAMES, BodyModel, default_shape,
+                          standing_pelvis_height)
 from ..camera import Cameras
 from ..checks import InputError
 from ..render import render_silhouettes
@@ -117,7 +118,7 @@ def perturbed_shape(rng: np.random.Generator, base: dict[str, float] | None = No
     for k in sorted(shape):
         if k.endswith(("_a", "_b", "_c")):
             shape[k] *= 1 + rng.uniform(-girths, girths)
-    shape["pelvis_height"] = shape["thigh_length"] + shape["calf_length"] + 0.039 * shape["height"]
+    shape["pelvis_height"] = standing_pelvis_height(shape)
     return shape
 
 
