@@ -53,10 +53,11 @@ def search_edges(masks: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor, w
 
 def point_segment_distance2(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Squared distance of points to segments. p: (..., N, 1, 2);  a, b: (..., 1, S, 2) -> (..., N, S)"""
-    ab = b - a
-    ap = p - a
-    t = ((ap * ab).sum(-1) / (ab * ab).sum(-1).clamp(min=1e-12)).clamp(0, 1)
-    return (ap - t[..., None] * ab).square().sum(-1)
+    abx, aby = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]   # x and y apart: reductions over a
+    apx, apy = p[..., 0] - a[..., 0], p[..., 1] - a[..., 1]   # size-2 axis are slow in torch
+    t = ((apx * abx + apy * aby) / (abx * abx + aby * aby).clamp(min=1e-12)).clamp(0, 1)
+    dx, dy = apx - t * abx, apy - t * aby
+    return dx * dx + dy * dy
 
 
 def ambiguity_weights(edgels: torch.Tensor, disp: torch.Tensor, sample_part: torch.Tensor,
