@@ -100,12 +100,10 @@ class Cameras:
         uv = (K[..., :2, :2] @ xyd[..., None])[..., 0] + K[..., :2, 2]
         if not jacobian:
             return uv
-        zeros = torch.zeros_like(z)
-        inv = 1 / z
-        Jn = torch.stack([torch.stack([inv, zeros, -xy[..., 0] * inv], -1),
-                          torch.stack([zeros, inv, -xy[..., 1] * inv], -1)], -2)  # (..., V, N, 2, 3)
-        J = K[..., :2, :2] @ Jd @ Jn @ R
-        return uv, J
+        inv = (1 / z)[..., None]
+        r0, r1, r2 = R[..., 0, :], R[..., 1, :], R[..., 2, :]                  # rows, (V, 1, 3)
+        JnR = torch.stack([(r0 - xy[..., :1] * r2) * inv, (r1 - xy[..., 1:] * r2) * inv], -2)  # d(xy)/dX
+        return uv, (K[..., :2, :2] @ Jd) @ JnR
 
     def project_known(self, points: torch.Tensor) -> torch.Tensor:
         """Project points that may be unknown: (F, M, 3) world, NaN where unknown
