@@ -126,6 +126,13 @@ class Contours:
 
 
 
+def frustum_surface(h, a, b, m, s, phi) -> torch.Tensor:
+    """Points ``P(s, phi)`` on frusta (h, a, b, m) in their shape frames (module docstring);
+    tensor arguments broadcast together -> (..., 3)."""
+    scale = 1 + (m - 1) * s
+    return torch.stack(torch.broadcast_tensors(scale * a * torch.cos(phi), scale * b * torch.sin(phi), s * h), -1)
+
+
 def _camera_in_shape_frames(kin: Kinematics, cams: Cameras) -> torch.Tensor:
     """Camera centres in every part's shape frame: (B, V, P, 3)."""
     R, o = kin.frames[..., :3, :3], kin.frames[..., :3, 3]               # (B, P, 3, 3), (B, P, 3)
@@ -241,10 +248,9 @@ def outline_points(model: BodyModel, kin: Kinematics, cams: Cameras, parts: list
             local, _, _, _ = _ellipsoid_local(t, torch.arange(2 * n, device=dev, dtype=dt) / (2 * n),
                                               model.part_params, C)        # (B, V, 2n, 3)
         else:
-            h, a, b, m = model.part_params[p]
-            ring = torch.stack([a * torch.cos(phi), b * torch.sin(phi), torch.zeros_like(phi)], -1)
-            far = ring * torch.stack([m, m, torch.ones_like(m)]) + torch.stack([0 * h, 0 * h, h])
-            local = torch.cat([ring, far])[None, None].expand(kin.frames.shape[0], len(cams), -1, -1)
+            ends = torch.tensor([[0.0], [1.0]], device=dev, dtype=dt)
+            local = frustum_surface(*model.part_params[p], ends, phi).reshape(-1, 3)   # both end ellipses
+            local = local[None, None].expand(kin.frames.shape[0], len(cams), -1, -1)
         F = kin.frames[:, None, p, None]                                  # (B, 1, 1, 4, 4)
         out.append((F[..., :3, :3] @ local[..., None])[..., 0] + F[..., :3, 3])
     return cams.project(torch.stack(out, 2).flatten(2, 3)).unflatten(2, (len(parts), 2 * n))

@@ -33,6 +33,7 @@ import torch
 
 from ..body.kinematics import forward_kinematics
 from ..body.model import DOF_INDEX, NUM_DOFS, PART_INDEX, BodyModel
+from ..contour import frustum_surface
 
 HARMONICS = 6
 
@@ -117,14 +118,9 @@ def gait_angles(phase, speed: float = REFERENCE_SPEED) -> dict[str, np.ndarray]:
 def _sole_points(model: BodyModel) -> tuple[torch.Tensor, torch.Tensor]:
     """Points on the surface of each foot frustum in its shape frame: (2, M, 3) and part indices."""
     parts = [PART_INDEX["l_foot"], PART_INDEX["r_foot"]]
-    s = torch.linspace(0, 1, 6, dtype=torch.float64)
+    s = torch.linspace(0, 1, 6, dtype=torch.float64)[:, None]
     phi = torch.linspace(0, 2 * math.pi, 17, dtype=torch.float64)[:-1]
-    pts = []
-    for p in parts:
-        h, a, b, m = (float(v) for v in model.part_params[p])
-        scale = 1 + (m - 1) * s[:, None]
-        pts.append(torch.stack([scale * a * torch.cos(phi), scale * b * torch.sin(phi),
-                                (s * h)[:, None].expand(-1, len(phi))], -1).reshape(-1, 3))
+    pts = [frustum_surface(*model.part_params[p].double(), s, phi).reshape(-1, 3) for p in parts]
     return torch.stack(pts), torch.tensor(parts)
 
 
