@@ -90,8 +90,7 @@ def cmd_evaluate(args) -> int:
     seq = Sequence.open(args.seq)
     track = read_track(args.dir)
     views = seq.parse_views(args.views) if args.views else seq.views
-    if track.first_frame + track.num_frames > seq.num_frames:
-        raise InputError(f"{args.dir}: the track has frames beyond the {seq.num_frames} of {seq.path}")
+    track.check_fits(seq.num_frames, seq.path)
     metrics = evaluate(seq, track, views, Progress("evaluating", track.num_frames))
     out = Path(args.dir) / "metrics.json" if Path(args.dir).is_dir() else Path(args.dir).with_name("metrics.json")
     write_json_atomic(out, metrics)

@@ -42,6 +42,11 @@ class Track:
     def model(self, dtype=torch.float64) -> BodyModel:
         return BodyModel(self.body, dtype=dtype)
 
+    def check_fits(self, num_frames: int, where) -> None:
+        """InputError unless the tracked frames lie within a sequence of ``num_frames``."""
+        if self.first_frame + self.num_frames > num_frames:
+            raise InputError(f"the track of {self.sequence} has frames beyond the {num_frames} of {where}")
+
     @property
     def parts(self) -> list[int]:
         """Indices of the parts the track's DOF set fitted (what E_S renders)."""

@@ -142,14 +142,10 @@ class TrackContours:
 
 def _check(seq: Sequence, track: Track, views: list[str] | None) -> list[str]:
     """Views to draw (default: the track's) checked against the sequence and the track's range."""
-    views = list(views) if views else list(track.views)
-    bad = [v for v in views if v not in seq.views]
-    if bad:
-        raise InputError(f"{seq.path}: no view named {', '.join(bad)} (views: {', '.join(seq.views)})")
+    views = seq.parse_views(list(views) if views else list(track.views))
     if track.num_frames == 0:
         raise InputError(f"the track of {track.sequence} has no frames")
-    if track.first_frame + track.num_frames > seq.num_frames:
-        raise InputError(f"the track has frames beyond the {seq.num_frames} of {seq.path}")
+    track.check_fits(seq.num_frames, seq.path)
     return views
 
 

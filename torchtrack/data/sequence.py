@@ -63,11 +63,11 @@ class Sequence:
         """vr03, vr05, vr07, vr13 when present, else all views (SPEC §4)."""
         return list(DEFAULT_VIEWS) if all(v in self.views for v in DEFAULT_VIEWS) else self.views
 
-    def parse_views(self, text: str | None) -> list[str]:
-        """A comma-separated view list (None: the defaults), checked against the sequence."""
+    def parse_views(self, text: str | list[str] | None) -> list[str]:
+        """A comma-separated view list or a list (None: the defaults), checked against the sequence."""
         if not text:
             return self.default_views()
-        views = [v.strip() for v in text.split(",") if v.strip()]
+        views = [v.strip() for v in (text.split(",") if isinstance(text, str) else text) if v.strip()]
         bad = [v for v in views if v not in self.views]
         if bad or not views:
             raise InputError(f"{self.path}: no view named {', '.join(bad) or repr(text)} (views: {', '.join(self.views)})")
