@@ -114,7 +114,7 @@ def cmd_synth(args) -> int:
 def cmd_demo(args) -> int:
     from .demo import format_files, format_summary, run_demo
     views = [v.strip() for v in args.views.split(",") if v.strip()] if args.views else None
-    summary = run_demo(args.out, frames=args.frames, seed=args.seed, report=False, threads=None,
+    summary = run_demo(args.out, frames=args.frames, seed=args.seed, report=False,
                        **({"views": views} if views else {}))
     print(format_summary(summary))
     print(format_files(summary))

@@ -56,27 +56,12 @@ def format_files(summary: dict) -> str:
 
 
 def run_demo(out_dir: str | Path = "demo_out", frames: int = 120, views=DEMO_VIEWS, seed: int = 0,
-             report: bool = True, threads: int | None = 1) -> dict:
+             report: bool = True) -> dict:
     """Synthesize, track (automatic initialization), evaluate and draw; returns the summary:
     frames, views, es_percent, ankle_px_mean, ankle_px_rms, mpjpe_mm, leg_swaps, failures,
     ms_per_frame, seconds (the whole run), stage_seconds, metrics (all of ``metrics.json``)
     and files (name -> path, or list of paths). With ``report`` the table and the file
-    locations are logged (INFO).
-
-    ``threads``: torch intra-op threads for the run (restored afterwards; None leaves them).
-    One is the default: the demo's tensors are small, and on a busy 2-core machine two
-    threads made tracking 15-20x slower (about 1 s/frame instead of 50-70 ms)."""
-    import torch
-    previous = torch.get_num_threads()
-    if threads:
-        torch.set_num_threads(threads)
-    try:
-        return _run_demo(out_dir, frames, views, seed, report)
-    finally:
-        torch.set_num_threads(previous)
-
-
-def _run_demo(out_dir, frames, views, seed, report) -> dict:
+    locations are logged (INFO). PyTorch's thread count is the caller's (the CLI sets 1)."""
     from .data.sequence import Sequence
     from .data.synth import synthesize
     from .export import write_json_atomic
