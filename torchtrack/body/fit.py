@@ -24,15 +24,26 @@ def _mean(*values: torch.Tensor) -> float:
     return float(v.mean())
 
 
+def model_pelvis(joints: torch.Tensor) -> torch.Tensor:
+    """The joints with ``pelvis`` moved to the midpoint of the hips where both are known: the
+    model's pelvis lies between its hips (SPEC §2), while some skeletons put their root joint
+    above them (CMU's by about 10 cm). joints: (..., 17, 3) -> (..., 17, 3)"""
+    mid = 0.5 * (joints[..., JOINT_INDEX["l_hip"], :] + joints[..., JOINT_INDEX["r_hip"], :])
+    out = joints.clone()
+    out[..., JOINT_INDEX["pelvis"], :] = torch.where(torch.isfinite(mid), mid, joints[..., JOINT_INDEX["pelvis"], :])
+    return out
+
+
 def shape_from_joints(joints: torch.Tensor) -> dict[str, float]:
     """Segment dimensions from joint positions averaged over frames (NaN = unknown).
 
     joints: (17, 3) or (F, 17, 3) world metres -> shape dictionary (see ``default_shape``);
-    girths and head size scale with the height implied by the leg length."""
+    girths and head size scale with the height implied by the leg length. The torso runs from
+    the midpoint of the hips to the neck (``model_pelvis``)."""
     if joints.dim() == 2:
         joints = joints[None]
     check_shape(joints, ("F", 17, 3), "joints")
-    j = joints.double()
+    j = model_pelvis(joints.double())
     lengths = {
         "thigh_length": _mean(_dist(j, "l_hip", "l_knee"), _dist(j, "r_hip", "r_knee")),
         "calf_length": _mean(_dist(j, "l_knee", "l_ankle"), _dist(j, "r_knee", "r_ankle")),
@@ -56,11 +67,12 @@ def shape_from_joints(joints: torch.Tensor) -> dict[str, float]:
 
 
 def pose_from_joints(model: BodyModel, joints: torch.Tensor, iterations: int = 60) -> torch.Tensor:
-    """The full pose whose joints best fit the given ones (damped Gauss-Newton, joint limits).
+    """The full pose whose joints best fit the given ones (damped Gauss-Newton, joint limits),
+    the pelvis taken between the hips (``model_pelvis``).
 
     joints: (B, 17, 3) world metres, NaN where unknown -> pose (B, 29)"""
     check_shape(joints, ("B", 17, 3), "joints")
-    joints = joints.to(device=model.device, dtype=model.dtype)
+    joints = model_pelvis(joints.to(device=model.device, dtype=model.dtype))
     B = joints.shape[0]
     known = torch.isfinite(joints).all(-1)                                     # (B, 17)
     target = torch.nan_to_num(joints)
