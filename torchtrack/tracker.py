@@ -18,13 +18,15 @@ import torch.nn.functional as F
 from .body.kinematics import directional_jacobian, forward_kinematics
 from .body.model import DEFAULT_DOF_SET, DOF_INDEX, DOF_NAMES, BodyModel, DofSet
 from .camera import Cameras
-from .contour import ContourTemplate, occluding_contours
+from .contour import ContourTemplate, Contours, occluding_contours
 from .edges import ambiguity_weights, search_edges
 from .render import render_silhouettes, silhouette_error
 from .solver import compute_delta, limit_penalty, normal_equations
 
 
 _LEG = ("hip", "knee", "ankle")
+_LEFT_LEG = [i for i, n in enumerate(DOF_NAMES) if n.startswith("l_") and n[2:].split("_")[0] in _LEG]
+_RIGHT_LEG = [DOF_INDEX["r_" + DOF_NAMES[i][2:]] for i in _LEFT_LEG]
 
 
 @dataclass
@@ -38,7 +40,9 @@ class TrackerConfig:
     where they cross (dev_walk1: 15 swapped frames against none). ``spacing``: pixels between
     contour samples at each level (2 at full size costs what 1 at half size does);
     residual: "line" (one row per sample, along the normal) or "point" (the paper's two rows
-    per sample, eq. 9);  hypotheses: poses fitted in parallel each frame, the best E_S kept.
+    per sample, eq. 9);  hypotheses: poses fitted in parallel each frame, the best E_S kept:
+    1 the previous pose (the paper), 2 also the constant-velocity prediction, 3 also the legs
+    swapped, more add random perturbations (``Tracker.hypotheses``).
     """
     scales: int = 2
     iterations: int = 3
@@ -100,6 +104,21 @@ class FitInfo:
     edgels: list = field(default_factory=list)
 
 
+@dataclass
+class Linearization:
+    """The weighted residual rows of B hypotheses at one level: M rows per hypothesis.
+
+    rows: (B, M, D) d(displacement)/d(active DOFs);  target: (B, M) pixels to the found edge
+    (positive outwards);  weight: (B, M);  contours: the samples (``Contours``, (B, V, N, ...));
+    used: (B, V) edgels with weight per view
+    """
+    rows: torch.Tensor
+    target: torch.Tensor
+    weight: torch.Tensor
+    contours: Contours
+    used: torch.Tensor
+
+
 class Tracker:
     """Fits B pose hypotheses to one frame's silhouettes in V views.
 
@@ -137,9 +156,9 @@ class Tracker:
             info.edgels.append(used)
         return pose, info
 
-    def step(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level) -> tuple[torch.Tensor, torch.Tensor]:
-        """One Gauss-Newton iteration at one level. pose: (B, 29);  masks: (V, h, w)
-        -> new pose (B, 29) and the number of edgels used per hypothesis and view (B, V)."""
+    def linearize(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level) -> Linearization:
+        """The residual rows of one Gauss-Newton iteration at one level (paper eq. 9-11).
+        pose: (B, 29);  masks: (V, h, w) -> Linearization (rows over the active DOFs)."""
         cfg, model = self.config, self.model
         kin = forward_kinematics(model, pose)
         c = occluding_contours(model, kin, level.cams, level.samples)
@@ -166,38 +185,52 @@ class Tracker:
             weight = w.flatten(1).repeat(1, 2)
         else:
             raise ValueError(f"unknown residual {cfg.residual!r} (expected 'line' or 'point')")
-        H, g = normal_equations(rows, target, weight)
+        return Linearization(rows, target, weight, c, (w > 0).sum(-1))
+
+    def step(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level) -> tuple[torch.Tensor, torch.Tensor]:
+        """One Gauss-Newton iteration at one level. pose: (B, 29);  masks: (V, h, w)
+        -> new pose (B, 29) and the number of edgels used per hypothesis and view (B, V)."""
+        lin = self.linearize(pose, masks, level)
+        H, g = normal_equations(lin.rows, lin.target, lin.weight)
         theta = pose[:, self.dofs]
-        mu, gp = limit_penalty(theta, model.lower[self.dofs], model.upper[self.dofs], H, cfg.limit_stiffness)
-        delta = compute_delta(H + torch.diag_embed(mu), g + gp, cfg.damping)
+        lo, hi = self.model.lower[self.dofs], self.model.upper[self.dofs]
+        mu, gp = limit_penalty(theta, lo, hi, H, self.config.limit_stiffness)
+        delta = compute_delta(H + torch.diag_embed(mu), g + gp, self.config.damping)
         pose = pose.clone()
         pose[:, self.dofs] = theta + delta
-        return pose, (w > 0).sum(-1)
+        return pose, lin.used
 
-    def hypotheses(self, pose: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-        """K starting poses around a prediction: itself, the legs swapped (every hip, knee and
-        ankle DOF exchanged between the sides), then random
-        perturbations of the active angles (0.15 rad) and translation (3 cm).
+    def hypotheses(self, pose: torch.Tensor, generator: torch.Generator | None,
+                   previous: torch.Tensor | None = None, kinds: tuple = ("velocity", "swap", "random"),
+                   count: int | None = None) -> torch.Tensor:
+        """Starting poses around a prediction: ``pose`` itself, then, in the order of ``kinds``,
+        the constant-velocity prediction ``pose + (pose - previous)`` of the active DOFs (when
+        ``previous`` is given), the legs swapped (every hip, knee and ankle DOF exchanged
+        between the sides) and random perturbations of the active angles (0.15 rad) and
+        translation (3 cm) filling the rest. ``count`` defaults to ``config.hypotheses``; with
+        "random" in ``kinds`` exactly ``count`` poses come out, else at most that many.
 
-        pose: (1, 29) -> (K, 29)"""
-        K = self.config.hypotheses
-        if K <= 1:
-            return pose
+        pose, previous: (1, 29) -> (K, 29)"""
+        K = self.config.hypotheses if count is None else count
         hyps = [pose]
-        swapped = pose.clone()
-        left = [i for i, n in enumerate(DOF_NAMES) if n.startswith("l_") and n[2:].split("_")[0] in _LEG]
-        right = [DOF_INDEX["r_" + DOF_NAMES[i][2:]] for i in left]
-        swapped[:, left], swapped[:, right] = pose[:, right], pose[:, left]
-        hyps.append(swapped)
-        rest = K - 2
-        if rest > 0:
-            noise = torch.randn(rest, len(self.dofs), generator=generator, dtype=pose.dtype).to(pose.device)
-            is_translation = torch.tensor([d in ("tx", "ty", "tz") for d in self.dofset.dofs])
-            scale = torch.where(is_translation, 0.03, 0.15).to(pose)
-            p = pose.expand(rest, -1).clone()
-            p[:, self.dofs] += noise * scale
-            hyps.append(self.model.clamp_to_limits(p))
-        return torch.cat(hyps)[:K]
+        for kind in kinds:
+            if kind == "velocity" and previous is not None:
+                p = pose.clone()
+                p[:, self.dofs] += pose[:, self.dofs] - previous[:, self.dofs]
+                hyps.append(self.model.clamp_to_limits(p))
+            elif kind == "swap":
+                swapped = pose.clone()
+                swapped[:, _LEFT_LEG], swapped[:, _RIGHT_LEG] = pose[:, _RIGHT_LEG], pose[:, _LEFT_LEG]
+                hyps.append(swapped)
+            elif kind == "random" and K > len(hyps):
+                rest = K - len(hyps)
+                noise = torch.randn(rest, len(self.dofs), generator=generator, dtype=pose.dtype).to(pose.device)
+                is_translation = torch.tensor([d in ("tx", "ty", "tz") for d in self.dofset.dofs])
+                scale = torch.where(is_translation, 0.03, 0.15).to(pose)
+                p = pose.expand(rest, -1).clone()
+                p[:, self.dofs] += noise * scale
+                hyps.append(self.model.clamp_to_limits(p))
+        return torch.cat(hyps)[:max(K, 1)] if "random" in kinds else torch.cat(hyps)
 
     def score(self, pose: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
         """E_S at the finest tracking level, averaged over views.
