@@ -18,12 +18,14 @@ from .body.model import DEFAULT_DOF_SET, DOF_NAMES, JOINT_NAMES, BodyModel, DofS
 from .checks import InputError
 
 FORMAT = "torchtrack-track/1"
+OPTIONAL_BODY_KEYS = {"ankle_height"}   # added later; older tracks' bodies derive it (body.model)
 
 
 @dataclass
 class Track:
     """A tracked sequence. poses: (F, 29);  joints: (F, 17, 3);  es: (F, V) fractions;
-    first_frame: index in the sequence of the first tracked frame."""
+    first_frame: index in the sequence of the first tracked frame;  lost: sequence frames
+    judged lost (frame health failed and recovery did not restore it, or no silhouette)."""
     sequence: str
     views: list
     fps: float
@@ -34,6 +36,7 @@ class Track:
     first_frame: int = 0
     seconds_per_frame: float = 0.0
     config: dict = field(default_factory=dict)
+    lost: list = field(default_factory=list)
 
     @property
     def num_frames(self) -> int:
@@ -63,6 +66,7 @@ class Track:
             "es": r(100 * self.es, 3),
             "first_frame": self.first_frame,
             "seconds_per_frame": round(self.seconds_per_frame, 5), "config": self.config,
+            "lost": [int(f) for f in self.lost],
         }
 
 
@@ -102,7 +106,7 @@ def read_track(path: str | Path) -> Track:
         d = json.loads(path.read_text())
         if not isinstance(d, dict) or d.get("format") != FORMAT:
             raise InputError(f"{path}: not a {FORMAT} file")
-        missing = sorted(set(default_shape()) - set(d["body"]))
+        missing = sorted(set(default_shape()) - set(d["body"]) - OPTIONAL_BODY_KEYS)
         if missing:
             raise InputError(f"{path}: its body lacks {', '.join(missing)}")
         if d["dof_names"] != DOF_NAMES:
@@ -111,6 +115,7 @@ def read_track(path: str | Path) -> Track:
         return Track(d["sequence"], d["views"], float(d["fps"]), d["body"], poses,
                      torch.tensor(d["joints3d"], dtype=torch.float64).reshape(-1, len(JOINT_NAMES), 3),
                      torch.tensor(d["es"], dtype=torch.float64).reshape(poses.shape[0], len(d["views"])) / 100,
-                     int(d.get("first_frame", 0)), float(d.get("seconds_per_frame", 0.0)), d.get("config", {}))
+                     int(d.get("first_frame", 0)), float(d.get("seconds_per_frame", 0.0)), d.get("config", {}),
+                     [int(f) for f in d.get("lost", [])])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
         raise InputError(f"{path}: not a readable track file ({type(e).__name__}: {e})") from None

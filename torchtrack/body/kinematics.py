@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .model import NUM_DOFS, BodyModel
+from .model import NUM_DOFS, PART_INDEX, BodyModel
 from .twists import adjoint_apply, twist_exp
 from ..checks import check_shape
 
@@ -83,3 +83,19 @@ def directional_jacobian(kin: Kinematics, model: BodyModel, points: torch.Tensor
     xa = torch.cross(points, directions, dim=-1)
     rows = xa @ tw[..., 3:].transpose(1, 2) + directions @ tw[..., :3].transpose(1, 2)
     return rows * model.ancestors[:, dofs][parts].to(rows.dtype)
+
+
+SOLE_PARTS = ("l_foot", "l_foot", "r_foot", "r_foot")
+
+
+def sole_points(model: BodyModel, kin: Kinematics) -> torch.Tensor:
+    """The heel and toe ends of each sole: the lowest points of the feet's end ellipses when the
+    foot is level (a foot's shape-frame x axis points down). -> (B, 4, 3), in ``SOLE_PARTS`` order."""
+    out = []
+    for name in ("l_foot", "r_foot"):
+        p = PART_INDEX[name]
+        h, a, _, m = model.part_params[p]
+        F = kin.frames[:, p]
+        o, x, z = F[:, :3, 3], F[:, :3, 0], F[:, :3, 2]
+        out += [o + a * x, o + h * z + m * a * x]
+    return torch.stack(out, 1)

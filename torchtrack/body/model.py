@@ -116,6 +116,7 @@ JOINT_PART = {
 
 
 DEFAULT_DOF_SET = "gait"
+DOF_SETS = ("walk", "gait", "gaitrot", "legs", "full")
 
 
 @dataclass(frozen=True)
@@ -125,6 +126,7 @@ class DofSet:
     ``walk`` is the paper's 7-DOF model of §6 (translation, hip and knee flexion) with its six
     components (torso, head, thighs, calves). ``gait`` (the default) adds hip ab/adduction,
     which walks that place the feet off straight lines need (9 DOFs, the same six parts);
+    ``legs`` adds hip rotation and the ankles with the feet to ``gait`` (13 DOFs, 8 parts);
     ``full`` frees every DOF and uses all 14 parts.
     """
     name: str
@@ -147,9 +149,14 @@ class DofSet:
             return DofSet("walk", walk, six)
         if name == "gait":
             return DofSet("gait", walk + ("l_hip_abd", "r_hip_abd"), six)
+        if name == "gaitrot":
+            return DofSet("gaitrot", walk + ("l_hip_abd", "r_hip_abd", "l_hip_rot", "r_hip_rot"), six)
+        if name == "legs":
+            return DofSet("legs", walk + ("l_hip_abd", "r_hip_abd", "l_hip_rot", "r_hip_rot", "l_ankle_flex",
+                                          "r_ankle_flex"), six + ("l_foot", "r_foot"))
         if name == "full":
             return DofSet("full", tuple(DOF_NAMES), tuple(PART_NAMES))
-        raise ValueError(f"unknown DOF set {name!r} (expected 'walk', 'gait' or 'full')")
+        raise ValueError(f"unknown DOF set {name!r} (expected one of {', '.join(DOF_SETS)})")
 
 
 # Anthropometric ratios of body height H (after Drillis & Contini / Winter, "Biomechanics and
@@ -159,6 +166,7 @@ _LENGTH_RATIOS = {
     "shoulder_half_width": 0.105, "shoulder_drop": 0.0, "neck_to_head": 0.10,
     "upper_arm_length": 0.172, "lower_arm_length": 0.157, "hand_length": 0.09,
     "thigh_length": 0.245, "calf_length": 0.246, "ankle_to_toe": 0.085,
+    "ankle_height": 0.0435,   # ankle joint above the sole: the toe tip 16 deg below the ankle
 }
 _GIRTH_RATIOS = {  # (a: front-back, b: lateral, m: far-end magnification)
     "torso": (0.06, 0.085, 1.1), "upper_arm": (0.026, 0.026, 0.8), "lower_arm": (0.022, 0.022, 0.7),
@@ -166,14 +174,20 @@ _GIRTH_RATIOS = {  # (a: front-back, b: lateral, m: far-end magnification)
     "foot": (0.02, 0.025, 0.7),
 }
 _HEAD_RATIOS = (0.058, 0.05, 0.068)
-
-
-ANKLE_HEIGHT_RATIO = 0.039   # ankle joint above the floor, of H
+#: The shape keys that scale with the body's height but are not segment lengths.
+GIRTH_KEYS = frozenset([f"{p}_{k}" for p in _GIRTH_RATIOS for k in "ab"] + ["head_a", "head_b", "head_c"])
 
 
 def standing_pelvis_height(shape: dict[str, float]) -> float:
-    """Height of the hip joints when standing: the legs plus the ankle's height above the floor."""
-    return shape["thigh_length"] + shape["calf_length"] + ANKLE_HEIGHT_RATIO * shape["height"]
+    """Height of the hip joints when standing: the legs plus the ankle's height above the sole."""
+    return shape["thigh_length"] + shape["calf_length"] + _ankle_height(shape)
+
+
+def _ankle_height(shape: dict[str, float]) -> float:
+    """``ankle_height``; bodies saved before it existed had the toe tip 16 deg below the ankle."""
+    if "ankle_height" in shape:
+        return shape["ankle_height"]
+    return shape["ankle_to_toe"] * math.sin(0.28) + shape["foot_a"]
 
 
 def height_from_legs(thigh: float, calf: float) -> float:
@@ -199,7 +213,9 @@ def _rest_joints(shape: dict[str, float]) -> dict[str, tuple[float, float, float
     s = shape
     pts = {"pelvis": (0.0, 0.0, 0.0), "neck": (0.0, 0.0, s["torso_length"])}
     pts["head"] = (0.0, 0.0, s["torso_length"] + s["neck_to_head"])
-    toe_dir = (math.cos(0.28), 0.0, -math.sin(0.28))  # the toe tip sits ~16 deg below the ankle
+    # the sole (the foot's underside, foot_a below the toe tip) lies ankle_height below the ankle
+    drop = _ankle_height(s) - s["foot_a"]
+    toe_x = math.sqrt(max(s["ankle_to_toe"] ** 2 - drop ** 2, (0.5 * s["ankle_to_toe"]) ** 2))
     for side, sign in (("l", 1.0), ("r", -1.0)):
         y_hip, y_sh = sign * s["hip_half_width"], sign * s["shoulder_half_width"]
         z_sh = s["torso_length"] - s["shoulder_drop"]
@@ -207,7 +223,7 @@ def _rest_joints(shape: dict[str, float]) -> dict[str, tuple[float, float, float
         pts[f"{side}_knee"] = (0.0, y_hip, -s["thigh_length"])
         z_ankle = -s["thigh_length"] - s["calf_length"]
         pts[f"{side}_ankle"] = (0.0, y_hip, z_ankle)
-        pts[f"{side}_toe"] = (s["ankle_to_toe"] * toe_dir[0], y_hip, z_ankle + s["ankle_to_toe"] * toe_dir[2])
+        pts[f"{side}_toe"] = (toe_x, y_hip, z_ankle - drop)
         pts[f"{side}_shoulder"] = (0.0, y_sh, z_sh)
         pts[f"{side}_elbow"] = (0.0, y_sh, z_sh - s["upper_arm_length"])
         pts[f"{side}_wrist"] = (0.0, y_sh, z_sh - s["upper_arm_length"] - s["lower_arm_length"])
