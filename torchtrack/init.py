@@ -2,17 +2,19 @@
 automatic initialization by hypothesis testing ("multiple different poses can be
 hypothesized and tested"), batched.
 
-Automatic: the silhouette centroids of all views are triangulated to place the body; then
-for each body height of a grid, a batch of leg poses (hip and knee flexion of both legs) is
-rendered at the coarsest tracking level and scored by E_S; the best hypotheses of the best
-height are refined by the tracker itself, each at a few forward torso leans, and the
-refined pose with the lowest E_S wins.
+Automatic: the silhouette centroids of all views are triangulated to place the body; then,
+coarse stage, for each body height and heading (the direction the subject faces) of a grid a
+few leg poses are rendered at the coarsest tracking level and scored by E_S; for the best
+``KEEP`` (height, heading) pairs the full grid of leg poses (hip and knee flexion of both
+legs, so either leg may be in front) is scored, and its best hypotheses are refined by the
+tracker itself, each at a few forward torso leans; the refined pose with the lowest E_S wins.
+The body's dimensions are then fitted to several frames (``fit_body``).
 """
 from __future__ import annotations
 
 import itertools
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -20,25 +22,33 @@ import torch
 
 from .body.fit import pose_from_joints, shape_from_joints
 from .body.model import DOF_INDEX, BodyModel, DofSet, default_shape
+from .body.shape import parameters_for
 from .camera import Cameras
 from .checks import InputError
 from .render import render_silhouettes, silhouette_error
+from .shapefit import fit_shape, select_frames
 from .tracker import Tracker, TrackerConfig, mask_pyramid
 
 log = logging.getLogger(__name__)
 
-HEIGHTS = tuple(np.round(np.arange(1.50, 1.96, 0.05), 2))
+HEIGHTS = tuple(np.round(np.arange(1.50, 2.01, 0.05), 2))
+HEADINGS = tuple(np.round(np.arange(8) * np.pi / 4, 4))   # the subject's heading (rz), searched
 HIP_FLEX = (-0.4, -0.2, 0.0, 0.2, 0.4)
 KNEE_FLEX = (0.05, 0.45, 0.9)
+COARSE_HIP_FLEX, COARSE_KNEE_FLEX = (-0.3, 0.0, 0.3), (0.3,)   # the first, coarse stage
 LEAN = (0.0, 0.08, 0.16)  # torso pitch forwards (rad) tried when refining
+FIT_DOF = "full"
+KEEP = 3                  # (height, heading) pairs of the coarse stage searched in full
 
 
 @dataclass
 class Initialization:
-    """A sized model and its first pose (1, 29), with the E_S (mean over views) it scored."""
+    """A sized model and its first pose (1, 29), with the E_S (mean over views) it scored and,
+    when the body was fitted to the silhouettes, the factors applied ({name: factor})."""
     model: BodyModel
     pose: torch.Tensor
     es: float
+    body_factors: dict | None = None
 
 
 def from_groundtruth(joints: torch.Tensor, dtype=torch.float32, device="cpu") -> Initialization:
@@ -79,47 +89,109 @@ def triangulate_centroid(cams: Cameras, masks: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(np.linalg.solve(A, b))
 
 
-def leg_hypotheses(model: BodyModel, centre: torch.Tensor) -> torch.Tensor:
-    """Poses standing at ``centre`` (x, y) with every combination of the hip and knee grid:
-    (len(HIP_FLEX)^2 * len(KNEE_FLEX)^2, 29)."""
-    combos = torch.tensor(list(itertools.product(HIP_FLEX, HIP_FLEX, KNEE_FLEX, KNEE_FLEX)), dtype=model.dtype)
+def leg_hypotheses(model: BodyModel, centre: torch.Tensor, heading: float = 0.0,
+                   hips=HIP_FLEX, knees=KNEE_FLEX) -> torch.Tensor:
+    """Poses standing at ``centre`` (x, y), facing ``heading`` (rad about z from +x), with every
+    combination of the hip and knee grid of both legs: (len(hips)^2 * len(knees)^2, 29)."""
+    combos = torch.tensor(list(itertools.product(hips, hips, knees, knees)), dtype=model.dtype)
     pose = model.rest_pose(len(combos))
     pose[:, 0] = float(centre[0])
     pose[:, 1] = float(centre[1])
     pose[:, 2] = model.shape["pelvis_height"] - 0.02
+    pose[:, DOF_INDEX["rz"]] = heading
     for col, name in enumerate(("l_hip_flex", "r_hip_flex", "l_knee_flex", "r_knee_flex")):
         pose[:, DOF_INDEX[name]] = combos[:, col]
     return pose.to(model.device)
 
 
-def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=torch.float32, device="cpu",
-              refine: int = 8) -> Initialization:
-    """Hypothesize and test (see the module docstring). masks: (V, H, W) of the first frame."""
-    centre = triangulate_centroid(cams, masks)
-    factor = config.levels()[0]
-    small = mask_pyramid(masks, [factor])[0].to(device) > 0.5
-    h, w = small.shape[-2:]
-    cams_small = cams.scaled(factor).to(dtype=dtype, device=device)
-    parts = DofSet.named(config.dof).part_indices
-    best = None
-    for height in HEIGHTS:
-        model = BodyModel(default_shape(float(height)), dtype=dtype, device=device)
-        poses = leg_hypotheses(model, centre)
-        es = silhouette_error(render_silhouettes(model, poses, cams_small, parts, size=(h, w)), small).mean(-1)
-        order = torch.argsort(es)
-        if best is None or float(es[order[0]]) < best[0]:
-            best = (float(es[order[0]]), model, poses[order[:refine]])
-        log.debug("init: height %.2f m best coarse E_S %.1f%%", height, 100 * float(es[order[0]]))
-    _, model, starts = best
-    # walkers lean forwards a little; the leg grid was scored upright, so refine each start
-    # at a few torso pitches too (the gait DOF set keeps the pitch it starts with)
+class CoarseScorer:
+    """E_S of many poses at the coarsest tracking level, averaged over views.
+
+    cams: the tracking views (full size);  masks: (V, H, W) full-size silhouettes"""
+
+    def __init__(self, cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype, device):
+        factor = config.levels()[0]
+        self.masks = mask_pyramid(masks, [factor])[0].to(device) > 0.5
+        self.cams = cams.scaled(factor).to(dtype=dtype, device=device)
+        self.parts = DofSet.named(config.dof).part_indices
+
+    def __call__(self, model: BodyModel, poses: torch.Tensor) -> torch.Tensor:
+        """poses: (B, 29) -> (B,)"""
+        sil = render_silhouettes(model, poses, self.cams, self.parts, size=tuple(self.masks.shape[-2:]))
+        return silhouette_error(sil, self.masks).mean(-1)
+
+
+def refine(model: BodyModel, cams: Cameras, masks: torch.Tensor, config: TrackerConfig, starts: torch.Tensor,
+           reference: torch.Tensor) -> tuple[torch.Tensor, float]:
+    """Fit each start (each also at the forward leans of ``LEAN``) with the tracker and keep the
+    one with the lowest E_S at the finest level. starts: (B, 29) -> pose (1, 29), its E_S."""
     n = len(starts)
     starts = starts.repeat(len(LEAN), 1)
-    starts[:, DOF_INDEX["ry"]] = torch.tensor(LEAN, dtype=dtype, device=device).repeat_interleave(n)
-    tracker = Tracker(model, cams, config, centre.to(dtype))
+    starts[:, DOF_INDEX["ry"]] = torch.tensor(LEAN, dtype=starts.dtype, device=starts.device).repeat_interleave(n)
+    tracker = Tracker(model, cams, config, reference)
     fitted, _ = tracker.fit(starts, masks)
-    es = tracker.score(fitted, masks.to(device))
+    es = tracker.score(fitted, masks.to(starts.device))
     i = int(torch.argmin(es))
-    log.info("automatic initialization: height %.2f m, E_S %.1f%% after refining %d hypotheses",
-             model.shape["height"], 100 * float(es[i]), len(starts))
-    return Initialization(model, fitted[i:i + 1], float(es[i]))
+    return fitted[i:i + 1], float(es[i])
+
+
+def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=torch.float32, device="cpu",
+              starts: int = 8) -> Initialization:
+    """Hypothesize and test (see the module docstring). masks: (V, H, W) of the first frame."""
+    centre = triangulate_centroid(cams, masks)
+    score = CoarseScorer(cams, masks, config, dtype, device)
+    coarse = []                                                   # (E_S, height, heading)
+    for height in HEIGHTS:
+        model = BodyModel(default_shape(float(height)), dtype=dtype, device=device)
+        poses = torch.cat([leg_hypotheses(model, centre, h, COARSE_HIP_FLEX, COARSE_KNEE_FLEX) for h in HEADINGS])
+        es = score(model, poses).reshape(len(HEADINGS), -1).amin(-1)
+        coarse += [(float(e), float(height), h) for e, h in zip(es, HEADINGS)]
+    best = None
+    for _, height, heading in sorted(coarse)[:KEEP]:
+        model = BodyModel(default_shape(height), dtype=dtype, device=device)
+        poses = leg_hypotheses(model, centre, heading)
+        es = score(model, poses)
+        order = torch.argsort(es)[:starts]
+        pose, e = refine(model, cams, masks, config, poses[order], centre.to(dtype))
+        log.debug("init: height %.2f m, heading %.0f deg: E_S %.1f%% after refining", height,
+                  np.degrees(heading), 100 * e)
+        if best is None or e < best.es:
+            best = Initialization(model, pose, e)
+    log.info("automatic initialization: height %.2f m, heading %.0f deg, E_S %.1f%%", best.model.shape["height"],
+             np.degrees(float(best.pose[0, DOF_INDEX["rz"]])), 100 * best.es)
+    return best
+
+
+def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int, config: TrackerConfig,
+             girths: bool = False, first: int = 30, frames: int = 6, rounds: int = 1) -> Initialization:
+    """Fit the body's dimensions to several frames (``torchtrack.shapefit``), starting from an
+    initialization of the first frame: track the first ``first`` frames with the current body,
+    pick ``frames`` of them far apart in pose, fit shape and poses jointly; ``rounds`` times.
+    ``girths``: fit them too (by default they follow the height the legs imply).
+
+    frame_masks(i) -> (V, H, W) masks of the i-th frame to track (0 = the start's frame)
+    -> Initialization with the fitted body and its pose of frame 0.
+
+    The fit frees the ``legs`` DOF set (or ``full`` if tracking it): without feet, the calves
+    grow to cover the shoes."""
+    config = replace(config, dof=FIT_DOF, hypotheses=1)
+    model, pose = start.model, start.pose
+    reference = pose[0, :3].detach().cpu()
+    indices = parameters_for(DofSet.named(config.dof).part_indices, girths)
+    base, s = model.shape, None
+    count = min(first, num_frames)
+    for _ in range(rounds):
+        tracker = Tracker(model, cams, config, reference)
+        poses, p = [], pose
+        for i in range(count):
+            p, _ = tracker.fit(p, frame_masks(i).to(model.device))
+            poses.append(p)
+        poses = torch.cat(poses)
+        chosen = select_frames(count, frames)
+        fit = fit_shape(base, cams, [frame_masks(i) for i in chosen], poses[chosen], config, indices, reference,
+                        start=s, dtype=model.dtype, device=model.device)
+        s = fit.s
+        model = BodyModel(fit.shape, dtype=model.dtype, device=model.device)
+        pose = fit.poses[:1]                                      # chosen[0] is frame 0
+    log.info("body fitted to frames %s: %s", chosen, ", ".join(f"{k} x{v:.3f}" for k, v in fit.factors.items()))
+    return Initialization(model, pose, float("nan"), fit.factors)

@@ -1,0 +1,88 @@
+"""Body dimensions as a small parameter vector (the paper's §7: "adapting limb dimensions").
+
+A shape vector ``s`` (S,) holds the natural logarithms of scale factors that multiply groups
+of entries of a base shape dictionary (``default_shape``): ``s = 0`` is the base body, ``s_i =
+log 1.1`` makes that group 10 % larger. Lengths and girths of the left and right sides share
+one factor; a factor may also divide a key (the thigh/calf split). By default only lengths are
+fitted, and the girths follow the height the legs imply, as when the model is sized from
+joints: without arms in the model the torso's silhouette includes them, and fitted girths
+came out 10-30 % too large on both development sequences. ``BOUND`` keeps every
+factor within -25 % .. +33 % of the base, and the fit pulls each towards 0 with a Gaussian
+prior of the parameter's own width.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from .model import GIRTH_KEYS, PART_INDEX, height_from_legs, standing_pelvis_height
+
+
+@dataclass(frozen=True)
+class ShapeParameter:
+    """One factor: the shape keys it scales (key, exponent: -1 divides by the factor), the parts
+    whose outline it changes and its prior width (a log-scale)."""
+    name: str
+    keys: tuple
+    parts: tuple
+    sigma: float
+    length: bool = False   # a segment length (known when the model is sized from joints)
+
+
+_LEGS = ("l_thigh", "r_thigh", "l_calf", "r_calf", "l_foot", "r_foot")
+_ARMS = ("l_upper_arm", "r_upper_arm", "l_lower_arm", "r_lower_arm", "l_hand", "r_hand")
+# The leg's length is well seen in silhouettes, where the knee sits along it much less (a
+# straight leg shows no knee): the split between thigh and calf has its own, narrow prior.
+SHAPE_PARAMETERS = (
+    ShapeParameter("leg_length", (("thigh_length", 1), ("calf_length", 1)), _LEGS, 0.08, True),
+    ShapeParameter("thigh_calf_ratio", (("thigh_length", 1), ("calf_length", -1)), _LEGS, 0.04, True),
+    ShapeParameter("torso_length", (("torso_length", 1),), ("torso", "head") + _ARMS, 0.06, True),
+    ShapeParameter("foot_length", (("ankle_to_toe", 1),), ("l_foot", "r_foot"), 0.1, True),
+    ShapeParameter("hip_width", (("hip_half_width", 1),), _LEGS, 0.1, True),
+    ShapeParameter("arm_length", (("upper_arm_length", 1), ("lower_arm_length", 1)), _ARMS, 0.08, True),
+    ShapeParameter("head_size", (("head_a", 1), ("head_b", 1), ("head_c", 1)), ("head",), 0.1),
+    ShapeParameter("torso_girth", (("torso_a", 1), ("torso_b", 1)), ("torso",), 0.15),
+    ShapeParameter("thigh_girth", (("thigh_a", 1), ("thigh_b", 1)), ("l_thigh", "r_thigh"), 0.15),
+    ShapeParameter("calf_girth", (("calf_a", 1), ("calf_b", 1)), ("l_calf", "r_calf"), 0.15),
+    ShapeParameter("arm_girth", (("upper_arm_a", 1), ("upper_arm_b", 1), ("lower_arm_a", 1), ("lower_arm_b", 1)),
+                   ("l_upper_arm", "r_upper_arm", "l_lower_arm", "r_lower_arm"), 0.15),
+)
+SHAPE_NAMES = [p.name for p in SHAPE_PARAMETERS]
+BOUND = math.log(1.33)
+#: Not fitted, these follow the height the legs imply: the girths, and the dimensions that
+#: silhouettes do not separate from a fitted one (the ankle's height above the sole from the
+#: calf, the head's distance above the torso from the torso's length: the neck is not modelled
+#: and a free torso grew into it by 5 cm on both development sequences).
+FOLLOW_HEIGHT = GIRTH_KEYS | {"ankle_height", "neck_to_head", "hand_length", "shoulder_half_width"}
+
+
+def parameters_for(parts: list[int], girths: bool = False) -> list[int]:
+    """Indices into ``SHAPE_PARAMETERS`` of the factors that change at least one of the parts
+    (part indices): the segment lengths, and the girths too if asked for."""
+    names = {n for n, i in PART_INDEX.items() if i in set(parts)}
+    return [i for i, p in enumerate(SHAPE_PARAMETERS) if set(p.parts) & names and (p.length or girths)]
+
+
+def prior_sigma(indices: list[int]) -> torch.Tensor:
+    """Prior widths (log-scale) of the chosen factors: (S,) float64."""
+    return torch.tensor([SHAPE_PARAMETERS[i].sigma for i in indices], dtype=torch.float64)
+
+
+def apply_shape(base: dict[str, float], s: torch.Tensor, indices: list[int]) -> dict[str, float]:
+    """The base shape with factors ``exp(s)`` applied. s: (S,) log-scales of the factors
+    ``indices`` -> a new shape dictionary. As when sizing from joints (``shape_from_joints``),
+    the body's height follows the legs' length, and with it the girths that are not fitted
+    and ``pelvis_height``."""
+    shape = dict(base)
+    for value, i in zip(s.tolist(), indices):
+        for key, exponent in SHAPE_PARAMETERS[i].keys:
+            shape[key] *= math.exp(exponent * max(-BOUND, min(BOUND, value)))
+    height = height_from_legs(shape["thigh_length"], shape["calf_length"])
+    fitted = {key for i in indices for key, _ in SHAPE_PARAMETERS[i].keys}
+    for key in FOLLOW_HEIGHT - fitted:
+        shape[key] = base[key] * height / base["height"]
+    shape["height"] = height
+    shape["pelvis_height"] = standing_pelvis_height(shape)
+    return shape
