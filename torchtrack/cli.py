@@ -12,6 +12,7 @@ import signal
 import sys
 from pathlib import Path
 
+from .body.model import DEFAULT_DOF_SET, DOF_SETS
 from .checks import InputError, output_folder
 
 log = logging.getLogger("torchtrack")
@@ -26,11 +27,15 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--finest", type=float, default=1.0,
                    help="resolution of the finest level relative to the images (default 1: full size, then 1/2)")
     p.add_argument("--no-ambiguity", action="store_true", help="switch off ambiguous-edge de-weighting (§4.4)")
-    p.add_argument("--dof", default="gait", choices=["walk", "gait", "full"],
-                   help="walk: the paper's 7 DOFs; gait (default): walk + hip ab/adduction; full: 29 DOFs, 14 parts")
+    p.add_argument("--dof", default=DEFAULT_DOF_SET, choices=DOF_SETS,
+                   help=f"walk: the paper's 7 DOFs; gait: walk + hip ab/adduction; legs: gait + hip rotation, ankles "
+                        f"and feet; full: 29 DOFs, 14 parts (default {DEFAULT_DOF_SET})")
     p.add_argument("--residual", default="line", choices=["line", "point"],
                    help="line: distance along the normal (default); point: the paper's two rows per edgel")
     p.add_argument("--hypotheses", type=int, default=1, help="poses fitted in parallel per frame, best E_S kept")
+    p.add_argument("--no-body-fit", action="store_true",
+                   help="with --init auto: keep the anthropometric body of the best height instead of fitting "
+                        "its segment lengths to the first frames' silhouettes")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     p.add_argument("--frames", help="A:B, the frames to track (default all)")
 
@@ -73,7 +78,8 @@ def cmd_track(args) -> int:
     log.info("tracking %s: frames %d-%d, views %s, %s DOFs", seq.path, frames[0], frames[-1], ",".join(views),
              config.dof)
     try:
-        track = track_sequence(seq, views, config, args.init, frames, _check_device(args.device), out)
+        track = track_sequence(seq, views, config, args.init, frames, _check_device(args.device), out,
+                               fit_body_dimensions=not args.no_body_fit)
     except KeyboardInterrupt:
         log.warning("interrupted: the frames tracked so far are in %s", out / "track.json")
         return 130

@@ -67,6 +67,7 @@ def evaluate(seq: Sequence, track: Track, views: list[str] | None = None, progre
         "es_percent": round(float(es.mean()), 3) if F else None,
         "es_percent_per_view": {v: round(float(es[:, i].mean()), 3) for i, v in enumerate(views)} if F else {},
         "seconds_per_frame": track.seconds_per_frame,
+        "lost_frames": len(track.lost),
     }
     if seq.groundtruth is None:
         log.info("%s has no groundtruth.json: joint metrics skipped", seq.path)
