@@ -1,5 +1,5 @@
 """Calibrated cameras, batched over views: projection with lens distortion and its Jacobian,
-the scale pyramid, and EasyMocap-style ``intri.yml``/``extri.yml`` I/O.
+and the scale pyramid (file formats: ``torchtrack.formats``).
 
 Convention (stated once): OpenCV pinhole. ``x_cam = R @ X_world + T``; normalized
 ``(x, y) = x_cam[:2] / x_cam[2]``; distortion ``(k1, k2, p1, p2, k3)`` as OpenCV applies it;
@@ -11,8 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
-import numpy as np
 import torch
 
 from .checks import InputError
@@ -111,94 +109,16 @@ class Cameras:
         uv = self.project(points[:, None].nan_to_num().to(self.K))
         return torch.where(torch.isfinite(points).all(-1)[:, None, :, None], uv, torch.nan)
 
-    # ---- I/O ---------------------------------------------------------------------------
+    # ---- I/O (the formats live in torchtrack.formats) --------------------------------------
 
     @staticmethod
     def load(intri: str | Path, extri: str | Path, image_sizes: dict | None = None,
              dtype=torch.float32) -> "Cameras":
-        """Read ``intri.yml`` and ``extri.yml`` (SPEC §3.1: ``R_`` or ``Rot_``, ``dist_`` or
-        ``D_``, optional ``H_``/``W_``). ``image_sizes`` maps view -> (H, W) where the files
-        have none. Raises InputError naming the file and the missing entry."""
-        fi, fe = _open_storage(intri), _open_storage(extri)
-        names = _read_names(fi, intri)
-        Ks, Ds, Rs, Ts, sizes = [], [], [], [], []
-        for n in names:
-            Ks.append(_mat(fi, intri, f"K_{n}", (3, 3)))
-            d = _mat(fi, intri, f"dist_{n}", None, required=False)
-            if d is None:
-                d = _mat(fi, intri, f"D_{n}", None)
-            d = d.reshape(-1)
-            if d.size > 5 and np.any(d[5:] != 0):
-                raise InputError(f"{intri}: dist_{n} has {d.size} coefficients; only (k1, k2, p1, p2, k3) "
-                                 f"are supported")
-            Ds.append(np.pad(d, (0, max(0, 5 - d.size)))[:5])
-            rot = _mat(fe, extri, f"Rot_{n}", (3, 3), required=False)
-            if rot is None:
-                rot = cv2.Rodrigues(_mat(fe, extri, f"R_{n}", None, size=3).reshape(3, 1))[0]
-            Rs.append(rot)
-            Ts.append(_mat(fe, extri, f"T_{n}", None, size=3).reshape(3))
-            h, w = fi.getNode(f"H_{n}"), fi.getNode(f"W_{n}")
-            if not h.empty() and not w.empty():
-                sizes.append((int(h.real()), int(w.real())))
-            elif image_sizes and n in image_sizes:
-                sizes.append(tuple(image_sizes[n]))
-            else:
-                sizes.append((0, 0))
-        t = lambda a: torch.tensor(np.asarray(a, dtype=np.float64), dtype=dtype)
-        return Cameras(names, t(Ks), t(Ds), t(Rs), t(Ts), torch.tensor(sizes, dtype=torch.int64))
+        """Read EasyMocap ``intri.yml``/``extri.yml`` (``torchtrack.formats.easymocap``)."""
+        from .formats.easymocap import read_easymocap
+        return read_easymocap(intri, extri, image_sizes, dtype)
 
     def save(self, intri: str | Path, extri: str | Path) -> None:
-        """Write ``intri.yml``/``extri.yml`` with both ``R_`` (Rodrigues) and ``Rot_``."""
-        fi = cv2.FileStorage(str(intri), cv2.FILE_STORAGE_WRITE)
-        fe = cv2.FileStorage(str(extri), cv2.FILE_STORAGE_WRITE)
-        for fs in (fi, fe):
-            fs.startWriteStruct("names", cv2.FileNode_SEQ)
-            for n in self.names:
-                fs.write("", n)
-            fs.endWriteStruct()
-        for i, n in enumerate(self.names):
-            fi.write(f"K_{n}", self.K[i].double().cpu().numpy())
-            fi.write(f"dist_{n}", self.dist[i].double().cpu().numpy().reshape(1, 5))
-            fi.write(f"H_{n}", int(self.sizes[i, 0]))
-            fi.write(f"W_{n}", int(self.sizes[i, 1]))
-            R = self.R[i].double().cpu().numpy()
-            fe.write(f"R_{n}", cv2.Rodrigues(R)[0])
-            fe.write(f"Rot_{n}", R)
-            fe.write(f"T_{n}", self.T[i].double().cpu().numpy().reshape(3, 1))
-        fi.release()
-        fe.release()
-
-
-def _open_storage(path) -> cv2.FileStorage:
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: calibration file not found")
-    try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as e:
-        raise InputError(f"{path}: not a readable OpenCV YAML file ({str(e).strip().splitlines()[-1]})") from None
-    if not fs.isOpened():
-        raise InputError(f"{path}: not a readable OpenCV YAML file")
-    return fs
-
-
-def _read_names(fs: cv2.FileStorage, path) -> list[str]:
-    node = fs.getNode("names")
-    if node.empty() or not node.isSeq() or node.size() == 0:
-        raise InputError(f"{path}: has no 'names' list of views")
-    return [node.at(i).string() for i in range(node.size())]
-
-
-def _mat(fs, path, key, shape, required=True, size=None):
-    node = fs.getNode(key)
-    m = None if node.empty() else node.mat()
-    if m is None:
-        if required:
-            raise InputError(f"{path}: missing matrix {key}")
-        return None
-    if shape is not None and m.shape != shape:
-        raise InputError(f"{path}: {key} has shape {m.shape}, expected {shape}")
-    if size is not None and m.size != size:
-        raise InputError(f"{path}: {key} has {m.size} values, expected {size}")
-    return m.astype(np.float64)
-
+        """Write EasyMocap ``intri.yml``/``extri.yml`` (``torchtrack.formats.easymocap``)."""
+        from .formats.easymocap import write_easymocap
+        write_easymocap(self, intri, extri)

@@ -4,6 +4,8 @@ Native (SPEC §3.1)::
 
     SEQ/intri.yml  SEQ/extri.yml  SEQ/masks/<view>/<frame>.png|jpg|pbm  [SEQ/groundtruth.json]
 
+(or, instead of intri/extri.yml, another tool's calibration: calib.toml, calib/<view>.xml; SPEC §3.5)
+
 MoBo (SPEC §3.2)::
 
     ROOT/moboBgSub/<subject>/<condition>/<view>_7/sil1NNNN.pbm
@@ -25,6 +27,7 @@ import torch
 from ..body.model import JOINT_NAMES
 from ..camera import Cameras
 from ..checks import InputError
+from ..formats import KINDS, find_calibration, read_calibration
 
 log = logging.getLogger(__name__)
 
@@ -122,7 +125,9 @@ class Sequence:
             if img is None:
                 raise InputError(f"{files[0]}: cannot read this mask image")
             sizes[v] = img.shape
-        cams = Cameras.load(calib_dir / "intri.yml", calib_dir / "extri.yml", image_sizes=sizes, dtype=dtype)
+        calib = read_calibration(calib_dir, image_sizes=sizes, dtype=dtype,    # or another tool's (SPEC §3.5)
+                                 strict=calib_dir != path)
+        cams = calib.cameras
         views = [v for v in cams.names if v in frames]
         if not views:
             raise InputError(f"{path}: no calibrated view has masks (calibration: {', '.join(cams.names)}; "
@@ -130,7 +135,7 @@ class Sequence:
         cams = cams.select(views)
         for v, hw in zip(views, cams.sizes.tolist()):
             if tuple(hw) != tuple(sizes[v]):
-                raise InputError(f"{calib_dir / 'intri.yml'}: H_/W_ of {v} ({hw[1]}x{hw[0]}) differ from its "
+                raise InputError(f"{calib.source}: the image size of {v} ({hw[1]}x{hw[0]}) differs from its "
                                  f"masks ({sizes[v][1]}x{sizes[v][0]})")
         seq = Sequence(path, layout, cams, {v: frames[v] for v in views})
         gt = path / "groundtruth.json"
@@ -161,9 +166,9 @@ def _mobo_frames(path: Path) -> dict:
 
 def _find_calibration(path: Path) -> Path:
     for d in [path, *path.resolve().parents]:
-        if (d / "intri.yml").is_file() and (d / "extri.yml").is_file():
+        if find_calibration(d, strict=d != path):
             return d
-    raise InputError(f"{path}: no intri.yml/extri.yml in this folder or any parent folder")
+    raise InputError(f"{path}: no calibration ({KINDS}) in this folder or any parent folder")
 
 
 def _read_groundtruth(path: Path, num_frames: int, dtype) -> tuple[float, torch.Tensor]:
