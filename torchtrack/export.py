@@ -1,4 +1,5 @@
-"""The track file ``DIR/track.json`` (SPEC §4.1) and ``DIR/track.bvh``.
+"""The track file ``DIR/track.json`` (SPEC §4.1) and ``DIR/track.bvh``; exports to the formats
+of other tools (SPEC §4.2, ``export_track``).
 
 ``track.json`` is always replaced atomically (written to a temporary file in the same folder,
 then renamed), so a crash or Ctrl-C leaves the last complete version. Poses are stored with
@@ -114,3 +115,26 @@ def read_track(path: str | Path) -> Track:
                      int(d.get("first_frame", 0)), float(d.get("seconds_per_frame", 0.0)), d.get("config", {}))
     except (json.JSONDecodeError, KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
         raise InputError(f"{path}: not a readable track file ({type(e).__name__}: {e})") from None
+
+
+#: Export formats (SPEC §4.2) and the default output name beside track.json.
+EXPORTS = {"bvh": "track.bvh", "trc": "track.trc", "c3d": "track.c3d", "json": "keypoints3d"}
+
+
+def export_track(track: Track, fmt: str, out: str | Path) -> Path:
+    """Write the track as ``fmt`` (bvh: y up, degrees; trc: OpenSim as Pose2Sim writes it; c3d:
+    points in metres; json: EasyMocap keypoints3d, a folder of per-frame files) to ``out``."""
+    out = Path(out)
+    if fmt == "bvh":
+        from .data.bvh import write_bvh
+        return write_bvh(out, track.model(), track.poses.double(), track.fps)
+    if fmt == "trc":
+        from .formats.trc import write_trc
+        return write_trc(out, track.joints, JOINT_NAMES, track.fps, track.first_frame)
+    if fmt == "c3d":
+        from .formats.c3d import write_c3d
+        return write_c3d(out, track.joints, JOINT_NAMES, track.fps, track.first_frame)
+    if fmt == "json":
+        from .formats.easymocap import write_keypoints3d
+        return write_keypoints3d(out, track.joints, track.first_frame)
+    raise InputError(f"--format {fmt!r}: expected one of {', '.join(EXPORTS)}")
