@@ -1,4 +1,5 @@
-"""Command line: ``torchtrack demo | synth | track | evaluate | view | experiment`` (SPEC §4).
+"""Command line: ``torchtrack demo | synth | track | evaluate | view | experiment | masks | calib | export``
+(SPEC §4).
 
 Exit codes: 0 success, 2 bad input (one line on stderr naming the file or option),
 1 internal error, 130 interrupted (what was computed is saved first).
@@ -212,7 +213,112 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="parallel processes (one PyTorch thread each)")
     p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster at ADDRESS (needs the ray package)")
     p.set_defaults(func=cmd_experiment)
+    _add_recording_commands(add, common)
     return parser
+
+
+# ---- real recordings: silhouettes from video, other tools' calibrations, exports (SPEC §3.5, §4.2)
+
+def _add_world_options(p: argparse.ArgumentParser) -> None:
+    from .formats.world import AXES, UNITS
+    p.add_argument("--unit", choices=list(UNITS), help="length unit of the calibration (default: detected from "
+                                                       "the camera distances)")
+    p.add_argument("--up", choices=list(AXES), help="the calibration world's up axis (default: detected from the "
+                                                    "cameras' up vectors); rotated to +z")
+
+
+def cmd_masks(args) -> int:
+    from .masks import MaskOptions, write_sequence
+    from .pipeline import Progress
+    options = MaskOptions(method=args.method, threshold=args.threshold, shadows=not args.no_shadows,
+                          open_px=args.open, close_px=args.close, keep=args.keep)
+    out = write_sequence(args.src, output_folder(args.out), options, args.unit, args.up, Progress("masks", 1))
+    print(out)
+    return 0
+
+
+def cmd_calib_convert(args) -> int:
+    import torch
+    from .formats import read_calibration
+    calib = read_calibration(args.file, unit=args.unit, up=args.up, dtype=torch.float64, detect=True)
+    out = output_folder(args.out)
+    calib.cameras.save(out / "intri.yml", out / "extri.yml")
+    log.info("%s (%s, %d cameras: %s) -> %s", calib.source, calib.kind, len(calib.cameras),
+             ", ".join(calib.cameras.names), out)
+    print(out / "intri.yml")
+    print(out / "extri.yml")
+    return 0
+
+
+def cmd_calib_check(args) -> int:
+    from .data.sequence import Sequence
+    from .hull import check_calibration
+    seq = Sequence.open(args.seq)
+    if args.frames < 1:
+        raise InputError(f"--frames: must be at least 1, got {args.frames}")
+    views = seq.parse_views(args.views) if args.views else seq.views
+    result = check_calibration(seq, views, args.frames)
+    print(result.table())
+    if result.culprit:
+        raise InputError(f"{seq.path}: camera {result.culprit} disagrees with the others (its silhouettes agree "
+                         f"{100 * result.agreement[views.index(result.culprit)]:.0f} % with their visual hull; "
+                         f"without it the others agree {100 * result.others.max():.0f} %): check its extrinsics")
+    if not result.passed:
+        raise InputError(f"{seq.path}: the views disagree broadly (median agreement "
+                         f"{100 * result.median_agreement:.0f} %): check the calibration's unit, axes "
+                         f"and the masks")
+    print(f"calibration consistent: every view agrees with the others' visual hull (frames {result.frames})")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from .export import EXPORTS, export_track, read_track
+    track = read_track(args.dir)
+    folder = Path(args.dir) if Path(args.dir).is_dir() else Path(args.dir).parent
+    out = export_track(track, args.format, args.out or folder / EXPORTS[args.format])
+    log.info("%d frames of %s written as %s", track.num_frames, track.sequence, args.format)
+    print(out)
+    return 0
+
+
+def _add_recording_commands(add, common: argparse.ArgumentParser) -> None:
+    from .export import EXPORTS
+    from .masks import METHODS
+    p = add("masks", help="silhouettes from videos by background subtraction; writes a native sequence")
+    p.add_argument("src", help="recording folder: videos/<view>.<ext> or images/<view>/, optional "
+                               "background/<view>.<ext>, and a calibration")
+    p.add_argument("--out", required=True, help="sequence folder to write (masks/, intri.yml, extri.yml)")
+    p.add_argument("--method", default="median", choices=METHODS,
+                   help="median (default): difference to the median background; mog2 / knn: OpenCV's models")
+    p.add_argument("--threshold", type=float, default=0.0, help="colour distance threshold of median (default: auto)")
+    p.add_argument("--no-shadows", action="store_true", help="keep shadows (no shadow suppression)")
+    p.add_argument("--open", type=int, default=3, help="opening diameter in pixels (default 3)")
+    p.add_argument("--close", type=int, default=7, help="closing diameter in pixels (default 7)")
+    p.add_argument("--keep", default="largest", choices=["largest", "all"],
+                   help="largest: the largest component and those near it (default); all: every component")
+    _add_world_options(p)
+    p.set_defaults(func=cmd_masks)
+
+    p = add("calib", help="calibrations: convert another tool's, check one against the silhouettes")
+    sub = p.add_subparsers(dest="calib_command", required=True)
+    q = sub.add_parser("convert", parents=[common], help="Pose2Sim/anipose TOML, OpenCV XML/YAML per camera or "
+                                                           "EasyMocap yml -> intri.yml/extri.yml")
+    q.add_argument("file", help="a .toml, a camera's .xml/.yml, a calib/ folder of them, or a folder holding one")
+    q.add_argument("--out", required=True)
+    _add_world_options(q)
+    q.set_defaults(func=cmd_calib_convert)
+    q = sub.add_parser("check", parents=[common], help="carve the visual hull, reproject it, name a camera that "
+                                                         "disagrees (exit 2)")
+    q.add_argument("seq")
+    q.add_argument("--views", help="views to check (default all)")
+    q.add_argument("--frames", type=int, default=5, help="frames spread over the sequence (default 5)")
+    q.set_defaults(func=cmd_calib_check)
+
+    p = add("export", help="the track as BVH, OpenSim TRC, C3D or EasyMocap keypoints3d JSON")
+    p.add_argument("dir", help="folder with track.json (or the file)")
+    p.add_argument("--format", required=True, choices=list(EXPORTS))
+    p.add_argument("--out", help="output file (json: folder); default DIR/" + ", DIR/".join(EXPORTS.values()))
+    p.set_defaults(func=cmd_export)
 
 
 def _terminate(signum, frame):

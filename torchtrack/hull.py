@@ -50,8 +50,12 @@ class HullCheck:
     frames: list
 
     @property
+    def median_agreement(self) -> float:
+        return float(np.median(self.agreement))
+
+    @property
     def passed(self) -> bool:
-        return self.culprit is None and float(np.median(self.agreement)) >= FLOOR
+        return self.culprit is None and self.median_agreement >= FLOOR
 
     def table(self) -> str:
         rows = ["| view | agreement with the others' hull | agreement of the others without it |", "|---|---|---|"]
@@ -185,5 +189,5 @@ def check_calibration(seq, views: list[str] | None = None, frames: int = 5) -> H
         log.warning("%s: the other views agree better without %s, but its silhouettes lie within their hull: "
                     "they look incomplete (an occluder?) rather than misplaced", seq.path, views[best])
     result = HullCheck(list(views), agree, others, culprit, picks)
-    log.info("calib check of %s over frames %s:\n%s", seq.path, picks, result.table())
+    log.debug("calib check of %s over frames %s:\n%s", seq.path, picks, result.table())
     return result

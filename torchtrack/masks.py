@@ -254,7 +254,7 @@ def write_sequence(src: str | Path, out: str | Path, options: MaskOptions, unit:
     if not src.is_dir():
         raise InputError(f"{src}: recording folder not found")
     sources = recording_views(src)
-    calib = read_calibration(src, unit=unit, up=up, detect=True)
+    calib = read_calibration(src, unit=unit, up=up, dtype=torch.float64, detect=True)
     cams = calib.cameras
     missing = [v for v in sources if v not in cams.names]
     if missing:

@@ -40,7 +40,8 @@ def write_c3d(path: str | Path, joints: torch.Tensor, names: list[str], fps: flo
         writer.add_frames([(points, np.zeros((0, 0), np.float32))])
     writer.set_start_frame(first_frame + 1)                     # C3D frames count from 1
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
+    with open(tmp, "wb") as f, warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)             # "no analog data": there is none
         writer.write(f)
     tmp.replace(path)
     return path
@@ -56,7 +57,7 @@ def read_c3d(path: str | Path) -> tuple[list[str], float, torch.Tensor]:
             unit = reader.get("POINT:UNITS").string_value.strip().lower()
             scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[unit]
             labels = [s.strip() for s in reader.point_labels]
-            with warnings.catch_warnings():                     # "no analog data": there is none
+            with warnings.catch_warnings():                     # as above
                 warnings.simplefilter("ignore", UserWarning)
                 frames = [points.copy() for _, points, _ in reader.read_frames()]
         except (ValueError, KeyError, AttributeError, EOFError, IndexError) as e:

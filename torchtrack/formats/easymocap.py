@@ -112,8 +112,9 @@ def write_easymocap(cams: Cameras, intri: str | Path, extri: str | Path) -> None
     for i, n in enumerate(cams.names):
         fi.write(f"K_{n}", cams.K[i].double().cpu().numpy())
         fi.write(f"dist_{n}", cams.dist[i].double().cpu().numpy().reshape(1, 5))
-        fi.write(f"H_{n}", int(cams.sizes[i, 0]))
-        fi.write(f"W_{n}", int(cams.sizes[i, 1]))
+        if int(cams.sizes[i].min()) > 0:                       # unknown sizes come from the masks
+            fi.write(f"H_{n}", int(cams.sizes[i, 0]))
+            fi.write(f"W_{n}", int(cams.sizes[i, 1]))
         R = cams.R[i].double().cpu().numpy()
         fe.write(f"R_{n}", cv2.Rodrigues(R)[0])
         fe.write(f"Rot_{n}", R)
