@@ -51,15 +51,14 @@ def read_c3d(path: str | Path) -> tuple[list[str], float, torch.Tensor]:
     """A C3D file -> point labels, rate and points (F, J, 3) in metres, NaN where invalid."""
     c3d = _c3d()
     path = Path(path)
-    with open(path, "rb") as f:
+    with open(path, "rb") as f, warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)             # as above
         try:
             reader = c3d.Reader(f)
             unit = reader.get("POINT:UNITS").string_value.strip().lower()
             scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[unit]
             labels = [s.strip() for s in reader.point_labels]
-            with warnings.catch_warnings():                     # as above
-                warnings.simplefilter("ignore", UserWarning)
-                frames = [points.copy() for _, points, _ in reader.read_frames()]
+            frames = [points.copy() for _, points, _ in reader.read_frames()]
         except (ValueError, KeyError, AttributeError, EOFError, IndexError) as e:
             raise InputError(f"{path}: not a readable C3D file ({type(e).__name__}: {e})") from None
     q = np.stack(frames)                                        # (F, J, 5): x y z residual cameras
