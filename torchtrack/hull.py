@@ -88,27 +88,29 @@ class Grid:
         return np.where(inside, flat, -1)
 
 
-def carve(cams: Cameras, masks: np.ndarray, points: np.ndarray, off_image: bool = True,
-          chunk: int = 200_000) -> np.ndarray:
+def carve(cams: Cameras, masks: np.ndarray, points: np.ndarray, off_image: bool = True) -> np.ndarray:
     """Per view, whether each point projects into its (dilated) silhouette (or off its image,
-    with ``off_image``).
+    with ``off_image``). Points already outside two views' silhouettes are in no leave-one-out
+    hull: they are not projected further and come out False.
 
     masks: (V, H, W) {0, 1};  points: (N, 3) -> (V, N) bool"""
     disk = lambda r: cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     fat = np.stack([cv2.dilate(cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, disk(CLOSE_PX)),
                                disk(DILATE_PX)) > 0 for m in masks])
     V, H, W = fat.shape
-    out = np.empty((V, len(points)), bool)
+    out = np.zeros((V, len(points)), bool)
+    misses = np.zeros(len(points), np.int8)
     for k in range(V):                      # cv2.projectPoints: OpenCV's own model, as Cameras.project
-        rvec = cv2.Rodrigues(cams.R[k].double().cpu().numpy())[0]
-        for s in range(0, len(points), chunk):
-            uv = cv2.projectPoints(points[s:s + chunk], rvec, cams.T[k].double().cpu().numpy(),
-                                   cams.K[k].double().cpu().numpy(), cams.dist[k].double().cpu().numpy())[0][:, 0]
-            u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
-            seen = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-            hit = np.full(len(u), off_image)
-            hit[seen] = fat[k, v[seen], u[seen]]
-            out[k, s:s + chunk] = hit
+        alive = np.flatnonzero(misses < 2)
+        uv = cv2.projectPoints(points[alive], cv2.Rodrigues(cams.R[k].double().cpu().numpy())[0],
+                               cams.T[k].double().cpu().numpy(), cams.K[k].double().cpu().numpy(),
+                               cams.dist[k].double().cpu().numpy())[0][:, 0]
+        u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+        seen = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        hit = np.full(len(alive), off_image)
+        hit[seen] = fat[k, v[seen], u[seen]]
+        out[k, alive] = hit
+        misses[alive] += ~hit
     return out
 
 

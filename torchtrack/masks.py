@@ -17,7 +17,7 @@ median of up to ``samples`` frames spread over it, or MOG2/KNN trained on those 
   applied without learning; frames are brightness-matched to the first background frame.
 
 Then a morphological opening (speckle) and closing (gaps), the largest 8-connected component
-with the components near it (within 5 % of its height, at least 2 % of its area: a head or a
+with the components near it (within 10 % of its height, at least 2 % of its area: a head or a
 limb cut off by an occluder or a thin neck), and holes smaller than 1 % of it filled.
 """
 from __future__ import annotations
@@ -38,7 +38,7 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".mpg", ".mpeg", ".m4v", ".wmv
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".pbm")
 METHODS = ("median", "mog2", "knn")
 FROZEN = 1e-9            # "learn nothing": OpenCV's KNN goes on learning when given exactly 0
-NEAR, PART = 0.05, 0.02   # a component within 5 % of the person's height, of 2 % of its area, is kept too
+NEAR, PART = 0.10, 0.02   # a component within 10 % of the person's height, of 2 % of its area, is kept too
 
 
 @dataclass
