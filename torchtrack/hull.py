@@ -1,8 +1,8 @@
 """Checking a calibration with the visual hull (``torchtrack calib check``, SPEC §4).
 
-For a few frames, a voxel grid around the person (the box of what all views but one see,
-found on a coarse grid around the triangulated silhouette centroids) is carved by every view's silhouette, dilated by
-``DILATE_PX`` pixels so that the hull contains the person despite pixel rounding (a voxel
+For a few frames, a voxel grid around the person (the box of the voxels inside the silhouettes
+of all views but at most one, found on a coarse grid around the triangulated silhouette
+centroids) is carved by every view's silhouette, dilated by ``DILATE_PX`` pixels so that the hull contains the person despite pixel rounding (a voxel
 projecting outside a view's image is not carved by it). For each view v the hull carved by the
 *other* views is tested against v: the **agreement** of v is the fraction of v's silhouette
 pixels whose viewing ray passes through that hull (1 for a consistent rig, since the person
@@ -11,15 +11,14 @@ the others' hulls, theirs too; what singles it out is that the others agree much
 the hull they carve without it: the camera named is the one without which the others' mean
 agreement beats that of leaving out a typical camera (the median) by ``STANDS_OUT``, and beats
 its own agreement by as much (a camera whose silhouettes are merely incomplete, say behind an
-occluder, lies within the others' hull and is not named). Masks are
-closed (``CLOSE_PX``) before carving so that thin occluders and holes, which real silhouettes
-have, do not carve the hull. The rig passes when no camera stands out and the median agreement
+occluder, lies within the others' hull and is not named). Masks are closed (``CLOSE_PX``)
+before carving so that thin occluders and holes, which real silhouettes have, do not carve
+the hull. The rig passes when no camera stands out and the median agreement
 reaches ``FLOOR``.
 """
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass
 
 import cv2
@@ -118,7 +117,10 @@ def person_grid(cams: Cameras, masks: np.ndarray) -> Grid:
     """A fine grid (``VOXEL``) over the box of the voxels inside the silhouettes of all views but
     at most one, found on a coarse grid (a cube of half-size ``HALF`` around the
     triangulated silhouette centroids)."""
-    centre = triangulate_centroid(cams, torch.from_numpy(masks)).numpy()
+    try:
+        centre = triangulate_centroid(cams, torch.from_numpy(masks)).numpy()
+    except InputError:
+        raise InputError("calib check: a frame shows the person in fewer than two views") from None
     coarse = Grid.around(centre - HALF, centre + HALF, COARSE)
     pts = coarse.points()
     votes = carve(cams, masks, pts, off_image=False).sum(0) >= len(cams) - 1

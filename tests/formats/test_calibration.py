@@ -1,6 +1,5 @@
 """Calibrations of other tools (SPEC §3.5): Pose2Sim/anipose TOML, OpenCV XML per camera,
 EasyMocap yml; unit and up-axis detection; sequences holding them; their errors."""
-import math
 import shutil
 
 import numpy as np
