@@ -124,3 +124,19 @@ def test_recording_errors(tmp_path, capsys):
     (src / "videos" / "vr99.avi").write_bytes(b"not a video")
     with pytest.raises(InputError, match="vr99.avi"):
         Frames(src / "videos" / "vr99.avi")
+
+
+def test_a_view_ending_early_is_caught_in_step(tmp_path, monkeypatch, capsys):
+    """Containers that do not tell their frame count: the views are read in step and the one
+    that ends first is named."""
+    import torchtrack.masks as masks
+    src, _ = _recording(tmp_path / "rec", {"vr03": 4, "vr05": 4, "vr13": 3})
+    init = masks.Frames.__init__
+
+    def unknown_count(self, path):
+        init(self, path)
+        self.count = -1 if self.files is None else self.count
+
+    monkeypatch.setattr(masks.Frames, "__init__", unknown_count)
+    assert main(["masks", str(src), "--out", str(tmp_path / "seq")]) == 2
+    assert "views vr13 end at frame 3 while vr03, vr05 go on" in capsys.readouterr().err
