@@ -16,14 +16,12 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from torchtrack.cli import main
 from torchtrack.data.recording import write_recording
 from torchtrack.data.sequence import Sequence
 from torchtrack.data.synth import synthesize
 from torchtrack.export import read_track
-from torchtrack.metrics import evaluate
+from torchtrack.metrics import evaluate, mask_errors
 
 
 def run(argv):
@@ -54,8 +52,7 @@ def run(argv):
         ms = 1000 * (time.perf_counter() - t0) / (args.frames * len(views))
         shutil.copy(true_dir / "groundtruth.json", seq_dir)
         found = Sequence.open(seq_dir)
-        es = np.mean([[(truth.mask(f, v) ^ found.mask(f, v)).sum() / truth.mask(f, v).sum() for v in views]
-                      for f in range(truth.num_frames)])
+        es = float(mask_errors(truth, found).mean())
         gt = track(seq_dir, "groundtruth")
         auto = track(seq_dir, "auto") if method == "median" else ("", "")
         rows.append((method, f"{100 * es:.2f}", f"{ms:.0f}", *gt, *auto))

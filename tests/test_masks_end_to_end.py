@@ -6,7 +6,6 @@ one OpenCV XML per camera, millimetres, a z-down floor frame, no image size; the
 ``calib check``."""
 import shutil
 
-import numpy as np
 import pytest
 import torch
 
@@ -18,13 +17,7 @@ from torchtrack.data.synth import synthesize
 from torchtrack.export import read_track
 from torchtrack.formats.opencv_xml import write_camera_files
 from torchtrack.formats.world import up_rotation
-from torchtrack.metrics import evaluate
-
-
-def mask_errors(truth: Sequence, found: Sequence) -> np.ndarray:
-    """E_S of the found masks against the true ones: (F, V) fractions."""
-    return np.array([[(truth.mask(f, v) ^ found.mask(f, v)).sum() / truth.mask(f, v).sum() for v in truth.views]
-                     for f in range(truth.num_frames)])
+from torchtrack.metrics import evaluate, mask_errors
 
 
 @pytest.mark.slow
@@ -40,7 +33,7 @@ def test_video_to_masks_to_track(tmp_path):
     assert main(["calib", "check", str(tmp_path / "seq"), "--frames", "2", "--quiet"]) == 0
     shutil.copy(true_dir / "groundtruth.json", tmp_path / "seq")
     truth, found = Sequence.open(true_dir), Sequence.open(tmp_path / "seq")
-    es = mask_errors(truth, found)
+    es = mask_errors(truth, found).numpy()
     print(f"\nmasks E_S against the true masks: mean {100 * es.mean():.2f} %, worst frame {100 * es.max():.2f} %")
     assert es.mean() < 0.08 and es.max() < 0.12
     ankle = {}

@@ -88,3 +88,10 @@ def evaluate(seq: Sequence, track: Track, views: list[str] | None = None, progre
         "failure_threshold_px": FAILURE_PX,
     })
     return result
+
+
+def mask_errors(reference: Sequence, found: Sequence) -> torch.Tensor:
+    """E_S of one sequence's masks against another's of the same frames and views (the
+    reference observed; e.g. masks from video against true masks): (F, V) fractions."""
+    return torch.stack([silhouette_error(found.masks(f, reference.views)[None], reference.masks(f))[0]
+                        for f in range(reference.num_frames)])
