@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from .body.model import DEFAULT_DOF_SET, DOF_SETS
+from .data.synth import BUILDS
 from .checks import InputError, output_folder
 
 log = logging.getLogger("torchtrack")
@@ -112,7 +113,7 @@ def cmd_synth(args) -> int:
     views = [v.strip() for v in args.views.split(",")] if args.views else None
     path = synthesize(args.out, motion=args.motion, views=views, frames=args.frames, noise=args.noise,
                       seed=args.seed, layout=args.layout, gait=args.gait, unit=args.unit, start=args.start,
-                      distortion=not args.no_distortion)
+                      distortion=not args.no_distortion, build=args.build)
     log.info("wrote %s", path)
     print(path)
     return 0
@@ -188,6 +189,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--motion", default="gait", help="gait (built-in) or a BVH file")
     p.add_argument("--gait", default="slow", choices=["slow", "normal", "fast"], help="preset of the built-in gait")
+    p.add_argument("--build", default="average", choices=list(BUILDS),
+                   help="body proportions (girths, leg/torso lengths) after the random perturbation (default average)")
     p.add_argument("--views", help="comma-separated, of vr03 vr05 vr07 vr13 vr16 vr17 (default all)")
     p.add_argument("--frames", type=int, default=120)
     p.add_argument("--start", type=int, default=0, help="first BVH frame used (after resampling to 30 fps)")

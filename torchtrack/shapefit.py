@@ -10,8 +10,9 @@ differences of the contour samples: a template sample keeps its place on its par
 moves along its normal. The normal equations are block-arrow shaped (frames only couple
 through ``s``); they are assembled densely ((S + K D) unknowns, D the active DOFs) and
 solved with the tracker's solver, joint limits and a Gaussian prior on ``s`` included, and
-the floor: no sole below z = 0 (background subtraction keeps the feet's shadows, which
-would otherwise stretch the legs into the floor).
+the floor: no sole below z = 0. Edgels are weighted robustly (Tukey, ``ROBUST_PX``): the
+feet's shadows and other blobs of background subtraction otherwise stretch the legs (on a
+synthetic walk with artefacts, calf +3.6 cm without, +0.6 cm with).
 Levels run coarse to fine, as in the tracker.
 
 One frame does not identify proportions (a longer thigh and a more bent knee outline the same
@@ -36,6 +37,7 @@ log = logging.getLogger(__name__)
 
 FD_STEP = 1e-2        # log-scale step of the finite differences (1 %)
 PRIOR_WEIGHT = 100.0  # the prior counts like this many unit-weight edgels at one sigma and 1 px
+ROBUST_PX = 4.0      # Tukey weights on the displacement (pixels): shadows and blobs stay out
 FLOOR_MARGIN = 0.01   # metres a sole may sink below z = 0 before the floor pushes back
 FLOOR_WEIGHT = 1e6    # per m^2: a sole 1 cm under the floor costs like 100 edgels 1 px off
 
@@ -120,6 +122,7 @@ def fit_shape(base: dict, cams: Cameras, masks: list[torch.Tensor], poses: torch
             lo, hi = model.lower[dofs], model.upper[dofs]
             for k, lin in enumerate(lins):
                 R, t, w = lin.rows[0].double(), lin.target[0].double(), lin.weight[0].double()
+                w = w * (1 - (t / ROBUST_PX) ** 2).clamp(min=0) ** 2
                 Jw, Jsw = R * w[:, None], Js[k] * w[:, None]
                 b = slice(S + k * D, S + (k + 1) * D)
                 Hpp = Jw.T @ R

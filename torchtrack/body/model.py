@@ -162,7 +162,7 @@ class DofSet:
 # Anthropometric ratios of body height H (after Drillis & Contini / Winter, "Biomechanics and
 # Motor Control of Human Movement", Fig. 4.1), and girths as fractions of H.
 _LENGTH_RATIOS = {
-    "pelvis_height": 0.245 + 0.246 + 0.039, "torso_length": 0.28, "hip_half_width": 0.052,
+    "torso_length": 0.28, "hip_half_width": 0.052,
     "shoulder_half_width": 0.105, "shoulder_drop": 0.0, "neck_to_head": 0.10,
     "upper_arm_length": 0.172, "lower_arm_length": 0.157, "hand_length": 0.09,
     "thigh_length": 0.245, "calf_length": 0.246, "ankle_to_toe": 0.085,
@@ -205,6 +205,7 @@ def default_shape(height: float = 1.75) -> dict[str, float]:
         shape[f"{part}_a"], shape[f"{part}_b"], shape[f"{part}_m"] = a * height, b * height, m
     shape["head_a"], shape["head_b"], shape["head_c"] = (r * height for r in _HEAD_RATIOS)
     shape["height"] = height
+    shape["pelvis_height"] = standing_pelvis_height(shape)
     return shape
 
 

@@ -37,8 +37,8 @@ _ARMS = ("l_upper_arm", "r_upper_arm", "l_lower_arm", "r_lower_arm", "l_hand", "
 # straight leg shows no knee): the split between thigh and calf has its own, narrow prior.
 SHAPE_PARAMETERS = (
     ShapeParameter("leg_length", (("thigh_length", 1), ("calf_length", 1)), _LEGS, 0.08, True),
-    ShapeParameter("thigh_calf_ratio", (("thigh_length", 1), ("calf_length", -1)), _LEGS, 0.04, True),
-    ShapeParameter("torso_length", (("torso_length", 1),), ("torso", "head") + _ARMS, 0.06, True),
+    ShapeParameter("thigh_calf_ratio", (("thigh_length", 1), ("calf_length", -1)), _LEGS, 0.02, True),
+    ShapeParameter("torso_length", (("torso_length", 1),), ("torso", "head") + _ARMS, 0.1, True),
     ShapeParameter("foot_length", (("ankle_to_toe", 1),), ("l_foot", "r_foot"), 0.1, True),
     ShapeParameter("hip_width", (("hip_half_width", 1),), _LEGS, 0.1, True),
     ShapeParameter("arm_length", (("upper_arm_length", 1), ("lower_arm_length", 1)), _ARMS, 0.08, True),

@@ -122,6 +122,27 @@ def perturbed_shape(rng: np.random.Generator, base: dict[str, float] | None = No
     return shape
 
 
+#: Builds unlike the average one (``synthesize(build=...)``): factors on girths (and the head)
+#: and on segment lengths, applied after the random perturbation.
+BUILDS = {
+    "average": {},
+    "slim": {"girth": 0.85},
+    "heavy": {"girth": 1.25},
+    "long-legged": {"thigh_length": 1.08, "calf_length": 1.08, "torso_length": 0.92},
+    "short-legged": {"thigh_length": 0.92, "calf_length": 0.92, "torso_length": 1.08},
+}
+
+
+def apply_build(shape: dict[str, float], build: str) -> dict[str, float]:
+    """The shape with the factors of ``BUILDS[build]``."""
+    out = dict(shape)
+    for key, factor in BUILDS[build].items():
+        for k in ([k for k in out if k.endswith(("_a", "_b", "_c"))] if key == "girth" else [key]):
+            out[k] *= factor
+    out["pelvis_height"] = standing_pelvis_height(out)
+    return out
+
+
 # ---- motion ------------------------------------------------------------------------------
 
 def _smooth(x: np.ndarray, window: int) -> np.ndarray:
@@ -169,8 +190,8 @@ def _fill_missing(joints: np.ndarray, source: str) -> np.ndarray:
     return j
 
 
-def _bvh_motion(path: Path, frames: int, start: int, fps: float, rng, unit: str | None):
-    """Poses (F, 29) and the rendered body of a BVH motion."""
+def _bvh_motion(path: Path, frames: int, start: int, fps: float, rng, unit: str | None, build: str):
+    """Poses (F, 29) and the rendered body (the BVH's lengths, of ``build``) of a BVH motion."""
     motion = read_bvh(path, unit=unit)
     joints = motion_joints(motion, fps=fps)
     available = joints.shape[0] - start
@@ -187,7 +208,7 @@ def _bvh_motion(path: Path, frames: int, start: int, fps: float, rng, unit: str 
     err = np.nanmean(np.linalg.norm(fitted - joints, axis=-1))
     logger.info("%s: fitted %d poses in %.2f s (mean joint residual %.1f mm)", path, frames,
                 time.perf_counter() - t0, 1000 * err)
-    body = BodyModel(perturbed_shape(rng, fit_model.shape, lengths=0.0), dtype=torch.float64)
+    body = BodyModel(apply_build(perturbed_shape(rng, fit_model.shape, lengths=0.0), build), dtype=torch.float64)
     low = foot_heights(body, poses).min(-1).values
     poses[:, DOF_INDEX["tz"]] -= float(low.median())          # feet on the floor
     return poses, body, f"{path.name} frames {start}-{start + frames - 1} at {fps:g} fps"
@@ -282,18 +303,20 @@ def add_noise(mask: np.ndarray, level: float, rng: np.random.Generator, shadows=
 def synthesize(out_dir: str | Path, motion: str | Path = "gait", views: list[str] | str | None = None,
                frames: int = 120, noise: float = 1.0, seed: int = 0, layout: str = "native",
                fps: float = 30.0, distortion: bool = True, gait: str = "slow", start: int = 0,
-               unit: str | None = None) -> Path:
+               unit: str | None = None, build: str = "average") -> Path:
     """Write a synthetic multi-view silhouette sequence with ground truth; returns the folder
     that ``Sequence.open`` takes.
 
     motion: 'gait' (the built-in gait of preset ``gait``: 'slow', 'normal' or 'fast') or a BVH
     file (``start``: first frame after resampling to ``fps``; ``unit``: its length unit, None
     to detect); views: names of ``VIEWS`` (None: all six); noise: artefact level (0 clean,
-    1 realistic); layout: 'native' (SPEC §3.1: OUT/masks/<view>/000000.png) or 'mobo'
+    1 realistic); build: a key of ``BUILDS``; layout: 'native' (SPEC §3.1: OUT/masks/<view>/000000.png) or 'mobo'
     (SPEC §3.2: OUT/moboBgSub/synth01/<slowWalk|fastWalk>/<view>_7/sil1NNNN.pbm, calibration
     in OUT). Deterministic given the arguments."""
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
+    if build not in BUILDS:
+        raise InputError(f"--build {build!r}: expected one of {', '.join(BUILDS)}")
     if layout not in ("native", "mobo"):
         raise InputError(f"--layout: expected 'native' or 'mobo', got {layout!r}")
     if frames < 1:
@@ -308,11 +331,11 @@ def synthesize(out_dir: str | Path, motion: str | Path = "gait", views: list[str
     if str(motion) == "gait":
         if gait not in PRESETS:
             raise InputError(f"gait preset {gait!r} unknown (expected one of {', '.join(PRESETS)})")
-        body = BodyModel(perturbed_shape(rng), dtype=torch.float64)
+        body = BodyModel(apply_build(perturbed_shape(rng), build), dtype=torch.float64)
         poses = gait_poses(frames, fps, gait, model=body, phase0=float(rng.uniform(0, 1)), dtype=torch.float64)
         source = f"built-in gait '{gait}'"
     else:
-        poses, body, source = _bvh_motion(Path(motion), frames, start, fps, rng, unit)
+        poses, body, source = _bvh_motion(Path(motion), frames, start, fps, rng, unit, build)
     n = poses.shape[0]
     joints = forward_kinematics(body, poses).joints
     logger.info("synthesizing %d frames x %d views (%s, noise %g, seed %d)", n, len(cams), source, noise, seed)
