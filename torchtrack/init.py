@@ -105,9 +105,9 @@ def leg_hypotheses(model: BodyModel, centre: torch.Tensor, heading: float = 0.0,
 
 
 class CoarseScorer:
-    """E_S of many poses at the coarsest tracking level, averaged over views.
+    """E_S of many poses at the coarsest tracking level, averaged over views, for one frame.
 
-    cams: the tracking views (full size);  masks: (V, H, W) full-size silhouettes"""
+    cams: the tracking views (full size);  masks: (V, H, W) full-size silhouettes of the frame"""
 
     def __init__(self, cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype, device):
         factor = config.levels()[0]

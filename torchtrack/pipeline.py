@@ -15,7 +15,7 @@ from .body.kinematics import forward_kinematics
 from .checks import InputError
 from .data.sequence import Sequence
 from .export import Track, write_track
-from .init import CoarseScorer, automatic, fit_body, from_groundtruth
+from .init import automatic, fit_body, from_groundtruth
 from .recovery import HealthMonitor, is_blank, recover
 from .render import render_silhouettes, silhouette_error
 from .tracker import Tracker, TrackerConfig
@@ -80,7 +80,6 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
     model, pose = start.model, start.pose
     tracker = Tracker(model, cams, config, pose[0, :3].detach().cpu())
     cams_full = cams.to(dtype=dtype, device=device)
-    scorer = CoarseScorer(cams, first, config, dtype, device)
     gen = torch.Generator().manual_seed(config.seed)
     cfg = dict(asdict(config), init=init, device=device, views=list(views), body_factors=start.body_factors)
     poses, joints, es, times, lost = [], [], [], [], []
@@ -114,7 +113,7 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
                 frame_es = silhouette_es(new, masks)
                 health = monitor.judge(float(frame_es.mean()))
                 if not health.healthy:
-                    candidate, _ = recover(tracker, scorer, pose, previous, masks)
+                    candidate, _ = recover(tracker, pose, previous, masks)
                     candidate_es = silhouette_es(candidate, masks)
                     if float(candidate_es.mean()) < float(frame_es.mean()):
                         new, frame_es = candidate, candidate_es

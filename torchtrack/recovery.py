@@ -95,12 +95,14 @@ def recovery_hypotheses(tracker: Tracker, pose: torch.Tensor, previous: torch.Te
     return tracker.model.clamp_to_limits(torch.cat(hyps))
 
 
-def recover(tracker: Tracker, scorer: CoarseScorer, pose: torch.Tensor, previous: torch.Tensor | None,
+def recover(tracker: Tracker, pose: torch.Tensor, previous: torch.Tensor | None,
             masks: torch.Tensor) -> tuple[torch.Tensor, float]:
     """The best recovery hypothesis after refinement and its E_S at the finest level.
     pose, previous: (1, 29);  masks: (V, H, W) full size -> (1, 29), E_S"""
     hyps = recovery_hypotheses(tracker, pose, previous, masks)
-    order = torch.argsort(scorer(tracker.model, hyps))[:REFINE]
+    model = tracker.model
+    scorer = CoarseScorer(tracker.cams, masks, tracker.config, model.dtype, model.device)
+    order = torch.argsort(scorer(model, hyps))[:REFINE]
     fitted, _ = tracker.fit(hyps[order], masks)
     es = tracker.score(fitted, masks)
     i = int(torch.argmin(es))

@@ -1,0 +1,76 @@
+"""Frame health and recovery after loss (torchtrack.recovery) in the tracking loop."""
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from torchtrack.body.fit import pose_from_joints, shape_from_joints
+from torchtrack.body.kinematics import forward_kinematics
+from torchtrack.body.model import DOF_INDEX, BodyModel
+from torchtrack.render import render_silhouettes
+from torchtrack.data.sequence import Sequence
+from torchtrack.data.synth import synthesize
+from torchtrack.metrics import ankle_errors
+from torchtrack.pipeline import track_sequence
+from torchtrack.recovery import JUMP, HealthMonitor, is_blank
+from torchtrack.tracker import TrackerConfig
+
+VIEWS = ["vr03", "vr05", "vr13"]
+
+
+def test_health_judges_jumps_against_the_recent_healthy_median():
+    monitor = HealthMonitor()
+    for es in (0.30, 0.32, 0.31):
+        h = monitor.judge(es)
+        assert h.healthy
+        monitor.accept(h)
+    assert monitor.judge(0.31 * (JUMP - 0.05)).healthy
+    bad = monitor.judge(0.31 * (JUMP + 0.05))
+    assert not bad.healthy and bad.ratio > JUMP
+    monitor.accept(bad)                       # an unhealthy frame does not move the reference
+    assert monitor.recent == [0.30, 0.32, 0.31]
+
+
+def test_blank_frames():
+    masks = torch.zeros(3, 40, 50)
+    assert is_blank(masks)
+    masks[0, 10:30, 10:30] = 1
+    assert is_blank(masks)                    # one view alone does not make a subject
+    masks[1, 10:30, 10:30] = 1
+    assert not is_blank(masks)
+
+
+@pytest.fixture(scope="module")
+def gap(tmp_path_factory):
+    """A walk whose frames 8-27 are blank in every view (the subject left, or the cameras), and
+    which comes back 0.4 m to its left: frames 28-44 are the model re-rendered from the
+    ground truth moved by 0.4 m along y, further than the tracker's search reaches."""
+    path = synthesize(tmp_path_factory.mktemp("gap"), frames=45, views=VIEWS, noise=0.5, seed=2)
+    seq = Sequence.open(path)
+    model = BodyModel(shape_from_joints(seq.groundtruth), dtype=torch.float64)
+    back = pose_from_joints(model, seq.groundtruth[28:].double())
+    back[:, DOF_INDEX["ty"]] += 0.4
+    sil = render_silhouettes(model, back, seq.cameras.select(VIEWS).to(dtype=torch.float64), list(range(14)))
+    for i, v in enumerate(VIEWS):
+        folder = path / "masks" / v
+        blank = np.zeros_like(cv2.imread(str(folder / "000000.png"), cv2.IMREAD_GRAYSCALE))
+        for f in range(8, 28):
+            cv2.imwrite(str(folder / f"{f:06d}.png"), blank)
+        for k, f in enumerate(range(28, 45)):
+            cv2.imwrite(str(folder / f"{f:06d}.png"), sil[k, i].numpy() * 255)
+    gt = json.loads((path / "groundtruth.json").read_text())
+    gt["joints3d"] = gt["joints3d"][:28] + forward_kinematics(model, back).joints.tolist()
+    (path / "groundtruth.json").write_text(json.dumps(gt))
+    return Sequence.open(path)
+
+
+def test_the_subject_is_found_again_after_20_blank_frames(gap):
+    track = track_sequence(gap, VIEWS, TrackerConfig(), init="groundtruth")
+    assert set(range(8, 28)) <= set(track.lost)
+    err = ankle_errors(gap.cameras.select(VIEWS).to(dtype=torch.float64), track.joints, gap.groundtruth.double())
+    per_frame = err.nanmean(dim=(1, 2))
+    assert float(per_frame[:8].max()) < 5
+    assert float(per_frame[38:].max()) < 5, per_frame[28:].tolist()   # within 10 frames of reappearing
+    assert not set(range(38, 45)) & set(track.lost)
