@@ -30,7 +30,7 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                    help="resolution of the finest level relative to the images (default 1: full size, then 1/2)")
     p.add_argument("--no-ambiguity", action="store_true", help="switch off ambiguous-edge de-weighting (§4.4)")
     p.add_argument("--dof", default=DEFAULT_DOF_SET, choices=DOF_SETS,
-                   help=f"walk: the paper's 7 DOFs; gait: walk + hip ab/adduction; legs: gait + hip rotation, ankles "
+                   help=f"walk: the paper's 7 DOFs; gait: walk + hip ab/adduction and rotation; legs: gait + ankles "
                         f"and feet; full: 29 DOFs, 14 parts (default {DEFAULT_DOF_SET})")
     p.add_argument("--residual", default="line", choices=["line", "point"],
                    help="line: distance along the normal (default); point: the paper's two rows per edgel")

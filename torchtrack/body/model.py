@@ -116,7 +116,7 @@ JOINT_PART = {
 
 
 DEFAULT_DOF_SET = "gait"
-DOF_SETS = ("walk", "gait", "gaitrot", "legs", "full")
+DOF_SETS = ("walk", "gait", "legs", "full")
 
 
 @dataclass(frozen=True)
@@ -125,8 +125,9 @@ class DofSet:
 
     ``walk`` is the paper's 7-DOF model of §6 (translation, hip and knee flexion) with its six
     components (torso, head, thighs, calves). ``gait`` (the default) adds hip ab/adduction,
-    which walks that place the feet off straight lines need (9 DOFs, the same six parts);
-    ``legs`` adds hip rotation and the ankles with the feet to ``gait`` (13 DOFs, 8 parts);
+    which walks that place the feet off straight lines need, and hip rotation, which turned-out
+    feet and raised knees need (11 DOFs, the same six parts); ``legs`` adds the ankles with the
+    feet to ``gait`` (13 DOFs, 8 parts);
     ``full`` frees every DOF and uses all 14 parts.
     """
     name: str
@@ -148,12 +149,10 @@ class DofSet:
         if name == "walk":
             return DofSet("walk", walk, six)
         if name == "gait":
-            return DofSet("gait", walk + ("l_hip_abd", "r_hip_abd"), six)
-        if name == "gaitrot":
-            return DofSet("gaitrot", walk + ("l_hip_abd", "r_hip_abd", "l_hip_rot", "r_hip_rot"), six)
+            return DofSet("gait", walk + ("l_hip_abd", "r_hip_abd", "l_hip_rot", "r_hip_rot"), six)
         if name == "legs":
-            return DofSet("legs", walk + ("l_hip_abd", "r_hip_abd", "l_hip_rot", "r_hip_rot", "l_ankle_flex",
-                                          "r_ankle_flex"), six + ("l_foot", "r_foot"))
+            gait = DofSet.named("gait")
+            return DofSet("legs", gait.dofs + ("l_ankle_flex", "r_ankle_flex"), six + ("l_foot", "r_foot"))
         if name == "full":
             return DofSet("full", tuple(DOF_NAMES), tuple(PART_NAMES))
         raise ValueError(f"unknown DOF set {name!r} (expected one of {', '.join(DOF_SETS)})")
