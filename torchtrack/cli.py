@@ -13,7 +13,7 @@ import signal
 import sys
 from pathlib import Path
 
-from .body.model import DEFAULT_DOF_SET, DOF_SETS
+from .body.model import DOF_SETS
 from .data.synth import BUILDS
 from .checks import InputError, output_folder
 
@@ -29,9 +29,10 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--finest", type=float, default=1.0,
                    help="resolution of the finest level relative to the images (default 1: full size, then 1/2)")
     p.add_argument("--no-ambiguity", action="store_true", help="switch off ambiguous-edge de-weighting (§4.4)")
-    p.add_argument("--dof", default=DEFAULT_DOF_SET, choices=DOF_SETS,
-                   help=f"walk: the paper's 7 DOFs; gait: walk + hip ab/adduction and rotation; legs: gait + ankles "
-                        f"and feet; full: 29 DOFs, 14 parts (default {DEFAULT_DOF_SET})")
+    p.add_argument("--dof", default="auto", choices=("auto",) + DOF_SETS,
+                   help="walk: the paper's 7 DOFs; gait: walk + hip ab/adduction; gait_rot: gait + hip rotation; "
+                        "legs: gait_rot + ankles and feet; full: 29 DOFs, 14 parts; auto (default): gait_rot with "
+                        "3 views or more, gait with 2")
     p.add_argument("--residual", default="line", choices=["line", "point"],
                    help="line: distance along the normal (default); point: the paper's two rows per edgel")
     p.add_argument("--hypotheses", type=int, default=1, help="poses fitted in parallel per frame, best E_S kept")

@@ -113,7 +113,7 @@ class CoarseScorer:
         factor = config.levels()[0]
         self.masks = mask_pyramid(masks, [factor])[0].to(device) > 0.5
         self.cams = cams.scaled(factor).to(dtype=dtype, device=device)
-        self.parts = DofSet.named(config.dof).part_indices
+        self.parts = DofSet.named(config.resolved(len(cams)).dof).part_indices
 
     def __call__(self, model: BodyModel, poses: torch.Tensor) -> torch.Tensor:
         """poses: (B, 29) -> (B,)"""

@@ -58,11 +58,13 @@ def parse_frames(text: str | None, num_frames: int) -> range:
 def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init: str = "auto",
                    frames: range | None = None, device: str = "cpu", out_dir: str | Path | None = None,
                    save_every: int = 25, fit_body_dimensions: bool = True) -> Track:
-    """Track ``frames`` of the sequence in ``views``; with ``out_dir``, ``track.json`` is
+    """Track ``frames`` of the sequence in ``views`` (``config.dof`` "auto": the set of
+    ``default_dof_set`` for that many views); with ``out_dir``, ``track.json`` is
     rewritten every ``save_every`` frames and on any exit (Ctrl-C included), ``track.bvh``
     at the end. ``fit_body_dimensions``: with ``init="auto"``, fit the body's segment lengths
     to the first frames' silhouettes (``init.fit_body``); ground truth gives them otherwise."""
     frames = frames if frames is not None else range(seq.num_frames)
+    config = config.resolved(len(views))
     dtype = torch.float32
     cams = seq.cameras.select(views)
     first = seq.masks(frames[0], views)

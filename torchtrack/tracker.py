@@ -8,7 +8,7 @@ one damped Gauss-Newton step on the active DOFs with joint-limit penalties.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from .body.kinematics import directional_jacobian, forward_kinematics
-from .body.model import DEFAULT_DOF_SET, DOF_INDEX, DOF_NAMES, BodyModel, DofSet
+from .body.model import DOF_INDEX, DOF_NAMES, BodyModel, DofSet, default_dof_set
 from .camera import Cameras
 from .contour import ContourTemplate, Contours, occluding_contours
 from .edges import ambiguity_weights, search_edges
@@ -40,7 +40,8 @@ class TrackerConfig:
     where they cross (dev_walk1: 15 swapped frames against none). ``spacing``: pixels between
     contour samples at each level (2 at full size costs what 1 at half size does);
     residual: "line" (one row per sample, along the normal) or "point" (the paper's two rows
-    per sample, eq. 9);  hypotheses: poses fitted in parallel each frame, the best E_S kept:
+    per sample, eq. 9);  dof: a DOF set of ``body.model.DofSet`` or "auto" (``default_dof_set``
+    for the number of views);  hypotheses: poses fitted in parallel each frame, the best E_S kept:
     1 the previous pose (the paper), 2 also the constant-velocity prediction, 3 also the legs
     swapped, more add random perturbations (``Tracker.hypotheses``).
     """
@@ -50,12 +51,16 @@ class TrackerConfig:
     window: int = 8
     ambiguity: bool = True
     residual: str = "line"
-    dof: str = DEFAULT_DOF_SET
+    dof: str = "auto"
     hypotheses: int = 1
     spacing: float = 2.0
     damping: float = 1e-2
     limit_stiffness: float = 10.0
     seed: int = 0
+
+    def resolved(self, views: int) -> "TrackerConfig":
+        """This config with ``dof`` "auto" replaced by the default set for ``views`` views."""
+        return replace(self, dof=default_dof_set(views)) if self.dof == "auto" else self
 
     def levels(self) -> list[float]:
         """Pyramid factors, coarse to fine (``finest`` must be 1, 1/2, 1/4, ...)."""
@@ -127,9 +132,9 @@ class Tracker:
 
     def __init__(self, model: BodyModel, cams: Cameras, config: TrackerConfig, reference: torch.Tensor):
         """reference: (3,) a world point near the subject; sets the sample spacing in pixels."""
-        self.model, self.config = model, config
+        self.model, self.config = model, config.resolved(len(cams))
         self.cams = cams.to(dtype=model.dtype, device=model.device)
-        self.dofset = DofSet.named(config.dof)
+        self.dofset = DofSet.named(self.config.dof)
         self.dofs = torch.tensor(self.dofset.indices, device=model.device)
         self.parts = self.dofset.part_indices
         px_per_m = pixels_per_metre(self.cams, reference)

@@ -116,7 +116,15 @@ JOINT_PART = {
 
 
 DEFAULT_DOF_SET = "gait"
-DOF_SETS = ("walk", "gait", "legs", "full")
+DOF_SETS = ("walk", "gait", "gait_rot", "legs", "full")
+
+
+def default_dof_set(views: int) -> str:
+    """The DOF set tracked by default with this many views: ``gait_rot`` from three views on
+    (dev_cmu131, ground-truth init, 4 views: 8.97 -> 3.83 px; dev_walk1 2.7 -> 1.9 px), ``gait``
+    with two, where the hip rotation is unconstrained and the legs swapped (dev_walk1, 2 views:
+    3.1 -> 16.1 px, 44 swapped frames)."""
+    return "gait_rot" if views >= 3 else "gait"
 
 
 @dataclass(frozen=True)
@@ -124,10 +132,11 @@ class DofSet:
     """The degrees of freedom that are optimized, and the parts that are fitted.
 
     ``walk`` is the paper's 7-DOF model of §6 (translation, hip and knee flexion) with its six
-    components (torso, head, thighs, calves). ``gait`` (the default) adds hip ab/adduction,
-    which walks that place the feet off straight lines need, and hip rotation, which turned-out
-    feet and raised knees need (11 DOFs, the same six parts); ``legs`` adds the ankles with the
-    feet to ``gait`` (13 DOFs, 8 parts);
+    components (torso, head, thighs, calves). ``gait`` adds hip ab/adduction, which walks that
+    place the feet off straight lines need (9 DOFs, the same six parts); ``gait_rot`` adds hip
+    rotation, which turned-out feet and raised knees need, but which two views do not
+    constrain (11 DOFs; ``default_dof_set`` picks it for three views or more); ``legs`` adds the
+    ankles with the feet to ``gait_rot`` (13 DOFs, 8 parts);
     ``full`` frees every DOF and uses all 14 parts.
     """
     name: str
@@ -149,9 +158,11 @@ class DofSet:
         if name == "walk":
             return DofSet("walk", walk, six)
         if name == "gait":
-            return DofSet("gait", walk + ("l_hip_abd", "r_hip_abd", "l_hip_rot", "r_hip_rot"), six)
+            return DofSet("gait", walk + ("l_hip_abd", "r_hip_abd"), six)
+        if name == "gait_rot":
+            return DofSet("gait_rot", walk + ("l_hip_abd", "r_hip_abd", "l_hip_rot", "r_hip_rot"), six)
         if name == "legs":
-            gait = DofSet.named("gait")
+            gait = DofSet.named("gait_rot")
             return DofSet("legs", gait.dofs + ("l_ankle_flex", "r_ankle_flex"), six + ("l_foot", "r_foot"))
         if name == "full":
             return DofSet("full", tuple(DOF_NAMES), tuple(PART_NAMES))
