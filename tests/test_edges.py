@@ -1,7 +1,7 @@
 """Edge search along normals and ambiguity weights (paper §4.1, §4.4)."""
 import torch
 
-from torchtrack.edges import ambiguity_weights, point_segment_distance2, search_edges
+from torchtrack.edges import ambiguity_weights, point_segment_distance2, sample_chunks, search_edges
 
 
 def _step_mask(edge_col: float, H=40, W=60):
@@ -81,3 +81,34 @@ def test_ambiguity_weight_is_the_papers_formula():
     assert float(ambiguity_weights(edgels, disp, torch.tensor([1, 1]), seg_a, seg_b, seg_part, valid, 5.0)[0, 0, 0]) == 1
     assert float(ambiguity_weights(edgels, disp, torch.tensor([0, 0]), seg_a, seg_b, seg_part,
                                    torch.tensor([[[False, True]]]), 8.0)[0, 0, 0]) == 1
+
+
+def _dense_ambiguity(edgels, disp, sample_part, seg_a, seg_b, seg_part, seg_valid, reach):
+    """The weights by every point-segment distance (the reference for the culled version)."""
+    d2 = point_segment_distance2(edgels[..., :, None, :], seg_a[..., None, :, :], seg_b[..., None, :, :])
+    other = (sample_part[:, None] != seg_part[None, :]) & seg_valid[..., None, :]
+    d_b = d2.masked_fill(~other, float("inf")).min(-1).values.sqrt()
+    w = d_b / (2 * (disp.abs() + d_b)).clamp(min=1e-9)
+    return torch.where(d_b <= reach, w, torch.ones_like(w))
+
+
+def test_culled_ambiguity_equals_all_pairs():
+    g = torch.Generator().manual_seed(3)
+    B, V, N, S = 5, 3, 70, 12
+    sample_part = torch.arange(N) // 12                                  # runs of one part, like a template
+    seg_part = torch.randint(0, 6, (S,), generator=g)
+    # clustered so that many edgels are within reach of some segments and many are not
+    edgels = torch.rand(B, V, N, 2, generator=g, dtype=torch.float64) * 60
+    seg_a = torch.rand(B, V, S, 2, generator=g, dtype=torch.float64) * 60
+    seg_b = seg_a + torch.randn(B, V, S, 2, generator=g, dtype=torch.float64) * 10
+    disp = torch.randn(B, V, N, generator=g, dtype=torch.float64) * 3
+    valid = torch.rand(B, V, S, generator=g) > 0.2
+    edgels[0, 0, 5] = float("nan")                                       # an invalid sample
+    args = (edgels, disp, sample_part, seg_a, seg_b, seg_part, valid, 8.0)
+    ref = _dense_ambiguity(*args)
+    assert 0.2 < float((ref < 1).double().mean()) < 0.9                  # both cases occur
+    for length in (1, 5, 16):
+        chunks = sample_chunks(sample_part, length)
+        assert sorted(chunks[chunks >= 0].tolist()) == list(range(N))
+        assert all(len(set(sample_part[c[c >= 0]].tolist())) == 1 for c in chunks)
+        assert torch.allclose(ambiguity_weights(*args, chunks=chunks), ref, atol=1e-12)

@@ -20,35 +20,35 @@ def search_edges(masks: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor, w
                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """Signed distance along the normal to the nearest silhouette edge.
 
+    The centre is looked up first; the ``window`` steps are then sampled on the side the
+    search runs to only (half the lookups of sampling ``-w .. w``, the same answer).
+
     masks: (V, H, W) float in [0, 1];  uv, normals: (B, V, N, 2) pixels / unit vectors
     -> displacement (B, V, N) in pixels (positive = outwards), found (B, V, N) bool
     """
     B, V, N, _ = uv.shape
     H, W = masks.shape[-2:]
-    k = torch.arange(-window, window + 1, dtype=uv.dtype, device=uv.device)
+    m = masks[:, None].to(uv.dtype)
     centre = normalize_pixel_coordinates(uv, H, W)                       # the map is affine:
     step = normalize_pixel_coordinates(uv + normals, H, W) - centre      # normalize p + k n term by term
-    grid = centre.transpose(0, 1)[..., None, :] + k[:, None] * step.transpose(0, 1)[..., None, :]
-    grid = grid.reshape(V, B * N, len(k), 2)                             # (V, B*N, K, 2)
-    vals = F.grid_sample(masks[:, None].to(uv.dtype), grid, mode="bilinear", padding_mode="zeros",
-                         align_corners=True)[:, 0]                        # (V, B*N, K)
-    vals = vals.reshape(V, B, N, -1).transpose(0, 1)                     # (B, V, N, K)
-    fg = vals >= 0.5
-    inside = fg[..., window]
-    outward = ~fg[..., window + 1:]                                      # first bg after the centre
-    inward = fg[..., :window].flip(-1)                                   # first fg before the centre
-    hit = torch.where(inside[..., None], outward, inward)               # (B, V, N, w)
+    centre = centre.transpose(0, 1).reshape(V, B * N, 1, 2)
+    step = step.transpose(0, 1).reshape(V, B * N, 1, 2)
+    sample = lambda grid: F.grid_sample(m, grid, mode="bilinear", padding_mode="zeros", align_corners=True)[:, 0]
+    v0 = sample(centre)[..., 0]                                          # (V, B*N)
+    inside = v0 >= 0.5
+    sign = torch.where(inside, 1.0, -1.0).to(uv.dtype)                   # outwards from inside, else inwards
+    k = torch.arange(1, window + 1, dtype=uv.dtype, device=uv.device)
+    vals = sample(centre + (sign[:, :, None, None] * k[:, None]) * step)  # (V, B*N, w) at offsets sign * k
+    hit = (vals >= 0.5) != inside[..., None]                             # beyond the edge
     found = hit.any(-1)
-    step = hit.to(torch.int8).argmax(-1)                                 # 0-based: offset step + 1
-    sign = torch.where(inside, 1, -1)
-    o2 = sign * (step + 1)                                               # first offset beyond the edge
-    o1 = o2 - sign                                                       # last offset on p's side
-    v1 = vals.gather(-1, (o1 + window)[..., None].long())[..., 0]
-    v2 = vals.gather(-1, (o2 + window)[..., None].long())[..., 0]
+    j = hit.to(torch.int8).argmax(-1)                                    # first offset beyond: sign * (j + 1)
+    v2 = vals.gather(-1, j[..., None].long())[..., 0]
+    v1 = torch.where(j == 0, v0, vals.gather(-1, (j - 1).clamp(min=0)[..., None].long())[..., 0])  # last on p's side
     denom = v1 - v2                                                      # nonzero where found
     frac = ((v1 - 0.5) / torch.where(denom.abs() < 1e-6, torch.full_like(denom, 1e-6), denom)).clamp(0, 1)
-    disp = o1.to(uv.dtype) + sign.to(uv.dtype) * frac
-    return torch.where(found, disp, torch.zeros_like(disp)), found
+    disp = torch.where(found, sign * (j.to(uv.dtype) + frac), torch.zeros_like(frac))
+    back = lambda x: x.reshape(V, B, N).transpose(0, 1)
+    return back(disp), back(found)
 
 
 def point_segment_distance2(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -60,22 +60,54 @@ def point_segment_distance2(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -
     return dx * dx + dy * dy
 
 
+def sample_chunks(sample_part: torch.Tensor, length: int = 16) -> torch.Tensor:
+    """Runs of at most ``length`` consecutive samples of one part (neighbours along a contour,
+    so a chunk's edgels cover a small box): (C, length) sample indices, -1 padding.
+
+    sample_part: (N,)"""
+    part = sample_part.tolist()
+    chunks, start = [], 0
+    for i in range(1, len(part) + 1):
+        if i == len(part) or part[i] != part[start] or i - start == length:
+            chunks.append(list(range(start, i)) + [-1] * (length - (i - start)))
+            start = i
+    return torch.tensor(chunks, dtype=torch.long, device=sample_part.device).reshape(-1, length)
+
+
 def ambiguity_weights(edgels: torch.Tensor, disp: torch.Tensor, sample_part: torch.Tensor,
                       seg_a: torch.Tensor, seg_b: torch.Tensor, seg_part: torch.Tensor, seg_valid: torch.Tensor,
-                      reach: float) -> torch.Tensor:
+                      reach: float, chunks: torch.Tensor | None = None) -> torch.Tensor:
     """Weights of found edgels given the predicted edges of the *other* parts (§4.4).
 
     An edgel at distance d_a = |disp| from its own part's edge and d_b from the nearest
     predicted edge of another part, with d_b <= reach, is ambiguous and weighs
     d_b / (2 (d_a + d_b)); other edgels weigh 1.
 
+    Bounding-box culling, exact: a segment can be within ``reach`` of an edgel only if its
+    box grown by ``reach`` meets the box of the edgel's chunk (``sample_chunks``, hoisted by
+    the caller or built here), so distances are computed for those (chunk, segment) pairs only.
+
     edgels: (B, V, N, 2);  disp: (B, V, N);  sample_part: (N,);  seg_a, seg_b: (B, V, S, 2)
-    segment ends;  seg_part: (S,);  seg_valid: (B, V, S)  ->  (B, V, N)
+    segment ends;  seg_part: (S,);  seg_valid: (B, V, S);  chunks: (C, L)  ->  (B, V, N)
     """
-    dist2 = point_segment_distance2(edgels[..., :, None, :], seg_a[..., None, :, :], seg_b[..., None, :, :])
-    other = (sample_part[:, None] != seg_part[None, :])                  # (N, S)
-    dist2 = dist2.masked_fill(~(other & seg_valid[..., None, :]), float("inf"))
-    d_b = dist2.min(-1).values.sqrt()
+    B, V, N, _ = edgels.shape
+    chunks = sample_chunks(sample_part) if chunks is None else chunks
+    real = chunks >= 0                                                   # (C, L)
+    pts = edgels[:, :, chunks.clamp(min=0)]                              # (B, V, C, L, 2)
+    usable = real[..., None] & torch.isfinite(pts)
+    lo = torch.where(usable, pts, torch.inf).amin(3)                     # chunk boxes (B, V, C, 2)
+    hi = torch.where(usable, pts, -torch.inf).amax(3)
+    seg_lo, seg_hi = torch.minimum(seg_a, seg_b) - reach, torch.maximum(seg_a, seg_b) + reach  # (B, V, S, 2)
+    near = ((lo[:, :, :, None] <= seg_hi[:, :, None]) & (hi[:, :, :, None] >= seg_lo[:, :, None])).all(-1)
+    near = near & (sample_part[chunks[:, 0]][:, None] != seg_part[None, :]) & seg_valid[:, :, None, :]
+    b, v, c, s = near.nonzero(as_tuple=True)                             # M candidate pairs
+    d2 = point_segment_distance2(pts[b, v, c], seg_a[b, v, s][:, None], seg_b[b, v, s][:, None])  # (M, L)
+    idx = chunks[c]                                                      # (M, L)
+    keep = idx >= 0
+    flat = ((b * V + v)[:, None] * N + idx)[keep]
+    nearest = torch.full((B * V * N,), torch.inf, dtype=edgels.dtype, device=edgels.device)
+    nearest = nearest.scatter_reduce(0, flat, d2[keep], "amin").reshape(B, V, N)
+    d_b = nearest.sqrt()
     d_a = disp.abs()
     w = d_b / (2 * (d_a + d_b)).clamp(min=1e-9)
     return torch.where(d_b <= reach, w, torch.ones_like(w))
