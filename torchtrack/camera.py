@@ -18,6 +18,18 @@ import torch
 from .checks import InputError
 
 
+def matvec(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``M @ x`` for small matrices, broadcast: M (..., R, C), x (..., C) -> (..., R).
+    One product and one sum: torch's batched matmul on millions of 2x2/3x3 matrices, after
+    broadcasting copies, was the largest cost of the contour step."""
+    return (M * x[..., None, :]).sum(-1)
+
+
+def matmul_small(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+    """``A @ B`` for small matrices, broadcast: A (..., R, K), B (..., K, C) -> (..., R, C)."""
+    return (A[..., :, :, None] * B[..., None, :, :]).sum(-2)
+
+
 def distort(xy: torch.Tensor, dist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """OpenCV's radial-tangential distortion of normalized points and its Jacobian.
 
@@ -92,18 +104,18 @@ class Cameras:
         if points.dim() < 3 or points.shape[-3] not in (1, len(self)) or points.shape[-1] != 3:
             raise ValueError(f"points: expected shape (..., {len(self)} or 1, N, 3), got {tuple(points.shape)}")
         R, T = self.R[:, None], self.T[:, None]                                # (V, 1, 3, 3), (V, 1, 3)
-        xc = (R @ points[..., None])[..., 0] + T                               # (..., V, N, 3)
+        xc = matvec(R, points) + T                               # (..., V, N, 3)
         z = xc[..., 2].clamp(min=1e-3)
         xy = xc[..., :2] / z[..., None]
         xyd, Jd = distort(xy, self.dist)
         K = self.K[:, None]                                                    # (V, 1, 3, 3)
-        uv = (K[..., :2, :2] @ xyd[..., None])[..., 0] + K[..., :2, 2]
+        uv = matvec(K[..., :2, :2], xyd) + K[..., :2, 2]
         if not jacobian:
             return uv
         inv = (1 / z)[..., None]
         r0, r1, r2 = R[..., 0, :], R[..., 1, :], R[..., 2, :]                  # rows, (V, 1, 3)
         JnR = torch.stack([(r0 - xy[..., :1] * r2) * inv, (r1 - xy[..., 1:] * r2) * inv], -2)  # d(xy)/dX
-        return uv, (K[..., :2, :2] @ Jd) @ JnR
+        return uv, matmul_small(matmul_small(K[..., :2, :2], Jd), JnR)
 
     def project_known(self, points: torch.Tensor) -> torch.Tensor:
         """Project points that may be unknown: (F, M, 3) world, NaN where unknown

@@ -26,7 +26,7 @@ import torch
 
 from .body.kinematics import Kinematics
 from .body.model import PART_INDEX, BodyModel
-from .camera import Cameras
+from .camera import Cameras, matvec
 
 GEN0, GEN1, RIM0, RIM1, ELLIPSOID = range(5)
 
@@ -109,6 +109,19 @@ class ContourTemplate:
         return ContourTemplate(torch.tensor(part), torch.tensor(kind), torch.tensor(u, dtype=torch.float64),
                                torch.tensor(segs, dtype=torch.long).reshape(-1, 2))
 
+    @staticmethod
+    def joined(inner: "ContourTemplate", outer: "ContourTemplate") -> tuple["ContourTemplate", slice]:
+        """One template that evaluates two in a single ``occluding_contours`` call: outer's
+        frusta, all of inner, outer's ellipsoids (frusta stay first, inner stays contiguous).
+
+        -> the template (its segments are outer's, renumbered) and the slice of inner's samples"""
+        n_in, n_fr = len(inner.part), outer.num_frusta
+        cat = lambda name: torch.cat([getattr(outer, name)[:n_fr], getattr(inner, name), getattr(outer, name)[n_fr:]])
+        where = torch.arange(len(outer.part), device=outer.part.device)
+        where = torch.where(where < n_fr, where, where + n_in)
+        joined = ContourTemplate(cat("part"), cat("kind"), cat("u"), where[outer.segments])
+        return joined, slice(n_fr, n_fr + n_in)
+
 
 @dataclass
 class Contours:
@@ -123,6 +136,11 @@ class Contours:
     normals: torch.Tensor
     jac: torch.Tensor
     valid: torch.Tensor
+
+    def subset(self, samples: slice) -> "Contours":
+        """The contours of a slice of the samples (views, no copies)."""
+        sub = lambda x: None if x is None else x[:, :, samples]
+        return Contours(sub(self.points), sub(self.uv), sub(self.normals), sub(self.jac), sub(self.valid))
 
 
 
@@ -215,15 +233,15 @@ def occluding_contours(model: BodyModel, kin: Kinematics, cams: Cameras, tpl: Co
     local, tangent, axis, valid = (torch.cat(x, dim=2) for x in zip(*pieces))
     F = kin.frames[:, None, part]                                         # (B, 1, N, 4, 4)
     Rf, of = F[..., :3, :3], F[..., :3, 3]
-    world = (Rf @ local[..., None])[..., 0] + of
-    depth = ((cams.R[:, None] @ world[..., None])[..., 0] + cams.T[:, None])[..., 2]
+    world = matvec(Rf, local) + of
+    depth = matvec(cams.R[:, None, 2:], world)[..., 0] + cams.T[:, None, 2]
     valid = valid & (depth > 1e-2)                                        # in front of the camera
     if not normals:
         return Contours(world, cams.project(world), None, None, valid)
     uv, J = cams.project(world, jacobian=True)
     # image tangent and radial (axis -> point) directions through the projection Jacobian
-    t_img = (J @ (Rf @ tangent[..., None]))[..., 0]
-    radial = (J @ (Rf @ (local - axis)[..., None]))[..., 0]
+    t_img = matvec(J, matvec(Rf, tangent))
+    radial = matvec(J, matvec(Rf, local - axis))
     nrm = torch.stack([-t_img[..., 1], t_img[..., 0]], -1)
     nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp(min=1e-12)
     nrm = torch.where((radial * nrm).sum(-1, keepdim=True) < 0, -nrm, nrm)

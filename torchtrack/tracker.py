@@ -19,7 +19,7 @@ from .body.kinematics import directional_jacobian, forward_kinematics
 from .body.model import DEFAULT_DOF_SET, DOF_INDEX, DOF_NAMES, BodyModel, DofSet
 from .camera import Cameras
 from .contour import ContourTemplate, occluding_contours
-from .edges import ambiguity_weights, search_edges
+from .edges import ambiguity_weights, sample_chunks, search_edges
 from .render import render_silhouettes, silhouette_error
 from .solver import compute_delta, limit_penalty, normal_equations
 
@@ -62,10 +62,17 @@ class TrackerConfig:
 
 @dataclass
 class _Level:
-    """One pyramid level: its cameras and contour samples."""
+    """One pyramid level: its cameras and contour samples, and what each step reuses.
+
+    both: the samples and the predicted-edge polylines in one template (one contour call per
+    step);  inner: where the samples sit in it;  chunks: (C, L) sample runs for the
+    ambiguity culling (``edges.sample_chunks``)"""
     factor: float
     cams: Cameras
     samples: ContourTemplate
+    both: ContourTemplate = None
+    inner: slice = None
+    chunks: torch.Tensor = None
 
 
 def pixels_per_metre(cams: Cameras, reference: torch.Tensor) -> float:
@@ -114,15 +121,15 @@ class Tracker:
         self.dofs = torch.tensor(self.dofset.indices, device=model.device)
         self.parts = self.dofset.part_indices
         px_per_m = pixels_per_metre(self.cams, reference)
+        # the predicted edges of every part, for the ambiguity test (the same at every level)
+        self.edges = ContourTemplate.polylines(model, self.parts).to(model.device, model.dtype)
+        self.edge_part = self.edges.part[self.edges.segments[:, 0]]
         self.levels = []
         for f in config.levels():
             samples = ContourTemplate.build(model, self.parts, px_per_m * f, config.spacing).to(model.device,
                                                                                                  model.dtype)
-            self.levels.append(_Level(f, self.cams.scaled(f), samples))
-        # the predicted edges of every part, for the ambiguity test (the same at every level)
-        self.edges = ContourTemplate.polylines(model, self.parts).to(model.device, model.dtype)
-        self.edge_segments = self.edges.segments
-        self.edge_part = self.edges.part[self.edge_segments[:, 0]]
+            both, inner = ContourTemplate.joined(samples, self.edges)
+            self.levels.append(_Level(f, self.cams.scaled(f), samples, both, inner, sample_chunks(samples.part)))
 
     def fit(self, pose: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, FitInfo]:
         """Coarse-to-fine fit. pose: (B, 29) prediction;  masks: (V, H, W) full-size silhouettes
@@ -142,16 +149,17 @@ class Tracker:
         -> new pose (B, 29) and the number of edgels used per hypothesis and view (B, V)."""
         cfg, model = self.config, self.model
         kin = forward_kinematics(model, pose)
-        c = occluding_contours(model, kin, level.cams, level.samples)
+        both = occluding_contours(model, kin, level.cams, level.both if cfg.ambiguity else level.samples)
+        c = both.subset(level.inner) if cfg.ambiguity else both
         disp, found = search_edges(masks, c.uv, c.normals, cfg.window)
         w = (found & c.valid).to(pose.dtype)
         parts = level.samples.part
         if cfg.ambiguity:
-            e = occluding_contours(model, kin, level.cams, self.edges, normals=False)
-            s0, s1 = self.edge_segments[:, 0], self.edge_segments[:, 1]
+            s0, s1 = level.both.segments[:, 0], level.both.segments[:, 1]
             edgels = c.uv + disp[..., None] * c.normals
-            w = w * ambiguity_weights(edgels, disp, parts, e.uv[:, :, s0], e.uv[:, :, s1], self.edge_part,
-                                      e.valid[:, :, s0] & e.valid[:, :, s1], reach=float(cfg.window))
+            w = w * ambiguity_weights(edgels, disp, parts, both.uv[:, :, s0], both.uv[:, :, s1], self.edge_part,
+                                      both.valid[:, :, s0] & both.valid[:, :, s1], reach=float(cfg.window),
+                                      chunks=level.chunks)
         V = disp.shape[1]
         all_parts = parts.repeat(V)
         points = c.points.flatten(1, 2)
