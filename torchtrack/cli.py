@@ -224,7 +224,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     args.quiet, args.debug = getattr(args, "quiet", False), getattr(args, "debug", False)
     import torch
+    from .heap import steady_heap
     torch.set_num_threads(max(1, getattr(args, "threads", 1)))
+    steady_heap()  # long sequences: memory stays flat (see torchtrack.heap)
     signal.signal(signal.SIGTERM, _terminate)  # so that a killed run saves its frames like Ctrl-C
     level = logging.DEBUG if args.debug else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, format="%(message)s", stream=sys.stderr)

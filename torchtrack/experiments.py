@@ -69,8 +69,10 @@ def run_one(seq_path: str, run: Run, out_dir: str) -> dict:
     from .data.sequence import Sequence
     from .export import write_json_atomic
     from .metrics import evaluate
+    from .heap import steady_heap
     from .pipeline import track_sequence
     torch.set_num_threads(1)
+    steady_heap()
     out = Path(out_dir)
     done = out / "metrics.json"
     if done.is_file():
