@@ -47,8 +47,8 @@ def silhouette_errors(seq: Sequence, track: Track, views: list[str], progress=No
     parts = track.parts
     cams = seq.cameras.select(views).to(dtype=torch.float64)
     out = torch.zeros(track.num_frames, len(views), dtype=torch.float64)
-    for i in range(track.num_frames):
-        obs = seq.masks(track.first_frame + i, views)
+    frames = range(track.first_frame, track.first_frame + track.num_frames)
+    for i, obs in enumerate(seq.stream(frames, views)):
         out[i] = silhouette_error(render_silhouettes(model, track.poses[i:i + 1].double(), cams, parts), obs)[0]
         if progress:
             progress(i + 1, track.num_frames)

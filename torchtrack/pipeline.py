@@ -88,10 +88,11 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
         return Track(seq.name, list(views), seq.fps, model.shape, torch.cat(poses).double(),
                      torch.cat(joints).double(), torch.stack(es), frames[0], sec, cfg)
 
+    rest = seq.stream(frames[1:], views)  # read ahead on a thread, a few frames held at a time
     try:
         for n, f in enumerate(frames):
             t0 = time.perf_counter()
-            masks = (first if n == 0 else seq.masks(f, views)).to(device)
+            masks = (first if n == 0 else next(rest)).to(device)
             hyps = tracker.hypotheses(pose, gen)
             fitted, _ = tracker.fit(hyps, masks)
             best = int(torch.argmin(tracker.score(fitted, masks))) if len(fitted) > 1 else 0
@@ -105,6 +106,7 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
             if out_dir and (n + 1) % save_every == 0:
                 write_track(out_dir, snapshot(), bvh=False)
     finally:
+        rest.close()
         track = snapshot()
         if out_dir:
             write_track(out_dir, track, bvh=True)

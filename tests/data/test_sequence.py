@@ -167,3 +167,13 @@ def test_dev_walk1(dev_seq):
     assert set(masks.unique().tolist()) == {0, 1}
     assert 0.005 < float(masks.float().mean()) < 0.3          # the person is the minority class
     assert dev_seq.default_views() == ["vr03", "vr05", "vr07", "vr13"]
+
+
+def test_stream_reads_ahead_in_order(tmp_path):
+    from torchtrack.data.synth import synthesize
+    seq = Sequence.open(synthesize(tmp_path / "s", frames=7, views=["vr03", "vr13"], noise=0.0))
+    frames = [5, 0, 3, 6, 1]
+    got = list(seq.stream(frames, ["vr13"], ahead=2))
+    assert len(got) == len(frames)
+    for f, m in zip(frames, got):
+        assert torch.equal(m, seq.masks(f, ["vr13"]))

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import json
 import logging
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -81,6 +83,20 @@ class Sequence:
             raise InputError(f"{self.path}: views {', '.join(views)} have different image sizes; track them "
                              f"in groups of one size")
         return torch.from_numpy(np.stack([self.mask(frame, v) for v in views]))
+
+    def stream(self, frames, views: list[str] | None = None, ahead: int = 3):
+        """The masks of ``frames`` in order, as ``masks`` gives them, read ``ahead`` frames in
+        advance on a background thread (cv2 releases the GIL while decoding), so at most
+        ``ahead + 1`` frames are held however long the sequence. Yields (V, H, W) uint8."""
+        frames = iter(frames)
+        with ThreadPoolExecutor(1, thread_name_prefix="masks") as pool:
+            pending = deque()
+            for f in frames:
+                pending.append(pool.submit(self.masks, f, views))
+                if len(pending) > ahead:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
 
     def mask(self, frame: int, view: str) -> np.ndarray:
         """One silhouette (H, W) uint8 in {0, 1}."""
