@@ -22,8 +22,8 @@ from .body.fit import pose_from_joints, shape_from_joints
 from .body.model import DOF_INDEX, BodyModel, DofSet, default_shape
 from .camera import Cameras
 from .checks import InputError
-from .render import render_silhouettes, silhouette_error
-from .tracker import Tracker, TrackerConfig, mask_pyramid
+from .render import silhouette_error_at
+from .tracker import Tracker, TrackerConfig
 
 log = logging.getLogger(__name__)
 
@@ -97,15 +97,13 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
     """Hypothesize and test (see the module docstring). masks: (V, H, W) of the first frame."""
     centre = triangulate_centroid(cams, masks)
     factor = config.levels()[0]
-    small = mask_pyramid(masks, [factor])[0].to(device) > 0.5
-    h, w = small.shape[-2:]
-    cams_small = cams.scaled(factor).to(dtype=dtype, device=device)
+    masks, cams_dev = masks.to(device), cams.to(dtype=dtype, device=device)
     parts = DofSet.named(config.dof).part_indices
     best = None
     for height in HEIGHTS:
         model = BodyModel(default_shape(float(height)), dtype=dtype, device=device)
         poses = leg_hypotheses(model, centre)
-        es = silhouette_error(render_silhouettes(model, poses, cams_small, parts, size=(h, w)), small).mean(-1)
+        es = silhouette_error_at(model, poses, cams_dev, parts, masks, factor).mean(-1)
         order = torch.argsort(es)
         if best is None or float(es[order[0]]) < best[0]:
             best = (float(es[order[0]]), model, poses[order[:refine]])
@@ -118,7 +116,7 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
     starts[:, DOF_INDEX["ry"]] = torch.tensor(LEAN, dtype=dtype, device=device).repeat_interleave(n)
     tracker = Tracker(model, cams, config, centre.to(dtype))
     fitted, _ = tracker.fit(starts, masks)
-    es = tracker.score(fitted, masks.to(device))
+    es = tracker.score(fitted, masks)
     i = int(torch.argmin(es))
     log.info("automatic initialization: height %.2f m, E_S %.1f%% after refining %d hypotheses",
              model.shape["height"], 100 * float(es[i]), len(starts))

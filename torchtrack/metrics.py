@@ -16,7 +16,7 @@ import torch
 from .body.model import JOINT_INDEX, LIMB_JOINTS
 from .data.sequence import Sequence
 from .export import Track
-from .render import render_silhouettes, silhouette_error
+from .render import silhouette_error_at
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +49,7 @@ def silhouette_errors(seq: Sequence, track: Track, views: list[str], progress=No
     out = torch.zeros(track.num_frames, len(views), dtype=torch.float64)
     frames = range(track.first_frame, track.first_frame + track.num_frames)
     for i, obs in enumerate(seq.stream(frames, views)):
-        out[i] = silhouette_error(render_silhouettes(model, track.poses[i:i + 1].double(), cams, parts), obs)[0]
+        out[i] = silhouette_error_at(model, track.poses[i:i + 1].double(), cams, parts, obs)[0]
         if progress:
             progress(i + 1, track.num_frames)
     return out

@@ -15,7 +15,7 @@ from .checks import InputError
 from .data.sequence import Sequence
 from .export import Track, write_track
 from .init import automatic, from_groundtruth
-from .render import render_silhouettes, silhouette_error
+from .render import silhouette_error_at
 from .tracker import Tracker, TrackerConfig
 
 log = logging.getLogger(__name__)
@@ -95,10 +95,9 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
             masks = (first if n == 0 else next(rest)).to(device)
             hyps = tracker.hypotheses(pose, gen)
             fitted, _ = tracker.fit(hyps, masks)
-            best = int(torch.argmin(tracker.score(fitted, masks))) if len(fitted) > 1 else 0
+            best = int(tracker.best(fitted, masks)[0]) if len(fitted) > 1 else 0
             pose = fitted[best:best + 1]
-            sil = render_silhouettes(model, pose, cams_full, tracker.parts)
-            es.append(silhouette_error(sil, masks)[0].cpu())
+            es.append(silhouette_error_at(model, pose, cams_full, tracker.parts, masks)[0].cpu())
             joints.append(forward_kinematics(model, pose).joints.detach().cpu())
             poses.append(pose.detach().cpu())
             times.append(time.perf_counter() - t0)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from .body.kinematics import forward_kinematics
 from .body.model import BodyModel
@@ -41,14 +42,53 @@ def render_silhouettes(model: BodyModel, pose: torch.Tensor, cams: Cameras, part
 def silhouette_error(model_masks: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
     """E_S = |model XOR observed| / |observed| per view (a fraction, not %).
 
-    model_masks: (B, V, H, W);  observed: (V, H, W), uint8 in {0, 1} or any dtype (nonzero =
-    foreground)  ->  (B, V); views with an empty
-    observed mask score the model's area over one pixel.
+    model_masks: (B, V, H, W);  observed: (V, H, W), or (S, V, H, W) for S sequences batched
+    sequence-major (B = S * K), uint8 in {0, 1} or any dtype (nonzero = foreground)
+    ->  (B, V); views with an empty observed mask score the model's area over one pixel.
     """
-    m, o = _binary(model_masks), _binary(observed)[None]
-    xor = (m ^ o).flatten(2).sum(-1, dtype=torch.int32).to(torch.float64)   # uint8 xor, int32 sums:
-    area = o.flatten(2).sum(-1, dtype=torch.int32).clamp(min=1).to(torch.float64)  # the fast path
-    return xor / area
+    B, V = model_masks.shape[:2]
+    o = _binary(observed).reshape(-1, 1, V, *observed.shape[-2:])       # (S, 1, V, H, W)
+    m = _binary(model_masks).reshape(o.shape[0], -1, V, *model_masks.shape[-2:])
+    xor = (m ^ o).flatten(3).sum(-1, dtype=torch.int32).to(torch.float64)   # uint8 xor, int32 sums:
+    area = o.flatten(3).sum(-1, dtype=torch.int32).clamp(min=1).to(torch.float64)  # the fast path
+    return (xor / area).reshape(B, V)
+
+
+def silhouette_error_at(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int],
+                        observed: torch.Tensor, factor: float = 1.0) -> torch.Tensor:
+    """E_S at a pyramid level: the one place E_S is computed from poses (tracking, selection
+    among hypotheses, initialization, metrics). The observed masks are area-averaged to
+    ``factor`` (1, 1/2, 1/4, ...) and thresholded at 0.5; the model is rendered with the
+    cameras of that level at the same size.
+
+    pose: (B, 29);  cams: full-resolution;  observed: (V, H, W) or (S, V, H, W) full-size
+    silhouettes (sequence-major, B = S * K)  ->  (B, V) fractions"""
+    if factor != 1.0:
+        lead = observed.shape[:-2]
+        small = mask_pyramid(observed.flatten(0, -3), [factor])[0]
+        observed = (small > 0.5).reshape(*lead, *small.shape[-2:])
+        cams = cams.scaled(factor)
+    sil = render_silhouettes(model, pose, cams, parts, size=tuple(observed.shape[-2:]))
+    return silhouette_error(sil, observed)
+
+
+def _halve(m: torch.Tensor) -> torch.Tensor:
+    """2x2 area average (odd sizes drop the last row/column). m: (V, H, W) float -> (V, H//2, W//2)"""
+    if m.device.type == "cpu":  # cv2's INTER_AREA is ~10x faster than avg_pool2d on the CPU
+        h, w = m.shape[-2] // 2, m.shape[-1] // 2
+        return torch.from_numpy(np.stack([cv2.resize(x[:2 * h, :2 * w], (w, h), interpolation=cv2.INTER_AREA)
+                                          for x in m.numpy()]))
+    return F.avg_pool2d(m[:, None], 2)[:, 0]
+
+
+def mask_pyramid(masks: torch.Tensor, factors: list[float]) -> list[torch.Tensor]:
+    """Area-averaged masks at each factor (powers of 1/2). masks: (V, H, W) -> [(V, h, w)] float32"""
+    out, cur, f = {}, masks.to(torch.float32), 1.0
+    for target in sorted(factors, reverse=True):
+        while f > target * 1.0001:
+            cur, f = _halve(cur), f / 2
+        out[target] = cur
+    return [out[t] for t in factors]
 
 
 def _binary(mask: torch.Tensor) -> torch.Tensor:
