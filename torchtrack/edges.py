@@ -23,22 +23,26 @@ def search_edges(masks: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor, w
     The centre is looked up first; the ``window`` steps are then sampled on the side the
     search runs to only (half the lookups of sampling ``-w .. w``, the same answer).
 
-    masks: (V, H, W) float in [0, 1];  uv, normals: (B, V, N, 2) pixels / unit vectors
-    -> displacement (B, V, N) in pixels (positive = outwards), found (B, V, N) bool
+    masks: (V, H, W) float in [0, 1], or (S, V, H, W) for S sequences whose hypotheses are
+    batched together (B = S * K, sequence-major);  uv, normals: (B, V, N, 2) pixels / unit
+    vectors  ->  displacement (B, V, N) in pixels (positive = outwards), found (B, V, N) bool
     """
     B, V, N, _ = uv.shape
     H, W = masks.shape[-2:]
-    m = masks[:, None].to(uv.dtype)
+    S = masks.shape[0] if masks.dim() == 4 else 1
+    K = B // S
+    m = masks.reshape(S * V, 1, H, W).to(uv.dtype)
+    # one grid_sample input per (sequence, view): grids (S*V, K*N, ., 2)
+    to_grid = lambda x: x.reshape(S, K, V, N, 2).transpose(1, 2).reshape(S * V, K * N, 1, 2)
     centre = normalize_pixel_coordinates(uv, H, W)                       # the map is affine:
     step = normalize_pixel_coordinates(uv + normals, H, W) - centre      # normalize p + k n term by term
-    centre = centre.transpose(0, 1).reshape(V, B * N, 1, 2)
-    step = step.transpose(0, 1).reshape(V, B * N, 1, 2)
+    centre, step = to_grid(centre), to_grid(step)
     sample = lambda grid: F.grid_sample(m, grid, mode="bilinear", padding_mode="zeros", align_corners=True)[:, 0]
-    v0 = sample(centre)[..., 0]                                          # (V, B*N)
+    v0 = sample(centre)[..., 0]                                          # (S*V, K*N)
     inside = v0 >= 0.5
     sign = torch.where(inside, 1.0, -1.0).to(uv.dtype)                   # outwards from inside, else inwards
     k = torch.arange(1, window + 1, dtype=uv.dtype, device=uv.device)
-    vals = sample(centre + (sign[:, :, None, None] * k[:, None]) * step)  # (V, B*N, w) at offsets sign * k
+    vals = sample(centre + (sign[:, :, None, None] * k[:, None]) * step)  # (S*V, K*N, w): offsets sign * k
     hit = (vals >= 0.5) != inside[..., None]                             # beyond the edge
     found = hit.any(-1)
     j = hit.to(torch.int8).argmax(-1)                                    # first offset beyond: sign * (j + 1)
@@ -47,7 +51,7 @@ def search_edges(masks: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor, w
     denom = v1 - v2                                                      # nonzero where found
     frac = ((v1 - 0.5) / torch.where(denom.abs() < 1e-6, torch.full_like(denom, 1e-6), denom)).clamp(0, 1)
     disp = torch.where(found, sign * (j.to(uv.dtype) + frac), torch.zeros_like(frac))
-    back = lambda x: x.reshape(V, B, N).transpose(0, 1)
+    back = lambda x: x.reshape(S, V, K, N).transpose(1, 2).reshape(B, V, N)
     return back(disp), back(found)
 
 

@@ -10,17 +10,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import cv2
-import numpy as np
 import torch
-import torch.nn.functional as F
 
 from .body.kinematics import directional_jacobian, forward_kinematics
 from .body.model import DEFAULT_DOF_SET, DOF_INDEX, DOF_NAMES, BodyModel, DofSet
 from .camera import Cameras
 from .contour import ContourTemplate, occluding_contours
 from .edges import ambiguity_weights, sample_chunks, search_edges
-from .render import render_silhouettes, silhouette_error
+from .render import mask_pyramid, silhouette_error_at
 from .solver import compute_delta, limit_penalty, normal_equations
 
 
@@ -82,25 +79,6 @@ def pixels_per_metre(cams: Cameras, reference: torch.Tensor) -> float:
     return float((cams.K[:, 0, 0] / dist).max())
 
 
-def _halve(m: torch.Tensor) -> torch.Tensor:
-    """2x2 area average (odd sizes drop the last row/column). m: (V, H, W) float -> (V, H//2, W//2)"""
-    if m.device.type == "cpu":  # cv2's INTER_AREA is ~10x faster than avg_pool2d on the CPU
-        h, w = m.shape[-2] // 2, m.shape[-1] // 2
-        return torch.from_numpy(np.stack([cv2.resize(x[:2 * h, :2 * w], (w, h), interpolation=cv2.INTER_AREA)
-                                          for x in m.numpy()]))
-    return F.avg_pool2d(m[:, None], 2)[:, 0]
-
-
-def mask_pyramid(masks: torch.Tensor, factors: list[float]) -> list[torch.Tensor]:
-    """Area-averaged masks at each factor (powers of 1/2). masks: (V, H, W) -> [(V, h, w)] float32"""
-    out, cur, f = {}, masks.to(torch.float32), 1.0
-    for target in sorted(factors, reverse=True):
-        while f > target * 1.0001:
-            cur, f = _halve(cur), f / 2
-        out[target] = cur
-    return [out[t] for t in factors]
-
-
 @dataclass
 class FitInfo:
     """What one ``Tracker.fit`` call did: per-level mean used edgels per view and hypothesis."""
@@ -132,20 +110,22 @@ class Tracker:
             self.levels.append(_Level(f, self.cams.scaled(f), samples, both, inner, sample_chunks(samples.part)))
 
     def fit(self, pose: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, FitInfo]:
-        """Coarse-to-fine fit. pose: (B, 29) prediction;  masks: (V, H, W) full-size silhouettes
-        -> fitted pose (B, 29) and FitInfo."""
-        pyramid = mask_pyramid(masks.to(self.model.device), [lv.factor for lv in self.levels])
+        """Coarse-to-fine fit. pose: (B, 29) prediction;  masks: (V, H, W) full-size silhouettes,
+        or (S, V, H, W) for S sequences of this rig and body fitted in lockstep (B = S * K,
+        sequence-major)  ->  fitted pose (B, 29) and FitInfo."""
+        lead = masks.shape[:-2]
+        pyramid = mask_pyramid(masks.to(self.model.device).flatten(0, -3), [lv.factor for lv in self.levels])
         info = FitInfo()
         pose = pose.clone()
         for level, m in zip(self.levels, pyramid):
-            m = m.to(self.model.dtype)
+            m = m.reshape(*lead, *m.shape[-2:]).to(self.model.dtype)
             for _ in range(self.config.iterations):
                 pose, used = self.step(pose, m, level)
             info.edgels.append(used)
         return pose, info
 
     def step(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level) -> tuple[torch.Tensor, torch.Tensor]:
-        """One Gauss-Newton iteration at one level. pose: (B, 29);  masks: (V, h, w)
+        """One Gauss-Newton iteration at one level. pose: (B, 29);  masks: (V, h, w) or (S, V, h, w)
         -> new pose (B, 29) and the number of edgels used per hypothesis and view (B, V)."""
         cfg, model = self.config, self.model
         kin = forward_kinematics(model, pose)
@@ -207,12 +187,28 @@ class Tracker:
             hyps.append(self.model.clamp_to_limits(p))
         return torch.cat(hyps)[:K]
 
-    def score(self, pose: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+    def score(self, pose: torch.Tensor, masks: torch.Tensor, few: int | None = None) -> torch.Tensor:
         """E_S at the finest tracking level, averaged over views.
-        pose: (B, 29);  masks: (V, H, W) full-size silhouettes  ->  (B,)"""
-        level = self.levels[-1]
-        m = mask_pyramid(masks.to(self.model.device), [level.factor])[0]
-        h, w = m.shape[-2:]
-        sil = render_silhouettes(self.model, pose, level.cams, self.parts, size=(h, w))
-        return silhouette_error(sil, m > 0.5).mean(-1)
 
+        pose: (B, 29);  masks: (V, H, W) or (S, V, H, W) full-size silhouettes (B = S * K)
+        ->  (B,). With ``few``, each sequence's K hypotheses are ranked by E_S at the coarsest
+        level first and only its ``few`` best are rendered at the finest; the others score inf."""
+        S = masks.shape[0] if masks.dim() == 4 else 1
+        B = pose.shape[0]
+        masks = masks.to(self.model.device)
+        at = lambda p, level: silhouette_error_at(self.model, p, self.cams, self.parts, masks, level.factor).mean(-1)
+        if few is None or few >= B // S or len(self.levels) == 1:
+            return at(pose, self.levels[-1])
+        coarse = at(pose, self.levels[0]).reshape(S, B // S)
+        top = (coarse.topk(few, dim=1, largest=False).indices + torch.arange(S, device=pose.device)[:, None] * (B // S))
+        out = torch.full((B,), torch.inf, dtype=coarse.dtype, device=coarse.device)
+        out[top.flatten()] = at(pose[top.flatten()], self.levels[-1])
+        return out
+
+    def best(self, pose: torch.Tensor, masks: torch.Tensor, few: int = 4) -> torch.Tensor:
+        """Index into ``pose`` (B, 29) of each sequence's lowest-E_S hypothesis: (S,) (see
+        ``score``; the best few at the coarse level are compared at the finest)."""
+        S = masks.shape[0] if masks.dim() == 4 else 1
+        K = pose.shape[0] // S
+        es = self.score(pose, masks, few).reshape(S, K)
+        return es.argmin(1) + torch.arange(S, device=es.device) * K
