@@ -152,6 +152,18 @@ def cmd_experiment(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    from .bench import format_tables, run_bench
+    if args.frames < 1:
+        raise InputError(f"--frames: must be at least 1, got {args.frames}")
+    result = run_bench(args.seq, args.frames, args.quick, _check_device(args.device))
+    print(json.dumps(result, indent=2) if args.json else format_tables(result), end="" if not args.json else "\n")
+    if not result["all_equal"]:
+        log.error("bench: batched poses differ from the per-hypothesis loop by more than %g", result["tolerance"])
+        return 1
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress messages")
@@ -205,6 +217,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame", type=int, help="sequence frame of the overlays (default the middle tracked frame)")
     p.add_argument("--no-video", action="store_true", help="skip the video")
     p.set_defaults(func=cmd_view)
+    p = add("bench", help="ms/frame and hypotheses/s of the fit: views x iterations x hypotheses x sequences "
+                          "in one batch, each against the per-hypothesis loop, poses checked equal")
+    p.add_argument("--seq", help="sequence with groundtruth.json and views vr03,vr05,vr07,vr13 "
+                                 "(default: a synthetic walk in a temporary folder)")
+    p.add_argument("--frames", type=int, default=8, help="frames timed per configuration (default 8; fewer "
+                                                         "for large batches)")
+    p.add_argument("--quick", action="store_true", help="4 views, 3 iterations, up to 64 hypotheses, 4 frames")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.set_defaults(func=cmd_bench)
     p = add("experiment", help="batched evaluation over every sequence under a folder (the paper's tables)")
     p.add_argument("name", help="table1: views x ambiguity x scales (+ iterations, 7-DOF rows)")
     p.add_argument("--data", required=True, help="folder holding sequences (native or MoBo layout)")
