@@ -11,10 +11,12 @@ from pathlib import Path
 import torch
 
 from .body.kinematics import forward_kinematics
+from .body.model import BodyModel
+from .camera import Cameras
 from .checks import InputError
 from .data.sequence import Sequence
 from .export import Track, write_track
-from .init import automatic, from_groundtruth
+from .init import Initialization, automatic, from_groundtruth
 from .render import silhouette_error_at
 from .tracker import Tracker, TrackerConfig
 
@@ -53,6 +55,59 @@ def parse_frames(text: str | None, num_frames: int) -> range:
     return r
 
 
+def initialize(seq: Sequence, views: list[str], config: TrackerConfig, init: str, first_frame: int,
+               first_masks: torch.Tensor, dtype=torch.float32, device: str = "cpu") -> Initialization:
+    """The sized model and first pose of a sequence: ``init`` is "groundtruth" (the paper's
+    protocol) or "auto". first_masks: (V, H, W) of ``first_frame``."""
+    if init == "groundtruth":
+        if seq.groundtruth is None:
+            raise InputError(f"{seq.path}: --init groundtruth needs a groundtruth.json")
+        return from_groundtruth(seq.groundtruth[first_frame], dtype, device)
+    if init == "auto":
+        return automatic(seq.cameras.select(views), first_masks, config, dtype, device)
+    raise InputError(f"--init {init!r}: expected 'auto' or 'groundtruth'")
+
+
+def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torch.Tensor,
+                gens: list[torch.Generator]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One frame of S sequences of one rig and body, in lockstep (S = 1: one sequence):
+    each sequence's hypotheses around its prediction (its own generator, so a sequence draws
+    the same hypotheses alone or batched), one batched fit, the best of each by E_S.
+
+    pose: (S, 29) predictions;  masks: (S, V, H, W), or (V, H, W) when S = 1;  cams: the
+    tracking views at full size  ->  poses (S, 29), E_S (S, V) at full size, joints (S, 17, 3)"""
+    hyps = torch.cat([tracker.hypotheses(p[None], g) for p, g in zip(pose, gens)])   # (S * K, 29)
+    fitted, _ = tracker.fit(hyps, masks)
+    pose = fitted[tracker.best(fitted, masks)] if len(hyps) > len(pose) else fitted
+    es = silhouette_error_at(tracker.model, pose, cams, tracker.parts, masks)
+    return pose, es, forward_kinematics(tracker.model, pose).joints
+
+
+class TrackLog:
+    """The frames tracked so far of one sequence, as a ``Track`` at any time."""
+
+    def __init__(self, seq: Sequence, views: list[str], model: BodyModel, first_frame: int, config: dict):
+        self.seq, self.views, self.model, self.first_frame, self.config = seq, list(views), model, first_frame, config
+        self.poses, self.joints, self.es, self.times = [], [], [], []
+
+    def add(self, pose: torch.Tensor, es: torch.Tensor, joints: torch.Tensor, seconds: float) -> None:
+        """pose: (29,);  es: (V,);  joints: (17, 3) of the next frame."""
+        self.poses.append(pose.detach().cpu())
+        self.es.append(es.detach().cpu())
+        self.joints.append(joints.detach().cpu())
+        self.times.append(seconds)
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    def track(self) -> Track:
+        sec = statistics.mean(self.times) if self.times else 0.0
+        stack = lambda xs, shape: torch.stack(xs).double() if xs else torch.zeros(0, *shape)
+        return Track(self.seq.name, self.views, self.seq.fps, self.model.shape, stack(self.poses, (29,)),
+                     stack(self.joints, (17, 3)), stack(self.es, (len(self.views),)), self.first_frame, sec,
+                     self.config)
+
+
 def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init: str = "auto",
                    frames: range | None = None, device: str = "cpu", out_dir: str | Path | None = None,
                    save_every: int = 25) -> Track:
@@ -63,50 +118,26 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
     dtype = torch.float32
     cams = seq.cameras.select(views)
     first = seq.masks(frames[0], views)
-    if init == "groundtruth":
-        if seq.groundtruth is None:
-            raise InputError(f"{seq.path}: --init groundtruth needs a groundtruth.json")
-        start = from_groundtruth(seq.groundtruth[frames[0]], dtype, device)
-    elif init == "auto":
-        start = automatic(cams, first, config, dtype, device)
-    else:
-        raise InputError(f"--init {init!r}: expected 'auto' or 'groundtruth'")
+    start = initialize(seq, views, config, init, frames[0], first, dtype, device)
     model, pose = start.model, start.pose
     tracker = Tracker(model, cams, config, pose[0, :3].detach().cpu())
     cams_full = cams.to(dtype=dtype, device=device)
-    gen = torch.Generator().manual_seed(config.seed)
-    cfg = dict(asdict(config), init=init, device=device, views=list(views))
-    poses, joints, es, times = [], [], [], []
+    gens = [torch.Generator().manual_seed(config.seed)]
+    log_ = TrackLog(seq, views, model, frames[0], dict(asdict(config), init=init, device=device, views=list(views)))
     progress = Progress(f"tracking {seq.name}", len(frames))
-
-    def snapshot() -> Track:
-        sec = statistics.mean(times) if times else 0.0
-        if not poses:
-            empty = torch.zeros(0, 29)
-            return Track(seq.name, list(views), seq.fps, model.shape, empty, torch.zeros(0, 17, 3),
-                         torch.zeros(0, len(views)), frames[0], sec, cfg)
-        return Track(seq.name, list(views), seq.fps, model.shape, torch.cat(poses).double(),
-                     torch.cat(joints).double(), torch.stack(es), frames[0], sec, cfg)
-
     rest = seq.stream(frames[1:], views)  # read ahead on a thread, a few frames held at a time
     try:
         for n, f in enumerate(frames):
             t0 = time.perf_counter()
             masks = (first if n == 0 else next(rest)).to(device)
-            hyps = tracker.hypotheses(pose, gen)
-            fitted, _ = tracker.fit(hyps, masks)
-            best = int(tracker.best(fitted, masks)[0]) if len(fitted) > 1 else 0
-            pose = fitted[best:best + 1]
-            es.append(silhouette_error_at(model, pose, cams_full, tracker.parts, masks)[0].cpu())
-            joints.append(forward_kinematics(model, pose).joints.detach().cpu())
-            poses.append(pose.detach().cpu())
-            times.append(time.perf_counter() - t0)
+            pose, es, joints = track_frame(tracker, cams_full, pose, masks, gens)
+            log_.add(pose[0], es[0], joints[0], time.perf_counter() - t0)
             progress(n + 1)
             if out_dir and (n + 1) % save_every == 0:
-                write_track(out_dir, snapshot(), bvh=False)
+                write_track(out_dir, log_.track(), bvh=False)
     finally:
         rest.close()
-        track = snapshot()
+        track = log_.track()
         if out_dir:
             write_track(out_dir, track, bvh=True)
     return track
