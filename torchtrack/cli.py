@@ -148,7 +148,9 @@ def cmd_experiment(args) -> int:
     from .experiments import run_experiment
     if args.workers < 1:
         raise InputError(f"--workers: must be at least 1, got {args.workers}")
-    print(run_experiment(args.name, args.data, output_folder(args.out), args.workers, args.ray), end="")
+    if args.batch < 1:
+        raise InputError(f"--batch: must be at least 1, got {args.batch}")
+    print(run_experiment(args.name, args.data, output_folder(args.out), args.workers, args.ray, args.batch), end="")
     return 0
 
 
@@ -228,11 +230,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     p.set_defaults(func=cmd_bench)
     p = add("experiment", help="batched evaluation over every sequence under a folder (the paper's tables)")
-    p.add_argument("name", help="table1: views x ambiguity x scales (+ iterations, 7-DOF rows)")
+    p.add_argument("name", help="table1: views x ambiguity x scales (+ iterations, 7-DOF rows); track: every "
+                                "sequence with the default settings, one row each in DIR/summary.md and .csv")
     p.add_argument("--data", required=True, help="folder holding sequences (native or MoBo layout)")
     p.add_argument("--out", required=True)
     p.add_argument("--workers", type=int, default=1, help="parallel processes (one PyTorch thread each)")
-    p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster at ADDRESS (needs the ray package)")
+    p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster at ADDRESS: auto (a running cluster), "
+                                                    "local (start one here), or host:port (needs torchtrack[ray])")
+    p.add_argument("--batch", type=int, default=16, help="track: most sequences of one rig tracked in lockstep "
+                                                         "(default 16; 1 = one after another)")
     p.set_defaults(func=cmd_experiment)
     return parser
 

@@ -6,12 +6,18 @@ configuration of the experiment on each, and writes ``DIR/runs/<sequence>/<confi
 (track.json, metrics.json) and ``DIR/<NAME>.md`` with the table averaged over sequences.
 Runs whose metrics.json exists are skipped, so an interrupted experiment resumes where it
 stopped. Each worker is a separate process with one PyTorch thread.
+
+``experiment track`` instead tracks every sequence once with the default settings, those
+sharing a camera rig in lockstep batches (``torchtrack.lockstep``), and writes one row per
+sequence to ``DIR/summary.md`` and ``DIR/summary.csv``.
 """
 from __future__ import annotations
 
+import csv
 import json
 import logging
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -119,44 +125,125 @@ def _run_job(job: tuple) -> dict:
     return run_one(*job)
 
 
+def _track_job(job: tuple) -> list[dict]:
+    from .lockstep import track_together
+    return track_together(*job)
+
+
+def _spread(fn, jobs: list, workers: int = 1, ray_address: str | None = None):
+    """fn over jobs, in order: in this process, a pool of ``workers`` spawned processes, or
+    the Ray cluster at ``ray_address`` ("local" starts one here, "auto" finds a running one).
+    A generator; its pool is terminated when it is closed."""
+    if ray_address:
+        try:
+            import ray
+        except ImportError:
+            raise InputError("--ray: the ray package is not installed (pip install 'torchtrack[ray]')") from None
+        try:
+            ray.init(address=None if ray_address == "local" else ray_address, ignore_reinit_error=True,
+                     log_to_driver=False)
+        except (ConnectionError, RuntimeError, ValueError) as e:
+            raise InputError(f"--ray {ray_address}: no Ray cluster to connect to ({type(e).__name__}: "
+                             f"{str(e).splitlines()[0] if str(e) else ''}); start one with `ray start --head` "
+                             f"(README: cluster recipe) or use --ray local") from None
+        remote = ray.remote(num_cpus=1)(fn)
+        yield from ray.get([remote.remote(j) for j in jobs])
+    elif workers > 1:
+        import multiprocessing as mp
+        pool = mp.get_context("spawn").Pool(workers)
+        try:
+            yield from pool.imap(fn, jobs)
+        finally:
+            pool.terminate()
+    else:
+        yield from map(fn, jobs)
+
+
 def run_experiment(name: str, data: str | Path, out: str | Path, workers: int = 1,
-                   ray_address: str | None = None) -> str:
-    """Run every configuration of experiment ``name`` on every sequence under ``data``."""
-    if name not in EXPERIMENTS:
-        raise InputError(f"unknown experiment {name!r} (known: {', '.join(EXPERIMENTS)})")
+                   ray_address: str | None = None, batch: int = 16) -> str:
+    """Run every configuration of experiment ``name`` on every sequence under ``data``
+    (``track``: see ``run_track``)."""
+    if name != "track" and name not in EXPERIMENTS:
+        raise InputError(f"unknown experiment {name!r} (known: track, {', '.join(EXPERIMENTS)})")
     data, out = Path(data), Path(out)
     if not data.is_dir():
         raise InputError(f"{data}: data folder not found")
     seqs = find_sequences(data)
     if not seqs:
         raise InputError(f"{data}: no sequences found (native folders with masks/ or MoBo <view>_7/ folders)")
+    if name == "track":
+        return run_track(data, seqs, out, workers, ray_address, batch)
     runs = EXPERIMENTS[name]()
-    jobs = [(str(s), r, str(out / "runs" / s.relative_to(data).as_posix().replace("/", "_") / r.name))
-            for s in seqs for r in runs]
+    jobs = [(str(s), r, str(out / "runs" / _folder(data, s) / r.name)) for s in seqs for r in runs]
     log.info("%s: %d sequences x %d configurations = %d runs, %d worker(s)", name, len(seqs), len(runs), len(jobs),
              workers)
     results: dict[str, list] = {}
-    if ray_address:
-        try:
-            import ray
-        except ImportError:
-            raise InputError("--ray: the ray package is not installed (pip install ray)") from None
-        ray.init(address=ray_address)
-        remote = ray.remote(num_cpus=1)(_run_job)
-        outs = iter(ray.get([remote.remote(j) for j in jobs]))
-    elif workers > 1:
-        import multiprocessing as mp
-        pool = mp.get_context("spawn").Pool(workers)
-        outs = pool.imap(_run_job, jobs)
-    else:
-        pool, outs = None, map(_run_job, jobs)
+    outs = _spread(_run_job, jobs, workers, ray_address)
     try:
         for i, ((_, run, path), m) in enumerate(zip(jobs, outs)):
             results.setdefault(run.name, []).append(m)
             log.info("run %d/%d %s: E_S %.1f%%, ankle %s px", i + 1, len(jobs), path, m.get("es_percent") or 0,
                      m.get("ankle_px_mean", "—"))
     finally:
-        if workers > 1 and not ray_address:
-            pool.terminate()
+        outs.close()
     out.mkdir(parents=True, exist_ok=True)
     return write_table(name, runs, results, out / f"{name}.md")
+
+
+def _folder(data: Path, seq: Path) -> str:
+    return seq.relative_to(data).as_posix().replace("/", "_") or seq.name
+
+
+SUMMARY_COLUMNS = ("sequence", "frames", "tracking_views", "init", "es_percent", "ankle_px_mean", "ankle_px_rms",
+                   "mpjpe_mm", "leg_swaps", "failures", "ms_per_frame")
+
+
+def run_track(data: Path, seqs: list[Path], out: Path, workers: int = 1, ray_address: str | None = None,
+              batch: int = 16) -> str:
+    """``experiment track``: every sequence with the default settings, tracked and evaluated;
+    sequences sharing a rig in lockstep batches of at most ``batch`` (``lockstep``), the
+    batches spread over ``workers`` processes or Ray. Results in ``out/runs/<sequence>/``
+    (finished ones are skipped on a rerun); ``out/summary.md`` and ``.csv``, one row each."""
+    from .data.sequence import Sequence
+    from .lockstep import rig_key
+    rigs: dict[tuple, list[Path]] = {}
+    for s in seqs:
+        seq = Sequence.open(s)
+        rigs.setdefault(rig_key(seq, seq.default_views()), []).append(s)
+    jobs = []
+    for members in rigs.values():
+        for c in range(0, len(members), batch):
+            chunk = members[c:c + batch]
+            jobs.append(([str(s) for s in chunk], [str(out / "runs" / _folder(data, s)) for s in chunk]))
+    log.info("track: %d sequences, %d rig(s), %d batch(es) of at most %d, %s", len(seqs), len(rigs), len(jobs), batch,
+             f"Ray at {ray_address}" if ray_address else f"{workers} worker(s)")
+    rows = []
+    t0 = time.perf_counter()
+    outs = _spread(_track_job, jobs, workers, ray_address)
+    try:
+        for (paths, _), metrics in zip(jobs, outs):
+            rows += [dict(m, sequence=_folder(data, Path(p))) for p, m in zip(paths, metrics)]
+    finally:
+        outs.close()
+    log.info("track: %d sequences in %.1f s", len(rows), time.perf_counter() - t0)
+    rows.sort(key=lambda r: r["sequence"])
+    return write_summary(rows, out)
+
+
+def write_summary(rows: list[dict], out: Path) -> str:
+    """``out/summary.csv`` (machine-readable) and ``out/summary.md``; returns the Markdown."""
+    out.mkdir(parents=True, exist_ok=True)
+    get = lambda r, k: ("+".join(r.get(k) or []) if k == "tracking_views" else
+                        None if k == "ms_per_frame" and r.get("seconds_per_frame") is None else
+                        round(1000 * r["seconds_per_frame"], 2) if k == "ms_per_frame" else r.get(k))
+    with open(out / "summary.csv.tmp", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(SUMMARY_COLUMNS)
+        w.writerows([["" if get(r, k) is None else get(r, k) for k in SUMMARY_COLUMNS] for r in rows])
+    os.replace(out / "summary.csv.tmp", out / "summary.csv")
+    lines = ["# track", "", "| " + " | ".join(SUMMARY_COLUMNS) + " |", "|" + "---|" * len(SUMMARY_COLUMNS)]
+    lines += ["| " + " | ".join("—" if get(r, k) is None else str(get(r, k)) for k in SUMMARY_COLUMNS) + " |"
+              for r in rows]
+    text = "\n".join(lines) + "\n"
+    (out / "summary.md").write_text(text)
+    return text

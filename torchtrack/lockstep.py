@@ -1,0 +1,135 @@
+"""Many sequences of one camera rig tracked in lockstep: one tensor batch per frame
+(B = sequences x hypotheses), each sequence's track and metrics stored as it finishes.
+
+Sequences are batched when they share the rig (the same calibration of the same views) and,
+after initialization, the same body (segment dimensions equal to 1e-6 m); others go to
+separate batches. The per-frame logic is ``pipeline.track_frame``. The contour sample
+spacing is set from the rig (pixels per metre at the point nearest to every optical axis),
+not from the first sequence's start, so a sequence's result does not depend on which others
+share its batch: tracked alone (``batch=1``) or with fifteen others it gives the same poses.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .camera import Cameras
+from .data.sequence import Sequence
+from .export import write_json_atomic, write_track
+from .metrics import evaluate
+from .pipeline import Progress, TrackLog, initialize, track_frame
+from .tracker import Tracker, TrackerConfig
+
+log = logging.getLogger(__name__)
+
+
+def rig_key(seq: Sequence, views: list[str]) -> tuple:
+    """What sequences must share to be batched: the views and their calibration."""
+    c = seq.cameras.select(views)
+    arr = torch.cat([c.K.flatten(), c.dist.flatten(), c.R.flatten(), c.T.flatten(), c.sizes.flatten().double()])
+    return tuple(views), tuple(np.round(arr.double().numpy(), 6).tolist())
+
+
+def rig_centre(cams: Cameras) -> torch.Tensor:
+    """The world point nearest (least squares) to every camera's optical axis: (3,)."""
+    C = cams.centers.double()
+    d = cams.R.double()[:, 2, :]                                          # optical axes in world coordinates
+    P = torch.eye(3, dtype=torch.float64) - d[:, :, None] * d[:, None, :]  # (V, 3, 3) projectors off each axis
+    return torch.linalg.solve(P.sum(0), (P @ C[..., None]).sum(0)[:, 0])
+
+
+def _body_key(shape: dict) -> tuple:
+    return tuple(sorted((k, round(float(v), 6)) for k, v in shape.items()))
+
+
+def track_together(paths: list[str], out_dirs: list[str], config: TrackerConfig | None = None, device: str = "cpu",
+                   save_every: int = 25) -> list[dict]:
+    """Track and evaluate sequences of one rig (the same default views) in lockstep.
+
+    Sequences whose ``out_dir/metrics.json`` exists are finished and not redone. Each
+    sequence's ``track.json`` is saved every ``save_every`` frames and, with ``track.bvh``
+    and ``metrics.json``, when it ends. -> the metrics of every sequence, in order."""
+    config = config or TrackerConfig()
+    torch.set_num_threads(1)
+    results: dict[int, dict] = {}
+    todo = []
+    for i, (p, o) in enumerate(zip(paths, out_dirs)):
+        done = Path(o) / "metrics.json"
+        if done.is_file():
+            results[i] = json.loads(done.read_text())
+        else:
+            todo.append(i)
+    if todo:
+        seqs = {i: Sequence.open(paths[i]) for i in todo}
+        views = seqs[todo[0]].default_views()
+        dtype = torch.float32
+        starts, inits = {}, {}
+        for i in todo:
+            inits[i] = "groundtruth" if seqs[i].groundtruth is not None else "auto"
+            starts[i] = initialize(seqs[i], views, config, inits[i], 0, seqs[i].masks(0, views), dtype, device)
+        groups: dict[tuple, list[int]] = {}
+        for i in todo:
+            groups.setdefault(_body_key(starts[i].model.shape), []).append(i)
+        for members in groups.values():
+            results.update(_lockstep([seqs[i] for i in members], [starts[i] for i in members],
+                                     [inits[i] for i in members], [out_dirs[i] for i in members], views, config,
+                                     device, save_every, members))
+    return [results[i] for i in range(len(paths))]
+
+
+def _lockstep(seqs, starts, inits, out_dirs, views, config, device, save_every, ids) -> dict[int, dict]:
+    """One batch: sequences of one rig and one body, frame by frame until each ends."""
+    model = starts[0].model
+    cams = seqs[0].cameras.select(views)
+    tracker = Tracker(model, cams, config, rig_centre(cams).to(model.dtype))
+    cams_full = cams.to(dtype=model.dtype, device=device)
+    S = len(seqs)
+    pose = torch.cat([s.pose for s in starts])                              # (S, 29)
+    gens = [torch.Generator().manual_seed(config.seed) for _ in seqs]
+    for o in out_dirs:
+        Path(o).mkdir(parents=True, exist_ok=True)
+    logs = [TrackLog(seq, views, model, 0, dict(asdict(config), init=init, device=device, views=list(views),
+                                                lockstep=S)) for seq, init in zip(seqs, inits)]
+    streams = [seq.stream(range(seq.num_frames), views) for seq in seqs]
+    length = max(seq.num_frames for seq in seqs)
+    progress = Progress(f"tracking {S} sequence(s) in lockstep ({', '.join(s.name for s in seqs[:3])}"
+                        f"{', ...' if S > 3 else ''})", length)
+    out: dict[int, dict] = {}
+    active = list(range(S))
+    try:
+        for n in range(length):
+            t0 = time.perf_counter()
+            masks = torch.stack([next(streams[s]) for s in active]).to(device)   # (S', V, H, W)
+            new, es, joints = track_frame(tracker, cams_full, pose[active], masks, [gens[s] for s in active])
+            pose[active] = new
+            dt = (time.perf_counter() - t0) / len(active)                        # per sequence-frame
+            for k, s in enumerate(active):
+                logs[s].add(new[k], es[k], joints[k], dt)
+                if (n + 1) % save_every == 0:
+                    write_track(out_dirs[s], logs[s].track(), bvh=False)
+            progress(n + 1)
+            for s in [s for s in active if n + 1 == seqs[s].num_frames]:
+                out[ids[s]] = _finish(seqs[s], logs[s], out_dirs[s], inits[s])
+            active = [s for s in active if n + 1 < seqs[s].num_frames]
+    finally:
+        for s in active:                                  # interrupted: keep what was tracked
+            write_track(out_dirs[s], logs[s].track(), bvh=False)
+        for st in streams:
+            st.close()
+    return out
+
+
+def _finish(seq: Sequence, tlog: TrackLog, out_dir: str, init: str) -> dict:
+    track = tlog.track()
+    write_track(out_dir, track, bvh=True)
+    metrics = dict(evaluate(seq, track), init=init)
+    write_json_atomic(Path(out_dir) / "metrics.json", metrics)
+    log.info("%s: %d frames, E_S %.1f%%, ankle %s px", seq.name, track.num_frames, metrics.get("es_percent") or 0,
+             metrics.get("ankle_px_mean", "—"))
+    return metrics
