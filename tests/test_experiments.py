@@ -45,3 +45,55 @@ def test_unknown_experiment_and_missing_data_are_input_errors(tmp_path):
         experiments.run_experiment("nope", tmp_path, tmp_path)
     with pytest.raises(InputError, match="no sequences"):
         experiments.run_experiment("table1", tmp_path, tmp_path / "o")
+
+
+@pytest.fixture(scope="module")
+def rig_root(tmp_path_factory):
+    """Three sequences of one rig and one body (seed 0): different gaits and noise, one shorter."""
+    root = tmp_path_factory.mktemp("rig")
+    synthesize(root / "fast", frames=4, views=["vr03", "vr13"], noise=1.0, gait="fast")
+    synthesize(root / "slow", frames=4, views=["vr03", "vr13"], noise=0.0)
+    synthesize(root / "short", frames=3, views=["vr03", "vr13"], noise=0.5, gait="normal")
+    return root
+
+
+def _rows(out):
+    import csv
+    with open(out / "summary.csv") as f:
+        return {r["sequence"]: r for r in csv.DictReader(f)}
+
+
+def test_track_experiment_lockstep_equals_one_after_another(rig_root, tmp_path, caplog):
+    import logging
+    caplog.set_level(logging.INFO)
+    experiments.run_experiment("track", rig_root, tmp_path / "lock")
+    assert "tracking 3 sequence(s) in lockstep" in caplog.text          # one batch, not three
+    experiments.run_experiment("track", rig_root, tmp_path / "alone", batch=1)
+    lock, alone = _rows(tmp_path / "lock"), _rows(tmp_path / "alone")
+    assert sorted(lock) == ["fast", "short", "slow"] and lock["short"]["frames"] == "3"
+    for name in lock:
+        for key in ("es_percent", "ankle_px_mean", "mpjpe_mm"):
+            assert abs(float(lock[name][key]) - float(alone[name][key])) <= 0.02, (name, key)  # rounding of 0.01
+    assert lock["fast"]["es_percent"] != lock["slow"]["es_percent"]       # really different sequences
+    assert (tmp_path / "lock" / "runs" / "short" / "track.bvh").is_file()
+    # finished sequences are not redone: a marker in one's metrics survives a rerun
+    done = tmp_path / "lock" / "runs" / "slow" / "metrics.json"
+    data = json.loads(done.read_text())
+    data["ankle_px_mean"] = 123.0
+    done.write_text(json.dumps(data))
+    experiments.run_experiment("track", rig_root, tmp_path / "lock")
+    assert _rows(tmp_path / "lock")["slow"]["ankle_px_mean"] == "123.0"
+    assert "| slow |" in (tmp_path / "lock" / "summary.md").read_text()
+
+
+def test_track_experiment_on_ray_matches_processes(rig_root, tmp_path):
+    ray = pytest.importorskip("ray")
+    with pytest.raises(InputError, match="no Ray cluster"):                # nothing running yet
+        experiments.run_experiment("track", rig_root, tmp_path / "auto", ray_address="auto")
+    try:
+        experiments.run_experiment("track", rig_root, tmp_path / "ray", ray_address="local")
+    finally:
+        ray.shutdown()
+    experiments.run_experiment("track", rig_root, tmp_path / "proc", workers=2)
+    timeless = lambda rows: {k: {c: v for c, v in r.items() if c != "ms_per_frame"} for k, r in rows.items()}
+    assert timeless(_rows(tmp_path / "ray")) == timeless(_rows(tmp_path / "proc"))

@@ -142,10 +142,12 @@ class Bench:
         tr = self.tracker(4, 3, K)
         hyps = tr.hypotheses(self.preds[:1], self.gen)
         fitted, _ = tr.fit(hyps, self.masks[0])
+        tr.best(fitted[:8], self.masks[0]), tr.score(fitted[:8], self.masks[0])        # warm-up
         best, dt = _timed(lambda: int(tr.best(fitted, self.masks[0])[0]))
         full, dt_full = _timed(lambda: tr.score(fitted, self.masks[0]))
         return dict(hypotheses=K, ms=round(1000 * dt, 2), all_full_size_ms=round(1000 * dt_full, 2),
-                    ratio=round(dt_full / dt, 2), same_choice=best == int(full.argmin()))
+                    ratio=round(dt_full / dt, 2), same_choice=best == int(full.argmin()),
+                    es_gap_percent=round(100 * float(full[best] - full.min()), 4))
 
 
 def run_bench(seq_path: str | Path | None = None, frames: int = 8, quick: bool = False, device: str = "cpu") -> dict:
@@ -197,7 +199,8 @@ def format_tables(r: dict) -> str:
     out += ["", "| init: poses scored (coarse E_S) | ms | hypotheses/s | x loop | E_S equal |", "|---|---|---|---|---|"]
     out += [f"| {x['hypotheses']} | {x['ms']:.1f} | {x['hypotheses_per_s']:.0f} | {x['ratio']:.1f} | {ok(x)} |"
             for x in r["init"]]
-    out += ["", "| select: best of K | ms | full-size E_S of all (ms) | x faster | same choice |", "|---|---|---|---|---|"]
+    out += ["", "| select: best of K | ms | full-size E_S of all (ms) | x faster | same choice | E_S above the best (%) |",
+            "|---|---|---|---|---|---|"]
     out += [f"| {x['hypotheses']} | {x['ms']:.1f} | {x['all_full_size_ms']:.1f} | {x['ratio']:.1f} | "
-            f"{'yes' if x['same_choice'] else 'no'} |" for x in r["select"]]
+            f"{'yes' if x['same_choice'] else 'no'} | {x['es_gap_percent']:.3f} |" for x in r["select"]]
     return "\n".join(out) + "\n"

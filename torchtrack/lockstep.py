@@ -2,8 +2,8 @@
 (B = sequences x hypotheses), each sequence's track and metrics stored as it finishes.
 
 Sequences are batched when they share the rig (the same calibration of the same views) and,
-after initialization, the same body (segment dimensions equal to 1e-6 m); others go to
-separate batches. The per-frame logic is ``pipeline.track_frame``. The contour sample
+after initialization, the same body (segment dimensions within ``BODY_TOLERANCE``; the
+first one's model is used for all); others go to separate batches. The per-frame logic is ``pipeline.track_frame``. The contour sample
 spacing is set from the rig (pixels per metre at the point nearest to every optical axis),
 not from the first sequence's start, so a sequence's result does not depend on which others
 share its batch: tracked alone (``batch=1``) or with fifteen others it gives the same poses.
@@ -44,8 +44,11 @@ def rig_centre(cams: Cameras) -> torch.Tensor:
     return torch.linalg.solve(P.sum(0), (P @ C[..., None]).sum(0)[:, 0])
 
 
-def _body_key(shape: dict) -> tuple:
-    return tuple(sorted((k, round(float(v), 6)) for k, v in shape.items()))
+BODY_TOLERANCE = 1e-4  # metres: bodies this close share one model (0.06 px at 600 px/m)
+
+
+def _same_body(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(abs(float(a[k]) - float(b[k])) <= BODY_TOLERANCE for k in a)
 
 
 def track_together(paths: list[str], out_dirs: list[str], config: TrackerConfig | None = None, device: str = "cpu",
@@ -73,10 +76,11 @@ def track_together(paths: list[str], out_dirs: list[str], config: TrackerConfig 
         for i in todo:
             inits[i] = "groundtruth" if seqs[i].groundtruth is not None else "auto"
             starts[i] = initialize(seqs[i], views, config, inits[i], 0, seqs[i].masks(0, views), dtype, device)
-        groups: dict[tuple, list[int]] = {}
+        groups: list[list[int]] = []
         for i in todo:
-            groups.setdefault(_body_key(starts[i].model.shape), []).append(i)
-        for members in groups.values():
+            g = next((g for g in groups if _same_body(starts[g[0]].model.shape, starts[i].model.shape)), None)
+            (g.append(i) if g is not None else groups.append([i]))
+        for members in groups:
             results.update(_lockstep([seqs[i] for i in members], [starts[i] for i in members],
                                      [inits[i] for i in members], [out_dirs[i] for i in members], views, config,
                                      device, save_every, members))

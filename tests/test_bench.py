@@ -1,0 +1,37 @@
+"""torchtrack bench: rows against the per-hypothesis loop, poses checked equal."""
+import pytest
+
+from torchtrack.bench import Bench, format_tables
+from torchtrack.checks import InputError
+from torchtrack.data.sequence import Sequence
+from torchtrack.data.synth import synthesize
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    path = synthesize(tmp_path_factory.mktemp("b") / "walk", frames=3, views=["vr03", "vr05", "vr07", "vr13"])
+    return Bench(Sequence.open(path), frames=3)
+
+
+def test_batched_fit_equals_the_loop(bench):
+    row = bench.fit_row(2, 2, 8)
+    assert row["equal"] and row["max_pose_diff"] <= 1e-4 and row["hypotheses"] == 8
+    assert row["ratio"] > 0 and row["ms_per_frame"] > 0
+
+
+def test_lockstep_sequences_and_init_rows(bench):
+    seq = bench.sequences_row(3)
+    assert seq["equal"] and seq["sequences"] == 3
+    init = bench.init_row(16)
+    assert init["equal"] and init["max_es_diff"] == 0.0
+    sel = bench.select_row(16)
+    assert sel["es_gap_percent"] <= 0.5                                  # the coarse ranking's choice is as good
+    text = format_tables(dict(torch="x", threads=1, machine="m", device="cpu", frames=3, sequence="walk",
+                              fit=[bench.fit_row(4, 2, 1)], sequences=[seq], init=[init], select=[sel]))
+    assert "| 4 | 2 | 1 |" in text and "| 3 |" in text
+
+
+def test_bench_needs_ground_truth_and_the_four_views(tmp_path):
+    path = synthesize(tmp_path / "two", frames=2, views=["vr03", "vr13"])
+    with pytest.raises(InputError, match="needs views"):
+        Bench(Sequence.open(path), frames=2)
