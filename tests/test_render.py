@@ -109,3 +109,22 @@ def test_dev_walk1_ground_truth_pose_fits(dev_seq):
     off[0, DOF_INDEX["ty"]] += 0.14
     off[0, DOF_INDEX["tx"]] += 0.14
     assert bool((silhouette_error(render_silhouettes(model, off, cams, ALL), dev_seq.masks(0))[0] > es).all())
+
+
+def test_error_at_equals_rendered_masks_xor(cams, dtype):
+    """silhouette_error_at (drawn box by box, never holding B masks) equals rendering the
+    masks and xor-ing them, at full size and at a pyramid level, for batched sequences too."""
+    from torchtrack.render import mask_pyramid, silhouette_error_at
+    model = BodyModel(dtype=dtype)
+    g = torch.Generator().manual_seed(1)
+    pose = model.rest_pose(6)
+    pose[:, :3] += torch.randn(6, 3, generator=g, dtype=dtype) * 0.3
+    pose[:, 3:] += torch.randn(6, 26, generator=g, dtype=dtype) * 0.2
+    pose[5, 0] = 50.0                                                       # out of every view
+    observed = render_silhouettes(model, pose[:2] + 0.02, cams, ALL)          # (2, V, H, W): two sequences
+    ref = torch.cat([silhouette_error(render_silhouettes(model, pose[3 * s:3 * s + 3], cams, ALL), observed[s])
+                     for s in range(2)])
+    assert torch.equal(silhouette_error_at(model, pose, cams, ALL, observed), ref)
+    half = mask_pyramid(observed[0], [0.5])[0] > 0.5
+    ref_half = silhouette_error(render_silhouettes(model, pose, cams.scaled(0.5), ALL, size=half.shape[-2:]), half)
+    assert torch.equal(silhouette_error_at(model, pose, cams, ALL, observed[0], 0.5), ref_half)

@@ -20,23 +20,61 @@ from .contour import outline_points
 _SHIFT = 4
 
 
+def _outline_pixels(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int]) -> np.ndarray:
+    """Outline vertices in cv2's fixed point (1/16 px): (B, V, P, M, 2) int32."""
+    uv = outline_points(model, forward_kinematics(model, pose), cams, parts).detach().cpu().double().numpy()
+    return np.round(np.nan_to_num(uv, nan=-1e4).clip(-1e5, 1e5) * (1 << _SHIFT)).astype(np.int32)
+
+
+def _fill(canvas: np.ndarray, hulls: list) -> None:
+    for h in hulls:
+        cv2.fillConvexPoly(canvas, h, 1, lineType=cv2.LINE_8, shift=_SHIFT)
+
+
 def render_silhouettes(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int],
                        size: tuple[int, int] | None = None) -> torch.Tensor:
     """Binary model silhouettes. pose: (B, 29) -> (B, V, H, W) uint8 in {0, 1}.
 
     ``size`` (H, W) defaults to the cameras' image size (all views must share it)."""
-    kin = forward_kinematics(model, pose)
-    uv = outline_points(model, kin, cams, parts).detach().cpu().double().numpy()  # (B, V, P, M, 2)
+    pts = _outline_pixels(model, pose, cams, parts)
     H, W = size or tuple(int(x) for x in cams.sizes[0])
-    B, V, P = uv.shape[:3]
+    B, V, P = pts.shape[:3]
     out = np.zeros((B, V, H, W), np.uint8)
-    pts = np.round(np.nan_to_num(uv, nan=-1e4).clip(-1e5, 1e5) * (1 << _SHIFT)).astype(np.int32)
     for b in range(B):
         for v in range(V):
-            canvas = out[b, v]
-            for p in range(P):
-                cv2.fillConvexPoly(canvas, cv2.convexHull(pts[b, v, p]), 1, lineType=cv2.LINE_8, shift=_SHIFT)
+            _fill(out[b, v], [cv2.convexHull(pts[b, v, p]) for p in range(P)])
     return torch.from_numpy(out).to(pose.device)
+
+
+def _xor_counts(pts: np.ndarray, observed: np.ndarray) -> np.ndarray:
+    """|model XOR observed| without keeping B model masks: each (hypothesis, view) is drawn
+    into one scratch canvas, and only inside the box around its outlines (outside it the
+    model is empty, so the XOR there is the observed area).
+
+    pts: (B, V, P, M, 2) from ``_outline_pixels``;  observed: (S, V, H, W) uint8 {0, 1},
+    B = S * K sequence-major  ->  (B, V) int64"""
+    B, V = pts.shape[:2]
+    S, _, H, W = observed.shape
+    K = B // S
+    area = observed.reshape(S, V, -1).sum(-1, dtype=np.int64)
+    canvas = np.zeros((H, W), np.uint8)
+    out = np.empty((B, V), np.int64)
+    lo = np.floor(pts.min(axis=(2, 3)) / (1 << _SHIFT)).astype(np.int64) - 2       # (B, V, 2) x, y
+    hi = np.ceil(pts.max(axis=(2, 3)) / (1 << _SHIFT)).astype(np.int64) + 3
+    for b in range(B):
+        s = b // K
+        for v in range(V):
+            x0, y0 = max(int(lo[b, v, 0]), 0), max(int(lo[b, v, 1]), 0)
+            x1, y1 = min(int(hi[b, v, 0]), W), min(int(hi[b, v, 1]), H)
+            if x1 <= x0 or y1 <= y0:
+                out[b, v] = area[s, v]
+                continue
+            roi = canvas[y0:y1, x0:x1]
+            roi[:] = 0
+            _fill(canvas, [cv2.convexHull(pts[b, v, p]) for p in range(pts.shape[2])])
+            o = observed[s, v, y0:y1, x0:x1]
+            out[b, v] = area[s, v] - cv2.countNonZero(o) + cv2.countNonZero(cv2.bitwise_xor(roi, o))
+    return out
 
 
 def silhouette_error(model_masks: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
@@ -68,8 +106,14 @@ def silhouette_error_at(model: BodyModel, pose: torch.Tensor, cams: Cameras, par
         small = mask_pyramid(observed.flatten(0, -3), [factor])[0]
         observed = (small > 0.5).reshape(*lead, *small.shape[-2:])
         cams = cams.scaled(factor)
-    sil = render_silhouettes(model, pose, cams, parts, size=tuple(observed.shape[-2:]))
-    return silhouette_error(sil, observed)
+    obs = _binary(observed)
+    obs = obs.reshape(-1, *obs.shape[-3:]).cpu().numpy()                 # (S, V, H, W)
+    if len(cams) != obs.shape[1]:
+        raise ValueError(f"observed: {obs.shape[1]} views, cameras: {len(cams)}")
+    xor = _xor_counts(_outline_pixels(model, pose, cams, parts), np.ascontiguousarray(obs))
+    area = obs.reshape(*obs.shape[:2], -1).sum(-1, dtype=np.int64).clip(min=1)
+    K = pose.shape[0] // obs.shape[0]
+    return torch.from_numpy(xor / np.repeat(area, K, axis=0)).to(pose.device)
 
 
 def _halve(m: torch.Tensor) -> torch.Tensor:
