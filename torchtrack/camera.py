@@ -20,14 +20,21 @@ from .checks import InputError
 
 def matvec(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """``M @ x`` for small matrices, broadcast: M (..., R, C), x (..., C) -> (..., R).
-    One product and one sum: torch's batched matmul on millions of 2x2/3x3 matrices, after
-    broadcasting copies, was the largest cost of the contour step."""
-    return (M * x[..., None, :]).sum(-1)
+    Column by column, multiply and add: torch's batched matmul on millions of 2x2/3x3
+    matrices (after broadcasting copies) and its sums over a size-3 axis were the largest
+    costs of the contour step."""
+    out = M[..., 0] * x[..., None, 0]
+    for c in range(1, M.shape[-1]):
+        out = out + M[..., c] * x[..., None, c]
+    return out
 
 
 def matmul_small(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
     """``A @ B`` for small matrices, broadcast: A (..., R, K), B (..., K, C) -> (..., R, C)."""
-    return (A[..., :, :, None] * B[..., None, :, :]).sum(-2)
+    out = A[..., :, 0, None] * B[..., None, 0, :]
+    for k in range(1, A.shape[-1]):
+        out = out + A[..., :, k, None] * B[..., None, k, :]
+    return out
 
 
 def distort(xy: torch.Tensor, dist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
