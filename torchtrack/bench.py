@@ -5,7 +5,8 @@ Every figure is a median over frames of one run, set against the plain per-hypot
 are checked equal to the loop's (the reference path) within ``TOLERANCE``.
 
 - fit: views 2/3/4 x iterations per scale 2/3/5 x hypotheses 1/16/64/256/1024, 2 scales,
-  masks already read (what the paper timed); ms per frame and hypotheses/s.
+  masks already read (what the paper timed); ms per frame and hypotheses/s (256 and 1024 at
+  4 views x 3 iterations only unless ``--full``).
 - sequences: S = 1/4/16 clips of the sequence with one hypothesis each, fitted in lockstep as
   one batch (``Tracker.fit`` with (S, V, H, W) masks), against fitting them one after another.
 - init: E_S of 1..1024 poses at the coarsest level (what automatic initialization scores).
@@ -38,6 +39,7 @@ log = logging.getLogger(__name__)
 VIEW_ORDER = ("vr03", "vr13", "vr05", "vr07")   # the paper's Table 2 adds views in this order
 VIEWS, ITERATIONS, HYPOTHESES, SEQUENCES = (2, 3, 4), (2, 3, 5), (1, 16, 64, 256, 1024), (1, 4, 16)
 QUICK = dict(views=(4,), iterations=(3,), hypotheses=(1, 16, 64), sequences=(1, 4))
+LARGE = 256   # by default batches this large are timed at 4 views x 3 iterations only (full: everywhere)
 TOLERANCE = 1e-4
 CHECKED = 2                                      # hypotheses of each batch refitted alone
 
@@ -150,8 +152,11 @@ class Bench:
                     es_gap_percent=round(100 * float(full[best] - full.min()), 4))
 
 
-def run_bench(seq_path: str | Path | None = None, frames: int = 8, quick: bool = False, device: str = "cpu") -> dict:
-    """All the rows (see the module docstring) as a JSON-ready dict."""
+def run_bench(seq_path: str | Path | None = None, frames: int = 8, quick: bool = False, device: str = "cpu",
+              full: bool = False) -> dict:
+    """All the rows (see the module docstring) as a JSON-ready dict. By default hypotheses
+    >= ``LARGE`` are timed at 4 views x 3 iterations only (one 1024-hypothesis fit takes
+    tens of seconds on a CPU core); ``full``: at every views x iterations cell."""
     grid = dict(views=VIEWS, iterations=ITERATIONS, hypotheses=HYPOTHESES, sequences=SEQUENCES)
     if quick:
         grid, frames = QUICK, min(frames, 4)
@@ -168,6 +173,8 @@ def run_bench(seq_path: str | Path | None = None, frames: int = 8, quick: bool =
     for v in grid["views"]:
         for it in grid["iterations"]:
             for K in grid["hypotheses"]:
+                if K >= LARGE and not full and (v, it) != (4, 3):
+                    continue
                 result["fit"].append(row := bench.fit_row(v, it, K))
                 log.info("fit: %d views, %d iterations, %d hypotheses: %.1f ms/frame, x%.1f the loop", v, it, K,
                          row["ms_per_frame"], row["ratio"])

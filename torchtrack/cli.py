@@ -158,7 +158,7 @@ def cmd_bench(args) -> int:
     from .bench import format_tables, run_bench
     if args.frames < 1:
         raise InputError(f"--frames: must be at least 1, got {args.frames}")
-    result = run_bench(args.seq, args.frames, args.quick, _check_device(args.device))
+    result = run_bench(args.seq, args.frames, args.quick, _check_device(args.device), args.full)
     print(json.dumps(result, indent=2) if args.json else format_tables(result), end="" if not args.json else "\n")
     if not result["all_equal"]:
         log.error("bench: batched poses differ from the per-hypothesis loop by more than %g", result["tolerance"])
@@ -226,6 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=8, help="frames timed per configuration (default 8; fewer "
                                                          "for large batches)")
     p.add_argument("--quick", action="store_true", help="4 views, 3 iterations, up to 64 hypotheses, 4 frames")
+    p.add_argument("--full", action="store_true", help="256 and 1024 hypotheses at every views x iterations cell "
+                                                      "too (default: at 4 views x 3 iterations; ~10 min on 2 cores)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     p.set_defaults(func=cmd_bench)
