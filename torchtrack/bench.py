@@ -10,8 +10,8 @@ are checked equal to the loop's (the reference path) within ``TOLERANCE``.
 - sequences: S = 1/4/16 clips of the sequence with one hypothesis each, fitted in lockstep as
   one batch (``Tracker.fit`` with (S, V, H, W) masks), against fitting them one after another.
 - init: E_S of 1..1024 poses at the coarsest level (what automatic initialization scores).
-- select: choosing the best of K fitted hypotheses by ``Tracker.best`` (coarse ranking, the
-  best few at full size) against full-size E_S of all K.
+- select: choosing the best of K fitted hypotheses by coarse ranking with only the best
+  ``FEW`` at full size (``Tracker.best(few=FEW)``) against full-size E_S of all K.
 
 Data: SEQ if given (the model sized and posed from its ground truth, the paper's protocol),
 else a synthetic 4-view walk written to a temporary folder. The predictions of each frame
@@ -41,6 +41,7 @@ VIEWS, ITERATIONS, HYPOTHESES, SEQUENCES = (2, 3, 4), (2, 3, 5), (1, 16, 64, 256
 QUICK = dict(views=(4,), iterations=(3,), hypotheses=(1, 16, 64), sequences=(1, 4))
 LARGE = 256   # by default batches this large are timed at 4 views x 3 iterations only (full: everywhere)
 TOLERANCE = 1e-4
+FEW = 4
 CHECKED = 2                                      # hypotheses of each batch refitted alone
 
 
@@ -140,12 +141,13 @@ class Bench:
                     max_es_diff=err, equal=err <= TOLERANCE)
 
     def select_row(self, K: int) -> dict:
-        """Choosing the best of K fitted hypotheses: ``Tracker.best`` against full-size E_S of all."""
+        """Choosing the best of K fitted hypotheses: coarse ranking (the best ``FEW`` at full
+        size) against full-size E_S of all (what tracking uses)."""
         tr = self.tracker(4, 3, K)
         hyps = tr.hypotheses(self.preds[:1], self.gen)
         fitted, _ = tr.fit(hyps, self.masks[0])
-        tr.best(fitted[:8], self.masks[0]), tr.score(fitted[:8], self.masks[0])        # warm-up
-        best, dt = _timed(lambda: int(tr.best(fitted, self.masks[0])[0]))
+        tr.best(fitted[:8], self.masks[0], FEW), tr.score(fitted[:8], self.masks[0])   # warm-up
+        best, dt = _timed(lambda: int(tr.best(fitted, self.masks[0], FEW)[0]))
         full, dt_full = _timed(lambda: tr.score(fitted, self.masks[0]))
         return dict(hypotheses=K, ms=round(1000 * dt, 2), all_full_size_ms=round(1000 * dt_full, 2),
                     ratio=round(dt_full / dt, 2), same_choice=best == int(full.argmin()),
@@ -206,7 +208,7 @@ def format_tables(r: dict) -> str:
     out += ["", "| init: poses scored (coarse E_S) | ms | hypotheses/s | x loop | E_S equal |", "|---|---|---|---|---|"]
     out += [f"| {x['hypotheses']} | {x['ms']:.1f} | {x['hypotheses_per_s']:.0f} | {x['ratio']:.1f} | {ok(x)} |"
             for x in r["init"]]
-    out += ["", "| select: best of K | ms | full-size E_S of all (ms) | x faster | same choice | E_S above the best (%) |",
+    out += ["", "| select: best of K, coarse-ranked | ms | full-size E_S of all (ms) | x faster | same choice | E_S above the best (%) |",
             "|---|---|---|---|---|---|"]
     out += [f"| {x['hypotheses']} | {x['ms']:.1f} | {x['all_full_size_ms']:.1f} | {x['ratio']:.1f} | "
             f"{'yes' if x['same_choice'] else 'no'} | {x['es_gap_percent']:.3f} |" for x in r["select"]]

@@ -205,9 +205,10 @@ class Tracker:
         out[top.flatten()] = at(pose[top.flatten()], self.levels[-1])
         return out
 
-    def best(self, pose: torch.Tensor, masks: torch.Tensor, few: int = 4) -> torch.Tensor:
+    def best(self, pose: torch.Tensor, masks: torch.Tensor, few: int | None = None) -> torch.Tensor:
         """Index into ``pose`` (B, 29) of each sequence's lowest-E_S hypothesis: (S,) (see
-        ``score``; the best few at the coarse level are compared at the finest)."""
+        ``score``). By default all are compared at the finest level: since E_S is drawn box by
+        box that is as fast as the coarse ranking (``few``), which chose slightly worse (bench)."""
         S = masks.shape[0] if masks.dim() == 4 else 1
         K = pose.shape[0] // S
         es = self.score(pose, masks, few).reshape(S, K)
