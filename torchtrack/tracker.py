@@ -67,9 +67,9 @@ class _Level:
     factor: float
     cams: Cameras
     samples: ContourTemplate
-    both: ContourTemplate = None
-    inner: slice = None
-    chunks: torch.Tensor = None
+    both: ContourTemplate
+    inner: slice
+    chunks: torch.Tensor
 
 
 def pixels_per_metre(cams: Cameras, reference: torch.Tensor) -> float:
