@@ -37,11 +37,11 @@ def matmul_small(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def distort(xy: torch.Tensor, dist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def distort(xy: torch.Tensor, dist: torch.Tensor, jacobian: bool = True):
     """OpenCV's radial-tangential distortion of normalized points and its Jacobian.
 
     xy: (..., V, N, 2);  dist: (V, 5) as (k1, k2, p1, p2, k3)
-    -> distorted (..., V, N, 2) and d(distorted)/d(xy) (..., V, N, 2, 2)
+    -> distorted (..., V, N, 2) and, with ``jacobian``, d(distorted)/d(xy) (..., V, N, 2, 2)
     """
     k1, k2, p1, p2, k3 = (dist[:, i, None] for i in range(5))           # each (V, 1)
     x, y = xy[..., 0], xy[..., 1]
@@ -50,6 +50,8 @@ def distort(xy: torch.Tensor, dist: torch.Tensor) -> tuple[torch.Tensor, torch.T
     dr = k1 + r2 * (2 * k2 + 3 * k3 * r2)                                # d radial / d r2
     xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
     yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    if not jacobian:
+        return torch.stack([xd, yd], -1)
     jxx = radial + 2 * x * x * dr + 2 * p1 * y + 6 * p2 * x
     jxy = 2 * x * y * dr + 2 * p1 * x + 2 * p2 * y
     jyx = 2 * x * y * dr + 2 * p1 * x + 2 * p2 * y
@@ -111,18 +113,17 @@ class Cameras:
         if points.dim() < 3 or points.shape[-3] not in (1, len(self)) or points.shape[-1] != 3:
             raise ValueError(f"points: expected shape (..., {len(self)} or 1, N, 3), got {tuple(points.shape)}")
         R, T = self.R[:, None], self.T[:, None]                                # (V, 1, 3, 3), (V, 1, 3)
-        xc = matvec(R, points) + T                               # (..., V, N, 3)
+        xc = matvec(R, points) + T                                             # (..., V, N, 3)
         z = xc[..., 2].clamp(min=1e-3)
         xy = xc[..., :2] / z[..., None]
-        xyd, Jd = distort(xy, self.dist)
-        K = self.K[:, None]                                                    # (V, 1, 3, 3)
-        uv = matvec(K[..., :2, :2], xyd) + K[..., :2, 2]
+        K2, c = self.K[:, None, :2, :2], self.K[:, None, :2, 2]               # (V, 1, 2, 2), (V, 1, 2)
         if not jacobian:
-            return uv
+            return matvec(K2, distort(xy, self.dist, jacobian=False)) + c
+        xyd, Jd = distort(xy, self.dist)
         inv = (1 / z)[..., None]
         r0, r1, r2 = R[..., 0, :], R[..., 1, :], R[..., 2, :]                  # rows, (V, 1, 3)
         JnR = torch.stack([(r0 - xy[..., :1] * r2) * inv, (r1 - xy[..., 1:] * r2) * inv], -2)  # d(xy)/dX
-        return uv, matmul_small(matmul_small(K[..., :2, :2], Jd), JnR)
+        return matvec(K2, xyd) + c, matmul_small(matmul_small(K2, Jd), JnR)
 
     def project_known(self, points: torch.Tensor) -> torch.Tensor:
         """Project points that may be unknown: (F, M, 3) world, NaN where unknown
