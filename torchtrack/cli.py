@@ -157,7 +157,21 @@ def cmd_experiment(args) -> int:
     from .experiments import run_experiment
     if args.workers < 1:
         raise InputError(f"--workers: must be at least 1, got {args.workers}")
-    print(run_experiment(args.name, args.data, output_folder(args.out), args.workers, args.ray), end="")
+    if args.batch < 1:
+        raise InputError(f"--batch: must be at least 1, got {args.batch}")
+    print(run_experiment(args.name, args.data, output_folder(args.out), args.workers, args.ray, args.batch), end="")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import format_tables, run_bench
+    if args.frames < 1:
+        raise InputError(f"--frames: must be at least 1, got {args.frames}")
+    result = run_bench(args.seq, args.frames, args.quick, _check_device(args.device), args.full)
+    print(json.dumps(result, indent=2) if args.json else format_tables(result), end="" if not args.json else "\n")
+    if not result["all_equal"]:
+        log.error("bench: batched poses differ from the per-hypothesis loop by more than %g", result["tolerance"])
+        return 1
     return 0
 
 
@@ -216,12 +230,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame", type=int, help="sequence frame of the overlays (default the middle tracked frame)")
     p.add_argument("--no-video", action="store_true", help="skip the video")
     p.set_defaults(func=cmd_view)
+    p = add("bench", help="ms/frame and hypotheses/s of the fit: views x iterations x hypotheses x sequences "
+                          "in one batch, each against the per-hypothesis loop, poses checked equal")
+    p.add_argument("--seq", help="sequence with groundtruth.json and views vr03,vr05,vr07,vr13 "
+                                 "(default: a synthetic walk in a temporary folder)")
+    p.add_argument("--frames", type=int, default=8, help="frames timed per configuration (default 8; fewer "
+                                                         "for large batches)")
+    p.add_argument("--quick", action="store_true", help="4 views, 3 iterations, up to 64 hypotheses, 4 frames")
+    p.add_argument("--full", action="store_true", help="256 and 1024 hypotheses at every views x iterations cell "
+                                                      "too (default: at 4 views x 3 iterations; ~10 min on 2 cores)")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.set_defaults(func=cmd_bench)
     p = add("experiment", help="batched evaluation over every sequence under a folder (the paper's tables)")
-    p.add_argument("name", help="table1: views x ambiguity x scales (+ iterations, 7-DOF rows)")
+    p.add_argument("name", help="table1: views x ambiguity x scales (+ iterations, 7-DOF rows); track: every "
+                                "sequence with the default settings, one row each in DIR/summary.md and .csv")
     p.add_argument("--data", required=True, help="folder holding sequences (native or MoBo layout)")
     p.add_argument("--out", required=True)
     p.add_argument("--workers", type=int, default=1, help="parallel processes (one PyTorch thread each)")
-    p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster at ADDRESS (needs the ray package)")
+    p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster at ADDRESS: auto (a running cluster), "
+                                                    "local (start one here), or host:port (needs torchtrack[ray])")
+    p.add_argument("--batch", type=int, default=16, help="track: most sequences of one rig tracked in lockstep "
+                                                         "(default 16; 1 = one after another)")
     p.set_defaults(func=cmd_experiment)
     _add_recording_commands(add, common)
     return parser
@@ -340,7 +370,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     args.quiet, args.debug = getattr(args, "quiet", False), getattr(args, "debug", False)
     import torch
+    from .heap import steady_heap
     torch.set_num_threads(max(1, getattr(args, "threads", 1)))
+    steady_heap()  # long sequences: memory stays flat (see torchtrack.heap)
     signal.signal(signal.SIGTERM, _terminate)  # so that a killed run saves its frames like Ctrl-C
     level = logging.DEBUG if args.debug else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, format="%(message)s", stream=sys.stderr)

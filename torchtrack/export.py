@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from .body.model import DEFAULT_DOF_SET, DOF_NAMES, JOINT_NAMES, BodyModel, DofSet, default_shape
+from .body.model import DEFAULT_DOF_SET, DOF_NAMES, JOINT_NAMES, BodyModel, DofSet, default_dof_set, default_shape
 from .checks import InputError
 
 FORMAT = "torchtrack-track/1"
@@ -54,7 +54,8 @@ class Track:
     @property
     def parts(self) -> list[int]:
         """Indices of the parts the track's DOF set fitted (what E_S renders)."""
-        return DofSet.named(self.config.get("dof", DEFAULT_DOF_SET)).part_indices
+        dof = self.config.get("dof", DEFAULT_DOF_SET)
+        return DofSet.named(default_dof_set(len(self.views)) if dof == "auto" else dof).part_indices
 
     def to_json(self) -> dict:
         r = lambda t, n: [[round(float(x), n) for x in row] for row in t.tolist()]

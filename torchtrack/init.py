@@ -25,9 +25,9 @@ from .body.model import DOF_INDEX, BodyModel, DofSet, default_shape
 from .body.shape import parameters_for
 from .camera import Cameras
 from .checks import InputError
-from .render import render_silhouettes, silhouette_error
+from .render import silhouette_error_at
 from .shapefit import fit_shape, select_frames
-from .tracker import Tracker, TrackerConfig, mask_pyramid
+from .tracker import Tracker, TrackerConfig
 
 log = logging.getLogger(__name__)
 
@@ -110,15 +110,13 @@ class CoarseScorer:
     cams: the tracking views (full size);  masks: (V, H, W) full-size silhouettes of the frame"""
 
     def __init__(self, cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype, device):
-        factor = config.levels()[0]
-        self.masks = mask_pyramid(masks, [factor])[0].to(device) > 0.5
-        self.cams = cams.scaled(factor).to(dtype=dtype, device=device)
+        self.factor = config.levels()[0]
+        self.masks, self.cams = masks.to(device), cams.to(dtype=dtype, device=device)
         self.parts = DofSet.named(config.resolved(len(cams)).dof).part_indices
 
     def __call__(self, model: BodyModel, poses: torch.Tensor) -> torch.Tensor:
         """poses: (B, 29) -> (B,)"""
-        sil = render_silhouettes(model, poses, self.cams, self.parts, size=tuple(self.masks.shape[-2:]))
-        return silhouette_error(sil, self.masks).mean(-1)
+        return silhouette_error_at(model, poses, self.cams, self.parts, self.masks, self.factor).mean(-1)
 
 
 def refine(model: BodyModel, cams: Cameras, masks: torch.Tensor, config: TrackerConfig, starts: torch.Tensor,
@@ -130,7 +128,7 @@ def refine(model: BodyModel, cams: Cameras, masks: torch.Tensor, config: Tracker
     starts[:, DOF_INDEX["ry"]] = torch.tensor(LEAN, dtype=starts.dtype, device=starts.device).repeat_interleave(n)
     tracker = Tracker(model, cams, config, reference)
     fitted, _ = tracker.fit(starts, masks)
-    es = tracker.score(fitted, masks.to(starts.device))
+    es = tracker.score(fitted, masks)
     i = int(torch.argmin(es))
     return fitted[i:i + 1], float(es[i])
 
@@ -166,14 +164,15 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
              girths: bool = False, first: int = 30, frames: int = 6, rounds: int = 1) -> Initialization:
     """Fit the body's dimensions to several frames (``torchtrack.shapefit``), starting from an
     initialization of the first frame: track the first ``first`` frames with the current body,
-    pick ``frames`` of them far apart in pose, fit shape and poses jointly; ``rounds`` times.
+    take ``frames`` of them (``select_frames``), fit shape and poses jointly; ``rounds`` times.
     ``girths``: fit them too (by default they follow the height the legs imply).
 
     frame_masks(i) -> (V, H, W) masks of the i-th frame to track (0 = the start's frame)
     -> Initialization with the fitted body and its pose of frame 0.
 
-    The fit frees the ``legs`` DOF set (or ``full`` if tracking it): without feet, the calves
-    grow to cover the shoes."""
+    The fit frees every DOF of all 14 parts (``FIT_DOF``): without arms the torso's length
+    took the arms' outline (5.6 cm short on a synthetic walk), without feet the calves grew
+    to cover the shoes."""
     config = replace(config, dof=FIT_DOF, hypotheses=1)
     model, pose = start.model, start.pose
     reference = pose[0, :3].detach().cpu()

@@ -6,18 +6,20 @@ from __future__ import annotations
 import logging
 import statistics
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
 
 from .body.kinematics import forward_kinematics
+from .body.model import BodyModel
+from .camera import Cameras
 from .checks import InputError
 from .data.sequence import Sequence
 from .export import Track, write_track
-from .init import automatic, fit_body, from_groundtruth
+from .init import Initialization, automatic, fit_body, from_groundtruth
 from .recovery import HealthMonitor, is_blank, recover
-from .render import render_silhouettes, silhouette_error
+from .render import silhouette_error_at
 from .tracker import Tracker, TrackerConfig
 
 log = logging.getLogger(__name__)
@@ -55,86 +57,134 @@ def parse_frames(text: str | None, num_frames: int) -> range:
     return r
 
 
+def initialize(seq: Sequence, views: list[str], config: TrackerConfig, init: str, frames: range,
+               first_masks: torch.Tensor, dtype=torch.float32, device: str = "cpu",
+               fit_body_dimensions: bool = True) -> Initialization:
+    """The sized model and first pose of a sequence tracked over ``frames``: ``init`` is
+    "groundtruth" (the paper's protocol) or "auto", which also fits the body's segment lengths
+    to the first frames' silhouettes unless ``fit_body_dimensions`` is off (``init.fit_body``).
+    first_masks: (V, H, W) of ``frames[0]``."""
+    if init == "groundtruth":
+        if seq.groundtruth is None:
+            raise InputError(f"{seq.path}: --init groundtruth needs a groundtruth.json")
+        return from_groundtruth(seq.groundtruth[frames[0]], dtype, device)
+    if init != "auto":
+        raise InputError(f"--init {init!r}: expected 'auto' or 'groundtruth'")
+    cams = seq.cameras.select(views)
+    start = automatic(cams, first_masks, config, dtype, device)
+    if fit_body_dimensions:
+        start = fit_body(start, cams, lambda i: first_masks if i == 0 else seq.masks(frames[i], views), len(frames),
+                         config)
+    return start
+
+
+@dataclass
+class TrackState:
+    """What the loop keeps of one sequence between frames: its frame-health reference and the
+    pose before the current one (for the constant-velocity prediction)."""
+    generator: torch.Generator
+    monitor: HealthMonitor = field(default_factory=HealthMonitor)
+    previous: torch.Tensor | None = None
+
+
+def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torch.Tensor,
+                states: list[TrackState]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[bool]]:
+    """One frame of S sequences of one rig and body, in lockstep (S = 1: one sequence):
+    each sequence's hypotheses around its prediction (its own generator, so a sequence draws
+    the same hypotheses alone or batched), one batched fit, the best of each by E_S; then each
+    sequence's frame health, and recovery where it failed (``torchtrack.recovery``). A blank
+    frame keeps the pose.
+
+    pose: (S, 29) predictions;  masks: (S, V, H, W), or (V, H, W) when S = 1;  cams: the
+    tracking views at full size  ->  poses (S, 29), E_S (S, V) at full size, joints (S, 17, 3),
+    lost (S,) whether each frame was judged lost"""
+    per_seq = masks if masks.dim() == 4 else masks[None]
+    hyps = torch.cat([tracker.hypotheses(p[None], st.generator, st.previous) for p, st in zip(pose, states)])
+    fitted, _ = tracker.fit(hyps, masks)
+    new = fitted[tracker.best(fitted, masks)] if len(hyps) > len(pose) else fitted
+    es = silhouette_error_at(tracker.model, new, cams, tracker.parts, masks)
+    lost = []
+    for s, st in enumerate(states):
+        if is_blank(per_seq[s]):
+            new[s], es[s] = pose[s], silhouette_error_at(tracker.model, pose[s:s + 1], cams, tracker.parts,
+                                                         per_seq[s])[0]
+            lost.append(True)
+            continue
+        health = st.monitor.judge(float(es[s].mean()))
+        if not health.healthy:
+            candidate, _ = recover(tracker, pose[s:s + 1], st.previous, per_seq[s])
+            candidate_es = silhouette_error_at(tracker.model, candidate, cams, tracker.parts, per_seq[s])[0]
+            if float(candidate_es.mean()) < float(es[s].mean()):
+                new[s], es[s] = candidate[0], candidate_es
+                health = st.monitor.judge(float(candidate_es.mean()))
+            log.debug("E_S jumped x%.2f; recovery %s", health.ratio, "held" if health.healthy else "failed")
+        st.monitor.accept(health)
+        st.previous = pose[s:s + 1].clone()
+        lost.append(not health.healthy)
+    return new, es, forward_kinematics(tracker.model, new).joints, lost
+
+
+class TrackLog:
+    """The frames tracked so far of one sequence, as a ``Track`` at any time."""
+
+    def __init__(self, seq: Sequence, views: list[str], model: BodyModel, first_frame: int, config: dict):
+        self.seq, self.views, self.model, self.first_frame, self.config = seq, list(views), model, first_frame, config
+        self.poses, self.joints, self.es, self.times, self.lost = [], [], [], [], []
+
+    def add(self, pose: torch.Tensor, es: torch.Tensor, joints: torch.Tensor, seconds: float,
+            lost: bool = False) -> None:
+        """pose: (29,);  es: (V,);  joints: (17, 3) of the next frame; ``lost``: judged lost."""
+        if lost:
+            self.lost.append(self.first_frame + len(self.poses))
+        self.poses.append(pose.detach().cpu())
+        self.es.append(es.detach().cpu())
+        self.joints.append(joints.detach().cpu())
+        self.times.append(seconds)
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    def track(self) -> Track:
+        sec = statistics.mean(self.times) if self.times else 0.0
+        stack = lambda xs, shape: torch.stack(xs).double() if xs else torch.zeros(0, *shape)
+        return Track(self.seq.name, self.views, self.seq.fps, self.model.shape, stack(self.poses, (29,)),
+                     stack(self.joints, (17, 3)), stack(self.es, (len(self.views),)), self.first_frame, sec,
+                     self.config, list(self.lost))
+
+
 def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init: str = "auto",
                    frames: range | None = None, device: str = "cpu", out_dir: str | Path | None = None,
                    save_every: int = 25, fit_body_dimensions: bool = True) -> Track:
     """Track ``frames`` of the sequence in ``views`` (``config.dof`` "auto": the set of
-    ``default_dof_set`` for that many views); with ``out_dir``, ``track.json`` is
-    rewritten every ``save_every`` frames and on any exit (Ctrl-C included), ``track.bvh``
-    at the end. ``fit_body_dimensions``: with ``init="auto"``, fit the body's segment lengths
-    to the first frames' silhouettes (``init.fit_body``); ground truth gives them otherwise."""
+    ``default_dof_set`` for that many views); with ``out_dir``, ``track.json`` is rewritten
+    every ``save_every`` frames and on any exit (Ctrl-C included), ``track.bvh`` at the end.
+    ``fit_body_dimensions``: see ``initialize``."""
     frames = frames if frames is not None else range(seq.num_frames)
     config = config.resolved(len(views))
     dtype = torch.float32
     cams = seq.cameras.select(views)
     first = seq.masks(frames[0], views)
-    if init == "groundtruth":
-        if seq.groundtruth is None:
-            raise InputError(f"{seq.path}: --init groundtruth needs a groundtruth.json")
-        start = from_groundtruth(seq.groundtruth[frames[0]], dtype, device)
-    elif init == "auto":
-        start = automatic(cams, first, config, dtype, device)
-    else:
-        raise InputError(f"--init {init!r}: expected 'auto' or 'groundtruth'")
-    if fit_body_dimensions and init == "auto":
-        start = fit_body(start, cams, lambda i: first if i == 0 else seq.masks(frames[i], views), len(frames),
-                         config)
+    start = initialize(seq, views, config, init, frames, first, dtype, device, fit_body_dimensions)
     model, pose = start.model, start.pose
     tracker = Tracker(model, cams, config, pose[0, :3].detach().cpu())
     cams_full = cams.to(dtype=dtype, device=device)
-    gen = torch.Generator().manual_seed(config.seed)
-    cfg = dict(asdict(config), init=init, device=device, views=list(views), body_factors=start.body_factors)
-    poses, joints, es, times, lost = [], [], [], [], []
-    monitor, previous = HealthMonitor(), None
+    states = [TrackState(torch.Generator().manual_seed(config.seed))]
+    log_ = TrackLog(seq, views, model, frames[0], dict(asdict(config), init=init, device=device, views=list(views),
+                                                       body_factors=start.body_factors))
     progress = Progress(f"tracking {seq.name}", len(frames))
-
-    def snapshot() -> Track:
-        sec = statistics.mean(times) if times else 0.0
-        if not poses:
-            empty = torch.zeros(0, 29)
-            return Track(seq.name, list(views), seq.fps, model.shape, empty, torch.zeros(0, 17, 3),
-                         torch.zeros(0, len(views)), frames[0], sec, cfg, list(lost))
-        return Track(seq.name, list(views), seq.fps, model.shape, torch.cat(poses).double(),
-                     torch.cat(joints).double(), torch.stack(es), frames[0], sec, cfg, list(lost))
-
-    def silhouette_es(p: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
-        return silhouette_error(render_silhouettes(model, p, cams_full, tracker.parts), masks)[0].cpu()
-
+    rest = seq.stream(frames[1:], views)  # read ahead on a thread, a few frames held at a time
     try:
         for n, f in enumerate(frames):
             t0 = time.perf_counter()
-            masks = (first if n == 0 else seq.masks(f, views)).to(device)
-            if is_blank(masks):
-                lost.append(f)
-                frame_es = silhouette_es(pose, masks)
-            else:
-                hyps = tracker.hypotheses(pose, gen, previous)
-                fitted, _ = tracker.fit(hyps, masks)
-                best = int(torch.argmin(tracker.score(fitted, masks))) if len(fitted) > 1 else 0
-                new = fitted[best:best + 1]
-                frame_es = silhouette_es(new, masks)
-                health = monitor.judge(float(frame_es.mean()))
-                if not health.healthy:
-                    candidate, _ = recover(tracker, pose, previous, masks)
-                    candidate_es = silhouette_es(candidate, masks)
-                    if float(candidate_es.mean()) < float(frame_es.mean()):
-                        new, frame_es = candidate, candidate_es
-                        health = monitor.judge(float(frame_es.mean()))
-                    log.debug("frame %d: E_S jumped x%.2f; recovery %s", f, health.ratio,
-                              "held" if health.healthy else "failed")
-                if not health.healthy:
-                    lost.append(f)
-                monitor.accept(health)
-                previous, pose = pose, new
-            es.append(frame_es)
-            joints.append(forward_kinematics(model, pose).joints.detach().cpu())
-            poses.append(pose.detach().cpu())
-            times.append(time.perf_counter() - t0)
+            masks = (first if n == 0 else next(rest)).to(device)
+            pose, es, joints, lost = track_frame(tracker, cams_full, pose, masks, states)
+            log_.add(pose[0], es[0], joints[0], time.perf_counter() - t0, lost[0])
             progress(n + 1)
             if out_dir and (n + 1) % save_every == 0:
-                write_track(out_dir, snapshot(), bvh=False)
+                write_track(out_dir, log_.track(), bvh=False)
     finally:
-        track = snapshot()
+        rest.close()
+        track = log_.track()
         if out_dir:
             write_track(out_dir, track, bvh=True)
     return track

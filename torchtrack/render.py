@@ -10,6 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from .body.kinematics import forward_kinematics
 from .body.model import BodyModel
@@ -19,36 +20,119 @@ from .contour import outline_points
 _SHIFT = 4
 
 
+def _outline_pixels(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int]) -> np.ndarray:
+    """Outline vertices in cv2's fixed point (1/16 px): (B, V, P, M, 2) int32."""
+    uv = outline_points(model, forward_kinematics(model, pose), cams, parts).detach().cpu().double().numpy()
+    return np.round(np.nan_to_num(uv, nan=-1e4).clip(-1e5, 1e5) * (1 << _SHIFT)).astype(np.int32)
+
+
+def _fill(canvas: np.ndarray, hulls: list) -> None:
+    for h in hulls:
+        cv2.fillConvexPoly(canvas, h, 1, lineType=cv2.LINE_8, shift=_SHIFT)
+
+
 def render_silhouettes(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int],
                        size: tuple[int, int] | None = None) -> torch.Tensor:
     """Binary model silhouettes. pose: (B, 29) -> (B, V, H, W) uint8 in {0, 1}.
 
     ``size`` (H, W) defaults to the cameras' image size (all views must share it)."""
-    kin = forward_kinematics(model, pose)
-    uv = outline_points(model, kin, cams, parts).detach().cpu().double().numpy()  # (B, V, P, M, 2)
+    pts = _outline_pixels(model, pose, cams, parts)
     H, W = size or tuple(int(x) for x in cams.sizes[0])
-    B, V, P = uv.shape[:3]
+    B, V, P = pts.shape[:3]
     out = np.zeros((B, V, H, W), np.uint8)
-    pts = np.round(np.nan_to_num(uv, nan=-1e4).clip(-1e5, 1e5) * (1 << _SHIFT)).astype(np.int32)
     for b in range(B):
         for v in range(V):
-            canvas = out[b, v]
-            for p in range(P):
-                cv2.fillConvexPoly(canvas, cv2.convexHull(pts[b, v, p]), 1, lineType=cv2.LINE_8, shift=_SHIFT)
+            _fill(out[b, v], [cv2.convexHull(pts[b, v, p]) for p in range(P)])
     return torch.from_numpy(out).to(pose.device)
+
+
+def _xor_counts(pts: np.ndarray, observed: np.ndarray) -> np.ndarray:
+    """|model XOR observed| without keeping B model masks: each (hypothesis, view) is drawn
+    into one scratch canvas, and only inside the box around its outlines (outside it the
+    model is empty, so the XOR there is the observed area).
+
+    pts: (B, V, P, M, 2) from ``_outline_pixels``;  observed: (S, V, H, W) uint8 {0, 1},
+    B = S * K sequence-major  ->  (B, V) int64"""
+    B, V = pts.shape[:2]
+    S, _, H, W = observed.shape
+    K = B // S
+    area = observed.reshape(S, V, -1).sum(-1, dtype=np.int64)
+    canvas = np.zeros((H, W), np.uint8)
+    out = np.empty((B, V), np.int64)
+    lo = np.floor(pts.min(axis=(2, 3)) / (1 << _SHIFT)).astype(np.int64) - 2       # (B, V, 2) x, y
+    hi = np.ceil(pts.max(axis=(2, 3)) / (1 << _SHIFT)).astype(np.int64) + 3
+    for b in range(B):
+        s = b // K
+        for v in range(V):
+            x0, y0 = max(int(lo[b, v, 0]), 0), max(int(lo[b, v, 1]), 0)
+            x1, y1 = min(int(hi[b, v, 0]), W), min(int(hi[b, v, 1]), H)
+            if x1 <= x0 or y1 <= y0:
+                out[b, v] = area[s, v]
+                continue
+            roi = canvas[y0:y1, x0:x1]
+            roi[:] = 0
+            _fill(canvas, [cv2.convexHull(pts[b, v, p]) for p in range(pts.shape[2])])
+            o = observed[s, v, y0:y1, x0:x1]
+            out[b, v] = area[s, v] - cv2.countNonZero(o) + cv2.countNonZero(cv2.bitwise_xor(roi, o))
+    return out
 
 
 def silhouette_error(model_masks: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
     """E_S = |model XOR observed| / |observed| per view (a fraction, not %).
 
-    model_masks: (B, V, H, W);  observed: (V, H, W), uint8 in {0, 1} or any dtype (nonzero =
-    foreground)  ->  (B, V); views with an empty
-    observed mask score the model's area over one pixel.
+    model_masks: (B, V, H, W);  observed: (V, H, W), or (S, V, H, W) for S sequences batched
+    sequence-major (B = S * K), uint8 in {0, 1} or any dtype (nonzero = foreground)
+    ->  (B, V); views with an empty observed mask score the model's area over one pixel.
     """
-    m, o = _binary(model_masks), _binary(observed)[None]
-    xor = (m ^ o).flatten(2).sum(-1, dtype=torch.int32).to(torch.float64)   # uint8 xor, int32 sums:
-    area = o.flatten(2).sum(-1, dtype=torch.int32).clamp(min=1).to(torch.float64)  # the fast path
-    return xor / area
+    B, V = model_masks.shape[:2]
+    o = _binary(observed).reshape(-1, 1, V, *observed.shape[-2:])       # (S, 1, V, H, W)
+    m = _binary(model_masks).reshape(o.shape[0], -1, V, *model_masks.shape[-2:])
+    xor = (m ^ o).flatten(3).sum(-1, dtype=torch.int32).to(torch.float64)   # uint8 xor, int32 sums:
+    area = o.flatten(3).sum(-1, dtype=torch.int32).clamp(min=1).to(torch.float64)  # the fast path
+    return (xor / area).reshape(B, V)
+
+
+def silhouette_error_at(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int],
+                        observed: torch.Tensor, factor: float = 1.0) -> torch.Tensor:
+    """E_S at a pyramid level: the one place E_S is computed from poses (tracking, selection
+    among hypotheses, initialization, metrics). The observed masks are area-averaged to
+    ``factor`` (1, 1/2, 1/4, ...) and thresholded at 0.5; the model is rendered with the
+    cameras of that level at the same size.
+
+    pose: (B, 29);  cams: full-resolution;  observed: (V, H, W) or (S, V, H, W) full-size
+    silhouettes (sequence-major, B = S * K)  ->  (B, V) fractions"""
+    if factor != 1.0:
+        lead = observed.shape[:-2]
+        small = mask_pyramid(observed.flatten(0, -3), [factor])[0]
+        observed = (small > 0.5).reshape(*lead, *small.shape[-2:])
+        cams = cams.scaled(factor)
+    obs = _binary(observed)
+    obs = obs.reshape(-1, *obs.shape[-3:]).cpu().numpy()                 # (S, V, H, W)
+    if len(cams) != obs.shape[1]:
+        raise ValueError(f"observed: {obs.shape[1]} views, cameras: {len(cams)}")
+    xor = _xor_counts(_outline_pixels(model, pose, cams, parts), np.ascontiguousarray(obs))
+    area = obs.reshape(*obs.shape[:2], -1).sum(-1, dtype=np.int64).clip(min=1)
+    K = pose.shape[0] // obs.shape[0]
+    return torch.from_numpy(xor / np.repeat(area, K, axis=0)).to(pose.device)
+
+
+def _halve(m: torch.Tensor) -> torch.Tensor:
+    """2x2 area average (odd sizes drop the last row/column). m: (V, H, W) float -> (V, H//2, W//2)"""
+    if m.device.type == "cpu":  # cv2's INTER_AREA is ~10x faster than avg_pool2d on the CPU
+        h, w = m.shape[-2] // 2, m.shape[-1] // 2
+        return torch.from_numpy(np.stack([cv2.resize(x[:2 * h, :2 * w], (w, h), interpolation=cv2.INTER_AREA)
+                                          for x in m.numpy()]))
+    return F.avg_pool2d(m[:, None], 2)[:, 0]
+
+
+def mask_pyramid(masks: torch.Tensor, factors: list[float]) -> list[torch.Tensor]:
+    """Area-averaged masks at each factor (powers of 1/2). masks: (V, H, W) -> [(V, h, w)] float32"""
+    out, cur, f = {}, masks.to(torch.float32), 1.0
+    for target in sorted(factors, reverse=True):
+        while f > target * 1.0001:
+            cur, f = _halve(cur), f / 2
+        out[target] = cur
+    return [out[t] for t in factors]
 
 
 def _binary(mask: torch.Tensor) -> torch.Tensor:
