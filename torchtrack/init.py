@@ -161,11 +161,11 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
 
 
 def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int, config: TrackerConfig,
-             girths: bool = False, first: int = 30, frames: int = 6, rounds: int = 1) -> Initialization:
+             girths: bool = True, first: int = 30, frames: int = 6, rounds: int = 1) -> Initialization:
     """Fit the body's dimensions to several frames (``torchtrack.shapefit``), starting from an
     initialization of the first frame: track the first ``first`` frames with the current body,
     take ``frames`` of them (``select_frames``), fit shape and poses jointly; ``rounds`` times.
-    ``girths``: fit them too (by default they follow the height the legs imply).
+    ``girths``: fit them too (else they follow the height the legs imply).
 
     frame_masks(i) -> (V, H, W) masks of the i-th frame to track (0 = the start's frame)
     -> Initialization with the fitted body and its pose of frame 0.

@@ -3,10 +3,11 @@
 A shape vector ``s`` (S,) holds the natural logarithms of scale factors that multiply groups
 of entries of a base shape dictionary (``default_shape``): ``s = 0`` is the base body, ``s_i =
 log 1.1`` makes that group 10 % larger. Lengths and girths of the left and right sides share
-one factor; a factor may also divide a key (the thigh/calf split). By default only lengths are
-fitted, and the girths follow the height the legs imply, as when the model is sized from
-joints: without arms in the model the torso's silhouette includes them, and fitted girths
-came out 10-30 % too large on both development sequences. ``BOUND`` keeps every
+one factor; a factor may also divide a key (the thigh/calf split). The girths are fitted only
+with a model that has arms (``init.fit_body`` fits all 14 parts): without them the torso's
+silhouette includes the arms, and fitted girths came out 10-30 % too large on both
+development sequences. Girths that are not fitted follow the height the legs imply, as when
+the model is sized from joints. ``BOUND`` keeps every
 factor within -25 % .. +33 % of the base, and the fit pulls each towards 0 with a Gaussian
 prior of the parameter's own width.
 """
