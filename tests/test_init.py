@@ -1,9 +1,12 @@
 """Initialization: the paper's ground-truth protocol and automatic hypothesis testing."""
+import math
+
 import pytest
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import JOINT_INDEX
+from torchtrack.body.model import DOF_INDEX, JOINT_INDEX
+from torchtrack.camera import Cameras
 from torchtrack.data.sequence import Sequence
 from torchtrack.data.synth import synthesize
 from torchtrack.init import automatic, from_groundtruth, triangulate_centroid
@@ -48,3 +51,20 @@ def test_multi_hypothesis_tracking_runs_and_keeps_one_pose_per_frame(seq):
     assert track.poses.shape == (3, 29) and torch.isfinite(track.poses).all()
     err = (track.joints[:, JOINT_INDEX["l_ankle"]] - seq.groundtruth[:, JOINT_INDEX["l_ankle"]].double()).norm(dim=-1)
     assert float(err.max()) < 0.05
+
+
+def test_automatic_init_finds_a_subject_that_faces_another_way(tmp_path_factory):
+    """The same walk in a world turned by 100 deg about z: the subject faces that way."""
+    seq = Sequence.open(synthesize(tmp_path_factory.mktemp("turned"), frames=15, views=VIEWS, noise=1.0, seed=7))
+    angle = math.radians(100)
+    c, s = math.cos(angle), math.sin(angle)
+    Rz = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=seq.cameras.R.dtype)
+    cams = seq.cameras
+    turned = Cameras(cams.names, cams.K, cams.dist, cams.R @ Rz.T, cams.T, cams.sizes)   # X' = Rz X
+    start = automatic(turned, seq.masks(0), TrackerConfig(), frame_masks=seq.masks, num_frames=seq.num_frames)
+    heading = float(start.pose[0, DOF_INDEX["rz"]])
+    assert abs(math.remainder(heading - angle, 2 * math.pi)) < 0.4
+    joints = forward_kinematics(start.model, start.pose).joints[0].double()
+    truth = seq.groundtruth[0].double() @ Rz.double().T
+    for name in ("l_knee", "r_knee", "l_ankle", "r_ankle"):
+        assert float((joints[JOINT_INDEX[name]] - truth[JOINT_INDEX[name]]).norm()) < 0.08, name

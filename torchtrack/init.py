@@ -134,8 +134,10 @@ def refine(model: BodyModel, cams: Cameras, masks: torch.Tensor, config: Tracker
 
 
 def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=torch.float32, device="cpu",
-              starts: int = 8) -> Initialization:
-    """Hypothesize and test (see the module docstring). masks: (V, H, W) of the first frame."""
+              starts: int = 8, frame_masks=None, num_frames: int = 1) -> Initialization:
+    """Hypothesize and test (see the module docstring). masks: (V, H, W) of the first frame.
+    With ``frame_masks(i)`` (masks of the i-th frame) the heading is checked against the
+    opposite one over the first frames (``facing``)."""
     centre = triangulate_centroid(cams, masks)
     score = CoarseScorer(cams, masks, config, dtype, device)
     coarse = []                                                   # (E_S, height, heading)
@@ -155,9 +157,36 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
                   np.degrees(heading), 100 * e)
         if best is None or e < best.es:
             best = Initialization(model, pose, e)
+    if frame_masks is not None and num_frames > 1:
+        heading = float(best.pose[0, DOF_INDEX["rz"]]) + np.pi
+        poses = leg_hypotheses(best.model, centre, heading)
+        order = torch.argsort(score(best.model, poses))[:starts]
+        pose, e = refine(best.model, cams, masks, config, poses[order], centre.to(dtype))
+        best = facing(best, Initialization(best.model, pose, e), cams, frame_masks, num_frames, config)
     log.info("automatic initialization: height %.2f m, heading %.0f deg, E_S %.1f%%", best.model.shape["height"],
              np.degrees(float(best.pose[0, DOF_INDEX["rz"]])), 100 * best.es)
     return best
+
+
+def facing(a: Initialization, b: Initialization, cams: Cameras, frame_masks, num_frames: int,
+           config: TrackerConfig, frames: int = 15) -> Initialization:
+    """Of two initializations facing opposite ways, the one that tracks the first ``frames``
+    frames with the lower mean E_S. From one frame a body facing backwards with its legs
+    exchanged outlines much the same (a synthetic fast walk started at 195 deg and swapped
+    the legs in every frame); over a few frames the knees, which bend one way only, tell."""
+    count = min(frames, num_frames)
+    totals = []
+    for start in (a, b):
+        tracker = Tracker(start.model, cams, config, start.pose[0, :3].detach().cpu())
+        p, total = start.pose, 0.0
+        for i in range(count):
+            m = frame_masks(i).to(start.model.device)
+            p, _ = tracker.fit(p, m)
+            total += float(tracker.score(p, m)[0])
+        totals.append(total / count)
+    log.debug("heading: mean E_S %.1f%% facing %.0f deg, %.1f%% facing %.0f deg", 100 * totals[0],
+              np.degrees(float(a.pose[0, DOF_INDEX["rz"]])), 100 * totals[1], np.degrees(float(b.pose[0, DOF_INDEX["rz"]])))
+    return a if totals[0] <= totals[1] else b
 
 
 def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int, config: TrackerConfig,

@@ -71,10 +71,10 @@ def initialize(seq: Sequence, views: list[str], config: TrackerConfig, init: str
     if init != "auto":
         raise InputError(f"--init {init!r}: expected 'auto' or 'groundtruth'")
     cams = seq.cameras.select(views)
-    start = automatic(cams, first_masks, config, dtype, device)
+    frame_masks = lambda i: first_masks if i == 0 else seq.masks(frames[i], views)
+    start = automatic(cams, first_masks, config, dtype, device, frame_masks=frame_masks, num_frames=len(frames))
     if fit_body_dimensions:
-        start = fit_body(start, cams, lambda i: first_masks if i == 0 else seq.masks(frames[i], views), len(frames),
-                         config)
+        start = fit_body(start, cams, frame_masks, len(frames), config)
     return start
 
 
