@@ -159,3 +159,28 @@ def test_dof_sets_and_limits():
     # the thigh's pose depends on the root and its own hip, not on the other leg
     anc = model.ancestors[PART_INDEX["l_thigh"]]
     assert anc[DOF_INDEX["l_hip_flex"]] and anc[DOF_INDEX["tx"]] and not anc[DOF_INDEX["r_hip_flex"]]
+
+
+def test_directional_jacobian_matches_autograd(dtype):
+    """a . d(x)/d(theta) for points fixed on the parts and arbitrary directions a, against
+    autograd of the points' world positions (not against point_jacobian, which shares its twists)."""
+    from torchtrack.body.kinematics import directional_jacobian
+    model = BodyModel(_odd_shape(), dtype=dtype)
+    pose = random_poses(model, 2, seed=5)
+    gen = torch.Generator().manual_seed(6)
+    parts = torch.arange(14).repeat(2)
+    local = (torch.randn(len(parts), 3, generator=gen, dtype=torch.float64) * 0.1).to(dtype)
+    dirs = torch.randn(2, len(parts), 3, generator=gen, dtype=torch.float64).to(dtype)
+
+    def world(p):                                                          # (B, N, 3)
+        m = forward_kinematics(model, p).frames[:, parts]
+        return (m[..., :3, :3] @ local[..., None])[..., 0] + m[..., :3, 3]
+
+    kin = forward_kinematics(model, pose)
+    dofs = DofSet.named("full").indices[::2]                               # a subset, out of the identity order
+    rows = directional_jacobian(kin, model, world(pose), dirs, parts, dofs)   # (B, N, D)
+    full = torch.autograd.functional.jacobian(world, pose)                 # (B, N, 3, B, 29)
+    ref = torch.stack([torch.einsum("nc,ncd->nd", dirs[b], full[b, :, :, b][..., dofs]) for b in range(2)])
+    tol = dict(atol=1e-4, rtol=1e-4) if dtype == torch.float32 else dict(atol=1e-10, rtol=1e-10)
+    torch.testing.assert_close(rows, ref, **tol)
+    assert float(ref[..., 3:].abs().max()) > 0.1                          # rotations contribute
