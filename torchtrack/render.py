@@ -1,9 +1,14 @@
 """Model silhouettes and the silhouette error E_S (paper eq. 12), batched over poses.
 
 Each part's projected outline is convex (the convex hull of its projected end ellipses for a
-frustum, the projected contour for the ellipsoid), so it is filled exactly with
-``cv2.fillConvexPoly`` at 1/16 pixel vertex precision; a pixel is foreground when its centre
-is inside. Lens distortion bends the outlines by far less than a pixel over one part.
+frustum, the projected contour for the ellipsoid), so it is filled with ``cv2.fillConvexPoly``
+at 1/16 pixel vertex precision; a pixel is foreground when its centre is inside. OpenCV fills
+the rounded span ``[round(x_left), round(x_right)]`` of the rows ``round(y_min) ..
+round(y_max)``, which also takes the pixels whose centres lie up to half a pixel outside (a
+silhouette 0.45 px too wide on every side, measured against exact rasterizations in
+tests/test_render_reference.py); the intersection of four fills with the outline moved half a
+pixel left, right, up and down cancels that (0.07 px mean boundary error). Lens distortion bends
+the outlines by far less than a pixel over one part.
 """
 from __future__ import annotations
 
@@ -17,6 +22,7 @@ from .camera import Cameras
 from .contour import outline_points
 
 _SHIFT = 4
+_HALF_PIXEL = np.array([(1, 0), (-1, 0), (0, 1), (0, -1)], np.int32) << (_SHIFT - 1)   # (4, 2) fixed point
 
 
 def render_silhouettes(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int],
@@ -30,11 +36,15 @@ def render_silhouettes(model: BodyModel, pose: torch.Tensor, cams: Cameras, part
     B, V, P = uv.shape[:3]
     out = np.zeros((B, V, H, W), np.uint8)
     pts = np.round(np.nan_to_num(uv, nan=-1e4).clip(-1e5, 1e5) * (1 << _SHIFT)).astype(np.int32)
+    layers = np.zeros((len(_HALF_PIXEL), H, W), np.uint8)
     for b in range(B):
         for v in range(V):
-            canvas = out[b, v]
+            layers[:] = 0
             for p in range(P):
-                cv2.fillConvexPoly(canvas, cv2.convexHull(pts[b, v, p]), 1, lineType=cv2.LINE_8, shift=_SHIFT)
+                hull = cv2.convexHull(pts[b, v, p])
+                for layer, offset in zip(layers, _HALF_PIXEL):
+                    cv2.fillConvexPoly(layer, hull + offset, 1, lineType=cv2.LINE_8, shift=_SHIFT)
+            np.bitwise_and.reduce(layers, axis=0, out=out[b, v])
     return torch.from_numpy(out).to(pose.device)
 
 
