@@ -4,7 +4,7 @@ References, per part, from the part's pose (``forward_kinematics``) and the came
 
 * the head (an ellipsoid): its exact image, the conic ``C = (P Q* P^T)^-1`` of the dual
   quadric ``Q*``, filled by testing every pixel centre against the conic;
-* a frustum: the convex hull of its two end ellipses projected densely (4096 points each)
+* a frustum: the convex hull of its two end ellipses projected densely (1024 points each)
   with ``cv2.projectPoints``, filled by testing every pixel centre against the hull's edges.
 
 For a pinhole camera both are exact outlines (a frustum is the convex hull of its end
@@ -67,7 +67,7 @@ def _head_exact(C) -> np.ndarray:
     return (np.einsum("ni,ij,nj->n", x, C, x) <= 0).reshape(H, W).astype(np.uint8)
 
 
-def _frustum_exact(model, kin, cams, v, p, n=4096) -> np.ndarray:
+def _frustum_exact(model, kin, cams, v, p, n=1024) -> np.ndarray:
     h, a, b, m = model.part_params[p].tolist()
     phi = np.arange(n) * (2 * np.pi / n)
     ends = [np.stack([a * np.cos(phi), b * np.sin(phi), np.zeros(n)], -1),
