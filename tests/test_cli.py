@@ -64,12 +64,73 @@ def test_evaluate_prints_and_writes_metrics(seq_dir, tracked, capsys):
     (["track", "{seq}", "--out", "{out}", "--device", "cuda:abc"], "--device"),
     (["track", "{seq}", "--out", "{out}", "--device", "tpu"], "--device"),
     (["synth", "--out", "{out}", "--start", "-3"], "--start"),
+    (["track", "{seq}", "--out", "{out}", "--frames", "::2"], "step"),
+    (["track", "{seq}", "--out", "{out}", "--frames", "1:2:3:4"], "--frames"),
+    (["track", "{seq}", "--out", "{out}", "--threads", "0"], "--threads"),
 ])
 def test_bad_input_is_one_line_and_exit_2(seq_dir, tmp_path, capsys, argv, needle):
     fill = {"missing": str(tmp_path / "nope"), "out": str(tmp_path / "o"), "seq": str(seq_dir)}
     assert main([a.format(**fill) for a in argv] + ["--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert needle in err and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert not (tmp_path / "o").exists()                               # no empty output folder left behind
+
+
+def test_frames_take_negative_starts_without_equals_sign(seq_dir, tmp_path):
+    out = tmp_path / "t"
+    assert main(["track", str(seq_dir), "--out", str(out), "--init", "groundtruth", "--frames", "-2:", "--quiet"]) == 0
+    track = read_track(out)
+    assert track.first_frame == 4 and track.num_frames == 2             # the last two of 6
+
+
+def test_evaluate_refuses_a_track_of_another_sequence(tracked, tmp_path, capsys):
+    other = synthesize(tmp_path / "other", frames=6, views=["vr03", "vr05", "vr13"], noise=0.5, seed=2)
+    metrics = tracked / "metrics.json"
+    before = metrics.read_bytes() if metrics.exists() else None
+    assert main(["evaluate", str(other), str(tracked), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "not of" in err and str(other) in err
+    assert (metrics.read_bytes() if metrics.exists() else None) == before
+
+
+@pytest.mark.parametrize("gait, condition", [("slow", "slowWalk"), ("fast", "fastWalk")])
+def test_synth_mobo_names_the_condition_from_the_gait(tmp_path, capsys, gait, condition):
+    assert main(["synth", "--out", str(tmp_path), "--layout", "mobo", "--gait", gait, "--frames", "2",
+                 "--views", "vr03", "--quiet"]) == 0
+    assert capsys.readouterr().out.strip().endswith(condition)
+
+
+def test_main_leaves_global_state_as_it_found_it(seq_dir, tracked, tmp_path):
+    import signal
+    def handler(signum, frame):
+        pass
+    previous = signal.signal(signal.SIGTERM, handler)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        for argv in (["evaluate", str(seq_dir), str(tracked), "--threads", "1"],           # success
+                     ["track", str(seq_dir), "--out", str(tmp_path / "o"), "--frames", "a"],  # bad input
+                     ["track", str(seq_dir), "--out", str(tmp_path / "o"), "--threads", "0"]):
+            main(argv + ["--quiet"])
+            assert torch.get_num_threads() == 2, argv
+            assert signal.getsignal(signal.SIGTERM) is handler, argv
+        import logging
+        assert logging.getLogger("torchtrack").level == logging.NOTSET
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        torch.set_num_threads(threads)
+
+
+def test_every_positional_argument_and_hypotheses_have_help():
+    import argparse
+    from torchtrack.cli import build_parser
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    for name, parser in sub.choices.items():
+        for action in parser._actions:
+            if not action.option_strings:
+                assert action.help, f"{name} {action.dest}: no help"
+    hyp = next(a for a in sub.choices["track"]._actions if "--hypotheses" in a.option_strings)
+    assert "2" in hyp.help and "swap" in hyp.help
 
 
 def test_groundtruth_init_without_groundtruth_is_bad_input(seq_dir, tmp_path, capsys):

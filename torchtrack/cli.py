@@ -10,6 +10,7 @@ import json
 import logging
 import signal
 import sys
+import threading
 from pathlib import Path
 
 from .checks import InputError, output_folder
@@ -30,9 +31,12 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                    help="walk: the paper's 7 DOFs; gait (default): walk + hip ab/adduction; full: 29 DOFs, 14 parts")
     p.add_argument("--residual", default="line", choices=["line", "point"],
                    help="line: distance along the normal (default); point: the paper's two rows per edgel")
-    p.add_argument("--hypotheses", type=int, default=1, help="poses fitted in parallel per frame, best E_S kept")
+    p.add_argument("--hypotheses", type=int, default=1,
+                   help="poses fitted in parallel per frame, the best E_S kept: 1 (default) the previous pose; "
+                        "2 adds it with the legs swapped; each more adds a random perturbation of it")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
-    p.add_argument("--frames", help="A:B, the frames to track (default all)")
+    p.add_argument("--frames", help="A:B, the frames to track, Python-style: A or B may be empty or negative "
+                                    "(-30: the last 30); one frame A alone (default all)")
 
 
 def _tracker_config(args):
@@ -68,12 +72,13 @@ def cmd_track(args) -> int:
     seq = Sequence.open(args.seq)
     views = seq.parse_views(args.views)
     config = _tracker_config(args)
-    out = output_folder(args.out)
     frames = parse_frames(args.frames, seq.num_frames)
+    device = _check_device(args.device)
+    out = output_folder(args.out)  # only once every option is known to be good: no empty folder on bad input
     log.info("tracking %s: frames %d-%d, views %s, %s DOFs", seq.path, frames[0], frames[-1], ",".join(views),
              config.dof)
     try:
-        track = track_sequence(seq, views, config, args.init, frames, _check_device(args.device), out)
+        track = track_sequence(seq, views, config, args.init, frames, device, out)
     except KeyboardInterrupt:
         log.warning("interrupted: the frames tracked so far are in %s", out / "track.json")
         return 130
@@ -90,12 +95,22 @@ def cmd_evaluate(args) -> int:
     seq = Sequence.open(args.seq)
     track = read_track(args.dir)
     views = seq.parse_views(args.views) if args.views else seq.views
-    track.check_fits(seq.num_frames, seq.path)
+    _check_track_of(track, seq, args.dir)
     metrics = evaluate(seq, track, views, Progress("evaluating", track.num_frames))
     out = Path(args.dir) / "metrics.json" if Path(args.dir).is_dir() else Path(args.dir).with_name("metrics.json")
     write_json_atomic(out, metrics)
     print(json.dumps(metrics, indent=2))
     return 0
+
+
+def _check_track_of(track, seq, where) -> None:
+    """InputError unless the track was made from this sequence: its name, views and frame range."""
+    if track.sequence != seq.name:
+        raise InputError(f"{where}: the track is of sequence {track.sequence!r}, not of {seq.path} ({seq.name!r})")
+    missing = [v for v in track.views if v not in seq.views]
+    if missing:
+        raise InputError(f"{where}: the track's views {', '.join(missing)} are not in {seq.path}")
+    track.check_fits(seq.num_frames, seq.path)
 
 
 def cmd_synth(args) -> int:
@@ -172,7 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_track)
 
     p = add("evaluate", help="metrics of a track against the sequence (SPEC §5)")
-    p.add_argument("seq")
+    p.add_argument("seq", help="the sequence folder the track was made from")
     p.add_argument("dir", help="folder with track.json")
     p.add_argument("--views", help="views for E_S (default all views of the sequence)")
     p.set_defaults(func=cmd_evaluate)
@@ -199,7 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_demo)
 
     p = add("view", help="draw a track: overlays (Figure 3), a video and the feet plot (Figure 6) into DIR")
-    p.add_argument("seq")
+    p.add_argument("seq", help="the sequence folder the track was made from")
     p.add_argument("dir", help="folder with track.json (the pictures are written there)")
     p.add_argument("--views", help="views to draw (default the tracking views)")
     p.add_argument("--frame", type=int, help="sequence frame of the overlays (default the middle tracked frame)")
@@ -219,16 +234,47 @@ def _terminate(signum, frame):
     raise KeyboardInterrupt
 
 
+#: Options whose value may start with '-' (``--frames -30:``), which argparse would take for an option.
+_DASH_VALUE_OPTIONS = ("--frames",)
+
+
+def _attach_dash_values(argv: list[str]) -> list[str]:
+    """``--frames -30:`` -> ``--frames=-30:``; everything else unchanged."""
+    out, i = [], 0
+    while i < len(argv):
+        if argv[i] in _DASH_VALUE_OPTIONS and i + 1 < len(argv) and argv[i + 1].startswith("-"):
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line. Called from Python, it leaves the process as it found it: PyTorch's
+    thread count, the SIGTERM handler and the ``torchtrack`` logger are restored on return."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_attach_dash_values(list(sys.argv[1:] if argv is None else argv)))
     args.quiet, args.debug = getattr(args, "quiet", False), getattr(args, "debug", False)
     import torch
-    torch.set_num_threads(max(1, getattr(args, "threads", 1)))
-    signal.signal(signal.SIGTERM, _terminate)  # so that a killed run saves its frames like Ctrl-C
+    threads, sigterm = torch.get_num_threads(), signal.getsignal(signal.SIGTERM)
+    in_main_thread = threading.current_thread() is threading.main_thread()   # signal.signal works only there
     level = logging.DEBUG if args.debug else logging.WARNING if args.quiet else logging.INFO
-    logging.basicConfig(level=level, format="%(message)s", stream=sys.stderr)
+    handler = None
+    if not logging.getLogger().handlers:  # as logging.basicConfig would, but undone on return
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        log.addHandler(handler)
+    log_level = log.level
+    log.setLevel(level)
     try:
+        n = getattr(args, "threads", 1)
+        if n < 1:
+            raise InputError(f"--threads: must be at least 1, got {n}")
+        torch.set_num_threads(n)
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, _terminate)  # so that a killed run saves its frames like Ctrl-C
         return args.func(args)
     except InputError as e:
         print(f"torchtrack {args.command}: error: {e}", file=sys.stderr)
@@ -242,3 +288,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"torchtrack {args.command}: internal error: {type(e).__name__}: {e} (rerun with --debug for the "
               f"traceback)", file=sys.stderr)
         return 1
+    finally:
+        torch.set_num_threads(threads)
+        if in_main_thread and sigterm is not None:  # None: a handler not set from Python, left alone
+            signal.signal(signal.SIGTERM, sigterm)
+        log.setLevel(log_level)
+        if handler is not None:
+            log.removeHandler(handler)

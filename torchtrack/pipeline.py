@@ -40,12 +40,23 @@ class Progress:
 
 
 def parse_frames(text: str | None, num_frames: int) -> range:
-    """``A:B`` (either side may be empty, Python-style) -> range; InputError if invalid."""
+    """``A:B`` (either side may be empty or negative, Python-style) or one frame ``A`` -> range;
+    InputError if invalid. A step (``A:B:S``) is refused: the tracker follows consecutive frames
+    (each frame starts from the previous pose) and a track holds a contiguous range."""
     if not text:
         return range(num_frames)
+    parts = text.split(":")
+    if len(parts) == 3 and parts[2].strip() not in ("", "1"):
+        raise InputError(f"--frames {text!r}: a step is not supported (tracking follows consecutive frames); "
+                         f"use A:B")
     try:
-        a, b = (text.split(":") + [""])[:2] if ":" in text else (text, str(int(text) + 1))
-        r = range(num_frames)[slice(int(a) if a else None, int(b) if b else None)]
+        if len(parts) == 1:
+            a = int(text)
+            r = range(num_frames)[slice(a, a + 1 if a != -1 else None)]
+        elif len(parts) <= 3:
+            r = range(num_frames)[slice(*(int(x) if x.strip() else None for x in parts[:2]))]
+        else:
+            raise ValueError
     except ValueError:
         raise InputError(f"--frames {text!r}: expected A:B with integer frame numbers") from None
     if len(r) == 0:
