@@ -14,12 +14,13 @@ import threading
 from pathlib import Path
 
 from .checks import InputError, output_folder
+from .data.sequence import DEFAULT_VIEWS
 
 log = logging.getLogger("torchtrack")
 
 
 def _add_tracker_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--views", help="comma-separated views (default vr03,vr05,vr07,vr13 when present, else all)")
+    p.add_argument("--views", help=f"comma-separated views (default {','.join(DEFAULT_VIEWS)} when present, else all)")
     p.add_argument("--init", default="auto", choices=["auto", "groundtruth"],
                    help="auto: hypothesize and test poses; groundtruth: size and pose from frame A (paper's protocol)")
     p.add_argument("--scales", type=int, default=2, help="pyramid levels, a factor 2 apart (default 2)")
@@ -209,7 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("demo", help="synthesize a walk, track it (automatic init), write track, overlays, plots, metrics")
     p.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
     p.add_argument("--frames", type=int, default=120, help="frames to synthesize and track (default 120)")
-    p.add_argument("--views", help="comma-separated views of the synthetic rig (default vr03,vr05,vr07,vr13)")
+    p.add_argument("--views", help=f"comma-separated views of the synthetic rig (default {','.join(DEFAULT_VIEWS)})")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_demo)
 

@@ -16,10 +16,9 @@ import time
 from pathlib import Path
 
 from .checks import InputError, output_folder
+from .data.sequence import DEFAULT_VIEWS
 
 log = logging.getLogger(__name__)
-
-DEMO_VIEWS = ("vr03", "vr05", "vr07", "vr13")
 
 
 def format_summary(summary: dict) -> str:
@@ -55,7 +54,7 @@ def format_files(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def run_demo(out_dir: str | Path = "demo_out", frames: int = 120, views=DEMO_VIEWS, seed: int = 0,
+def run_demo(out_dir: str | Path = "demo_out", frames: int = 120, views=DEFAULT_VIEWS, seed: int = 0,
              report: bool = True) -> dict:
     """Synthesize, track (automatic initialization), evaluate and draw; returns the summary:
     frames, views, es_percent, ankle_px_mean, ankle_px_rms, mpjpe_mm, leg_swaps, failures,
