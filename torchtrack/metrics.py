@@ -13,7 +13,7 @@ import logging
 
 import torch
 
-from .body.model import JOINT_INDEX, LIMB_JOINTS
+from .body.model import JOINT_INDEX, LEG_JOINTS, LIMB_JOINTS
 from .data.sequence import Sequence
 from .export import Track
 from .render import render_silhouettes, silhouette_error
@@ -21,7 +21,7 @@ from .render import render_silhouettes, silhouette_error
 log = logging.getLogger(__name__)
 
 FAILURE_PX = 40.0
-_LEGS = [("l_hip", "r_hip"), ("l_knee", "r_knee"), ("l_ankle", "r_ankle"), ("l_toe", "r_toe")]
+_LEGS = [(f"l_{n}", f"r_{n}") for n in LEG_JOINTS]
 
 
 def ankle_errors(cams, joints: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:

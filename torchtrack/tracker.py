@@ -16,15 +16,12 @@ import torch
 import torch.nn.functional as F
 
 from .body.kinematics import directional_jacobian, forward_kinematics
-from .body.model import DEFAULT_DOF_SET, DOF_INDEX, DOF_NAMES, BodyModel, DofSet
+from .body.model import DEFAULT_DOF_SET, DOF_INDEX, DOF_NAMES, LEG_JOINTS, BodyModel, DofSet
 from .camera import Cameras
 from .contour import ContourTemplate, occluding_contours
 from .edges import ambiguity_weights, search_edges
 from .render import render_silhouettes, silhouette_error
 from .solver import compute_delta, limit_penalty, normal_equations
-
-
-_LEG = ("hip", "knee", "ankle")
 
 
 @dataclass
@@ -185,7 +182,7 @@ class Tracker:
             return pose
         hyps = [pose]
         swapped = pose.clone()
-        left = [i for i, n in enumerate(DOF_NAMES) if n.startswith("l_") and n[2:].split("_")[0] in _LEG]
+        left = [i for i, n in enumerate(DOF_NAMES) if n.startswith("l_") and n[2:].split("_")[0] in LEG_JOINTS]
         right = [DOF_INDEX["r_" + DOF_NAMES[i][2:]] for i in left]
         swapped[:, left], swapped[:, right] = pose[:, right], pose[:, left]
         hyps.append(swapped)

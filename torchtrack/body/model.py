@@ -42,6 +42,8 @@ JOINT_NAMES = [
     "neck", "head", "l_shoulder", "r_shoulder", "l_elbow", "r_elbow", "l_wrist", "r_wrist",
 ]
 JOINT_INDEX = {n: i for i, n in enumerate(JOINT_NAMES)}
+#: The legs' joints of ``JOINT_NAMES`` without their ``l_``/``r_`` side: what swaps when the legs do.
+LEG_JOINTS = ("hip", "knee", "ankle", "toe")
 LIMB_JOINTS = ["l_hip", "r_hip", "l_knee", "r_knee", "l_ankle", "r_ankle",
                "l_shoulder", "r_shoulder", "l_elbow", "r_elbow", "l_wrist", "r_wrist"]
 
