@@ -21,7 +21,8 @@ from torchtrack.body.model import DOF_INDEX, BodyModel
 from torchtrack.contour import occluding_contours
 from torchtrack.edges import search_edges
 from torchtrack.render import render_silhouettes
-from torchtrack.tracker import Tracker, TrackerConfig, mask_pyramid
+from torchtrack.pyramid import mask_pyramid
+from torchtrack.tracker import Tracker, TrackerConfig
 
 
 @pytest.fixture(scope="module")

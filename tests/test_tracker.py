@@ -7,7 +7,8 @@ import torch
 
 from torchtrack.body.model import DOF_INDEX, BodyModel
 from torchtrack.render import render_silhouettes
-from torchtrack.tracker import Tracker, TrackerConfig, mask_pyramid
+from torchtrack.pyramid import mask_pyramid
+from torchtrack.tracker import Tracker, TrackerConfig
 
 
 @pytest.fixture(scope="module")

@@ -61,6 +61,12 @@ class Cameras:
         """Camera centres in world coordinates: (V, 3)."""
         return -(self.R.transpose(-1, -2) @ self.T[..., None])[..., 0]
 
+    def pixels_per_metre(self, point: torch.Tensor) -> float:
+        """Image scale at a world point (3,): the largest focal length / distance over the views
+        (what sets the contour sample density)."""
+        dist = (self.centers - point.to(self.K)).norm(dim=-1)
+        return float((self.K[:, 0, 0] / dist).max())
+
     def to(self, dtype=None, device=None) -> "Cameras":
         f = dict(dtype=dtype or self.K.dtype, device=device or self.K.device)
         return Cameras(list(self.names), self.K.to(**f), self.dist.to(**f), self.R.to(**f), self.T.to(**f),

@@ -23,7 +23,8 @@ from .body.model import DOF_INDEX, BodyModel, DofSet, default_shape
 from .camera import Cameras
 from .checks import InputError
 from .render import render_silhouettes, silhouette_error
-from .tracker import Tracker, TrackerConfig, mask_pyramid
+from .pyramid import mask_pyramid
+from .tracker import Tracker, TrackerConfig
 
 log = logging.getLogger(__name__)
 

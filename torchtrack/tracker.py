@@ -10,16 +10,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import cv2
-import numpy as np
 import torch
-import torch.nn.functional as F
 
 from .body.kinematics import directional_jacobian, forward_kinematics
 from .body.model import DEFAULT_DOF_SET, DOF_INDEX, DOF_NAMES, LEG_JOINTS, BodyModel, DofSet
 from .camera import Cameras
 from .contour import ContourTemplate, occluding_contours
 from .edges import ambiguity_weights, search_edges
+from .pyramid import mask_pyramid
 from .render import render_silhouettes, silhouette_error
 from .solver import compute_delta, limit_penalty, normal_equations
 
@@ -65,32 +63,6 @@ class _Level:
     samples: ContourTemplate
 
 
-def pixels_per_metre(cams: Cameras, reference: torch.Tensor) -> float:
-    """Image scale at a world point (3,): the largest focal length / distance over the views,
-    which sets the contour sample density."""
-    dist = (cams.centers - reference.to(cams.K)).norm(dim=-1)
-    return float((cams.K[:, 0, 0] / dist).max())
-
-
-def _halve(m: torch.Tensor) -> torch.Tensor:
-    """2x2 area average (odd sizes drop the last row/column). m: (V, H, W) float -> (V, H//2, W//2)"""
-    if m.device.type == "cpu":  # cv2's INTER_AREA is ~10x faster than avg_pool2d on the CPU
-        h, w = m.shape[-2] // 2, m.shape[-1] // 2
-        return torch.from_numpy(np.stack([cv2.resize(x[:2 * h, :2 * w], (w, h), interpolation=cv2.INTER_AREA)
-                                          for x in m.numpy()]))
-    return F.avg_pool2d(m[:, None], 2)[:, 0]
-
-
-def mask_pyramid(masks: torch.Tensor, factors: list[float]) -> list[torch.Tensor]:
-    """Area-averaged masks at each factor (powers of 1/2). masks: (V, H, W) -> [(V, h, w)] float32"""
-    out, cur, f = {}, masks.to(torch.float32), 1.0
-    for target in sorted(factors, reverse=True):
-        while f > target * 1.0001:
-            cur, f = _halve(cur), f / 2
-        out[target] = cur
-    return [out[t] for t in factors]
-
-
 @dataclass
 class FitInfo:
     """What one ``Tracker.fit`` call did: per-level mean used edgels per view and hypothesis."""
@@ -110,7 +82,7 @@ class Tracker:
         self.dofset = DofSet.named(config.dof)
         self.dofs = torch.tensor(self.dofset.indices, device=model.device)
         self.parts = self.dofset.part_indices
-        px_per_m = pixels_per_metre(self.cams, reference)
+        px_per_m = self.cams.pixels_per_metre(reference)
         self.levels = []
         for f in config.levels():
             samples = ContourTemplate.build(model, self.parts, px_per_m * f, config.spacing).to(model.device,

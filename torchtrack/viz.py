@@ -28,7 +28,7 @@ from .checks import InputError
 from .contour import ContourTemplate, occluding_contours
 from .data.sequence import Sequence
 from .export import Track
-from .tracker import TrackerConfig, pixels_per_metre
+from .tracker import TrackerConfig
 
 log = logging.getLogger(__name__)
 
@@ -123,7 +123,7 @@ class TrackContours:
         cams = seq.cameras.select(views).to(dtype=torch.float64)
         track_cams = seq.cameras.select(list(track.views) or views).to(dtype=torch.float64)
         ref = track.poses[0, :3].double() if track.num_frames else torch.zeros(3, dtype=torch.float64)
-        px_per_m = pixels_per_metre(track_cams, ref)
+        px_per_m = track_cams.pixels_per_metre(ref)
         finest = float(cfg.get("finest", TrackerConfig.finest))
         tpl = ContourTemplate.build(model, parts, px_per_m * finest, float(cfg.get("spacing", TrackerConfig.spacing)))
         return TrackContours(model, cams, tpl)
