@@ -122,3 +122,20 @@ def test_view_command(tracked, capsys):
         assert (out / name).is_file() and str(out / name) in printed
     assert main(["view", str(seq.path), str(out), "--frame", "9", "--no-video", "--quiet"]) == 2
     assert main(["view", str(seq.path), str(out / "missing"), "--quiet"]) == 2
+
+
+def test_drawn_samples_are_the_trackers_finest_level(tracked):
+    """The overlay's template is the one the tracker fitted with (one home: TrackerConfig.template),
+    at the image scale the track recorded, not one rebuilt from another pose."""
+    from torchtrack.export import read_track
+    from torchtrack.init import from_groundtruth
+    from torchtrack.tracker import Tracker
+    seq, _, out = tracked
+    track = read_track(out)
+    start = from_groundtruth(seq.groundtruth[0])
+    tracker = Tracker(start.model, seq.cameras.select(VIEWS), TrackerConfig(), start.pose[0, :3])
+    assert track.config["pixels_per_metre"] == pytest.approx(tracker.pixels_per_metre)
+    drawn = viz.TrackContours.of(seq, track, VIEWS).template
+    used = tracker.levels[-1].samples
+    assert np.array_equal(drawn.part.numpy(), used.part.numpy()) and np.array_equal(drawn.kind.numpy(), used.kind.numpy())
+    assert np.allclose(drawn.u.numpy(), used.u.double().numpy(), atol=1e-6)

@@ -86,7 +86,8 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
     tracker = Tracker(model, cams, config, pose[0, :3].detach().cpu())
     cams_full = cams.to(dtype=dtype, device=device)
     gen = torch.Generator().manual_seed(config.seed)
-    cfg = dict(asdict(config), init=init, device=device, views=list(views))
+    cfg = dict(asdict(config), init=init, device=device, views=list(views),
+               pixels_per_metre=tracker.pixels_per_metre)  # so that viz draws the tracker's own samples
     poses, joints, es, times = [], [], [], []
     progress = Progress(f"tracking {seq.name}", len(frames))
 

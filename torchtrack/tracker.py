@@ -48,6 +48,11 @@ class TrackerConfig:
     limit_stiffness: float = 10.0
     seed: int = 0
 
+    def template(self, model: BodyModel, parts: list[int], pixels_per_metre: float, factor: float) -> ContourTemplate:
+        """The contour samples of the pyramid level ``factor``: ``spacing`` pixels apart at the
+        full-resolution image scale ``pixels_per_metre`` times ``factor`` (on the CPU, float64)."""
+        return ContourTemplate.build(model, parts, pixels_per_metre * factor, self.spacing)
+
     def levels(self) -> list[float]:
         """Pyramid factors, coarse to fine (``finest`` must be 1, 1/2, 1/4, ...)."""
         if self.finest <= 0 or not math.log2(self.finest).is_integer() or self.finest > 1:
@@ -82,11 +87,10 @@ class Tracker:
         self.dofset = DofSet.named(config.dof)
         self.dofs = torch.tensor(self.dofset.indices, device=model.device)
         self.parts = self.dofset.part_indices
-        px_per_m = self.cams.pixels_per_metre(reference)
+        self.pixels_per_metre = self.cams.pixels_per_metre(reference)
         self.levels = []
         for f in config.levels():
-            samples = ContourTemplate.build(model, self.parts, px_per_m * f, config.spacing).to(model.device,
-                                                                                                 model.dtype)
+            samples = config.template(model, self.parts, self.pixels_per_metre, f).to(model.device, model.dtype)
             self.levels.append(_Level(f, self.cams.scaled(f), samples))
         # the predicted edges of every part, for the ambiguity test (the same at every level)
         self.edges = ContourTemplate.polylines(model, self.parts).to(model.device, model.dtype)

@@ -14,7 +14,7 @@ ankles are circles, ground-truth ankles crosses, in a lighter tone of the same s
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import cv2
@@ -114,19 +114,19 @@ class TrackContours:
 
     @staticmethod
     def of(seq: Sequence, track: Track, views: list[str]) -> "TrackContours":
-        """Build the template exactly as ``Tracker`` does for its finest level (parts of the
-        track's DOF set, ``samples_per_metre`` = focal / distance at the first pose times the
-        finest factor, the configured spacing)."""
+        """The template of the tracker's finest level (``TrackerConfig.template``) with the track's
+        configuration and image scale; tracks written before the scale was recorded use the
+        scale at their first pose."""
         cfg = track.config or {}
         model = track.model(torch.float64)
-        parts = track.parts
         cams = seq.cameras.select(views).to(dtype=torch.float64)
-        track_cams = seq.cameras.select(list(track.views) or views).to(dtype=torch.float64)
-        ref = track.poses[0, :3].double() if track.num_frames else torch.zeros(3, dtype=torch.float64)
-        px_per_m = track_cams.pixels_per_metre(ref)
-        finest = float(cfg.get("finest", TrackerConfig.finest))
-        tpl = ContourTemplate.build(model, parts, px_per_m * finest, float(cfg.get("spacing", TrackerConfig.spacing)))
-        return TrackContours(model, cams, tpl)
+        config = TrackerConfig(**{f.name: cfg[f.name] for f in fields(TrackerConfig) if f.name in cfg})
+        px_per_m = cfg.get("pixels_per_metre")
+        if px_per_m is None:
+            track_cams = seq.cameras.select(list(track.views) or views).to(dtype=torch.float64)
+            ref = track.poses[0, :3].double() if track.num_frames else torch.zeros(3, dtype=torch.float64)
+            px_per_m = track_cams.pixels_per_metre(ref)
+        return TrackContours(model, cams, config.template(model, track.parts, float(px_per_m), config.levels()[-1]))
 
     def contours(self, poses: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         """Contour samples of F poses in every view. poses: (F, 29)
