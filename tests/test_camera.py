@@ -71,7 +71,7 @@ def test_project_broadcasts_shared_points_and_batches(make_cameras):
 def test_projection_jacobian_matches_autograd(make_cameras, dtype):
     cams = _cameras(make_cameras, dtype)
     pts = _points(3, 50, seed=4, dtype=dtype).requires_grad_(True)
-    uv, J = cams.project(pts, jacobian=True)
+    uv, J = cams.project_with_jacobian(pts)
     assert J.shape == (3, 50, 2, 3)
     # each uv[v, n] depends on pts[v, n] only, so one backward pass per image axis gives its row
     rows = [torch.autograd.grad(uv[..., i].sum(), pts, retain_graph=True)[0] for i in range(2)]
@@ -83,7 +83,7 @@ def test_projection_jacobian_matches_autograd(make_cameras, dtype):
 def test_projection_jacobian_matches_finite_differences(make_cameras):
     cams = _cameras(make_cameras)
     pts = _points(3, 30, seed=5)
-    _, J = cams.project(pts, jacobian=True)
+    _, J = cams.project_with_jacobian(pts)
     eps = 1e-6
     for k in range(3):
         d = torch.zeros(3, dtype=torch.float64)

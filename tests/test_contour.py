@@ -116,6 +116,6 @@ def test_normals_point_outward(scene):
 
 def test_contour_jacobian_is_the_projection_jacobian(scene):
     model, cams, pose, tpl, c = scene
-    _, J = cams.project(c.points, jacobian=True)
+    _, J = cams.project_with_jacobian(c.points)
     torch.testing.assert_close(c.jac, J)
     torch.testing.assert_close(c.uv, cams.project(c.points))

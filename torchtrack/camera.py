@@ -88,13 +88,20 @@ class Cameras:
         sizes = torch.floor(self.sizes.double() * factor).to(self.sizes.dtype)  # as the pyramid crops
         return Cameras(list(self.names), K, self.dist, self.R, self.T, sizes)
 
-    def project(self, points: torch.Tensor, jacobian: bool = False):
+    def project(self, points: torch.Tensor) -> torch.Tensor:
         """Project world points into every view.
 
         points: (..., V, N, 3), one set per view, or (..., 1, N, 3), shared by all views
-        -> uv (..., V, N, 2), and with ``jacobian`` also d(uv)/d(points) (..., V, N, 2, 3).
-        Points at or behind a camera are clamped to 1 mm in front of it.
+        -> uv (..., V, N, 2). Points at or behind a camera are clamped to 1 mm in front of it.
         """
+        return self._project(points, jacobian=False)
+
+    def project_with_jacobian(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``project`` and its Jacobian: points (..., V or 1, N, 3) -> uv (..., V, N, 2) and
+        d(uv)/d(points) (..., V, N, 2, 3)."""
+        return self._project(points, jacobian=True)
+
+    def _project(self, points: torch.Tensor, jacobian: bool):
         if points.dim() < 3 or points.shape[-3] not in (1, len(self)) or points.shape[-1] != 3:
             raise ValueError(f"points: expected shape (..., {len(self)} or 1, N, 3), got {tuple(points.shape)}")
         R, T = self.R[:, None], self.T[:, None]                                # (V, 1, 3, 3), (V, 1, 3)

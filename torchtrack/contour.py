@@ -220,7 +220,7 @@ def occluding_contours(model: BodyModel, kin: Kinematics, cams: Cameras, tpl: Co
     valid = valid & (depth > 1e-2)                                        # in front of the camera
     if not normals:
         return Contours(world, cams.project(world), None, None, valid)
-    uv, J = cams.project(world, jacobian=True)
+    uv, J = cams.project_with_jacobian(world)
     # image tangent and radial (axis -> point) directions through the projection Jacobian
     t_img = (J @ (Rf @ tangent[..., None]))[..., 0]
     radial = (J @ (Rf @ (local - axis)[..., None]))[..., 0]
