@@ -81,3 +81,40 @@ def test_ambiguity_weight_is_the_papers_formula():
     assert float(ambiguity_weights(edgels, disp, torch.tensor([1, 1]), seg_a, seg_b, seg_part, valid, 5.0)[0, 0, 0]) == 1
     assert float(ambiguity_weights(edgels, disp, torch.tensor([0, 0]), seg_a, seg_b, seg_part,
                                    torch.tensor([[[False, True]]]), 8.0)[0, 0, 0]) == 1
+
+
+def test_search_takes_masks_of_another_dtype_than_the_pixels():
+    """The tracker's pyramid levels are float32 while poses may be float64 (and masks uint8)."""
+    masks = _step_mask(30.3)
+    uv = torch.tensor([[[[25.0, 20.0], [34.0, 20.0]]]], dtype=torch.float64)
+    n = torch.tensor([[[[1.0, 0.0], [1.0, 0.0]]]], dtype=torch.float64)
+    ref, _ = search_edges(masks, uv, n)
+    for m in (masks.float(), (masks > 0.5).to(torch.uint8)):
+        disp, found = search_edges(m, uv, n)
+        assert found.all() and disp.dtype == torch.float64
+        assert torch.allclose(disp, ref, atol=0.5)
+
+
+def test_point_segment_distance_to_short_and_degenerate_segments():
+    """Segments shorter than a pixel (coarse pyramid levels) project exactly; a point segment is
+    its point."""
+    a = torch.tensor([[[0.0, 0.0], [2.0, 2.0]]])                        # (1, S=2, 2)
+    b = torch.tensor([[[0.5, 0.0], [2.0, 2.0]]])
+    p = torch.tensor([[0.25, 3.0], [2.0, 5.0]])[:, None]                # (N=2, 1, 2)
+    d2 = point_segment_distance2(p, a, b)
+    assert torch.allclose(d2[0, 0], torch.tensor(9.0)) and torch.allclose(d2[1, 1], torch.tensor(9.0))
+
+
+def test_ambiguity_weight_close_to_both_edges_and_at_the_reach():
+    """d_a = 0.1, d_b = 0.2 px: 0.2 / (2 * 0.3) (no floor at a pixel); d_b exactly the reach is still
+    ambiguous."""
+    seg_a = torch.tensor([[[[0.2, -5.0]]]])
+    seg_b = torch.tensor([[[[0.2, 5.0]]]])
+    valid = torch.ones(1, 1, 1, dtype=torch.bool)
+    w = ambiguity_weights(torch.zeros(1, 1, 1, 2), torch.tensor([[[0.1]]]), torch.tensor([0]), seg_a, seg_b,
+                          torch.tensor([1]), valid, 8.0)
+    assert abs(float(w[0, 0, 0]) - 0.2 / 0.6) < 1e-6
+    at_reach = ambiguity_weights(torch.zeros(1, 1, 1, 2), torch.tensor([[[2.0]]]), torch.tensor([0]),
+                                 seg_a * 0 + torch.tensor([4.0, -5.0]), seg_b * 0 + torch.tensor([4.0, 5.0]),
+                                 torch.tensor([1]), valid, 4.0)
+    assert abs(float(at_reach[0, 0, 0]) - 4.0 / 12.0) < 1e-6

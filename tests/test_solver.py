@@ -47,3 +47,15 @@ def test_limit_penalty_pulls_back_only_violations():
     mu2, gp2 = limit_penalty(theta, lower, upper, H, stiffness=1000.0)
     step2 = compute_delta(H + torch.diag_embed(mu2), gp2, damping=0.0, ridge=0.0)
     assert float(step2[0, 1]) > float(step[0, 1])
+
+
+def test_limit_penalty_is_the_stiffness_times_the_data_curvature():
+    """mu_k = stiffness (H_kk + 1) on violated angles (so it binds at any image scale) and the
+    gradient term -mu_k * violation_k; exactly at a limit there is nothing to pull back."""
+    theta = torch.tensor([[1.5, -0.25, 1.0, 0.0]], dtype=torch.float64)
+    lower = torch.zeros(4, dtype=torch.float64)
+    upper = torch.ones(4, dtype=torch.float64)
+    H = torch.diag(torch.tensor([3.0, 7.0, 2.0, 5.0], dtype=torch.float64))[None]
+    mu, gp = limit_penalty(theta, lower, upper, H, stiffness=10.0)
+    torch.testing.assert_close(mu[0], torch.tensor([40.0, 80.0, 0.0, 0.0], dtype=torch.float64))
+    torch.testing.assert_close(gp[0], torch.tensor([-20.0, 20.0, 0.0, 0.0], dtype=torch.float64))
