@@ -7,7 +7,7 @@ TORCH_INDEX ?=
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: test demo install clean
+.PHONY: test demo install clean mutation
 
 $(BIN)/torchtrack: pyproject.toml
 	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
@@ -22,8 +22,19 @@ install: $(BIN)/torchtrack
 test: install
 	$(BIN)/python -m pytest
 
+# Mutation testing, not part of `make test` (hours on 2 shared cores: narrow it with
+# MUTANTS="torchtrack.solver* torchtrack.edges*"): mutmut over the tracking core ([tool.mutmut] in
+# pyproject.toml), then the joint-table mutants that mutmut's forked workers cannot see
+# (scripts/mutation_import_time.py). Survivors: `.venv/bin/mutmut results`, `mutmut show NAME`.
+MUTANTS ?=
+mutation: install
+	$(BIN)/pip install -q -e ".[mutation]"
+	$(BIN)/mutmut run --max-children 2 $(MUTANTS)
+	$(BIN)/python scripts/mutation_import_time.py
+	$(BIN)/mutmut results
+
 demo: install
 	$(BIN)/torchtrack demo --out demo_out
 
 clean:
-	rm -rf $(VENV) demo_out .pytest_cache
+	rm -rf $(VENV) demo_out .pytest_cache mutants build
