@@ -59,3 +59,24 @@ def test_limit_penalty_is_the_stiffness_times_the_data_curvature():
     mu, gp = limit_penalty(theta, lower, upper, H, stiffness=10.0)
     torch.testing.assert_close(mu[0], torch.tensor([40.0, 80.0, 0.0, 0.0], dtype=torch.float64))
     torch.testing.assert_close(gp[0], torch.tensor([-20.0, 20.0, 0.0, 0.0], dtype=torch.float64))
+
+
+def test_a_failed_factorization_is_retried_with_100x_the_damping():
+    """H indefinite at damping 0.01 but positive definite at 1: that hypothesis gets the solution
+    of the retry, the other one its first solution."""
+    bad = torch.tensor([[1.0, 1.02], [1.02, 1.0]], dtype=torch.float64)
+    good = torch.tensor([[2.0, 0.3], [0.3, 1.0]], dtype=torch.float64)
+    H, g = torch.stack([bad, good]), torch.tensor([[1.0, -2.0], [0.5, 1.0]], dtype=torch.float64)
+    delta = compute_delta(H, g, damping=0.01, ridge=0.0)
+    for b, lam in ((0, 1.0), (1, 0.01)):
+        A = H[b] + lam * torch.diag(torch.diagonal(H[b]))
+        torch.testing.assert_close(delta[b], torch.linalg.solve(A, g[b]), rtol=1e-12, atol=1e-12)
+
+
+def test_non_finite_data_gives_a_zero_step():
+    H = torch.eye(3, dtype=torch.float64).expand(3, 3, 3).clone()
+    g = torch.tensor([[float("nan"), 1.0, 1.0], [float("inf"), 1.0, 1.0], [-float("inf"), 1.0, 1.0]],
+                     dtype=torch.float64)
+    delta = compute_delta(H, g, damping=0.0, ridge=0.0)
+    assert torch.isfinite(delta).all()
+    assert (delta[:, 0] == 0).all()

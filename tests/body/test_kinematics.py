@@ -184,3 +184,8 @@ def test_directional_jacobian_matches_autograd(dtype):
     tol = dict(atol=1e-4, rtol=1e-4) if dtype == torch.float32 else dict(atol=1e-10, rtol=1e-10)
     torch.testing.assert_close(rows, ref, **tol)
     assert float(ref[..., 3:].abs().max()) > 0.1                          # rotations contribute
+
+
+def test_forward_kinematics_names_a_badly_shaped_pose():
+    with pytest.raises(ValueError, match=r"^pose: expected shape \('B', 29\), got \(2, 5\)$"):
+        forward_kinematics(BodyModel(), torch.zeros(2, 5))
