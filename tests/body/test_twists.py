@@ -61,3 +61,17 @@ def test_adjoint_conjugates_the_twist(dtype):
     theta = torch.full((16,), 0.9, dtype=dtype)
     torch.testing.assert_close(twist_exp(ad, theta), g @ twist_exp(xi, theta) @ torch.linalg.inv(g),
                                **_tol(dtype))
+
+
+def test_twist_exp_of_screw_motions_matches_matrix_exp(dtype):
+    """Unit axis with a pitch (w . v != 0): the closed form's w w^T v theta term, which the body's
+    pure rotations never exercise."""
+    gen = torch.Generator().manual_seed(3)
+    w = torch.randn(2, 5, 3, generator=gen, dtype=torch.float64)
+    w = w / w.norm(dim=-1, keepdim=True)
+    v = torch.randn(2, 5, 3, generator=gen, dtype=torch.float64)
+    xi = torch.cat([v, w], -1).to(dtype)
+    assert float((w * v).sum(-1).abs().min()) > 1e-3
+    theta = (4 * torch.rand(2, 5, generator=gen, dtype=torch.float64) - 2).to(dtype)
+    torch.testing.assert_close(twist_exp(xi, theta), torch.linalg.matrix_exp(twist_hat(xi) * theta[..., None, None]),
+                               **_tol(dtype))
