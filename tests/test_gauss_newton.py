@@ -138,3 +138,25 @@ def test_step_equals_a_finite_difference_gauss_newton_step(problem, ambiguity):
         plain, _ = _reference_step(tracker, model, masks, start, ambiguity=False)
         assert ((w > 0) & (w < 1)).sum() > 100                            # measured 164 of 931 edgels
         assert np.abs(plain - ref).max() / np.abs(ref).max() > 0.05       # measured 0.104
+
+
+def test_score_is_es_at_the_finest_level(problem):
+    """Tracker.score renders at the finest tracking level (here 1/2) and compares with the area-
+    averaged masks thresholded strictly above 0.5 (a 2x2 block half covered is background)."""
+    from torchtrack.pyramid import mask_pyramid
+    from torchtrack.render import silhouette_error
+    model, cams, masks, start = problem
+    tracker = Tracker(model, cams, TrackerConfig(scales=2, finest=0.5), start[0, :3])
+    poses = torch.cat([start, start + 0.02])
+    half = mask_pyramid(masks, [0.5])[0]
+    assert bool((half == 0.5).any())
+    ref = silhouette_error(render_silhouettes(model, poses, cams.scaled(0.5), tracker.parts, size=half.shape[-2:]),
+                           half > 0.5).mean(-1)
+    torch.testing.assert_close(tracker.score(poses, masks), ref)
+
+
+def test_two_hypotheses_are_the_prediction_and_its_legs_swapped(problem):
+    model, cams, _, start = problem
+    h = Tracker(model, cams, TrackerConfig(hypotheses=2), start[0, :3]).hypotheses(start, torch.Generator())
+    assert h.shape == (2, 29) and torch.equal(h[0], start[0])
+    assert h[1, DOF_INDEX["l_knee_flex"]] == start[0, DOF_INDEX["r_knee_flex"]]
