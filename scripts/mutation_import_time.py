@@ -6,7 +6,7 @@ and is reported as surviving. Here each one runs in a fresh interpreter in ``mut
 
     python scripts/mutation_import_time.py [--workers 2]
 
-Prints one line per surviving mutant and the score; exit code 0.
+Prints one line per mutant as it finishes, then the score; exit code 0.
 """
 from __future__ import annotations
 
@@ -44,11 +44,12 @@ def main() -> int:
         print("no mutants/ folder: run `mutmut run` first", file=sys.stderr)
         return 2
     names = mutant_names(str(Path(sys.executable).with_name("mutmut")))
+    survivors = []
     with concurrent.futures.ThreadPoolExecutor(args.workers) as pool:
-        results = dict(zip(names, pool.map(killed, names)))
-    survivors = [n for n, k in results.items() if not k]
-    for n in survivors:
-        print(f"survived: {n}")
+        for i, (name, k) in enumerate(zip(names, pool.map(killed, names)), 1):
+            print(f"{i}/{len(names)} {'killed' if k else 'survived'}: {name}", flush=True)
+            if not k:
+                survivors.append(name)
     print(f"import-time mutants: {len(names) - len(survivors)}/{len(names)} killed")
     return 0
 
