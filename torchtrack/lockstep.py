@@ -101,7 +101,8 @@ def _lockstep(seqs, starts, inits, out_dirs, views, config, device, save_every, 
     for o in out_dirs:
         Path(o).mkdir(parents=True, exist_ok=True)
     logs = [TrackLog(seq, views, model, 0, dict(asdict(config), init=init, device=device, views=list(views),
-                                                lockstep=S)) for seq, init in zip(seqs, inits)]
+                                                lockstep=S, pixels_per_metre=tracker.pixels_per_metre))
+            for seq, init in zip(seqs, inits)]
     streams = [seq.stream(range(seq.num_frames), views) for seq in seqs]
     length = max(seq.num_frames for seq in seqs)
     progress = Progress(f"tracking {S} sequence(s) in lockstep ({', '.join(s.name for s in seqs[:3])}"

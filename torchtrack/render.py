@@ -1,23 +1,29 @@
 """Model silhouettes and the silhouette error E_S (paper eq. 12), batched over poses.
 
 Each part's projected outline is convex (the convex hull of its projected end ellipses for a
-frustum, the projected contour for the ellipsoid), so it is filled exactly with
-``cv2.fillConvexPoly`` at 1/16 pixel vertex precision; a pixel is foreground when its centre
-is inside. Lens distortion bends the outlines by far less than a pixel over one part.
+frustum, the projected contour for the ellipsoid), so it is filled with ``cv2.fillConvexPoly``
+at 1/16 pixel vertex precision; a pixel is foreground when its centre is inside. OpenCV fills
+the rounded span ``[round(x_left), round(x_right)]`` of the rows ``round(y_min) ..
+round(y_max)``, which also takes the pixels whose centres lie up to half a pixel outside (a
+silhouette 0.45 px too wide on every side, measured against exact rasterizations in
+tests/test_render_reference.py); the intersection of four fills with the outline moved half a
+pixel left, right, up and down cancels that (0.07 px mean boundary error). Lens distortion bends
+the outlines by far less than a pixel over one part.
 """
 from __future__ import annotations
 
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from .body.kinematics import forward_kinematics
 from .body.model import BodyModel
 from .camera import Cameras
 from .contour import outline_points
+from .pyramid import mask_pyramid
 
 _SHIFT = 4
+_HALF_PIXEL = np.array([(1, 0), (-1, 0), (0, 1), (0, -1)], np.int32) << (_SHIFT - 1)   # (4, 2) fixed point
 
 
 def _outline_pixels(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int]) -> np.ndarray:
@@ -26,9 +32,16 @@ def _outline_pixels(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: 
     return np.round(np.nan_to_num(uv, nan=-1e4).clip(-1e5, 1e5) * (1 << _SHIFT)).astype(np.int32)
 
 
-def _fill(canvas: np.ndarray, hulls: list) -> None:
+def _fill(canvas: np.ndarray, hulls: list, origin: tuple[int, int] = (0, 0)) -> None:
+    """Set to 1 the pixels of ``canvas`` whose centres lie inside any of the convex ``hulls``
+    (fixed point, image pixels; ``canvas[0, 0]`` is image pixel ``origin`` (x, y)): the
+    intersection of four fills moved half a pixel each way (module docstring)."""
+    layers = np.zeros((len(_HALF_PIXEL),) + canvas.shape, np.uint8)
+    at = np.array(origin, np.int32) << _SHIFT
     for h in hulls:
-        cv2.fillConvexPoly(canvas, h, 1, lineType=cv2.LINE_8, shift=_SHIFT)
+        for layer, offset in zip(layers, _HALF_PIXEL):
+            cv2.fillConvexPoly(layer, h - at + offset, 1, lineType=cv2.LINE_8, shift=_SHIFT)
+    np.bitwise_and.reduce(layers, axis=0, out=canvas)
 
 
 def render_silhouettes(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int],
@@ -70,8 +83,7 @@ def _xor_counts(pts: np.ndarray, observed: np.ndarray) -> np.ndarray:
                 out[b, v] = area[s, v]
                 continue
             roi = canvas[y0:y1, x0:x1]
-            roi[:] = 0
-            _fill(canvas, [cv2.convexHull(pts[b, v, p]) for p in range(pts.shape[2])])
+            _fill(roi, [cv2.convexHull(pts[b, v, p]) for p in range(pts.shape[2])], (x0, y0))
             o = observed[s, v, y0:y1, x0:x1]
             out[b, v] = area[s, v] - cv2.countNonZero(o) + cv2.countNonZero(cv2.bitwise_xor(roi, o))
     return out
@@ -114,25 +126,6 @@ def silhouette_error_at(model: BodyModel, pose: torch.Tensor, cams: Cameras, par
     area = obs.reshape(*obs.shape[:2], -1).sum(-1, dtype=np.int64).clip(min=1)
     K = pose.shape[0] // obs.shape[0]
     return torch.from_numpy(xor / np.repeat(area, K, axis=0)).to(pose.device)
-
-
-def _halve(m: torch.Tensor) -> torch.Tensor:
-    """2x2 area average (odd sizes drop the last row/column). m: (V, H, W) float -> (V, H//2, W//2)"""
-    if m.device.type == "cpu":  # cv2's INTER_AREA is ~10x faster than avg_pool2d on the CPU
-        h, w = m.shape[-2] // 2, m.shape[-1] // 2
-        return torch.from_numpy(np.stack([cv2.resize(x[:2 * h, :2 * w], (w, h), interpolation=cv2.INTER_AREA)
-                                          for x in m.numpy()]))
-    return F.avg_pool2d(m[:, None], 2)[:, 0]
-
-
-def mask_pyramid(masks: torch.Tensor, factors: list[float]) -> list[torch.Tensor]:
-    """Area-averaged masks at each factor (powers of 1/2). masks: (V, H, W) -> [(V, h, w)] float32"""
-    out, cur, f = {}, masks.to(torch.float32), 1.0
-    for target in sorted(factors, reverse=True):
-        while f > target * 1.0001:
-            cur, f = _halve(cur), f / 2
-        out[target] = cur
-    return [out[t] for t in factors]
 
 
 def _binary(mask: torch.Tensor) -> torch.Tensor:

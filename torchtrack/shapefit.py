@@ -31,7 +31,8 @@ from .body.shape import BOUND, SHAPE_NAMES, apply_shape, prior_sigma
 from .camera import Cameras
 from .contour import occluding_contours
 from .solver import compute_delta, limit_penalty
-from .tracker import Tracker, TrackerConfig, mask_pyramid
+from .pyramid import mask_pyramid
+from .tracker import Tracker, TrackerConfig
 
 log = logging.getLogger(__name__)
 

@@ -13,16 +13,16 @@ from dataclasses import dataclass, field, replace
 import torch
 
 from .body.kinematics import directional_jacobian, forward_kinematics
-from .body.model import DOF_INDEX, DOF_NAMES, BodyModel, DofSet, default_dof_set
+from .body.model import DOF_INDEX, DOF_NAMES, LEG_JOINTS, BodyModel, DofSet, default_dof_set
 from .camera import Cameras
 from .contour import ContourTemplate, Contours, occluding_contours
 from .edges import ambiguity_weights, sample_chunks, search_edges
-from .render import mask_pyramid, silhouette_error_at
+from .pyramid import mask_pyramid
+from .render import silhouette_error_at
 from .solver import compute_delta, limit_penalty, normal_equations
 
 
-_LEG = ("hip", "knee", "ankle")
-_LEFT_LEG = [i for i, n in enumerate(DOF_NAMES) if n.startswith("l_") and n[2:].split("_")[0] in _LEG]
+_LEFT_LEG = [i for i, n in enumerate(DOF_NAMES) if n.startswith("l_") and n[2:].split("_")[0] in LEG_JOINTS]
 _RIGHT_LEG = [DOF_INDEX["r_" + DOF_NAMES[i][2:]] for i in _LEFT_LEG]
 
 
@@ -59,6 +59,11 @@ class TrackerConfig:
         """This config with ``dof`` "auto" replaced by the default set for ``views`` views."""
         return replace(self, dof=default_dof_set(views)) if self.dof == "auto" else self
 
+    def template(self, model: BodyModel, parts: list[int], pixels_per_metre: float, factor: float) -> ContourTemplate:
+        """The contour samples of the pyramid level ``factor``: ``spacing`` pixels apart at the
+        full-resolution image scale ``pixels_per_metre`` times ``factor`` (on the CPU, float64)."""
+        return ContourTemplate.build(model, parts, pixels_per_metre * factor, self.spacing)
+
     def levels(self) -> list[float]:
         """Pyramid factors, coarse to fine (``finest`` must be 1, 1/2, 1/4, ...)."""
         if self.finest <= 0 or not math.log2(self.finest).is_integer() or self.finest > 1:
@@ -79,13 +84,6 @@ class _Level:
     both: ContourTemplate
     inner: slice
     chunks: torch.Tensor
-
-
-def pixels_per_metre(cams: Cameras, reference: torch.Tensor) -> float:
-    """Image scale at a world point (3,): the largest focal length / distance over the views,
-    which sets the contour sample density."""
-    dist = (cams.centers - reference.to(cams.K)).norm(dim=-1)
-    return float((cams.K[:, 0, 0] / dist).max())
 
 
 @dataclass
@@ -122,14 +120,13 @@ class Tracker:
         self.dofset = DofSet.named(self.config.dof)
         self.dofs = torch.tensor(self.dofset.indices, device=model.device)
         self.parts = self.dofset.part_indices
-        px_per_m = pixels_per_metre(self.cams, reference)
+        self.pixels_per_metre = self.cams.pixels_per_metre(reference)
         # the predicted edges of every part, for the ambiguity test (the same at every level)
         self.edges = ContourTemplate.polylines(model, self.parts).to(model.device, model.dtype)
         self.edge_part = self.edges.part[self.edges.segments[:, 0]]
         self.levels = []
         for f in config.levels():
-            samples = ContourTemplate.build(model, self.parts, px_per_m * f, config.spacing).to(model.device,
-                                                                                                 model.dtype)
+            samples = config.template(model, self.parts, self.pixels_per_metre, f).to(model.device, model.dtype)
             both, inner = ContourTemplate.joined(samples, self.edges)
             self.levels.append(_Level(f, self.cams.scaled(f), samples, both, inner, sample_chunks(samples.part)))
 
