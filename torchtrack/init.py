@@ -38,6 +38,7 @@ KNEE_FLEX = (0.05, 0.45, 0.9)
 COARSE_HIP_FLEX, COARSE_KNEE_FLEX = (-0.3, 0.0, 0.3), (0.3,)   # the first, coarse stage
 LEAN = (0.0, 0.08, 0.16)  # torso pitch forwards (rad) tried when refining
 FIT_DOF = "full"
+HEIGHT_SPREAD = 0.06      # heights searched around the one the silhouettes' top implies (m)
 KEEP = 3                  # (height, heading) pairs of the coarse stage searched in full
 
 
@@ -63,6 +64,14 @@ def from_groundtruth(joints: torch.Tensor, dtype=torch.float32, device="cpu") ->
     return Initialization(model, pose_from_joints(model, joints[None].to(dtype)), float("nan"))
 
 
+def _ray(cams: Cameras, i: int, u: float, v: float) -> tuple[np.ndarray, np.ndarray]:
+    """Camera centre and unit direction (world, float64) of the ray through pixel (u, v) of view i."""
+    K, dist = cams.K[i].double().cpu().numpy(), cams.dist[i].double().cpu().numpy()
+    xy = cv2.undistortPoints(np.array([[[u, v]]], dtype=np.float64), K, dist)[0, 0]
+    d = cams.R[i].double().cpu().numpy().T @ np.array([xy[0], xy[1], 1.0])
+    return cams.centers[i].double().cpu().numpy(), d / np.linalg.norm(d)
+
+
 def triangulate_centroid(cams: Cameras, masks: torch.Tensor) -> torch.Tensor:
     """The world point closest to the rays through each view's silhouette centroid.
 
@@ -75,18 +84,40 @@ def triangulate_centroid(cams: Cameras, masks: torch.Tensor) -> torch.Tensor:
         if len(xs) < 20:
             continue
         seen += 1
-        K, dist = cams.K[i].double().cpu().numpy(), cams.dist[i].double().cpu().numpy()
-        xy = cv2.undistortPoints(np.array([[[xs.mean(), ys.mean()]]]), K, dist)[0, 0]
-        R = cams.R[i].double().cpu().numpy()
-        d = R.T @ np.array([xy[0], xy[1], 1.0])
-        d /= np.linalg.norm(d)
-        c = cams.centers[i].double().cpu().numpy()
+        c, d = _ray(cams, i, xs.mean(), ys.mean())
         P = np.eye(3) - np.outer(d, d)
         A += P
         b += P @ c
     if seen < 2:
         raise InputError("automatic initialization needs the person in at least two views of the first frame")
     return torch.from_numpy(np.linalg.solve(A, b))
+
+
+def silhouette_top(cams: Cameras, masks: torch.Tensor, centre: torch.Tensor) -> float:
+    """Height (z, metres) of the top of the silhouettes above ``centre``: in each view the ray
+    through the topmost foreground row meets the vertical line through ``centre`` (3,); the
+    median over the views. masks: (V, H, W)"""
+    tops = []
+    for i in range(len(cams)):
+        m = masks[i].cpu().numpy() > 0.5
+        rows = np.nonzero(m.any(1))[0]
+        if m.sum() < 20:
+            continue
+        y = rows[0]
+        c, d = _ray(cams, i, float(np.nonzero(m[y])[0].mean()), float(y))
+        # closest points of the ray c + t d and the vertical line (cx, cy, z)
+        w = c[:2] - centre[:2].double().cpu().numpy()
+        t = -(w @ d[:2]) / max(d[:2] @ d[:2], 1e-12)
+        tops.append(c[2] + t * d[2])
+    return float(np.median(tops))
+
+
+def _head_top(shape: dict[str, float]) -> float:
+    """Top of the head above the floor when standing upright."""
+    return shape["pelvis_height"] + shape["torso_length"] + shape["neck_to_head"] + shape["head_c"]
+
+
+HEAD_TOP = _head_top(default_shape(1.0))   # of the body height
 
 
 def leg_hypotheses(model: BodyModel, centre: torch.Tensor, heading: float = 0.0,
@@ -140,8 +171,13 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
     opposite one over the first frames (``facing``)."""
     centre = triangulate_centroid(cams, masks)
     score = CoarseScorer(cams, masks, config, dtype, device)
+    # the silhouettes' top gives the height; E_S alone confuses height with girth (a body whose
+    # silhouette is wider than the average's was taken for a taller one)
+    stature = silhouette_top(cams, masks, centre) / HEAD_TOP
+    heights = [h for h in HEIGHTS if abs(h - stature) <= HEIGHT_SPREAD] or [min(HEIGHTS, key=lambda h: abs(h - stature))]
+    log.debug("init: silhouette top implies %.2f m; heights searched %s", stature, heights)
     coarse = []                                                   # (E_S, height, heading)
-    for height in HEIGHTS:
+    for height in heights:
         model = BodyModel(default_shape(float(height)), dtype=dtype, device=device)
         poses = torch.cat([leg_hypotheses(model, centre, h, COARSE_HIP_FLEX, COARSE_KNEE_FLEX) for h in HEADINGS])
         es = score(model, poses).reshape(len(HEADINGS), -1).amin(-1)
@@ -201,7 +237,12 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
 
     The fit frees every DOF of all 14 parts (``FIT_DOF``): without arms the torso's length
     took the arms' outline (5.6 cm short on a synthetic walk), without feet the calves grew
-    to cover the shoes."""
+    to cover the shoes. The DOFs that ``config`` does not track stay frozen while tracking, so
+    the pose handed on holds their mean over the fitted frames (a posture, not one frame's:
+    frame 0's torso roll of 0.18 rad, frozen, cost dev_walk1 with two views 3.7 -> 23 px; the
+    initialization's upright values instead, 3.6 -> 5.6 px at frame 0), the tracked DOFs of
+    frame 0, and is refitted with the tracked ones."""
+    tracking = config
     config = replace(config, dof=FIT_DOF, hypotheses=1)
     model, pose = start.model, start.pose
     reference = pose[0, :3].detach().cpu()
@@ -222,4 +263,8 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
         model = BodyModel(fit.shape, dtype=model.dtype, device=model.device)
         pose = fit.poses[:1]                                      # chosen[0] is frame 0
     log.info("body fitted to frames %s: %s", chosen, ", ".join(f"{k} x{v:.3f}" for k, v in fit.factors.items()))
-    return Initialization(model, pose, float("nan"), fit.factors)
+    tracker = Tracker(model, cams, tracking, reference)
+    first_pose = fit.poses.mean(0, keepdim=True)
+    first_pose[:, tracker.dofs] = pose[:, tracker.dofs]
+    first_pose, _ = tracker.fit(first_pose, frame_masks(0).to(model.device))
+    return Initialization(model, first_pose, float("nan"), fit.factors)
