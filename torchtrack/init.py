@@ -240,9 +240,11 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
     to cover the shoes. The DOFs that ``config`` does not track stay frozen while tracking, so
     the pose handed on holds their mean over the fitted frames (a posture, not one frame's:
     frame 0's torso roll of 0.18 rad, frozen, cost dev_walk1 with two views 3.7 -> 23 px; the
-    initialization's upright values instead, 3.6 -> 5.6 px at frame 0) except the heading,
-    which stays the one ``facing`` checked (with two views the fitted frames' heading drifted
-    by 29 deg on dev_cmu131), the tracked DOFs of frame 0, and is refitted with the tracked ones."""
+    initialization's upright values instead, 3.6 -> 5.6 px at frame 0), the tracked DOFs of
+    frame 0, and is refitted with the tracked ones. The fit refines the heading between the
+    45 deg steps of the search (a fast synthetic walk: 45 -> 0 deg, 5.1 -> 0.7 px) where three
+    views or more constrain it; with two it drifted by 29 deg (dev_cmu131: 15.8 -> 30.7 px), so
+    there the searched heading is kept."""
     tracking = config
     config = replace(config, dof=FIT_DOF, hypotheses=1)
     model, pose = start.model, start.pose
@@ -266,7 +268,8 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
     log.info("body fitted to frames %s: %s", chosen, ", ".join(f"{k} x{v:.3f}" for k, v in fit.factors.items()))
     tracker = Tracker(model, cams, tracking, reference)
     first_pose = fit.poses.mean(0, keepdim=True)
-    first_pose[:, DOF_INDEX["rz"]] = start.pose[:, DOF_INDEX["rz"]]    # the heading checked over frames
+    if len(cams) < 3:                     # two views: the fitted heading drifts, keep the searched one
+        first_pose[:, DOF_INDEX["rz"]] = start.pose[:, DOF_INDEX["rz"]]
     first_pose[:, tracker.dofs] = pose[:, tracker.dofs]
     first_pose, _ = tracker.fit(first_pose, frame_masks(0).to(model.device))
     return Initialization(model, first_pose, float("nan"), fit.factors)
