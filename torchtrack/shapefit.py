@@ -112,23 +112,24 @@ def fit_shape(base: dict, cams: Cameras, masks: list[torch.Tensor], poses: torch
             D, S = len(dofs), len(indices)
             lins = [tracker.linearize(poses[k:k + 1], pyr[k], level) for k in range(K)]
             normals = torch.cat([lin.contours.normals for lin in lins])
-            Js, Jz = (x.double() for x in _shape_rows(base, s, indices, model, poses, level, normals))
-            below, Rz = (x.double() for x in _floor_rows(model, poses, dofs))
+            # the small (S + K D) system is assembled and solved on the CPU in float64
+            Js, Jz = (x.double().cpu() for x in _shape_rows(base, s, indices, model, poses, level, normals))
+            below, Rz = (x.double().cpu() for x in _floor_rows(model, poses, dofs))
             wz = FLOOR_WEIGHT * (below != 0).double()                      # (K, 4)
             n = S + K * D
             H = torch.zeros(n, n, dtype=torch.float64)
             g = torch.zeros(n, dtype=torch.float64)
             H[:S, :S] = torch.diag(PRIOR_WEIGHT / sigma ** 2)
             g[:S] = -PRIOR_WEIGHT * s / sigma ** 2
-            lo, hi = model.lower[dofs], model.upper[dofs]
+            lo, hi = model.lower[dofs].double().cpu(), model.upper[dofs].double().cpu()
+            theta = poses[:, dofs].double().cpu()
             for k, lin in enumerate(lins):
-                R, t, w = lin.rows[0].double(), lin.target[0].double(), lin.weight[0].double()
+                R, t, w = (x[0].double().cpu() for x in (lin.rows, lin.target, lin.weight))
                 w = w * (1 - (t / ROBUST_PX) ** 2).clamp(min=0) ** 2
                 Jw, Jsw = R * w[:, None], Js[k] * w[:, None]
                 b = slice(S + k * D, S + (k + 1) * D)
                 Hpp = Jw.T @ R
-                mu, gp = limit_penalty(poses[k:k + 1, dofs].double(), lo.double(), hi.double(), Hpp[None],
-                                       config.limit_stiffness)
+                mu, gp = limit_penalty(theta[k:k + 1], lo, hi, Hpp[None], config.limit_stiffness)
                 Rzw, Jzw = Rz[k] * wz[k, :, None], Jz[k] * wz[k, :, None]
                 H[b, b] = Hpp + torch.diag(mu[0]) + Rzw.T @ Rz[k]
                 H[b, :S] = Jw.T @ Js[k] + Rzw.T @ Jz[k]
@@ -138,7 +139,7 @@ def fit_shape(base: dict, cams: Cameras, masks: list[torch.Tensor], poses: torch
                 g[:S] += Jsw.T @ t - Jzw.T @ below[k]
             delta = compute_delta(H[None], g[None], config.damping)[0]
             s = (s + delta[:S]).clamp(-BOUND, BOUND)
-            poses[:, dofs] += delta[S:].reshape(K, D).to(dtype)
+            poses[:, dofs] += delta[S:].reshape(K, D).to(dtype=dtype, device=poses.device)
         log.debug("shape fit level %.2f: %s", factor,
                   ", ".join(f"{SHAPE_NAMES[i]} x{float(v.exp()):.3f}" for i, v in zip(indices, s)))
     factors = {SHAPE_NAMES[i]: round(float(v.exp()), 4) for i, v in zip(indices, s)}
