@@ -150,18 +150,21 @@ class CoarseScorer:
         return silhouette_error_at(model, poses, self.cams, self.parts, self.masks, self.factor).mean(-1)
 
 
-def refine(model: BodyModel, cams: Cameras, masks: torch.Tensor, config: TrackerConfig, starts: torch.Tensor,
-           reference: torch.Tensor) -> tuple[torch.Tensor, float]:
-    """Fit each start (each also at the forward leans of ``LEAN``) with the tracker and keep the
-    one with the lowest E_S at the finest level. starts: (B, 29) -> pose (1, 29), its E_S."""
-    n = len(starts)
-    starts = starts.repeat(len(LEAN), 1)
-    starts[:, DOF_INDEX["ry"]] = torch.tensor(LEAN, dtype=starts.dtype, device=starts.device).repeat_interleave(n)
-    tracker = Tracker(model, cams, config, reference)
-    fitted, _ = tracker.fit(starts, masks)
+def standing_start(model: BodyModel, cams: Cameras, masks: torch.Tensor, config: TrackerConfig,
+                   score: CoarseScorer, centre: torch.Tensor, heading: float, starts: int = 8) -> Initialization:
+    """The best pose facing ``heading`` at ``centre``: the full leg grid scored at the coarse
+    level, its ``starts`` best fitted by the tracker, each also at the forward leans of ``LEAN``
+    (walkers lean forwards; the grid is upright), the lowest E_S at the finest level kept."""
+    poses = leg_hypotheses(model, centre, heading)
+    best = poses[torch.argsort(score(model, poses))[:starts]]
+    n = len(best)
+    best = best.repeat(len(LEAN), 1)
+    best[:, DOF_INDEX["ry"]] = torch.tensor(LEAN, dtype=best.dtype, device=best.device).repeat_interleave(n)
+    tracker = Tracker(model, cams, config, centre.to(model.dtype))
+    fitted, _ = tracker.fit(best, masks)
     es = tracker.score(fitted, masks)
     i = int(torch.argmin(es))
-    return fitted[i:i + 1], float(es[i])
+    return Initialization(model, fitted[i:i + 1], float(es[i]))
 
 
 def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=torch.float32, device="cpu",
@@ -185,20 +188,15 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
     best = None
     for _, height, heading in sorted(coarse)[:KEEP]:
         model = BodyModel(default_shape(height), dtype=dtype, device=device)
-        poses = leg_hypotheses(model, centre, heading)
-        es = score(model, poses)
-        order = torch.argsort(es)[:starts]
-        pose, e = refine(model, cams, masks, config, poses[order], centre.to(dtype))
+        found = standing_start(model, cams, masks, config, score, centre, heading, starts)
         log.debug("init: height %.2f m, heading %.0f deg: E_S %.1f%% after refining", height,
-                  np.degrees(heading), 100 * e)
-        if best is None or e < best.es:
-            best = Initialization(model, pose, e)
+                  np.degrees(heading), 100 * found.es)
+        if best is None or found.es < best.es:
+            best = found
     if frame_masks is not None and num_frames > 1:
         heading = float(best.pose[0, DOF_INDEX["rz"]]) + np.pi
-        poses = leg_hypotheses(best.model, centre, heading)
-        order = torch.argsort(score(best.model, poses))[:starts]
-        pose, e = refine(best.model, cams, masks, config, poses[order], centre.to(dtype))
-        best = facing(best, Initialization(best.model, pose, e), cams, frame_masks, num_frames, config)
+        opposite = standing_start(best.model, cams, masks, config, score, centre, heading, starts)
+        best = facing(best, opposite, cams, frame_masks, num_frames, config)
     log.info("automatic initialization: height %.2f m, heading %.0f deg, E_S %.1f%%", best.model.shape["height"],
              np.degrees(float(best.pose[0, DOF_INDEX["rz"]])), 100 * best.es)
     return best
@@ -226,10 +224,11 @@ def facing(a: Initialization, b: Initialization, cams: Cameras, frame_masks, num
 
 
 def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int, config: TrackerConfig,
-             girths: bool = True, first: int = 30, frames: int = 6, rounds: int = 1) -> Initialization:
+             girths: bool = True, first: int = 30, frames: int = 6) -> Initialization:
     """Fit the body's dimensions to several frames (``torchtrack.shapefit``), starting from an
     initialization of the first frame: track the first ``first`` frames with the current body,
-    take ``frames`` of them (``select_frames``), fit shape and poses jointly; ``rounds`` times.
+    take ``frames`` of them (``select_frames``), fit shape and poses jointly (a second round,
+    re-tracking with the fitted body, changed the lengths by < 1 cm on dev_walk1 for twice the cost).
     ``girths``: fit them too (else they follow the height the legs imply).
 
     frame_masks(i) -> (V, H, W) masks of the i-th frame to track (0 = the start's frame)
@@ -250,21 +249,17 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
     model, pose = start.model, start.pose
     reference = pose[0, :3].detach().cpu()
     indices = parameters_for(DofSet.named(config.dof).part_indices, girths)
-    base, s = model.shape, None
     count = min(first, num_frames)
-    for _ in range(rounds):
-        tracker = Tracker(model, cams, config, reference)
-        poses, p = [], pose
-        for i in range(count):
-            p, _ = tracker.fit(p, frame_masks(i).to(model.device))
-            poses.append(p)
-        poses = torch.cat(poses)
-        chosen = select_frames(count, frames)
-        fit = fit_shape(base, cams, [frame_masks(i) for i in chosen], poses[chosen], config, indices, reference,
-                        start=s, dtype=model.dtype, device=model.device)
-        s = fit.s
-        model = BodyModel(fit.shape, dtype=model.dtype, device=model.device)
-        pose = fit.poses[:1]                                      # chosen[0] is frame 0
+    tracker = Tracker(model, cams, config, reference)
+    poses, p = [], pose
+    for i in range(count):
+        p, _ = tracker.fit(p, frame_masks(i).to(model.device))
+        poses.append(p)
+    chosen = select_frames(count, frames)
+    fit = fit_shape(model.shape, cams, [frame_masks(i) for i in chosen], torch.cat(poses)[chosen], config, indices,
+                    reference, dtype=model.dtype, device=model.device)
+    model = BodyModel(fit.shape, dtype=model.dtype, device=model.device)
+    pose = fit.poses[:1]                                          # chosen[0] is frame 0
     log.info("body fitted to frames %s: %s", chosen, ", ".join(f"{k} x{v:.3f}" for k, v in fit.factors.items()))
     tracker = Tracker(model, cams, tracking, reference)
     first_pose = fit.poses.mean(0, keepdim=True)

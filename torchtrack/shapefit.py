@@ -45,10 +45,9 @@ FLOOR_WEIGHT = 1e6    # per m^2: a sole 1 cm under the floor costs like 100 edge
 
 @dataclass
 class ShapeFit:
-    """Result of ``fit_shape``: the fitted shape dictionary, its log-scale factors s (S,), the
-    same as ``{name: factor}`` and the refined poses (K, 29) of the frames used."""
+    """Result of ``fit_shape``: the fitted shape dictionary, its factors ``{name: factor}`` and
+    the refined poses (K, 29) of the frames used."""
     shape: dict
-    s: torch.Tensor
     factors: dict
     poses: torch.Tensor
 
@@ -92,15 +91,14 @@ def _floor_rows(model: BodyModel, poses: torch.Tensor, dofs: torch.Tensor) -> tu
 
 
 def fit_shape(base: dict, cams: Cameras, masks: list[torch.Tensor], poses: torch.Tensor, config: TrackerConfig,
-              indices: list[int], reference: torch.Tensor, start: torch.Tensor | None = None, iterations: int = 4,
-              dtype=torch.float32, device="cpu") -> ShapeFit:
+              indices: list[int], reference: torch.Tensor, iterations: int = 4, dtype=torch.float32,
+              device="cpu") -> ShapeFit:
     """Fit the shape factors ``indices`` (into ``SHAPE_PARAMETERS``) and the poses of K frames.
 
     base: shape dictionary at s = 0;  cams: the tracking views;  masks: K tensors (V, H, W);
-    poses: (K, 29) starting poses;  reference: (3,) a world point near the subject;
-    start: (S,) starting factors (default 0, the base body; the prior stays centred on it)."""
+    poses: (K, 29) starting poses;  reference: (3,) a world point near the subject."""
     K = len(masks)
-    s = torch.zeros(len(indices), dtype=torch.float64) if start is None else start.double().clone()
+    s = torch.zeros(len(indices), dtype=torch.float64)
     sigma = prior_sigma(indices)
     poses = poses.to(dtype=dtype, device=device).clone()
     for li, factor in enumerate(config.levels()):
@@ -143,4 +141,4 @@ def fit_shape(base: dict, cams: Cameras, masks: list[torch.Tensor], poses: torch
         log.debug("shape fit level %.2f: %s", factor,
                   ", ".join(f"{SHAPE_NAMES[i]} x{float(v.exp()):.3f}" for i, v in zip(indices, s)))
     factors = {SHAPE_NAMES[i]: round(float(v.exp()), 4) for i, v in zip(indices, s)}
-    return ShapeFit(apply_shape(base, s, indices), s, factors, poses)
+    return ShapeFit(apply_shape(base, s, indices), factors, poses)
