@@ -172,7 +172,7 @@ def test_metrics_detect_swaps_and_zero_error_for_the_truth(seq_dir):
     assert leg_swaps(swapped, gt).all()
 
 
-@pytest.mark.parametrize("extra", [["--dof", "full"], ["--dof", "walk", "--no-ambiguity"], ["--residual", "point"],
+@pytest.mark.parametrize("extra", [["--dof", "full", "--keep-soles"], ["--dof", "walk", "--no-ambiguity"], ["--residual", "point"],
                                    ["--scales", "1", "--iterations", "2", "--finest", "0.5"]])
 def test_track_options(seq_dir, tmp_path, extra):
     out = tmp_path / "t"
@@ -184,6 +184,7 @@ def test_track_options(seq_dir, tmp_path, extra):
         if flag in extra:
             assert track.config[key] == extra[extra.index(flag) + 1]
     assert track.config["ambiguity"] == ("--no-ambiguity" not in extra)
+    assert track.config["shadows"] == ("--keep-soles" not in extra)
 
 
 def test_a_track_interrupted_before_its_first_frame_reads_back(seq_dir, tmp_path, monkeypatch):

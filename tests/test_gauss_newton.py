@@ -17,11 +17,12 @@ import pytest
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_INDEX, BodyModel
+from torchtrack.body.model import DOF_INDEX, PART_INDEX, BodyModel
 from torchtrack.contour import occluding_contours
 from torchtrack.edges import search_edges
 from torchtrack.render import render_silhouettes
 from torchtrack.pyramid import mask_pyramid
+from torchtrack.shadows import FACING_COS, FLOOR_REACH, SHADOW_PARTS
 from torchtrack.tracker import Tracker, TrackerConfig
 
 
@@ -103,6 +104,15 @@ def _reference_step(tracker, model, masks, start, ambiguity: bool):
     disp, found = search_edges(m, c.uv, c.normals, tracker.config.window)
     w = (found & c.valid)[0].double().numpy()                              # (V, N)
     part = level.samples.part
+    if tracker.config.shadows:
+        # the lower legs' samples near the floor whose normal points at the image's "down"
+        # (the motion of the point 0.1 mm lower, by OpenCV) are dropped (torchtrack.shadows)
+        lower = np.isin(part.numpy(), [PART_INDEX[p] for p in SHADOW_PARTS])
+        for v in range(len(cams)):
+            X = c.points[0, v].numpy()
+            down = _project(cams, v, X - [0.0, 0.0, 1e-4]) - _project(cams, v, X)
+            cos = (c.normals[0, v].numpy() * down).sum(-1) / np.linalg.norm(down, axis=-1)
+            w[v] *= ~(lower & (X[:, 2] < FLOOR_REACH) & (cos > FACING_COS))
     if ambiguity:
         e = occluding_contours(model, kin, cams, tracker.edges, normals=False)
         segs = tracker.edges.segments.numpy()
@@ -133,11 +143,17 @@ def test_step_equals_a_finite_difference_gauss_newton_step(problem, ambiguity):
     # measured 1.05e-7 / 1.02e-7 (the finite differences' error); a halved step would be 0.5
     assert err < 3e-7, f"step {step} vs reference {ref}"
     assert np.abs(ref).max() > 0.01                                        # a real step, not ~0
+    # the calves' lower ends face the floor here: keeping them changes the step (measured by
+    # 0.068 / 0.079 of its size, far above the 3e-7 of the comparison)
+    kept = _tracker(problem, ambiguity=ambiguity, shadows=False)
+    other = (kept.step(start, mask_pyramid(masks, [level.factor])[0].double(), level)[0] - start)[0, tracker.dofs]
+    assert np.abs(other.numpy() - ref).max() / np.abs(ref).max() > 0.02
     if ambiguity:
         # the de-weighting matters here: dropping it changes the step by far more than the tolerance
         plain, _ = _reference_step(tracker, model, masks, start, ambiguity=False)
-        assert ((w > 0) & (w < 1)).sum() > 100                            # measured 164 of 931 edgels
-        assert np.abs(plain - ref).max() / np.abs(ref).max() > 0.05       # measured 0.104
+        assert ((w > 0) & (w < 1)).sum() > 100                            # measured 168 of 876 edgels
+        # measured 0.050 (0.104 before the shadow rule dropped the calves' lower ends)
+        assert np.abs(plain - ref).max() / np.abs(ref).max() > 0.02
 
 
 def test_score_is_es_at_the_finest_level(problem):

@@ -90,5 +90,5 @@ def test_fitted_lengths_come_within_3_cm_of_the_truth(long_legged):
         assert abs(fitted.model.shape[key] - truth[key]) < 0.03, key
     before = sum(abs(start.model.shape[k] - truth[k]) for k in ("thigh_length", "calf_length", "torso_length"))
     after = sum(abs(fitted.model.shape[k] - truth[k]) for k in ("thigh_length", "calf_length", "torso_length"))
-    assert after < 0.8 * before          # measured: 9.5 -> 6.6 cm summed over the three
+    assert after < 0.5 * before          # measured: 9.5 -> 3.1 cm summed over the three
     assert set(fitted.body_factors) >= {"leg_length", "torso_length"}

@@ -31,6 +31,9 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--finest", type=float, default=1.0,
                    help="resolution of the finest level relative to the images (default 1: full size, then 1/2)")
     p.add_argument("--no-ambiguity", action="store_true", help="switch off ambiguous-edge de-weighting (§4.4)")
+    p.add_argument("--keep-soles", action="store_true",
+                   help="also fit the lower legs' edges that face the floor (dropped by default: background "
+                        "subtraction keeps the feet's shadows there); for masks without shadows")
     p.add_argument("--dof", default="auto", choices=("auto",) + DOF_SETS,
                    help="walk: the paper's 7 DOFs; gait: walk + hip ab/adduction; gait_rot: gait + hip rotation; "
                         "legs: gait_rot + ankles and feet; full: 29 DOFs, 14 parts; auto (default): gait_rot with "
@@ -58,7 +61,7 @@ def _tracker_config(args):
         raise InputError(f"--finest: must be 1, 0.5, 0.25 or 0.125 (the pyramid halves), got {args.finest}")
     return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=args.finest,
                          ambiguity=not args.no_ambiguity, dof=args.dof, residual=args.residual,
-                         hypotheses=args.hypotheses)
+                         hypotheses=args.hypotheses, shadows=not args.keep_soles)
 
 
 def _check_device(name: str) -> str:

@@ -10,9 +10,12 @@ differences of the contour samples: a template sample keeps its place on its par
 moves along its normal. The normal equations are block-arrow shaped (frames only couple
 through ``s``); they are assembled densely ((S + K D) unknowns, D the active DOFs) and
 solved with the tracker's solver, joint limits and a Gaussian prior on ``s`` included, and
-the floor: no sole below z = 0. Edgels are weighted robustly (Tukey, ``ROBUST_PX``): the
-feet's shadows and other blobs of background subtraction otherwise stretch the legs (on a
-synthetic walk with artefacts, calf +3.6 cm without, +0.6 cm with).
+the floor: no sole below z = 0. Edgels are weighted robustly (Tukey, ``ROBUST_PX``): blobs
+of background subtraction otherwise stretch the legs (on a synthetic walk with artefacts, calf
++3.6 cm without, +0.6 cm with); the rows come without the feet's undersides, where the
+shadows are (``torchtrack.shadows``). Ten iterations per level: with four the fit stopped
+where the first frames' tracking had left it (dev_cmu131: calf 2.6 cm too long, 1.1 cm with
+ten, with the shadow rule at 60 deg).
 Levels run coarse to fine, as in the tracker.
 
 One frame does not identify proportions (a longer thigh and a more bent knee outline the same
@@ -91,7 +94,7 @@ def _floor_rows(model: BodyModel, poses: torch.Tensor, dofs: torch.Tensor) -> tu
 
 
 def fit_shape(base: dict, cams: Cameras, masks: list[torch.Tensor], poses: torch.Tensor, config: TrackerConfig,
-              indices: list[int], reference: torch.Tensor, iterations: int = 4, dtype=torch.float32,
+              indices: list[int], reference: torch.Tensor, iterations: int = 10, dtype=torch.float32,
               device="cpu") -> ShapeFit:
     """Fit the shape factors ``indices`` (into ``SHAPE_PARAMETERS``) and the poses of K frames.
 

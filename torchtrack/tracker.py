@@ -19,6 +19,7 @@ from .contour import ContourTemplate, Contours, occluding_contours
 from .edges import ambiguity_weights, sample_chunks, search_edges
 from .pyramid import mask_pyramid
 from .render import silhouette_error_at
+from .shadows import floor_facing
 from .solver import compute_delta, limit_penalty, normal_equations
 
 
@@ -40,7 +41,8 @@ class TrackerConfig:
     per sample, eq. 9);  dof: a DOF set of ``body.model.DofSet`` or "auto" (``default_dof_set``
     for the number of views);  hypotheses: poses fitted in parallel each frame, the best E_S kept:
     1 the previous pose (the paper), 2 also the constant-velocity prediction, 3 also the legs
-    swapped, more add random perturbations (``Tracker.hypotheses``).
+    swapped, more add random perturbations (``Tracker.hypotheses``);  shadows: drop the lower
+    legs' samples that face the floor, where the feet's shadows are (``torchtrack.shadows``).
     """
     scales: int = 2
     iterations: int = 3
@@ -54,6 +56,7 @@ class TrackerConfig:
     damping: float = 1e-2
     limit_stiffness: float = 10.0
     seed: int = 0
+    shadows: bool = True
 
     def resolved(self, views: int) -> "TrackerConfig":
         """This config with ``dof`` "auto" replaced by the default set for ``views`` views."""
@@ -153,8 +156,9 @@ class Tracker:
         both = occluding_contours(model, kin, level.cams, level.both if cfg.ambiguity else level.samples)
         c = both.subset(level.inner) if cfg.ambiguity else both
         disp, found = search_edges(masks, c.uv, c.normals, cfg.window)
-        w = (found & c.valid).to(pose.dtype)
         parts = level.samples.part
+        keep = found & c.valid & ~floor_facing(c.points, c.normals, c.jac, parts) if cfg.shadows else found & c.valid
+        w = keep.to(pose.dtype)
         if cfg.ambiguity:
             s0, s1 = level.both.segments[:, 0], level.both.segments[:, 1]
             edgels = c.uv + disp[..., None] * c.normals

@@ -1,0 +1,43 @@
+"""The feet's shadows: background subtraction keeps the shadow a foot casts on the floor as
+foreground (SPEC §7: dev_walk1 and dev_cmu131 both have them), a blob under and around each
+foot. Edges found below a foot are then the shadow's, and fitting them pulls the feet down
+into it: the calves grow (body fit) or the legs stretch (tracking). The samples of the lower
+legs near the floor whose outward image normal points towards the floor's image are
+therefore not used: the feet's other sides still place them, and a raised foot or a calf seen
+from below (a knee raise, a swinging shank) keeps them all.
+
+Measured on whole sequences, 4 views, with the body fit's 10 iterations per level (before ->
+after; `torchtrack track SEQ [--init groundtruth]` + `torchtrack evaluate`): dev_cmu131
+automatic init 10.6 -> 3.98 px (calf fitted 3.9 -> 0.9 cm too long), ground-truth init 3.82
+-> 3.96 px; dev_walk1 automatic 2.35 -> 2.80 px, ground-truth 1.91 -> 2.14 px (its renderer's
+feet stand on the floor, so their undersides were right there); dev_cmu131 with two views
+(vr03, vr13), automatic: 15.8 px and 14 swapped frames -> 7.79 px and none.
+"""
+from __future__ import annotations
+
+import torch
+
+from .body.model import PART_INDEX
+
+#: Parts whose floor-facing samples are dropped: the feet and the calves (whose lower ends
+#: stand in the foot's blob when the feet are not fitted).
+SHADOW_PARTS = ("l_foot", "r_foot", "l_calf", "r_calf")
+#: A sample faces the floor when its outward normal has any component along the image's
+#: "down" (cos > 0): the shadow spreads around the foot, past the toes and the heel too.
+FACING_COS = 0.0
+#: Only samples this close to the floor (metres, z = 0) can have found a shadow's edge: the
+#: shadow lies on the floor, and a foot more than a few centimetres up casts none beside it.
+FLOOR_REACH = 0.2
+
+
+def floor_facing(points: torch.Tensor, normals: torch.Tensor, jac: torch.Tensor, parts: torch.Tensor) -> torch.Tensor:
+    """Which samples of the lower legs are near the floor and face its image. "Down" at a
+    sample is the image motion of its world point moved towards the floor (-z), so it holds
+    for any camera roll or lens distortion.
+
+    points: (B, V, N, 3) world positions;  normals: (B, V, N, 2) outward unit normals;
+    jac: (B, V, N, 2, 3) d(uv)/d(point);  parts: (N,) part index per sample -> (B, V, N) bool"""
+    down = -jac[..., :, 2]
+    cos = (normals * down).sum(-1) / down.norm(dim=-1).clamp(min=1e-12)
+    lower = torch.isin(parts, torch.tensor([PART_INDEX[p] for p in SHADOW_PARTS], device=parts.device))
+    return (cos > FACING_COS) & (points[..., 2] < FLOOR_REACH) & lower
