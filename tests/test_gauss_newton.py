@@ -22,7 +22,7 @@ from torchtrack.contour import occluding_contours
 from torchtrack.edges import search_edges
 from torchtrack.render import render_silhouettes
 from torchtrack.pyramid import mask_pyramid
-from torchtrack.shadows import FACING_COS, FLOOR_REACH, SHADOW_PARTS
+from torchtrack.shadows import FLOOR_REACH, SHADOW_PARTS
 from torchtrack.tracker import Tracker, TrackerConfig
 
 
@@ -111,8 +111,7 @@ def _reference_step(tracker, model, masks, start, ambiguity: bool):
         for v in range(len(cams)):
             X = c.points[0, v].numpy()
             down = _project(cams, v, X - [0.0, 0.0, 1e-4]) - _project(cams, v, X)
-            cos = (c.normals[0, v].numpy() * down).sum(-1) / np.linalg.norm(down, axis=-1)
-            w[v] *= ~(lower & (X[:, 2] < FLOOR_REACH) & (cos > FACING_COS))
+            w[v] *= ~(lower & (X[:, 2] < FLOOR_REACH) & ((c.normals[0, v].numpy() * down).sum(-1) > 0))
     if ambiguity:
         e = occluding_contours(model, kin, cams, tracker.edges, normals=False)
         segs = tracker.edges.segments.numpy()

@@ -11,6 +11,12 @@ from torchtrack.contour import occluding_contours
 from torchtrack.data.synth import _floor_shadows
 from torchtrack.render import render_silhouettes
 from torchtrack.shadows import FLOOR_REACH, SHADOW_PARTS, floor_facing
+
+
+def _facing(c, parts, lift=0.0):
+    """floor_facing of contours c (points raised by ``lift`` metres) -> (B, V, N)"""
+    down = -(c.normals[..., None, :] @ c.jac)[..., 0, 2]
+    return floor_facing(c.points[..., 2] + lift, down, parts)
 from torchtrack.tracker import Tracker, TrackerConfig
 
 
@@ -34,7 +40,7 @@ def test_only_the_lower_legs_undersides_face_the_floor(stride):
     kin = forward_kinematics(model, pose)
     c = occluding_contours(model, kin, level.cams, level.samples)
     parts = level.samples.part
-    facing = floor_facing(c.points, c.normals, c.jac, parts)[0]                       # (V, N)
+    facing = _facing(c, parts)[0]                       # (V, N)
     z = c.points[0, ..., 2]
     lower = torch.isin(parts, torch.tensor([PART_INDEX[p] for p in SHADOW_PARTS]))
     for v in range(len(cams)):
@@ -46,8 +52,7 @@ def test_only_the_lower_legs_undersides_face_the_floor(stride):
         assert bool(facing[v][ok & lower & (z[v] < 0.01)].all()), v
     # the right shank, tilted back, faces the floor in the side view well above it: kept
     # (the same samples lowered by a metre are dropped)
-    low = c.points - torch.tensor([0.0, 0.0, 1.0], dtype=c.points.dtype)
-    tilted = floor_facing(low, c.normals, c.jac, parts)[0, 0] & ~facing[0] & c.valid[0, 0]
+    tilted = _facing(c, parts, lift=-1.0)[0, 0] & ~facing[0] & c.valid[0, 0]
     assert int((tilted & (parts == PART_INDEX["r_calf"]) & (z[0] > FLOOR_REACH + 0.05)).sum()) >= 5
     # the torso's lower end faces the floor as well, but is kept
     torso = (parts == PART_INDEX["torso"]) & c.valid[0, 0]

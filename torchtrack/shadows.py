@@ -22,22 +22,18 @@ from .body.model import PART_INDEX
 #: Parts whose floor-facing samples are dropped: the feet and the calves (whose lower ends
 #: stand in the foot's blob when the feet are not fitted).
 SHADOW_PARTS = ("l_foot", "r_foot", "l_calf", "r_calf")
-#: A sample faces the floor when its outward normal has any component along the image's
-#: "down" (cos > 0): the shadow spreads around the foot, past the toes and the heel too.
-FACING_COS = 0.0
 #: Only samples this close to the floor (metres, z = 0) can have found a shadow's edge: the
 #: shadow lies on the floor, and a foot more than a few centimetres up casts none beside it.
 FLOOR_REACH = 0.2
 
 
-def floor_facing(points: torch.Tensor, normals: torch.Tensor, jac: torch.Tensor, parts: torch.Tensor) -> torch.Tensor:
-    """Which samples of the lower legs are near the floor and face its image. "Down" at a
-    sample is the image motion of its world point moved towards the floor (-z), so it holds
-    for any camera roll or lens distortion.
+def floor_facing(height: torch.Tensor, down: torch.Tensor, parts: torch.Tensor) -> torch.Tensor:
+    """Which samples of the lower legs are near the floor and face its image: their outward
+    normal has a component along the image motion of their point moved towards the floor
+    (``down`` > 0, so it holds for any camera roll or lens distortion) -- the shadow spreads
+    around the foot, past the toes and the heel too.
 
-    points: (B, V, N, 3) world positions;  normals: (B, V, N, 2) outward unit normals;
-    jac: (B, V, N, 2, 3) d(uv)/d(point);  parts: (N,) part index per sample -> (B, V, N) bool"""
-    down = -jac[..., :, 2]
-    cos = (normals * down).sum(-1) / down.norm(dim=-1).clamp(min=1e-12)
+    height: (B, V, N) the samples' world z;  down: (B, V, N) n^T d(uv)/d(-z), the normal's
+    component along that motion;  parts: (N,) part index per sample -> (B, V, N) bool"""
     lower = torch.isin(parts, torch.tensor([PART_INDEX[p] for p in SHADOW_PARTS], device=parts.device))
-    return (cos > FACING_COS) & (points[..., 2] < FLOOR_REACH) & lower
+    return (down > 0) & (height < FLOOR_REACH) & lower

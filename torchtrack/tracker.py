@@ -157,7 +157,10 @@ class Tracker:
         c = both.subset(level.inner) if cfg.ambiguity else both
         disp, found = search_edges(masks, c.uv, c.normals, cfg.window)
         parts = level.samples.part
-        keep = found & c.valid & ~floor_facing(c.points, c.normals, c.jac, parts) if cfg.shadows else found & c.valid
+        dirs = (c.normals[..., None, :] @ c.jac)[..., 0, :]                      # n^T d(uv)/dX
+        keep = found & c.valid
+        if cfg.shadows:
+            keep = keep & ~floor_facing(c.points[..., 2], -dirs[..., 2], parts)
         w = keep.to(pose.dtype)
         if cfg.ambiguity:
             s0, s1 = level.both.segments[:, 0], level.both.segments[:, 1]
@@ -169,7 +172,6 @@ class Tracker:
         all_parts = parts.repeat(V)
         points = c.points.flatten(1, 2)
         if cfg.residual == "line":
-            dirs = (c.normals[..., None, :] @ c.jac)[..., 0, :]                      # n^T dproj/dX
             rows = directional_jacobian(kin, model, points, dirs.flatten(1, 2), all_parts, self.dofs)
             target, weight = disp.flatten(1), w.flatten(1)
         elif cfg.residual == "point":
