@@ -132,7 +132,7 @@ def _reference_step(tracker, model, masks, start, ambiguity: bool):
 @pytest.mark.parametrize("ambiguity", [False, True], ids=["plain", "ambiguity"])
 def test_step_equals_a_finite_difference_gauss_newton_step(problem, ambiguity):
     model, _, masks, start = problem
-    tracker = _tracker(problem, ambiguity=ambiguity)
+    tracker = _tracker(problem, ambiguity=ambiguity, shadows=True)
     level = tracker.levels[0]
     new, used = tracker.step(start, mask_pyramid(masks, [level.factor])[0].double(), level)
     step = (new - start)[0, tracker.dofs].numpy()

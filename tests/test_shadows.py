@@ -83,3 +83,10 @@ def test_a_shadow_under_the_feet_does_not_pull_the_legs_down(stride):
         drift[shadows] = float((_ankles(model, fitted) - truth).norm(dim=-1).max())
     assert drift[True] < 0.01, drift
     assert drift[False] > 5 * drift[True] and drift[False] > 0.006, drift   # the blob did pull
+
+
+def test_shadows_are_dropped_by_default_from_three_views_on():
+    cfg = TrackerConfig()
+    assert cfg.resolved(2).shadows is False and cfg.resolved(3).shadows is True
+    assert TrackerConfig(shadows=False).resolved(4).shadows is False
+    assert TrackerConfig(shadows=True).resolved(2).shadows is True

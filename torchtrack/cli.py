@@ -61,7 +61,7 @@ def _tracker_config(args):
         raise InputError(f"--finest: must be 1, 0.5, 0.25 or 0.125 (the pyramid halves), got {args.finest}")
     return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=args.finest,
                          ambiguity=not args.no_ambiguity, dof=args.dof, residual=args.residual,
-                         hypotheses=args.hypotheses, shadows=not args.keep_soles)
+                         hypotheses=args.hypotheses, shadows=False if args.keep_soles else None)
 
 
 def _check_device(name: str) -> str:

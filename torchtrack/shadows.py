@@ -12,6 +12,13 @@ automatic init 10.6 -> 3.98 px (calf fitted 3.9 -> 0.9 cm too long), ground-trut
 -> 3.96 px; dev_walk1 automatic 2.35 -> 2.80 px, ground-truth 1.91 -> 2.14 px (its renderer's
 feet stand on the floor, so their undersides were right there); dev_cmu131 with two views
 (vr03, vr13), automatic: 15.8 px and 14 swapped frames -> 7.79 px and none.
+
+With two views the calves' lower ends are what keeps the legs apart where they cross, so
+tracking drops them only from three views on (``TrackerConfig.shadows`` None); the body fit
+always does. Two views (vr03+vr13), dropped while tracking vs kept: dev_walk1 ground-truth
+init 6.15 px and 13 failed frames vs 3.19 px; automatic init on four synthetic sequences
+(``torchtrack synth``: slow heavy, fast long-legged, walk1 slim, CMU short-legged) 2.42 /
+31.3 (37 swapped frames) / 2.45 / 6.32 px vs 4.96 / 9.21 / 2.21 / 7.78 px, no swaps.
 """
 from __future__ import annotations
 

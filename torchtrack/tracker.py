@@ -42,7 +42,10 @@ class TrackerConfig:
     for the number of views);  hypotheses: poses fitted in parallel each frame, the best E_S kept:
     1 the previous pose (the paper), 2 also the constant-velocity prediction, 3 also the legs
     swapped, more add random perturbations (``Tracker.hypotheses``);  shadows: drop the lower
-    legs' samples that face the floor, where the feet's shadows are (``torchtrack.shadows``).
+    legs' samples that face the floor, where the feet's shadows are (``torchtrack.shadows``);
+    None (the default): with three views or more -- with two, the calves' lower ends were
+    what kept the legs apart (dev_walk1, vr03+vr13, ground-truth init: 3.19 px kept, 6.15 px
+    and 13 failed frames dropped), and the body fit (``init.fit_body``) drops them anyway.
     """
     scales: int = 2
     iterations: int = 3
@@ -56,11 +59,13 @@ class TrackerConfig:
     damping: float = 1e-2
     limit_stiffness: float = 10.0
     seed: int = 0
-    shadows: bool = True
+    shadows: bool | None = None
 
     def resolved(self, views: int) -> "TrackerConfig":
-        """This config with ``dof`` "auto" replaced by the default set for ``views`` views."""
-        return replace(self, dof=default_dof_set(views)) if self.dof == "auto" else self
+        """This config with ``dof`` "auto" replaced by the default set for ``views`` views, and
+        ``shadows`` None by whether there are three views or more."""
+        dof = default_dof_set(views) if self.dof == "auto" else self.dof
+        return replace(self, dof=dof, shadows=views >= 3 if self.shadows is None else self.shadows)
 
     def template(self, model: BodyModel, parts: list[int], pixels_per_metre: float, factor: float) -> ContourTemplate:
         """The contour samples of the pyramid level ``factor``: ``spacing`` pixels apart at the
