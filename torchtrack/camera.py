@@ -35,27 +35,56 @@ def matmul_small(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def distort(xy: torch.Tensor, dist: torch.Tensor, jacobian: bool = True):
-    """OpenCV's radial-tangential distortion of normalized points and its Jacobian.
+def distort(x: torch.Tensor, y: torch.Tensor, dist: torch.Tensor, jacobian: bool = True):
+    """OpenCV's radial-tangential distortion of normalized points and its Jacobian, on the
+    coordinates apart (contiguous arrays; elementwise work on a size-2 axis is slow in torch).
 
-    xy: (..., V, N, 2);  dist: (V, 5) as (k1, k2, p1, p2, k3)
-    -> distorted (..., V, N, 2) and, with ``jacobian``, d(distorted)/d(xy) (..., V, N, 2, 2)
+    x, y: (..., V, N);  dist: (V, 5) as (k1, k2, p1, p2, k3)  ->  distorted (2, ..., V, N) and,
+    with ``jacobian``, d(distorted)/d(x, y) as (2, 2, ..., V, N) (row, column first)
     """
     k1, k2, p1, p2, k3 = (dist[:, i, None] for i in range(5))           # each (V, 1)
-    x, y = xy[..., 0], xy[..., 1]
-    r2 = x * x + y * y
+    xx, yy, xy = x * x, y * y, x * y
+    r2 = xx + yy
     radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    dr = k1 + r2 * (2 * k2 + 3 * k3 * r2)                                # d radial / d r2
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    xd = x * radial + 2 * p1 * xy + p2 * (r2 + 2 * xx)
+    yd = y * radial + p1 * (r2 + 2 * yy) + 2 * p2 * xy
     if not jacobian:
-        return torch.stack([xd, yd], -1)
-    jxx = radial + 2 * x * x * dr + 2 * p1 * y + 6 * p2 * x
-    jxy = 2 * x * y * dr + 2 * p1 * x + 2 * p2 * y
-    jyx = 2 * x * y * dr + 2 * p1 * x + 2 * p2 * y
-    jyy = radial + 2 * y * y * dr + 6 * p1 * y + 2 * p2 * x
-    J = torch.stack([torch.stack([jxx, jxy], -1), torch.stack([jyx, jyy], -1)], -2)
-    return torch.stack([xd, yd], -1), J
+        return torch.stack([xd, yd])
+    dr = k1 + r2 * (2 * k2 + 3 * k3 * r2)                                # d radial / d r2
+    jxx = radial + 2 * xx * dr + 2 * p1 * y + 6 * p2 * x
+    jxy = 2 * xy * dr + 2 * p1 * x + 2 * p2 * y                           # = jyx
+    jyy = radial + 2 * yy * dr + 6 * p1 * y + 2 * p2 * x
+    return torch.stack([xd, yd]), torch.stack([jxx, jxy, jxy, jyy]).unflatten(0, (2, 2))
+
+
+@dataclass
+class PixelJacobian:
+    """d(uv)/d(x_cam) of projected points, kept factored: ``M @ Jn`` with ``M = K2 @ Jd`` (the
+    intrinsics' 2x2 times the distortion's Jacobian) and ``Jn = [I | -xy] / z`` the pinhole's,
+    so that it is applied to vectors without forming (..., 2, 3) matrices.
+
+    M: (2, 2, ..., V, N);  xy: (2, ..., V, N) normalized coordinates;  inv_z: (..., V, N)
+    """
+    M: torch.Tensor
+    xy: torch.Tensor
+    inv_z: torch.Tensor
+
+    def apply(self, vec: torch.Tensor) -> torch.Tensor:
+        """Image velocity of camera-frame vectors: vec (3, ..., V, N) -> (2, ..., V, N)."""
+        e = (vec[:2] - self.xy * vec[2]) * self.inv_z
+        return self.M[:, 0] * e[0] + self.M[:, 1] * e[1]
+
+    def apply_transposed(self, n: torch.Tensor) -> torch.Tensor:
+        """``J^T n``: n (2, ..., V, N) -> camera-frame vectors (3, ..., V, N)."""
+        m = (self.M[0] * n[0] + self.M[1] * n[1]) * self.inv_z
+        return torch.cat([m, -(m * self.xy).sum(0, keepdim=True)])
+
+    def matrix(self, R: torch.Tensor) -> torch.Tensor:
+        """The full Jacobian for world points, ``d(uv)/d(x_cam) @ R``: R (V, 1, 3, 3)
+        -> (..., V, N, 2, 3)."""
+        m0, m1 = self.M[:, 0], self.M[:, 1]                                # columns (2, ..., V, N)
+        Jc = torch.stack([m0, m1, -(m0 * self.xy[0] + m1 * self.xy[1])], 1) * self.inv_z    # (2, 3, ..., V, N)
+        return matmul_small(Jc.movedim((0, 1), (-2, -1)), R)
 
 
 @dataclass
@@ -123,18 +152,29 @@ class Cameras:
     def _project(self, points: torch.Tensor, jacobian: bool):
         if points.dim() < 3 or points.shape[-3] not in (1, len(self)) or points.shape[-1] != 3:
             raise ValueError(f"points: expected shape (..., {len(self)} or 1, N, 3), got {tuple(points.shape)}")
-        R, T = self.R[:, None], self.T[:, None]                                # (V, 1, 3, 3), (V, 1, 3)
-        xc = matvec(R, points) + T                                             # (..., V, N, 3)
-        z = xc[..., 2].clamp(min=1e-3)
-        xy = xc[..., :2] / z[..., None]
-        K2, c = self.K[:, None, :2, :2], self.K[:, None, :2, 2]               # (V, 1, 2, 2), (V, 1, 2)
+        R = self.R[:, None]                                                    # (V, 1, 3, 3)
+        xc = (matvec(R, points) + self.T[:, None]).movedim(-1, 0)              # (3, ..., V, N)
         if not jacobian:
-            return matvec(K2, distort(xy, self.dist, jacobian=False)) + c
-        xyd, Jd = distort(xy, self.dist)
-        inv = (1 / z)[..., None]
-        r0, r1, r2 = R[..., 0, :], R[..., 1, :], R[..., 2, :]                  # rows, (V, 1, 3)
-        JnR = torch.stack([(r0 - xy[..., :1] * r2) * inv, (r1 - xy[..., 1:] * r2) * inv], -2)  # d(xy)/dX
-        return matvec(K2, xyd) + c, matmul_small(matmul_small(K2, Jd), JnR)
+            return self.project_camera_frame(xc, jacobian=False).movedim(0, -1)
+        uv, dj = self.project_camera_frame(xc)
+        return uv.movedim(0, -1), dj.matrix(R)
+
+    def project_camera_frame(self, xc: torch.Tensor, jacobian: bool = True):
+        """Project camera-frame points, coordinates first: xc (3, ..., V, N) (x_cam of view v)
+        -> uv (2, ..., V, N) and, with ``jacobian``, d(uv)/d(x_cam) as a ``PixelJacobian``.
+        Points at or behind a camera are clamped to 1 mm in front of it."""
+        inv_z = 1 / xc[2].clamp(min=1e-3)
+        xy = xc[:2] * inv_z
+        lead = [1] * (xc.dim() - 3)                                            # the "..." axes
+        K = self.K.movedim((1, 2), (0, 1))[:, :, :, None]                      # (3, 3, V, 1)
+        K2 = K[:2, :2].reshape(2, 2, *lead, len(self), 1)                      # (2, 2, ..., V, 1)
+        c = K[:2, 2].reshape(2, *lead, len(self), 1)
+        if not jacobian:
+            d = distort(xy[0], xy[1], self.dist, jacobian=False)
+            return K2[:, 0] * d[0] + K2[:, 1] * d[1] + c
+        d, Jd = distort(xy[0], xy[1], self.dist)
+        M = K2[:, 0, None] * Jd[0] + K2[:, 1, None] * Jd[1]                    # K2 @ Jd: (2, 2, ..., V, N)
+        return K2[:, 0] * d[0] + K2[:, 1] * d[1] + c, PixelJacobian(M, xy, inv_z)
 
     def project_known(self, points: torch.Tensor) -> torch.Tensor:
         """Project points that may be unknown: (F, M, 3) world, NaN where unknown

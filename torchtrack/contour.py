@@ -26,7 +26,7 @@ import torch
 
 from .body.kinematics import Kinematics
 from .body.model import PART_INDEX, BodyModel
-from .camera import Cameras, matvec
+from .camera import Cameras, PixelJacobian, matvec
 
 GEN0, GEN1, RIM0, RIM1, ELLIPSOID = range(5)
 
@@ -158,40 +158,6 @@ def _camera_in_shape_frames(kin: Kinematics, cams: Cameras) -> torch.Tensor:
     return (R.transpose(-1, -2)[:, None] @ d[..., None])[..., 0]
 
 
-def _frustum_local(tpl_part, kind, u, params, C):
-    """Shape-frame sample points, tangents and axis points of frustum samples.
-
-    params: (P, 4);  C: (B, V, P, 3) -> point, tangent, axis point: (B, V, n, 3); valid (B, V, n)
-    """
-    h, a, b, m = (params[tpl_part, i] for i in range(4))                 # (n,)
-    k = m - 1
-    Cs = C[:, :, tpl_part]                                               # (B, V, n, 3)
-    A = h * b * Cs[..., 0]
-    Bq = h * a * Cs[..., 1]
-    R = torch.sqrt(A * A + Bq * Bq).clamp(min=1e-12)
-    c = a * b * (h + k * Cs[..., 2])
-    ratio = c / R
-    alpha = torch.acos(ratio.clamp(-1.0, 1.0))
-    phi0 = torch.atan2(Bq, A)
-    is_gen = kind <= GEN1
-    s = torch.where(is_gen, u, (kind == RIM1).to(u.dtype)).expand_as(alpha)
-    cap_front = torch.where(kind == RIM1, Cs[..., 2] > h, Cs[..., 2] < 0)
-    # rims: the back-facing arc of a front-facing cap, else the front-facing arc
-    arc_start = torch.where(cap_front, phi0 + alpha, phi0 - alpha)
-    arc_len = torch.where(cap_front, 2 * math.pi - 2 * alpha, 2 * alpha)
-    phi_gen = phi0 + torch.where(kind == GEN0, alpha, -alpha)
-    phi = torch.where(is_gen, phi_gen, arc_start + u * arc_len)
-    valid = torch.where(is_gen, ratio.abs() < 1 - 1e-6, arc_len > 1e-6)
-    scale = 1 + k * s
-    cos, sin = torch.cos(phi), torch.sin(phi)
-    point = torch.stack([scale * a * cos, scale * b * sin, s * h], -1)
-    t_gen = torch.stack([k * a * cos, k * b * sin, h.expand_as(cos)], -1)
-    t_rim = torch.stack([-scale * a * sin, scale * b * cos, torch.zeros_like(cos)], -1)
-    tangent = torch.where(is_gen[..., None], t_gen, t_rim)
-    axis = torch.stack([torch.zeros_like(s), torch.zeros_like(s), s * h], -1)
-    return point, tangent, axis, valid
-
-
 def _ellipsoid_local(tpl_part, u, params, C):
     """Shape-frame contour points of ellipsoid samples (polar-plane construction).
 
@@ -216,36 +182,138 @@ def _ellipsoid_local(tpl_part, u, params, C):
     return point, tangent, torch.zeros_like(point), valid
 
 
+#: The per-sample constants of frustum samples (rows of ``SamplePlan.frustum``): with
+#: s = u on a contour generator, 0 / 1 on the near / far rim, and k = m - 1:
+#: h b, h a, a b h, a b k (for f(phi)); the cap's plane z and facing sign (rims); the generator's
+#: sign of alpha (+1 GEN0, -1 GEN1, 0 rims); u on rims (0 on generators); the point's
+#: ((1 + k s) a, (1 + k s) b, s h); the tangent's (cos, sin) coefficients of x and y and its z.
+FRUSTUM_ROWS = ("hb", "ha", "abh", "abk", "cap_z", "cap_sign", "gen_sign", "rim_u", "sa", "sb", "sh",
+                "tx_cos", "tx_sin", "ty_cos", "ty_sin", "tz")
+
+
+@dataclass
+class SamplePlan:
+    """A template bound to a body model: what the contour of each sample needs that does
+    not depend on the pose, computed once (per pyramid level in the tracker) instead of on
+    every call. The template's n frustum samples come first, then its ellipsoid samples.
+
+    part: (N,) part index;  frustum: (len(FRUSTUM_ROWS), n) constants;  is_gen: (n,) bool;
+    ellipsoid_u: (N - n,);  params: (P, 4) the model's part parameters;  pick: (P, N) one-hot
+    of ``part`` (gathering per-part values as a matrix product: exact, and far faster than
+    indexing a last axis)
+    """
+    part: torch.Tensor
+    frustum: torch.Tensor
+    is_gen: torch.Tensor
+    ellipsoid_u: torch.Tensor
+    params: torch.Tensor
+    pick: torch.Tensor
+
+    @staticmethod
+    def of(model: BodyModel, tpl: ContourTemplate) -> "SamplePlan":
+        dev, dt = model.part_params.device, model.part_params.dtype
+        part, kind, u = tpl.part.to(dev), tpl.kind.to(dev), tpl.u.to(device=dev, dtype=dt)
+        n = tpl.num_frusta
+        kf, uf = kind[:n], u[:n]
+        h, a, b, m = model.part_params[part[:n]].unbind(-1)
+        k = m - 1
+        is_gen, rim1 = kf <= GEN1, kf == RIM1
+        one, zero = torch.ones_like(uf), torch.zeros_like(uf)
+        s = torch.where(is_gen, uf, rim1.to(dt))
+        sa, sb = (1 + k * s) * a, (1 + k * s) * b
+        rows = dict(hb=h * b, ha=h * a, abh=a * b * h, abk=a * b * k, cap_z=torch.where(rim1, h, zero),
+                    cap_sign=torch.where(rim1, one, -one),
+                    gen_sign=torch.where(kf == GEN0, one, torch.where(kf == GEN1, -one, zero)),
+                    rim_u=torch.where(is_gen, zero, uf), sa=sa, sb=sb, sh=s * h,
+                    tx_cos=torch.where(is_gen, k * a, zero), tx_sin=torch.where(is_gen, zero, -sa),
+                    ty_cos=torch.where(is_gen, zero, sb), ty_sin=torch.where(is_gen, k * b, zero),
+                    tz=torch.where(is_gen, h, zero))
+        pick = torch.nn.functional.one_hot(part, len(model.part_params)).T.to(dt)
+        return SamplePlan(part, torch.stack([rows[r] for r in FRUSTUM_ROWS]), is_gen, u[n:], model.part_params, pick)
+
+    @property
+    def num_frusta(self) -> int:
+        return self.frustum.shape[1]
+
+    def camera_frame(self, kin: Kinematics, cams: Cameras) -> "CameraSamples":
+        """The samples' contour points, tangents and radial directions in each camera's frame."""
+        ext = torch.cat([cams.R, cams.T[..., None]], -1)                     # (V, 3, 4)
+        G = ext[None, :, None] @ kin.frames[:, None]                         # shape frame -> camera (B, V, P, 3, 4)
+        C = -(G[..., :3].transpose(-1, -2) @ G[..., 3:])[..., 0]             # camera centre in shape frames (B, V, P, 3)
+        B, V, P = C.shape[:3]
+        per_part = torch.cat([G.flatten(-2), C], -1).permute(3, 0, 1, 2)      # (15, B, V, P)
+        per_sample = (per_part.reshape(-1, P) @ self.pick).reshape(15, B, V, -1)
+        Gs = per_sample[:12].unflatten(0, (3, 4))                            # (3, 4, B, V, N)
+        n, pieces, valids = self.num_frusta, [], []
+        if n:
+            vec, valid = self._frustum(per_sample[12:, ..., :n])
+            pieces.append(vec)
+            valids.append(valid)
+        if len(self.ellipsoid_u):
+            point, tangent, _, valid = _ellipsoid_local(self.part[n:], self.ellipsoid_u, self.params, C)
+            pieces.append(torch.cat([point, tangent, torch.zeros_like(point[..., :1])], -1).movedim(-1, 0))  # centre 0
+            valids.append(valid)
+        # point and tangent (x, y, z) in the shape frame and the axis point's z: (7, B, V, N)
+        L = torch.cat(pieces, -1) if len(pieces) > 1 else pieces[0]
+        cam = Gs[:, None, 0] * L[None, 0:4:3] + Gs[:, None, 1] * L[None, 1:5:3] + Gs[:, None, 2] * L[None, 2:6:3]
+        points = cam[:, 0] + Gs[:, 3]                                        # (3, B, V, N)
+        radial = cam[:, 0] - Gs[:, 2] * L[6]                                 # from the axis point (0, 0, z)
+        valid = (torch.cat(valids, -1) if len(valids) > 1 else valids[0]) & (points[2] > 1e-2)  # in front
+        return CameraSamples(points, cam[:, 1], radial, valid)
+
+    def _frustum(self, C: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Contour generators and rims (module docstring). C: (3, B, V, n) camera centres in
+        the samples' shape frames -> (point, tangent, radial) x (x, y, z): (3, 3, B, V, n);
+        valid (B, V, n)."""
+        (hb, ha, abh, abk, cap_z, cap_sign, gen_sign, rim_u, sa, sb, sh,
+         tx_cos, tx_sin, ty_cos, ty_sin, tz) = self.frustum
+        A, Bq = hb * C[0], ha * C[1]
+        ratio = torch.addcmul(abh, abk, C[2]) / torch.hypot(A, Bq).clamp(min=1e-12)
+        alpha = torch.acos(ratio.clamp(-1.0, 1.0))
+        cap_front = (C[2] - cap_z) * cap_sign > 0
+        # generators at phi0 -+ alpha; rims: the back-facing arc of a front-facing cap, else the front-facing arc
+        two_alpha = 2 * alpha
+        arc = torch.where(cap_front, 2 * math.pi - two_alpha, two_alpha)
+        sign = torch.where(self.is_gen, gen_sign, torch.where(cap_front, 1.0, -1.0).to(alpha.dtype))
+        phi = torch.addcmul(torch.addcmul(torch.atan2(Bq, A), sign, alpha), rim_u, arc)
+        valid = torch.where(self.is_gen, ratio.abs() < 1 - 1e-6, arc > 1e-6)
+        cos, sin = torch.cos(phi), torch.sin(phi)
+        x, y = sa * cos, sb * sin
+        z = torch.zeros_like(x)
+        return torch.stack([x, y, z + sh, tx_cos * cos + tx_sin * sin, ty_cos * cos + ty_sin * sin, z + tz, z + sh]), valid
+
+
+@dataclass
+class CameraSamples:
+    """Contour samples in each camera's frame, coordinates first: points, tangent, radial
+    (3, B, V, N) (radial: from the part's axis or centre to the sample); valid (B, V, N)."""
+    points: torch.Tensor
+    tangent: torch.Tensor
+    radial: torch.Tensor
+    valid: torch.Tensor
+
+
+def image_normals(dj: PixelJacobian, tangent: torch.Tensor, radial: torch.Tensor) -> torch.Tensor:
+    """Unit outward image normals: perpendicular to the projected tangent, on the side of the
+    projected radial direction. tangent, radial: (3, B, V, N) camera frame -> (2, B, V, N)."""
+    t, r = dj.apply(tangent), dj.apply(radial)
+    n = torch.stack([-t[1], t[0]]) / torch.hypot(t[0], t[1]).clamp(min=1e-12)
+    return torch.where((r * n).sum(0) < 0, -n, n)
+
+
 def occluding_contours(model: BodyModel, kin: Kinematics, cams: Cameras, tpl: ContourTemplate,
                        normals: bool = True) -> Contours:
     """Sample the occluding contours of the template's N samples for the B poses of ``kin``
     in the V views of ``cams`` -> Contours with (B, V, N, ...) tensors (see ``Contours``).
     Without ``normals`` only points, pixels and validity are computed (normals, jac: None)."""
-    dev, dt = kin.frames.device, kin.frames.dtype
-    part, kind, u = tpl.part.to(dev), tpl.kind.to(dev), tpl.u.to(device=dev, dtype=dt)
-    C = _camera_in_shape_frames(kin, cams)                                # (B, V, P, 3)
-    n_fr = tpl.num_frusta  # templates hold frusta first, then ellipsoids
-    pieces = []
-    if n_fr:
-        pieces.append(_frustum_local(part[:n_fr], kind[:n_fr], u[:n_fr], model.part_params, C))
-    if n_fr < len(part):
-        pieces.append(_ellipsoid_local(part[n_fr:], u[n_fr:], model.part_params, C))
-    local, tangent, axis, valid = (torch.cat(x, dim=2) for x in zip(*pieces))
-    F = kin.frames[:, None, part]                                         # (B, 1, N, 4, 4)
-    Rf, of = F[..., :3, :3], F[..., :3, 3]
-    world = matvec(Rf, local) + of
-    depth = matvec(cams.R[:, None, 2:], world)[..., 0] + cams.T[:, None, 2]
-    valid = valid & (depth > 1e-2)                                        # in front of the camera
+    cs = SamplePlan.of(model, tpl).camera_frame(kin, cams)
+    world = matvec(cams.R.transpose(-1, -2)[:, None], cs.points.movedim(0, -1) - cams.T[:, None])
     if not normals:
-        return Contours(world, cams.project(world), None, None, valid)
-    uv, J = cams.project_with_jacobian(world)
-    # image tangent and radial (axis -> point) directions through the projection Jacobian
-    t_img = matvec(J, matvec(Rf, tangent))
-    radial = matvec(J, matvec(Rf, local - axis))
-    nrm = torch.stack([-t_img[..., 1], t_img[..., 0]], -1)
-    nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp(min=1e-12)
-    nrm = torch.where((radial * nrm).sum(-1, keepdim=True) < 0, -nrm, nrm)
-    return Contours(world, uv, nrm, J, valid)
+        return Contours(world, cams.project_camera_frame(cs.points, jacobian=False).movedim(0, -1), None, None,
+                        cs.valid)
+    uv, dj = cams.project_camera_frame(cs.points)
+    nrm = image_normals(dj, cs.tangent, cs.radial)
+    return Contours(world, uv.movedim(0, -1), nrm.movedim(0, -1), dj.matrix(cams.R[:, None]), cs.valid)
 
 
 def outline_points(model: BodyModel, kin: Kinematics, cams: Cameras, parts: list[int], n: int = 24) -> torch.Tensor:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from kornia.geometry.conversions import normalize_pixel_coordinates
 
 
 def search_edges(masks: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor, window: int = 8
@@ -32,22 +31,31 @@ def search_edges(masks: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor, w
     S = masks.shape[0] if masks.dim() == 4 else 1
     K = B // S
     m = masks.reshape(S * V, 1, H, W).to(uv.dtype)
-    # one grid_sample input per (sequence, view): grids (S*V, K*N, ., 2)
-    to_grid = lambda x: x.reshape(S, K, V, N, 2).transpose(1, 2).reshape(S * V, K * N, 1, 2)
-    centre = normalize_pixel_coordinates(uv, H, W)                       # the map is affine:
-    step = normalize_pixel_coordinates(uv + normals, H, W) - centre      # normalize p + k n term by term
-    centre, step = to_grid(centre), to_grid(step)
+    # one grid_sample input per (sequence, view), the window offsets outermost: grids
+    # (S*V, ., K*N, 2) in grid_sample's normalized coordinates (align_corners=True: -1 and 1
+    # at the outer pixel centres), built x and y apart (elementwise work on a trailing size-2
+    # or size-w axis is slow)
+    split = lambda x: x.reshape(S, K, V, N, 2).permute(4, 0, 2, 1, 3).reshape(2, S * V, 1, K * N)
+    scale = torch.tensor([2 / max(W - 1, 1), 2 / max(H - 1, 1)], dtype=uv.dtype, device=uv.device)
+    centre, step = split(uv * scale - 1), split(normals * scale)      # (2, S*V, 1, K*N)
     sample = lambda grid: F.grid_sample(m, grid, mode="bilinear", padding_mode="zeros", align_corners=True)[:, 0]
-    v0 = sample(centre)[..., 0]                                          # (S*V, K*N)
+    v0 = sample(torch.stack([centre[0], centre[1]], -1))                # (S*V, 1, K*N)
     inside = v0 >= 0.5
     sign = torch.where(inside, 1.0, -1.0).to(uv.dtype)                   # outwards from inside, else inwards
-    k = torch.arange(1, window + 1, dtype=uv.dtype, device=uv.device)
-    vals = sample(centre + (sign[:, :, None, None] * k[:, None]) * step)  # (S*V, K*N, w): offsets sign * k
-    hit = (vals >= 0.5) != inside[..., None]                             # beyond the edge
-    found = hit.any(-1)
-    j = hit.to(torch.int8).argmax(-1)                                    # first offset beyond: sign * (j + 1)
-    v2 = vals.gather(-1, j[..., None].long())[..., 0]
-    v1 = torch.where(j == 0, v0, vals.gather(-1, (j - 1).clamp(min=0)[..., None].long())[..., 0])  # last on p's side
+    k = torch.arange(1, window + 1, dtype=uv.dtype, device=uv.device)[:, None]
+    offset = sign * k                                                    # (S*V, w, K*N): offsets sign * k
+    grid = torch.empty(*offset.shape, 2, dtype=uv.dtype, device=uv.device)
+    for c in range(2):                                                   # written in place: no stack copy
+        torch.addcmul(centre[c], offset, step[c], out=grid[..., c])
+    vals = sample(grid)
+    hit = (vals >= 0.5) != inside                                        # (S*V, w, K*N) beyond the edge
+    j = torch.full_like(v0, window, dtype=torch.long)                    # first offset beyond: sign * (j + 1)
+    for i in reversed(range(window)):                                    # (argmax over a middle axis is slow)
+        j = torch.where(hit[:, i:i + 1], i, j)
+    found = j < window
+    j = j.clamp(max=window - 1)
+    v2 = vals.gather(1, j)
+    v1 = torch.where(j == 0, v0, vals.gather(1, (j - 1).clamp(min=0)))   # last on p's side
     denom = v1 - v2                                                      # nonzero where found
     frac = ((v1 - 0.5) / torch.where(denom.abs() < 1e-6, torch.full_like(denom, 1e-6), denom)).clamp(0, 1)
     disp = torch.where(found, sign * (j.to(uv.dtype) + frac), torch.zeros_like(frac))
@@ -96,21 +104,19 @@ def ambiguity_weights(edgels: torch.Tensor, disp: torch.Tensor, sample_part: tor
     """
     B, V, N, _ = edgels.shape
     chunks = sample_chunks(sample_part) if chunks is None else chunks
-    real = chunks >= 0                                                   # (C, L)
-    pts = edgels[:, :, chunks.clamp(min=0)]                              # (B, V, C, L, 2)
-    usable = real[..., None] & torch.isfinite(pts)
-    lo = torch.where(usable, pts, torch.inf).amin(3)                     # chunk boxes (B, V, C, 2)
-    hi = torch.where(usable, pts, -torch.inf).amax(3)
+    filled = torch.where(chunks >= 0, chunks, chunks[:, :1])             # padding repeats the chunk's first sample
+    pts = edgels[:, :, filled]                                           # (B, V, C, L, 2)
+    lo = pts.nan_to_num(nan=torch.inf).amin(3)                           # chunk boxes (B, V, C, 2), NaN edgels left out
+    hi = pts.nan_to_num(nan=-torch.inf).amax(3)
     seg_lo, seg_hi = torch.minimum(seg_a, seg_b) - reach, torch.maximum(seg_a, seg_b) + reach  # (B, V, S, 2)
-    near = ((lo[:, :, :, None] <= seg_hi[:, :, None]) & (hi[:, :, :, None] >= seg_lo[:, :, None])).all(-1)
-    near = near & (sample_part[chunks[:, 0]][:, None] != seg_part[None, :]) & seg_valid[:, :, None, :]
+    near = (sample_part[chunks[:, 0]][:, None] != seg_part[None, :]) & seg_valid[:, :, None, :]
+    for k in range(2):                                                   # x and y apart (size-2 axes are slow)
+        near = near & (lo[:, :, :, None, k] <= seg_hi[:, :, None, :, k]) & (hi[:, :, :, None, k] >= seg_lo[:, :, None, :, k])
     b, v, c, s = near.nonzero(as_tuple=True)                             # M candidate pairs
     d2 = point_segment_distance2(pts[b, v, c], seg_a[b, v, s][:, None], seg_b[b, v, s][:, None])  # (M, L)
-    idx = chunks[c]                                                      # (M, L)
-    keep = idx >= 0
-    flat = ((b * V + v)[:, None] * N + idx)[keep]
+    flat = (b * V + v)[:, None] * N + filled[c]                          # a repeated sample: the same distance again
     nearest = torch.full((B * V * N,), torch.inf, dtype=edgels.dtype, device=edgels.device)
-    nearest = nearest.scatter_reduce(0, flat, d2[keep], "amin").reshape(B, V, N)
+    nearest = nearest.scatter_reduce(0, flat.flatten(), d2.flatten(), "amin").reshape(B, V, N)
     d_b = nearest.sqrt()
     d_a = disp.abs()
     w = d_b / (2 * (d_a + d_b)).clamp(min=1e-9)

@@ -12,10 +12,11 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-from .body.kinematics import directional_jacobian, forward_kinematics
+from .body.kinematics import Kinematics, directional_jacobian, forward_kinematics
 from .body.model import DOF_INDEX, DOF_NAMES, LEG_JOINTS, BodyModel, DofSet, default_dof_set
+from .body.twists import adjoint_apply
 from .camera import Cameras
-from .contour import ContourTemplate, Contours, occluding_contours
+from .contour import ContourTemplate, Contours, SamplePlan, image_normals
 from .edges import ambiguity_weights, sample_chunks, search_edges
 from .pyramid import mask_pyramid
 from .render import silhouette_error_at
@@ -77,13 +78,15 @@ class _Level:
 
     both: the samples and the predicted-edge polylines in one template (one contour call per
     step);  inner: where the samples sit in it;  chunks: (C, L) sample runs for the
-    ambiguity culling (``edges.sample_chunks``)"""
+    ambiguity culling (``edges.sample_chunks``);  plan: ``both`` (with ambiguity, else
+    ``samples``) bound to the model (``contour.SamplePlan``)"""
     factor: float
     cams: Cameras
     samples: ContourTemplate
     both: ContourTemplate
     inner: slice
     chunks: torch.Tensor
+    plan: SamplePlan
 
 
 @dataclass
@@ -97,8 +100,9 @@ class Linearization:
     """The weighted residual rows of B hypotheses at one level: M rows per hypothesis.
 
     rows: (B, M, D) d(displacement)/d(active DOFs);  target: (B, M) pixels to the found edge
-    (positive outwards);  weight: (B, M);  contours: the samples (``Contours``, (B, V, N, ...));
-    used: (B, V) edgels with weight per view
+    (positive outwards);  weight: (B, M);  contours: the samples' pixels, normals and validity
+    (``Contours``, (B, V, N, ...); points and jac are not formed: None);  used: (B, V) edgels
+    with weight per view
     """
     rows: torch.Tensor
     target: torch.Tensor
@@ -124,11 +128,15 @@ class Tracker:
         # the predicted edges of every part, for the ambiguity test (the same at every level)
         self.edges = ContourTemplate.polylines(model, self.parts).to(model.device, model.dtype)
         self.edge_part = self.edges.part[self.edges.segments[:, 0]]
+        # the rigid motions world -> camera, to move the DOF twists into each camera's frame
+        self.extrinsics = torch.cat([torch.cat([self.cams.R, self.cams.T[..., None]], -1),
+                                     torch.eye(4, dtype=model.dtype, device=model.device)[3:].expand(len(cams), 1, 4)], 1)
         self.levels = []
         for f in config.levels():
             samples = config.template(model, self.parts, self.pixels_per_metre, f).to(model.device, model.dtype)
             both, inner = ContourTemplate.joined(samples, self.edges)
-            self.levels.append(_Level(f, self.cams.scaled(f), samples, both, inner, sample_chunks(samples.part)))
+            plan = SamplePlan.of(model, both if self.config.ambiguity else samples)
+            self.levels.append(_Level(f, self.cams.scaled(f), samples, both, inner, sample_chunks(samples.part), plan))
 
     def fit(self, pose: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, FitInfo]:
         """Coarse-to-fine fit. pose: (B, 29) prediction;  masks: (V, H, W) full-size silhouettes,
@@ -150,27 +158,35 @@ class Tracker:
         pose: (B, 29);  masks: (V, h, w) or (S, V, h, w) -> Linearization (rows over the active DOFs)."""
         cfg, model = self.config, self.model
         kin = forward_kinematics(model, pose)
-        both = occluding_contours(model, kin, level.cams, level.both if cfg.ambiguity else level.samples)
-        c = both.subset(level.inner) if cfg.ambiguity else both
+        # contours in each camera's frame, coordinates first (3, B, V, N); the samples are ``inner``
+        cs = level.plan.camera_frame(kin, level.cams)
+        uv, dj = level.cams.project_camera_frame(cs.points)
+        normals = image_normals(dj, cs.tangent, cs.radial)
+        inner = level.inner if cfg.ambiguity else slice(None)
+        aos = lambda x: x[..., inner].movedim(0, -1)                      # -> (B, V, N, k)
+        c = Contours(None, aos(uv), aos(normals), None, cs.valid[..., inner])
         disp, found = search_edges(masks, c.uv, c.normals, cfg.window)
         w = (found & c.valid).to(pose.dtype)
         parts = level.samples.part
         if cfg.ambiguity:
             s0, s1 = level.both.segments[:, 0], level.both.segments[:, 1]
+            ends = uv.movedim(0, -1)
             edgels = c.uv + disp[..., None] * c.normals
-            w = w * ambiguity_weights(edgels, disp, parts, both.uv[:, :, s0], both.uv[:, :, s1], self.edge_part,
-                                      both.valid[:, :, s0] & both.valid[:, :, s1], reach=float(cfg.window),
+            w = w * ambiguity_weights(edgels, disp, parts, ends[:, :, s0], ends[:, :, s1], self.edge_part,
+                                      cs.valid[:, :, s0] & cs.valid[:, :, s1], reach=float(cfg.window),
                                       chunks=level.chunks)
-        V = disp.shape[1]
-        all_parts = parts.repeat(V)
-        points = c.points.flatten(1, 2)
+        B, V = disp.shape[:2]
+        # rows in each camera's frame: a . (w x x + v) is the same in any frame once the twists are moved there
+        cam_kin = Kinematics(None, None, None, adjoint_apply(self.extrinsics[None, :, None], kin.twists[:, None]).flatten(0, 1))
+        flat = lambda x: x[..., inner].permute(1, 2, 3, 0).flatten(0, 1)     # (3, B, V, N) -> (B V, N, 3)
+        points = flat(cs.points)
+        row = lambda dirs: directional_jacobian(cam_kin, model, points, flat(dirs), parts, self.dofs).reshape(B, -1, len(self.dofs))
         if cfg.residual == "line":
-            dirs = (c.normals[..., None, :] @ c.jac)[..., 0, :]                      # n^T dproj/dX
-            rows = directional_jacobian(kin, model, points, dirs.flatten(1, 2), all_parts, self.dofs)
+            rows = row(dj.apply_transposed(normals))                            # n^T d(uv)/d(x_cam)
             target, weight = disp.flatten(1), w.flatten(1)
         elif cfg.residual == "point":
-            rows = torch.cat([directional_jacobian(kin, model, points, c.jac[..., i, :].flatten(1, 2), all_parts,
-                                                   self.dofs) for i in range(2)], 1)
+            axes = torch.eye(2, dtype=pose.dtype, device=pose.device).reshape(2, 2, *[1] * (uv.dim() - 1))
+            rows = torch.cat([row(dj.apply_transposed(axes[i].expand_as(uv))) for i in range(2)], 1)
             target = torch.cat([(disp * c.normals[..., i]).flatten(1) for i in range(2)], 1)
             weight = w.flatten(1).repeat(1, 2)
         else:
