@@ -22,6 +22,8 @@ import logging
 import statistics
 from dataclasses import dataclass, field
 
+import cv2
+import numpy as np
 import torch
 
 from .body.model import DOF_INDEX
@@ -70,7 +72,11 @@ class HealthMonitor:
 
 def is_blank(masks: torch.Tensor) -> bool:
     """True when fewer than two views see a silhouette. masks: (V, H, W)"""
-    return int(((masks > 0.5).flatten(1).sum(-1) >= MIN_FOREGROUND).sum()) < 2
+    if masks.dtype == torch.uint8 and masks.device.type == "cpu":   # integers: > 0.5 is nonzero, and
+        counts = [cv2.countNonZero(np.ascontiguousarray(m)) for m in masks.numpy()]  # cv2 counts ~100x faster
+    else:
+        counts = (masks > 0.5).flatten(1).sum(-1).tolist()
+    return sum(c >= MIN_FOREGROUND for c in counts) < 2
 
 
 def recovery_hypotheses(tracker: Tracker, pose: torch.Tensor, previous: torch.Tensor | None,

@@ -59,17 +59,22 @@ def render_silhouettes(model: BodyModel, pose: torch.Tensor, cams: Cameras, part
     return torch.from_numpy(out).to(pose.device)
 
 
-def _xor_counts(pts: np.ndarray, observed: np.ndarray) -> np.ndarray:
+def _areas(observed: np.ndarray) -> np.ndarray:
+    """Foreground pixels of each (S, V, H, W) uint8 {0, 1} mask (cv2 counts ~50x faster than a
+    numpy sum) -> (S, V) int64"""
+    return np.array([[cv2.countNonZero(m) for m in views] for views in observed], np.int64).reshape(observed.shape[:2])
+
+
+def _xor_counts(pts: np.ndarray, observed: np.ndarray, area: np.ndarray) -> np.ndarray:
     """|model XOR observed| without keeping B model masks: each (hypothesis, view) is drawn
     into one scratch canvas, and only inside the box around its outlines (outside it the
     model is empty, so the XOR there is the observed area).
 
     pts: (B, V, P, M, 2) from ``_outline_pixels``;  observed: (S, V, H, W) uint8 {0, 1},
-    B = S * K sequence-major  ->  (B, V) int64"""
+    B = S * K sequence-major;  area: (S, V) ``_areas(observed)``  ->  (B, V) int64"""
     B, V = pts.shape[:2]
     S, _, H, W = observed.shape
     K = B // S
-    area = observed.reshape(S, V, -1).sum(-1, dtype=np.int64)
     canvas = np.zeros((H, W), np.uint8)
     out = np.empty((B, V), np.int64)
     lo = np.floor(pts.min(axis=(2, 3)) / (1 << _SHIFT)).astype(np.int64) - 2       # (B, V, 2) x, y
@@ -122,8 +127,10 @@ def silhouette_error_at(model: BodyModel, pose: torch.Tensor, cams: Cameras, par
     obs = obs.reshape(-1, *obs.shape[-3:]).cpu().numpy()                 # (S, V, H, W)
     if len(cams) != obs.shape[1]:
         raise ValueError(f"observed: {obs.shape[1]} views, cameras: {len(cams)}")
-    xor = _xor_counts(_outline_pixels(model, pose, cams, parts), np.ascontiguousarray(obs))
-    area = obs.reshape(*obs.shape[:2], -1).sum(-1, dtype=np.int64).clip(min=1)
+    obs = np.ascontiguousarray(obs)
+    area = _areas(obs)
+    xor = _xor_counts(_outline_pixels(model, pose, cams, parts), obs, area)
+    area = area.clip(min=1)
     K = pose.shape[0] // obs.shape[0]
     return torch.from_numpy(xor / np.repeat(area, K, axis=0)).to(pose.device)
 
