@@ -8,7 +8,7 @@ import torch
 from torchtrack.body.model import DOF_INDEX, BodyModel
 from torchtrack.render import render_silhouettes
 from torchtrack.pyramid import mask_pyramid
-from torchtrack.tracker import Tracker, TrackerConfig
+from torchtrack.tracker import Tracker, TrackerConfig, cropped_pyramid
 
 
 @pytest.fixture(scope="module")
@@ -146,3 +146,33 @@ def test_cpu_pyramid_equals_avg_pool():
     ref = F.avg_pool2d(m.float()[:, None], 2)
     assert torch.allclose(half, ref[:, 0], atol=1e-6)
     assert torch.allclose(quarter, F.avg_pool2d(ref, 2)[:, 0], atol=1e-6)
+
+
+@pytest.mark.parametrize("H, W, factors", [(486, 640, [0.5, 1.0]), (37, 51, [0.25, 0.5]), (37, 51, [0.125, 0.25, 0.5, 1.0])])
+def test_cropped_pyramid_holds_every_nonzero_pixel_of_the_full_one(H, W, factors):
+    """Crops of each level equal the full pyramid padded with zeros, at their origins, and
+    the full pyramid is zero outside them: silhouettes inside, at the odd border (where the
+    full pyramid drops a row and a column), filling the image, one pixel, none."""
+    g = torch.Generator().manual_seed(0)
+    m = torch.zeros(5, H, W, dtype=torch.uint8)
+    for i, (y0, x0, h, w) in enumerate([(3, 5, 10, 12), (H - 7, W - 9, 7, 9), (0, 0, H, W), (10, 20, 1, 1), (0, 0, 0, 0)]):
+        m[i, y0:y0 + h, x0:x0 + w] = (torch.rand(h, w, generator=g) > 0.3).to(torch.uint8)
+    for full, (crops, origins) in zip(mask_pyramid(m, factors), cropped_pyramid(m, factors)):
+        h, w = crops.shape[1:]
+        for i in range(len(m)):
+            x, y = origins[i].tolist()
+            padded = torch.zeros(full.shape[1] + 2 * h, full.shape[2] + 2 * w)
+            padded[h:h + full.shape[1], w:w + full.shape[2]] = full[i]
+            assert torch.equal(padded[h + y:2 * h + y, w + x:2 * w + x], crops[i])
+            outside = full[i].clone()
+            outside[y:y + h, x:x + w] = 0
+            assert not outside.any()
+
+
+def test_cropped_pyramid_crops_small_silhouettes():
+    m = torch.zeros(2, 486, 640, dtype=torch.uint8)
+    m[0, 100:180, 201:241] = 1
+    m[1, 300:350, 500:560] = 1
+    (half, at_half), (full, at_full) = cropped_pyramid(m, [0.5, 1.0])
+    assert full.shape == (2, 80, 60) and half.shape == (2, 40, 30)          # the larger box, even
+    assert at_full.tolist() == [[200, 100], [500, 300]] and at_half.tolist() == [[100, 50], [250, 150]]

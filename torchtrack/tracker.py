@@ -10,6 +10,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+import cv2
+import numpy as np
 import torch
 
 from .body.kinematics import Kinematics, directional_jacobian, forward_kinematics
@@ -70,6 +72,39 @@ class TrackerConfig:
         if self.finest <= 0 or not math.log2(self.finest).is_integer() or self.finest > 1:
             raise ValueError(f"finest must be 1, 1/2, 1/4, ... (the pyramid halves), got {self.finest}")
         return [self.finest * 0.5 ** i for i in reversed(range(self.scales))]
+
+
+def cropped_pyramid(masks: torch.Tensor, factors: list[float]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """``mask_pyramid`` of the part of each mask that holds its silhouette: the same pixels
+    where any foreground is (outside its box a mask is 0, which is also what the edge search's
+    zero padding reads), without converting and halving whole images.
+
+    Each mask's box of nonzero pixels is widened to a common size and its origin aligned to
+    the coarsest level's pixels, so halving a crop gives exactly the full pyramid's pixels;
+    pixels past a level's image (the full pyramid drops odd last rows and columns) are zeroed.
+
+    masks: (M, H, W)  ->  per factor: crops (M, h, w) float32 and their origins (M, 2) as
+    (x, y) pixels of that level (``crops[m, 0, 0]`` is level pixel ``origins[m]``)"""
+    M, H, W = masks.shape
+    a = round(1 / min(factors))                                          # origins on the coarsest grid
+    fg = masks if masks.dtype == torch.uint8 else (masks != 0).to(torch.uint8)
+    boxes = np.array([cv2.boundingRect(np.ascontiguousarray(m)) for m in fg.cpu().numpy()], np.int64).reshape(M, 4)
+    origin = boxes[:, :2] // a * a                                       # (M, 2) x, y
+    size = np.maximum(-(-(boxes[:, :2] + boxes[:, 2:] - origin).max(0) // a) * a, a)   # common (w, h)
+    crops = torch.zeros(M, int(size[1]), int(size[0]), dtype=masks.dtype, device=masks.device)
+    for m, (x, y) in enumerate(origin.tolist()):
+        part = masks[m, y:y + int(size[1]), x:x + int(size[0])]
+        crops[m, :part.shape[0], :part.shape[1]] = part
+    out = []
+    for f, level in zip(factors, mask_pyramid(crops, factors)):
+        o = (origin * f).round().astype(np.int64)
+        full = np.array([W, H]) >> round(math.log2(1 / f))               # the full pyramid's size (floor halvings)
+        for m in np.flatnonzero((o + np.array(level.shape[:0:-1]) > full).any(1)):
+            x, y = (full - o[m]).clip(min=0).tolist()
+            level[m, y:] = 0
+            level[m, :, x:] = 0
+        out.append((level, torch.from_numpy(o).to(masks.device)))
+    return out
 
 
 @dataclass
@@ -143,20 +178,24 @@ class Tracker:
         or (S, V, H, W) for S sequences of this rig and body fitted in lockstep (B = S * K,
         sequence-major)  ->  fitted pose (B, 29) and FitInfo."""
         lead = masks.shape[:-2]
-        pyramid = mask_pyramid(masks.to(self.model.device).flatten(0, -3), [lv.factor for lv in self.levels])
+        pyramid = cropped_pyramid(masks.to(self.model.device).flatten(0, -3), [lv.factor for lv in self.levels])
         info = FitInfo()
         pose = pose.clone()
-        for level, m in zip(self.levels, pyramid):
+        for level, (m, origin) in zip(self.levels, pyramid):
             m = m.reshape(*lead, *m.shape[-2:]).to(self.model.dtype)
+            origin = origin.reshape(-1, len(self.cams), 2).to(self.model.dtype)
             for _ in range(self.config.iterations):
-                pose, used = self.step(pose, m, level)
+                pose, used = self.step(pose, m, level, origin)
             info.edgels.append(used)
         return pose, info
 
-    def linearize(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level) -> Linearization:
+    def linearize(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level,
+                  origin: torch.Tensor | None = None) -> Linearization:
         """The residual rows of one Gauss-Newton iteration at one level (paper eq. 9-11).
-        pose: (B, 29);  masks: (V, h, w) or (S, V, h, w) -> Linearization (rows over the active DOFs)."""
-        cfg, model = self.config, self.model
+        pose: (B, 29);  masks: (V, h, w) or (S, V, h, w), the level's images or crops of them
+        (``cropped_pyramid``) whose pixel [0, 0] is level pixel ``origin`` (S or 1, V, 2) (x, y)
+        -> Linearization (rows over the active DOFs)."""
+        cfg, model, B = self.config, self.model, pose.shape[0]
         kin = forward_kinematics(model, pose)
         # contours in each camera's frame, coordinates first (3, B, V, N); the samples are ``inner``
         cs = level.plan.camera_frame(kin, level.cams)
@@ -165,7 +204,8 @@ class Tracker:
         inner = level.inner if cfg.ambiguity else slice(None)
         aos = lambda x: x[..., inner].movedim(0, -1)                      # -> (B, V, N, k)
         c = Contours(None, aos(uv), aos(normals), None, cs.valid[..., inner])
-        disp, found = search_edges(masks, c.uv, c.normals, cfg.window)
+        at = c.uv if origin is None else c.uv - origin[:, None, :, None].expand(-1, B // len(origin), -1, -1, -1).flatten(0, 1)
+        disp, found = search_edges(masks, at, c.normals, cfg.window)
         w = (found & c.valid).to(pose.dtype)
         parts = level.samples.part
         if cfg.ambiguity:
@@ -175,7 +215,7 @@ class Tracker:
             w = w * ambiguity_weights(edgels, disp, parts, ends[:, :, s0], ends[:, :, s1], self.edge_part,
                                       cs.valid[:, :, s0] & cs.valid[:, :, s1], reach=float(cfg.window),
                                       chunks=level.chunks)
-        B, V = disp.shape[:2]
+        V = disp.shape[1]
         # rows in each camera's frame: a . (w x x + v) is the same in any frame once the twists are moved there
         cam_kin = Kinematics(None, None, None, adjoint_apply(self.extrinsics[None, :, None], kin.twists[:, None]).flatten(0, 1))
         flat = lambda x: x[..., inner].permute(1, 2, 3, 0).flatten(0, 1)     # (3, B, V, N) -> (B V, N, 3)
@@ -193,10 +233,12 @@ class Tracker:
             raise ValueError(f"unknown residual {cfg.residual!r} (expected 'line' or 'point')")
         return Linearization(rows, target, weight, c, (w > 0).sum(-1))
 
-    def step(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level) -> tuple[torch.Tensor, torch.Tensor]:
+    def step(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level,
+             origin: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """One Gauss-Newton iteration at one level. pose: (B, 29);  masks: (V, h, w) or (S, V, h, w)
-        -> new pose (B, 29) and the number of edgels used per hypothesis and view (B, V)."""
-        lin = self.linearize(pose, masks, level)
+        (crops at ``origin``: see ``linearize``) -> new pose (B, 29) and the number of edgels
+        used per hypothesis and view (B, V)."""
+        lin = self.linearize(pose, masks, level, origin)
         H, g = normal_equations(lin.rows, lin.target, lin.weight)
         theta = pose[:, self.dofs]
         lo, hi = self.model.lower[self.dofs], self.model.upper[self.dofs]
