@@ -323,20 +323,21 @@ def outline_points(model: BodyModel, kin: Kinematics, cams: Cameras, parts: list
     -> pixels (B, V, len(parts), 2n, 2)
     """
     dev, dt = kin.frames.device, kin.frames.dtype
+    B, V, P = kin.frames.shape[0], len(cams), len(parts)
+    idx = torch.tensor(parts, device=dev, dtype=torch.long)
     phi = torch.arange(n, device=dev, dtype=dt) * (2 * math.pi / n)
-    out = []
-    C = None
-    for p in parts:
-        if bool(model.is_ellipsoid[p]):
-            if C is None:
-                C = _camera_in_shape_frames(kin, cams)
-            t = torch.full((2 * n,), p, device=dev, dtype=torch.long)
-            local, _, _, _ = _ellipsoid_local(t, torch.arange(2 * n, device=dev, dtype=dt) / (2 * n),
-                                              model.part_params, C)        # (B, V, 2n, 3)
-        else:
-            ends = torch.tensor([[0.0], [1.0]], device=dev, dtype=dt)
-            local = frustum_surface(*model.part_params[p], ends, phi).reshape(-1, 3)   # both end ellipses
-            local = local[None, None].expand(kin.frames.shape[0], len(cams), -1, -1)
-        F = kin.frames[:, None, p, None]                                  # (B, 1, 1, 4, 4)
-        out.append((F[..., :3, :3] @ local[..., None])[..., 0] + F[..., :3, 3])
-    return cams.project(torch.stack(out, 2).flatten(2, 3)).unflatten(2, (len(parts), 2 * n))
+    ends = torch.tensor([[0.0], [1.0]], device=dev, dtype=dt)
+    h, a, b, m = (x[:, None, None] for x in model.part_params[idx].unbind(-1))   # (P, 1, 1)
+    local = frustum_surface(h, a, b, m, ends, phi).reshape(P, 2 * n, 3)     # both end ellipses
+    F = kin.frames[:, idx]                                                 # (B, P, 4, 4)
+    world = (F[:, :, None, :3, :3] @ local[None, :, :, :, None])[..., 0] + F[:, :, None, :3, 3]  # (B, P, 2n, 3)
+    world = world[:, None].expand(B, V, P, 2 * n, 3)
+    ell = [i for i, p in enumerate(parts) if bool(model.is_ellipsoid[p])]
+    if ell:                                                                # their contour depends on the view
+        t = idx[ell].repeat_interleave(2 * n)
+        u = (torch.arange(2 * n, device=dev, dtype=dt) / (2 * n)).repeat(len(ell))
+        pts, _, _, _ = _ellipsoid_local(t, u, model.part_params, _camera_in_shape_frames(kin, cams))  # (B, V, E 2n, 3)
+        Fe = kin.frames[:, None, t]                                        # (B, 1, E 2n, 4, 4)
+        world = world.clone()
+        world[:, :, ell] = (matvec(Fe[..., :3, :3], pts) + Fe[..., :3, 3]).unflatten(2, (len(ell), 2 * n))
+    return cams.project(world.flatten(2, 3)).unflatten(2, (P, 2 * n))

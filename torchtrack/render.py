@@ -37,10 +37,10 @@ def _fill(canvas: np.ndarray, hulls: list, origin: tuple[int, int] = (0, 0)) -> 
     (fixed point, image pixels; ``canvas[0, 0]`` is image pixel ``origin`` (x, y)): the
     intersection of four fills moved half a pixel each way (module docstring)."""
     layers = np.zeros((len(_HALF_PIXEL),) + canvas.shape, np.uint8)
-    at = np.array(origin, np.int32) << _SHIFT
+    shifts = _HALF_PIXEL[:, None, None, :] - (np.array(origin, np.int32) << _SHIFT)    # (4, 1, 1, 2)
     for h in hulls:
-        for layer, offset in zip(layers, _HALF_PIXEL):
-            cv2.fillConvexPoly(layer, h - at + offset, 1, lineType=cv2.LINE_8, shift=_SHIFT)
+        for layer, moved in zip(layers, h[None] + shifts):                # (n, 1, 2) each: one numpy op per hull
+            cv2.fillConvexPoly(layer, moved, 1, lineType=cv2.LINE_8, shift=_SHIFT)
     np.bitwise_and.reduce(layers, axis=0, out=canvas)
 
 
