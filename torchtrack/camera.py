@@ -42,19 +42,27 @@ def distort(x: torch.Tensor, y: torch.Tensor, dist: torch.Tensor, jacobian: bool
     x, y: (..., V, N);  dist: (V, 5) as (k1, k2, p1, p2, k3)  ->  distorted (2, ..., V, N) and,
     with ``jacobian``, d(distorted)/d(x, y) as (2, 2, ..., V, N) (row, column first)
     """
-    k1, k2, p1, p2, k3 = (dist[:, i, None] for i in range(5))           # each (V, 1)
+    k1, k2, k3, p1, p2, p1_2, p2_2, p1_6, p2_6, k2_2, k3_3 = (dist @ _DISTORTION_TERMS.to(dist)).T[..., None]  # (V, 1)
     xx, yy, xy = x * x, y * y, x * y
     r2 = xx + yy
-    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2 * p1 * xy + p2 * (r2 + 2 * xx)
-    yd = y * radial + p1 * (r2 + 2 * yy) + 2 * p2 * xy
+    radial = torch.addcmul(torch.ones_like(r2), r2, torch.addcmul(k1, r2, torch.addcmul(k2, r2, k3)))
+    xd = torch.addcmul(torch.addcmul(x * radial, p1_2, xy), p2, torch.add(r2, xx, alpha=2))
+    yd = torch.addcmul(torch.addcmul(y * radial, p2_2, xy), p1, torch.add(r2, yy, alpha=2))
     if not jacobian:
         return torch.stack([xd, yd])
-    dr = k1 + r2 * (2 * k2 + 3 * k3 * r2)                                # d radial / d r2
-    jxx = radial + 2 * xx * dr + 2 * p1 * y + 6 * p2 * x
-    jxy = 2 * xy * dr + 2 * p1 * x + 2 * p2 * y                           # = jyx
-    jyy = radial + 2 * yy * dr + 6 * p1 * y + 2 * p2 * x
+    dr = torch.addcmul(k1, r2, torch.addcmul(k2_2, r2, k3_3))            # d radial / d r2
+    jxx = torch.addcmul(torch.addcmul(torch.add(radial, xx * dr, alpha=2), p1_2, y), p2_6, x)
+    jxy = torch.addcmul(torch.addcmul(2 * xy * dr, p1_2, x), p2_2, y)     # = jyx
+    jyy = torch.addcmul(torch.addcmul(torch.add(radial, yy * dr, alpha=2), p1_6, y), p2_2, x)
     return torch.stack([xd, yd]), torch.stack([jxx, jxy, jxy, jyy]).unflatten(0, (2, 2))
+
+
+#: (k1, k2, p1, p2, k3) -> the terms ``distort`` uses: k1, k2, k3, p1, p2, 2 p1, 2 p2, 6 p1, 6 p2, 2 k2, 3 k3
+_DISTORTION_TERMS = torch.tensor([[1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0],
+                                  [0, 1, 0, 0, 0, 0, 0, 0, 0, 2, 0],
+                                  [0, 0, 0, 1, 0, 2, 0, 6, 0, 0, 0],
+                                  [0, 0, 0, 0, 1, 0, 2, 0, 6, 0, 0],
+                                  [0, 0, 1, 0, 0, 0, 0, 0, 0, 0, 3]], dtype=torch.float64)
 
 
 @dataclass

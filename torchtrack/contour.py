@@ -158,28 +158,36 @@ def _camera_in_shape_frames(kin: Kinematics, cams: Cameras) -> torch.Tensor:
     return (R.transpose(-1, -2)[:, None] @ d[..., None])[..., 0]
 
 
-def _ellipsoid_local(tpl_part, u, params, C):
+def _ellipsoid_local(axes: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, C: torch.Tensor):
     """Shape-frame contour points of ellipsoid samples (polar-plane construction).
 
-    -> point, tangent, centre (B, V, n, 3); valid (B, V, n)
+    axes: (n, 3) the samples' semi-axes (a, b, c) along x, y, z;  cos, sin: (n, 1) of the
+    angle 2 pi u along the contour;  C: (B, V, n, 3) the camera centre in each sample's shape
+    frame  ->  point, tangent (B, V, n, 3); valid (B, V, n)
     """
-    c, a, b = params[tpl_part, 0], params[tpl_part, 1], params[tpl_part, 2]
-    S = torch.stack([a, b, c], -1)                                       # (n, 3)
-    y = C[:, :, tpl_part] / S                                            # camera in unit-sphere coords
+    y = C / axes                                                         # camera in unit-sphere coords
     r2 = (y * y).sum(-1, keepdim=True).clamp(min=1e-12)
     valid = r2[..., 0] > 1 + 1e-9
-    centre = y / r2
-    radius = torch.sqrt((1 - 1 / r2).clamp(min=0))
-    d = y / torch.sqrt(r2)
-    helper = torch.where(d[..., 2:].abs() < 0.9, torch.tensor([0.0, 0.0, 1.0], dtype=y.dtype, device=y.device),
-                         torch.tensor([1.0, 0.0, 0.0], dtype=y.dtype, device=y.device))
+    inv = 1 / r2
+    radius = torch.sqrt((1 - inv).clamp(min=0))
+    d = y * torch.sqrt(inv)
+    helper = torch.where(d[..., 2:].abs() < 0.9, _Z_AXIS.to(y), _X_AXIS.to(y))
     e1 = torch.cross(d, helper, dim=-1)
     e1 = e1 / e1.norm(dim=-1, keepdim=True)
     e2 = torch.cross(d, e1, dim=-1)
-    phi = (2 * math.pi * u)[..., None]
-    point = S * (centre + radius * (e1 * torch.cos(phi) + e2 * torch.sin(phi)))
-    tangent = S * radius * (-e1 * torch.sin(phi) + e2 * torch.cos(phi))
-    return point, tangent, torch.zeros_like(point), valid
+    point = axes * (y * inv + radius * (e1 * cos + e2 * sin))
+    tangent = axes * radius * (e2 * cos - e1 * sin)
+    return point, tangent, valid
+
+
+_X_AXIS, _Z_AXIS = torch.tensor([1.0, 0.0, 0.0]), torch.tensor([0.0, 0.0, 1.0])
+
+
+def _ellipsoid_terms(params: torch.Tensor, part: torch.Tensor, u: torch.Tensor):
+    """``_ellipsoid_local``'s per-sample constants: semi-axes (n, 3) from ``params`` rows
+    (c, a, b, _) and cos, sin (n, 1) of 2 pi u."""
+    phi = (2 * math.pi * u)[:, None]
+    return params[part][:, [1, 2, 0]], torch.cos(phi), torch.sin(phi)
 
 
 #: The per-sample constants of frustum samples (rows of ``SamplePlan.frustum``): with
@@ -198,15 +206,15 @@ class SamplePlan:
     every call. The template's n frustum samples come first, then its ellipsoid samples.
 
     part: (N,) part index;  frustum: (len(FRUSTUM_ROWS), n) constants;  is_gen: (n,) bool;
-    ellipsoid_u: (N - n,);  params: (P, 4) the model's part parameters;  pick: (P, N) one-hot
+    ellipsoid: the ellipsoid samples' semi-axes (N - n, 3) and cos, sin (N - n, 1) of their
+    angles (``_ellipsoid_terms``);  pick: (P, N) one-hot
     of ``part`` (gathering per-part values as a matrix product: exact, and far faster than
     indexing a last axis)
     """
     part: torch.Tensor
     frustum: torch.Tensor
     is_gen: torch.Tensor
-    ellipsoid_u: torch.Tensor
-    params: torch.Tensor
+    ellipsoid: tuple
     pick: torch.Tensor
 
     @staticmethod
@@ -229,7 +237,8 @@ class SamplePlan:
                     ty_cos=torch.where(is_gen, zero, sb), ty_sin=torch.where(is_gen, k * b, zero),
                     tz=torch.where(is_gen, h, zero))
         pick = torch.nn.functional.one_hot(part, len(model.part_params)).T.to(dt)
-        return SamplePlan(part, torch.stack([rows[r] for r in FRUSTUM_ROWS]), is_gen, u[n:], model.part_params, pick)
+        return SamplePlan(part, torch.stack([rows[r] for r in FRUSTUM_ROWS]), is_gen,
+                          _ellipsoid_terms(model.part_params, part[n:], u[n:]), pick)
 
     @property
     def num_frusta(self) -> int:
@@ -249,8 +258,8 @@ class SamplePlan:
             vec, valid = self._frustum(per_sample[12:, ..., :n])
             pieces.append(vec)
             valids.append(valid)
-        if len(self.ellipsoid_u):
-            point, tangent, _, valid = _ellipsoid_local(self.part[n:], self.ellipsoid_u, self.params, C)
+        if n < len(self.part):
+            point, tangent, valid = _ellipsoid_local(*self.ellipsoid, per_sample[12:, ..., n:].movedim(0, -1))
             pieces.append(torch.cat([point, tangent, torch.zeros_like(point[..., :1])], -1).movedim(-1, 0))  # centre 0
             valids.append(valid)
         # point and tangent (x, y, z) in the shape frame and the axis point's z: (7, B, V, N)
@@ -336,7 +345,8 @@ def outline_points(model: BodyModel, kin: Kinematics, cams: Cameras, parts: list
     if ell:                                                                # their contour depends on the view
         t = idx[ell].repeat_interleave(2 * n)
         u = (torch.arange(2 * n, device=dev, dtype=dt) / (2 * n)).repeat(len(ell))
-        pts, _, _, _ = _ellipsoid_local(t, u, model.part_params, _camera_in_shape_frames(kin, cams))  # (B, V, E 2n, 3)
+        C = _camera_in_shape_frames(kin, cams)[:, :, t]                    # (B, V, E 2n, 3)
+        pts, _, _ = _ellipsoid_local(*_ellipsoid_terms(model.part_params, t, u), C)
         Fe = kin.frames[:, None, t]                                        # (B, 1, E 2n, 4, 4)
         world = world.clone()
         world[:, :, ell] = (matvec(Fe[..., :3, :3], pts) + Fe[..., :3, 3]).unflatten(2, (len(ell), 2 * n))
