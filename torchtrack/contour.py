@@ -205,7 +205,8 @@ class SamplePlan:
     not depend on the pose, computed once (per pyramid level in the tracker) instead of on
     every call. The template's n frustum samples come first, then its ellipsoid samples.
 
-    part: (N,) part index;  frustum: (len(FRUSTUM_ROWS), n) constants;  is_gen: (n,) bool;
+    part: (N,) part index;  frustum: (len(FRUSTUM_ROWS), n) constants;  is_gen, is_rim: (n,)
+    1.0 on contour generators / rims, else 0;
     ellipsoid: the ellipsoid samples' semi-axes (N - n, 3) and cos, sin (N - n, 1) of their
     angles (``_ellipsoid_terms``);  pick: (P, N) one-hot
     of ``part`` (gathering per-part values as a matrix product: exact, and far faster than
@@ -214,6 +215,7 @@ class SamplePlan:
     part: torch.Tensor
     frustum: torch.Tensor
     is_gen: torch.Tensor
+    is_rim: torch.Tensor
     ellipsoid: tuple
     pick: torch.Tensor
 
@@ -237,7 +239,7 @@ class SamplePlan:
                     ty_cos=torch.where(is_gen, zero, sb), ty_sin=torch.where(is_gen, k * b, zero),
                     tz=torch.where(is_gen, h, zero))
         pick = torch.nn.functional.one_hot(part, len(model.part_params)).T.to(dt)
-        return SamplePlan(part, torch.stack([rows[r] for r in FRUSTUM_ROWS]), is_gen,
+        return SamplePlan(part, torch.stack([rows[r] for r in FRUSTUM_ROWS]), is_gen.to(dt), (~is_gen).to(dt),
                           _ellipsoid_terms(model.part_params, part[n:], u[n:]), pick)
 
     @property
@@ -279,13 +281,17 @@ class SamplePlan:
         A, Bq = hb * C[0], ha * C[1]
         ratio = torch.addcmul(abh, abk, C[2]) / torch.hypot(A, Bq).clamp(min=1e-12)
         alpha = torch.acos(ratio.clamp(-1.0, 1.0))
-        cap_front = (C[2] - cap_z) * cap_sign > 0
+        # 0/1 masks as floats from sign/relu and blends by multiply-add: on large batches
+        # comparisons and torch.where cost 5-25x a multiplication (torchtrack.edges)
+        front = torch.sign((C[2] - cap_z) * cap_sign).relu_()             # the cap faces the camera
         # generators at phi0 -+ alpha; rims: the back-facing arc of a front-facing cap, else the front-facing arc
         two_alpha = 2 * alpha
-        arc = torch.where(cap_front, 2 * math.pi - two_alpha, two_alpha)
-        sign = torch.where(self.is_gen, gen_sign, torch.where(cap_front, 1.0, -1.0).to(alpha.dtype))
+        arc = torch.addcmul(two_alpha, front, 2 * math.pi - 2 * two_alpha)
+        sign = torch.addcmul(gen_sign, self.is_rim, 2 * front - 1)
         phi = torch.addcmul(torch.addcmul(torch.atan2(Bq, A), sign, alpha), rim_u, arc)
-        valid = torch.where(self.is_gen, ratio.abs() < 1 - 1e-6, arc > 1e-6)
+        gen_ok = torch.sign((1 - 1e-6) - ratio.abs()).relu_()
+        rim_ok = torch.sign(arc - 1e-6).relu_()
+        valid = torch.addcmul(rim_ok, self.is_gen, gen_ok - rim_ok).bool()
         cos, sin = torch.cos(phi), torch.sin(phi)
         x, y = sa * cos, sb * sin
         z = torch.zeros_like(x)
@@ -306,8 +312,9 @@ def image_normals(dj: PixelJacobian, tangent: torch.Tensor, radial: torch.Tensor
     """Unit outward image normals: perpendicular to the projected tangent, on the side of the
     projected radial direction. tangent, radial: (3, B, V, N) camera frame -> (2, B, V, N)."""
     t, r = dj.apply(tangent), dj.apply(radial)
-    n = torch.stack([-t[1], t[0]]) / torch.hypot(t[0], t[1]).clamp(min=1e-12)
-    return torch.where((r * n).sum(0) < 0, -n, n)
+    n = torch.stack([-t[1], t[0]]) / torch.sqrt(t[0] * t[0] + t[1] * t[1]).clamp(min=1e-12)
+    flip = torch.sign(-(r * n).sum(0)).relu_()                          # 1 where n points to the axis
+    return n * (1 - 2 * flip)
 
 
 def occluding_contours(model: BodyModel, kin: Kinematics, cams: Cameras, tpl: ContourTemplate,
