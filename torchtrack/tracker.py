@@ -159,6 +159,7 @@ class Tracker:
         self.dofset = DofSet.named(self.config.dof)
         self.dofs = torch.tensor(self.dofset.indices, device=model.device)
         self.parts = self.dofset.part_indices
+        self.limits = self.model.lower[self.dofs], self.model.upper[self.dofs]   # (D,) each
         self.pixels_per_metre = self.cams.pixels_per_metre(reference)
         # the predicted edges of every part, for the ambiguity test (the same at every level)
         self.edges = ContourTemplate.polylines(model, self.parts).to(model.device, model.dtype)
@@ -183,7 +184,9 @@ class Tracker:
         pose = pose.clone()
         for level, (m, origin) in zip(self.levels, pyramid):
             m = m.reshape(*lead, *m.shape[-2:]).to(self.model.dtype)
-            origin = origin.reshape(-1, len(self.cams), 2).to(self.model.dtype)
+            S = origin.shape[0] // len(self.cams)                          # per hypothesis: (B, V, 1, 2)
+            origin = origin.to(self.model.dtype).reshape(S, 1, len(self.cams), 1, 2).expand(
+                S, pose.shape[0] // S, -1, -1, -1).flatten(0, 1)
             for _ in range(self.config.iterations):
                 pose, used = self.step(pose, m, level, origin)
             info.edgels.append(used)
@@ -193,7 +196,7 @@ class Tracker:
                   origin: torch.Tensor | None = None) -> Linearization:
         """The residual rows of one Gauss-Newton iteration at one level (paper eq. 9-11).
         pose: (B, 29);  masks: (V, h, w) or (S, V, h, w), the level's images or crops of them
-        (``cropped_pyramid``) whose pixel [0, 0] is level pixel ``origin`` (S or 1, V, 2) (x, y)
+        (``cropped_pyramid``) whose pixel [0, 0] is level pixel ``origin`` (B or 1, V, 1, 2) (x, y)
         -> Linearization (rows over the active DOFs)."""
         cfg, model, B = self.config, self.model, pose.shape[0]
         kin = forward_kinematics(model, pose)
@@ -204,12 +207,12 @@ class Tracker:
         inner = level.inner if cfg.ambiguity else slice(None)
         aos = lambda x: x[..., inner].movedim(0, -1)                      # -> (B, V, N, k)
         c = Contours(None, aos(uv), aos(normals), None, cs.valid[..., inner])
-        at = c.uv if origin is None else c.uv - origin[:, None, :, None].expand(-1, B // len(origin), -1, -1, -1).flatten(0, 1)
+        at = c.uv if origin is None else c.uv - origin
         disp, found = search_edges(masks, at, c.normals, cfg.window)
         w = (found & c.valid).view(torch.uint8).to(pose.dtype)           # (via uint8: 6x faster than bool -> float)
         parts = level.samples.part
         if cfg.ambiguity:
-            s0, s1 = level.both.segments[:, 0], level.both.segments[:, 1]
+            s0, s1 = level.both.segments.unbind(1)
             ends = uv.movedim(0, -1)
             edgels = c.uv + disp[..., None] * c.normals
             w = w * ambiguity_weights(edgels, disp, parts, ends[:, :, s0], ends[:, :, s1], self.edge_part,
@@ -241,8 +244,7 @@ class Tracker:
         lin = self.linearize(pose, masks, level, origin)
         H, g = normal_equations(lin.rows, lin.target, lin.weight)
         theta = pose[:, self.dofs]
-        lo, hi = self.model.lower[self.dofs], self.model.upper[self.dofs]
-        mu, gp = limit_penalty(theta, lo, hi, H, self.config.limit_stiffness)
+        mu, gp = limit_penalty(theta, *self.limits, H, self.config.limit_stiffness)
         delta = compute_delta(H + torch.diag_embed(mu), g + gp, self.config.damping)
         pose = pose.clone()
         pose[:, self.dofs] = theta + delta
