@@ -16,6 +16,11 @@ polar plane of the camera centre. Rims are sampled only for parts flagged in ``E
 
 Image normals point out of the part: perpendicular to the projected tangent, on the side of
 the projected radial direction (from the part's axis to the sample).
+
+Layout, for speed: a template bound to a model (``SamplePlan``) holds every pose-independent
+per-sample constant; the samples are computed in each camera's frame with the coordinate axis
+first ((3, B, V, N): contiguous arrays, where elementwise work on a trailing size-3 axis is
+slow), and the projection's Jacobian stays factored (``camera.PixelJacobian``).
 """
 from __future__ import annotations
 
@@ -129,19 +134,14 @@ class Contours:
 
     points: (B, V, N, 3) world positions;  uv: (B, V, N, 2) pixels;  normals: (B, V, N, 2) unit
     outward image normals;  jac: (B, V, N, 2, 3) d(uv)/d(points);  valid: (B, V, N) bool
-    (normals and jac are None when not asked for)
+    (normals and jac are None when not asked for; the tracker's own, ``Linearization.contours``,
+    hold no points nor jac: it works in each camera's frame, see ``SamplePlan``)
     """
     points: torch.Tensor
     uv: torch.Tensor
     normals: torch.Tensor
     jac: torch.Tensor
     valid: torch.Tensor
-
-    def subset(self, samples: slice) -> "Contours":
-        """The contours of a slice of the samples (views, no copies)."""
-        sub = lambda x: None if x is None else x[:, :, samples]
-        return Contours(sub(self.points), sub(self.uv), sub(self.normals), sub(self.jac), sub(self.valid))
-
 
 
 def frustum_surface(h, a, b, m, s, phi) -> torch.Tensor:

@@ -218,7 +218,6 @@ class Tracker:
             w = w * ambiguity_weights(edgels, disp, parts, ends[:, :, s0], ends[:, :, s1], self.edge_part,
                                       cs.valid[:, :, s0] & cs.valid[:, :, s1], reach=float(cfg.window),
                                       chunks=level.chunks)
-        V = disp.shape[1]
         # rows in each camera's frame: a . (w x x + v) is the same in any frame once the twists are moved there
         cam_kin = Kinematics(None, None, None, adjoint_apply(self.extrinsics[None, :, None], kin.twists[:, None]).flatten(0, 1))
         flat = lambda x: x[..., inner].permute(1, 2, 3, 0).flatten(0, 1)     # (3, B, V, N) -> (B V, N, 3)
