@@ -159,35 +159,36 @@ def _camera_in_shape_frames(kin: Kinematics, cams: Cameras) -> torch.Tensor:
 
 
 def _ellipsoid_local(axes: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, C: torch.Tensor):
-    """Shape-frame contour points of ellipsoid samples (polar-plane construction).
+    """Shape-frame contour points of ellipsoid samples (polar-plane construction), coordinates
+    first like ``SamplePlan.camera_frame``.
 
-    axes: (n, 3) the samples' semi-axes (a, b, c) along x, y, z;  cos, sin: (n, 1) of the
-    angle 2 pi u along the contour;  C: (B, V, n, 3) the camera centre in each sample's shape
-    frame  ->  point, tangent (B, V, n, 3); valid (B, V, n)
+    axes: (3, n) the samples' semi-axes (a, b, c) along x, y, z;  cos, sin: (n,) of the angle
+    2 pi u along the contour;  C: (3, B, V, n) the camera centre in each sample's shape frame
+    ->  point, tangent (3, B, V, n); valid (B, V, n)
     """
+    axes = axes[:, None, None]                                           # (3, 1, 1, n)
     y = C / axes                                                         # camera in unit-sphere coords
-    r2 = (y * y).sum(-1, keepdim=True).clamp(min=1e-12)
-    valid = r2[..., 0] > 1 + 1e-9
+    r2 = (y * y).sum(0).clamp(min=1e-12)
+    valid = r2 > 1 + 1e-9
     inv = 1 / r2
     radius = torch.sqrt((1 - inv).clamp(min=0))
     d = y * torch.sqrt(inv)
-    helper = torch.where(d[..., 2:].abs() < 0.9, _Z_AXIS.to(y), _X_AXIS.to(y))
-    e1 = torch.cross(d, helper, dim=-1)
-    e1 = e1 / e1.norm(dim=-1, keepdim=True)
-    e2 = torch.cross(d, e1, dim=-1)
+    # e1 = d x helper: the z axis as helper unless d is within ~25 deg of it, then the x axis
+    z = torch.sign(0.9 - d[2].abs()).relu_()                             # 0/1 float (see torchtrack.edges)
+    x = 1 - z
+    e1 = torch.stack([z * d[1], x * d[2] - z * d[0], -x * d[1]])
+    e1 = e1 / torch.sqrt((e1 * e1).sum(0))
+    e2 = torch.linalg.cross(d, e1, dim=0)
     point = axes * (y * inv + radius * (e1 * cos + e2 * sin))
     tangent = axes * radius * (e2 * cos - e1 * sin)
     return point, tangent, valid
 
 
-_X_AXIS, _Z_AXIS = torch.tensor([1.0, 0.0, 0.0]), torch.tensor([0.0, 0.0, 1.0])
-
-
 def _ellipsoid_terms(params: torch.Tensor, part: torch.Tensor, u: torch.Tensor):
-    """``_ellipsoid_local``'s per-sample constants: semi-axes (n, 3) from ``params`` rows
-    (c, a, b, _) and cos, sin (n, 1) of 2 pi u."""
-    phi = (2 * math.pi * u)[:, None]
-    return params[part][:, [1, 2, 0]], torch.cos(phi), torch.sin(phi)
+    """``_ellipsoid_local``'s per-sample constants: semi-axes (3, n) from ``params`` rows
+    (c, a, b, _) and cos, sin (n,) of 2 pi u."""
+    phi = 2 * math.pi * u
+    return params[part][:, [1, 2, 0]].T, torch.cos(phi), torch.sin(phi)
 
 
 #: The per-sample constants of frustum samples (rows of ``SamplePlan.frustum``): with
@@ -207,7 +208,7 @@ class SamplePlan:
 
     part: (N,) part index;  frustum: (len(FRUSTUM_ROWS), n) constants;  is_gen, is_rim: (n,)
     1.0 on contour generators / rims, else 0;
-    ellipsoid: the ellipsoid samples' semi-axes (N - n, 3) and cos, sin (N - n, 1) of their
+    ellipsoid: the ellipsoid samples' semi-axes (3, N - n) and cos, sin (N - n,) of their
     angles (``_ellipsoid_terms``);  pick: (P, N) one-hot
     of ``part`` (gathering per-part values as a matrix product: exact, and far faster than
     indexing a last axis)
@@ -261,8 +262,8 @@ class SamplePlan:
             pieces.append(vec)
             valids.append(valid)
         if n < len(self.part):
-            point, tangent, valid = _ellipsoid_local(*self.ellipsoid, per_sample[12:, ..., n:].movedim(0, -1))
-            pieces.append(torch.cat([point, tangent, torch.zeros_like(point[..., :1])], -1).movedim(-1, 0))  # centre 0
+            point, tangent, valid = _ellipsoid_local(*self.ellipsoid, per_sample[12:, ..., n:])
+            pieces.append(torch.cat([point, tangent, torch.zeros_like(point[:1])]))   # the centre: axis z 0
             valids.append(valid)
         # point and tangent (x, y, z) in the shape frame and the axis point's z: (7, B, V, N)
         L = torch.cat(pieces, -1) if len(pieces) > 1 else pieces[0]
@@ -279,7 +280,7 @@ class SamplePlan:
         (hb, ha, abh, abk, cap_z, cap_sign, gen_sign, rim_u, sa, sb, sh,
          tx_cos, tx_sin, ty_cos, ty_sin, tz) = self.frustum
         A, Bq = hb * C[0], ha * C[1]
-        ratio = torch.addcmul(abh, abk, C[2]) / torch.hypot(A, Bq).clamp(min=1e-12)
+        ratio = torch.addcmul(abh, abk, C[2]) / torch.sqrt(A * A + Bq * Bq).clamp(min=1e-12)   # (hypot: 8x slower)
         alpha = torch.acos(ratio.clamp(-1.0, 1.0))
         # 0/1 masks as floats from sign/relu and blends by multiply-add: on large batches
         # comparisons and torch.where cost 5-25x a multiplication (torchtrack.edges)
@@ -352,8 +353,8 @@ def outline_points(model: BodyModel, kin: Kinematics, cams: Cameras, parts: list
     if ell:                                                                # their contour depends on the view
         t = idx[ell].repeat_interleave(2 * n)
         u = (torch.arange(2 * n, device=dev, dtype=dt) / (2 * n)).repeat(len(ell))
-        C = _camera_in_shape_frames(kin, cams)[:, :, t]                    # (B, V, E 2n, 3)
-        pts, _, _ = _ellipsoid_local(*_ellipsoid_terms(model.part_params, t, u), C)
+        C = _camera_in_shape_frames(kin, cams)[:, :, t].movedim(-1, 0)     # (3, B, V, E 2n)
+        pts = _ellipsoid_local(*_ellipsoid_terms(model.part_params, t, u), C)[0].movedim(0, -1)
         Fe = kin.frames[:, None, t]                                        # (B, 1, E 2n, 4, 4)
         world = world.clone()
         world[:, :, ell] = (matvec(Fe[..., :3, :3], pts) + Fe[..., :3, 3]).unflatten(2, (len(ell), 2 * n))
