@@ -251,7 +251,7 @@ class SamplePlan:
         """The samples' contour points, tangents and radial directions in each camera's frame."""
         ext = torch.cat([cams.R, cams.T[..., None]], -1)                     # (V, 3, 4)
         G = ext[None, :, None] @ kin.frames[:, None]                         # shape frame -> camera (B, V, P, 3, 4)
-        C = -(G[..., :3].transpose(-1, -2) @ G[..., 3:])[..., 0]             # camera centre in shape frames (B, V, P, 3)
+        C = -(G[..., :3].transpose(-1, -2) @ G[..., 3:])[..., 0]             # camera in shape frames (B, V, P, 3)
         B, V, P = C.shape[:3]
         per_part = torch.cat([G.flatten(-2), C], -1).permute(3, 0, 1, 2)      # (15, B, V, P)
         per_sample = (per_part.reshape(-1, P) @ self.pick).reshape(15, B, V, -1)
@@ -296,7 +296,8 @@ class SamplePlan:
         cos, sin = torch.cos(phi), torch.sin(phi)
         x, y = sa * cos, sb * sin
         z = torch.zeros_like(x)
-        return torch.stack([x, y, z + sh, tx_cos * cos + tx_sin * sin, ty_cos * cos + ty_sin * sin, z + tz, z + sh]), valid
+        tx, ty = tx_cos * cos + tx_sin * sin, ty_cos * cos + ty_sin * sin
+        return torch.stack([x, y, z + sh, tx, ty, z + tz, z + sh]), valid
 
 
 @dataclass

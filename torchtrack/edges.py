@@ -121,7 +121,8 @@ def ambiguity_weights(edgels: torch.Tensor, disp: torch.Tensor, sample_part: tor
     seg_lo, seg_hi = torch.minimum(seg_a, seg_b) - reach, torch.maximum(seg_a, seg_b) + reach  # (B, V, S, 2)
     near = (sample_part[chunks[:, 0]][:, None] != seg_part[None, :]) & seg_valid[:, :, None, :]
     for k in range(2):                                                   # x and y apart (size-2 axes are slow)
-        near = near & (lo[:, :, :, None, k] <= seg_hi[:, :, None, :, k]) & (hi[:, :, :, None, k] >= seg_lo[:, :, None, :, k])
+        near = near & (lo[:, :, :, None, k] <= seg_hi[:, :, None, :, k]) \
+            & (hi[:, :, :, None, k] >= seg_lo[:, :, None, :, k])
     b, v, c, s = near.nonzero(as_tuple=True)                             # M candidate pairs
     d2 = point_segment_distance2(pts[b, v, c], seg_a[b, v, s][:, None], seg_b[b, v, s][:, None])  # (M, L)
     flat = (b * V + v)[:, None] * N + filled[c]                          # a repeated sample: the same distance again

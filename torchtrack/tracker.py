@@ -165,8 +165,8 @@ class Tracker:
         self.edges = ContourTemplate.polylines(model, self.parts).to(model.device, model.dtype)
         self.edge_part = self.edges.part[self.edges.segments[:, 0]]
         # the rigid motions world -> camera, to move the DOF twists into each camera's frame
-        self.extrinsics = torch.cat([torch.cat([self.cams.R, self.cams.T[..., None]], -1),
-                                     torch.eye(4, dtype=model.dtype, device=model.device)[3:].expand(len(cams), 1, 4)], 1)
+        bottom = torch.eye(4, dtype=model.dtype, device=model.device)[3:].expand(len(cams), 1, 4)
+        self.extrinsics = torch.cat([torch.cat([self.cams.R, self.cams.T[..., None]], -1), bottom], 1)   # (V, 4, 4)
         self.levels = []
         for f in config.levels():
             samples = config.template(model, self.parts, self.pixels_per_metre, f).to(model.device, model.dtype)
@@ -219,10 +219,12 @@ class Tracker:
                                       cs.valid[:, :, s0] & cs.valid[:, :, s1], reach=float(cfg.window),
                                       chunks=level.chunks)
         # rows in each camera's frame: a . (w x x + v) is the same in any frame once the twists are moved there
-        cam_kin = Kinematics(None, None, None, adjoint_apply(self.extrinsics[None, :, None], kin.twists[:, None]).flatten(0, 1))
+        twists = adjoint_apply(self.extrinsics[None, :, None], kin.twists[:, None])   # (B, V, 29, 6)
+        cam_kin = Kinematics(None, None, None, twists.flatten(0, 1))
         flat = lambda x: x[..., inner].permute(1, 2, 3, 0).flatten(0, 1)     # (3, B, V, N) -> (B V, N, 3)
         points = flat(cs.points)
-        row = lambda dirs: directional_jacobian(cam_kin, model, points, flat(dirs), parts, self.dofs).reshape(B, -1, len(self.dofs))
+        row = lambda dirs: directional_jacobian(cam_kin, model, points, flat(dirs), parts,
+                                                self.dofs).reshape(B, -1, len(self.dofs))
         if cfg.residual == "line":
             rows = row(dj.apply_transposed(normals))                            # n^T d(uv)/d(x_cam)
             target, weight = disp.flatten(1), w.flatten(1)
