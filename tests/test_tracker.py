@@ -8,7 +8,7 @@ import torch
 from torchtrack.body.model import DOF_INDEX, BodyModel
 from torchtrack.render import render_silhouettes
 from torchtrack.pyramid import mask_pyramid
-from torchtrack.tracker import Tracker, TrackerConfig, cropped_pyramid
+from torchtrack.tracker import Tracker, TrackerConfig, _boxes, cropped_pyramid
 
 
 @pytest.fixture(scope="module")
@@ -176,3 +176,19 @@ def test_cropped_pyramid_crops_small_silhouettes():
     (half, at_half), (full, at_full) = cropped_pyramid(m, [0.5, 1.0])
     assert full.shape == (2, 80, 60) and half.shape == (2, 40, 30)          # the larger box, even
     assert at_full.tolist() == [[200, 100], [500, 300]] and at_half.tolist() == [[100, 50], [250, 150]]
+
+
+def test_boxes_off_the_cpu_path_equal_opencv(monkeypatch):
+    """The reductions used on other devices give cv2.boundingRect's boxes (run here on the CPU
+    by pretending the masks live elsewhere)."""
+    g = torch.Generator().manual_seed(1)
+    m = torch.zeros(4, 30, 40, dtype=torch.uint8)
+    m[0, 3:9, 5:22] = (torch.rand(6, 17, generator=g) > 0.5).to(torch.uint8)
+    m[1, 29, 39] = 1
+    m[2] = 1
+    ref = _boxes(m)
+    class Elsewhere:
+        type = "meta-but-computable"
+    monkeypatch.setattr(torch.Tensor, "device", property(lambda self: Elsewhere()), raising=False)
+    assert m.device.type != "cpu"                                         # the other path runs
+    assert (_boxes(m) == ref).all() and ref[3].tolist() == [0, 0, 0, 0] and ref[1].tolist() == [39, 29, 1, 1]

@@ -74,6 +74,21 @@ class TrackerConfig:
         return [self.finest * 0.5 ** i for i in reversed(range(self.scales))]
 
 
+def _boxes(masks: torch.Tensor) -> np.ndarray:
+    """Bounding boxes of the nonzero pixels: masks (M, H, W) -> (M, 4) int64 as (x, y, w, h),
+    (0, 0, 0, 0) for an empty mask (cv2.boundingRect on the CPU, reductions elsewhere)."""
+    fg = masks if masks.dtype == torch.uint8 else (masks != 0).to(torch.uint8)
+    if fg.device.type == "cpu":
+        return np.array([cv2.boundingRect(np.ascontiguousarray(m)) for m in fg.numpy()], np.int64).reshape(-1, 4)
+    out = []
+    for along in (fg.amax(1), fg.amax(2)):                              # columns (M, W), rows (M, H)
+        first = along.argmax(1)
+        size = torch.where(along.amax(1) > 0, along.shape[1] - along.flip(1).argmax(1) - first, 0)
+        out.append(torch.stack([torch.where(size > 0, first, 0), size], 1))
+    (x, w), (y, h) = (o.unbind(1) for o in out)
+    return torch.stack([x, y, w, h], 1).cpu().numpy().astype(np.int64)
+
+
 def cropped_pyramid(masks: torch.Tensor, factors: list[float]) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """``mask_pyramid`` of the part of each mask that holds its silhouette: the same pixels
     where any foreground is (outside its box a mask is 0, which is also what the edge search's
@@ -87,8 +102,7 @@ def cropped_pyramid(masks: torch.Tensor, factors: list[float]) -> list[tuple[tor
     (x, y) pixels of that level (``crops[m, 0, 0]`` is level pixel ``origins[m]``)"""
     M, H, W = masks.shape
     a = round(1 / min(factors))                                          # origins on the coarsest grid
-    fg = masks if masks.dtype == torch.uint8 else (masks != 0).to(torch.uint8)
-    boxes = np.array([cv2.boundingRect(np.ascontiguousarray(m)) for m in fg.cpu().numpy()], np.int64).reshape(M, 4)
+    boxes = _boxes(masks)
     origin = boxes[:, :2] // a * a                                       # (M, 2) x, y
     size = np.maximum(-(-(boxes[:, :2] + boxes[:, 2:] - origin).max(0) // a) * a, a)   # common (w, h)
     crops = torch.zeros(M, int(size[1]), int(size[0]), dtype=masks.dtype, device=masks.device)
