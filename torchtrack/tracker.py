@@ -10,12 +10,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+import cv2
+import numpy as np
 import torch
 
-from .body.kinematics import directional_jacobian, forward_kinematics
+from .body.kinematics import Kinematics, directional_jacobian, forward_kinematics
 from .body.model import DOF_INDEX, DOF_NAMES, LEG_JOINTS, BodyModel, DofSet, default_dof_set
+from .body.twists import adjoint_apply
 from .camera import Cameras
-from .contour import ContourTemplate, Contours, occluding_contours
+from .contour import ContourTemplate, Contours, SamplePlan, image_normals
 from .edges import ambiguity_weights, sample_chunks, search_edges
 from .pyramid import mask_pyramid
 from .render import silhouette_error_at
@@ -79,19 +82,68 @@ class TrackerConfig:
         return [self.finest * 0.5 ** i for i in reversed(range(self.scales))]
 
 
+def _boxes(masks: torch.Tensor) -> np.ndarray:
+    """Bounding boxes of the nonzero pixels: masks (M, H, W) -> (M, 4) int64 as (x, y, w, h),
+    (0, 0, 0, 0) for an empty mask (cv2.boundingRect on the CPU, reductions elsewhere)."""
+    fg = masks if masks.dtype == torch.uint8 else (masks != 0).to(torch.uint8)
+    if fg.device.type == "cpu":
+        return np.array([cv2.boundingRect(np.ascontiguousarray(m)) for m in fg.numpy()], np.int64).reshape(-1, 4)
+    out = []
+    for along in (fg.amax(1), fg.amax(2)):                              # columns (M, W), rows (M, H)
+        first = along.argmax(1)
+        size = torch.where(along.amax(1) > 0, along.shape[1] - along.flip(1).argmax(1) - first, 0)
+        out.append(torch.stack([torch.where(size > 0, first, 0), size], 1))
+    (x, w), (y, h) = (o.unbind(1) for o in out)
+    return torch.stack([x, y, w, h], 1).cpu().numpy().astype(np.int64)
+
+
+def cropped_pyramid(masks: torch.Tensor, factors: list[float]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """``mask_pyramid`` of the part of each mask that holds its silhouette: the same pixels
+    where any foreground is (outside its box a mask is 0, which is also what the edge search's
+    zero padding reads), without converting and halving whole images.
+
+    Each mask's box of nonzero pixels is widened to a common size and its origin aligned to
+    the coarsest level's pixels, so halving a crop gives exactly the full pyramid's pixels;
+    pixels past a level's image (the full pyramid drops odd last rows and columns) are zeroed.
+
+    masks: (M, H, W)  ->  per factor: crops (M, h, w) float32 and their origins (M, 2) as
+    (x, y) pixels of that level (``crops[m, 0, 0]`` is level pixel ``origins[m]``)"""
+    M, H, W = masks.shape
+    a = round(1 / min(factors))                                          # origins on the coarsest grid
+    boxes = _boxes(masks)
+    origin = boxes[:, :2] // a * a                                       # (M, 2) x, y
+    size = np.maximum(-(-(boxes[:, :2] + boxes[:, 2:] - origin).max(0) // a) * a, a)   # common (w, h)
+    crops = torch.zeros(M, int(size[1]), int(size[0]), dtype=masks.dtype, device=masks.device)
+    for m, (x, y) in enumerate(origin.tolist()):
+        part = masks[m, y:y + int(size[1]), x:x + int(size[0])]
+        crops[m, :part.shape[0], :part.shape[1]] = part
+    out = []
+    for f, level in zip(factors, mask_pyramid(crops, factors)):
+        o = (origin * f).round().astype(np.int64)
+        full = np.array([W, H]) >> round(math.log2(1 / f))               # the full pyramid's size (floor halvings)
+        for m in np.flatnonzero((o + np.array(level.shape[:0:-1]) > full).any(1)):
+            x, y = (full - o[m]).clip(min=0).tolist()
+            level[m, y:] = 0
+            level[m, :, x:] = 0
+        out.append((level, torch.from_numpy(o).to(masks.device)))
+    return out
+
+
 @dataclass
 class _Level:
     """One pyramid level: its cameras and contour samples, and what each step reuses.
 
     both: the samples and the predicted-edge polylines in one template (one contour call per
     step);  inner: where the samples sit in it;  chunks: (C, L) sample runs for the
-    ambiguity culling (``edges.sample_chunks``)"""
+    ambiguity culling (``edges.sample_chunks``);  plan: ``both`` (with ambiguity, else
+    ``samples``) bound to the model (``contour.SamplePlan``)"""
     factor: float
     cams: Cameras
     samples: ContourTemplate
     both: ContourTemplate
     inner: slice
     chunks: torch.Tensor
+    plan: SamplePlan
 
 
 @dataclass
@@ -105,8 +157,9 @@ class Linearization:
     """The weighted residual rows of B hypotheses at one level: M rows per hypothesis.
 
     rows: (B, M, D) d(displacement)/d(active DOFs);  target: (B, M) pixels to the found edge
-    (positive outwards);  weight: (B, M);  contours: the samples (``Contours``, (B, V, N, ...));
-    used: (B, V) edgels with weight per view
+    (positive outwards);  weight: (B, M);  contours: the samples' pixels, normals and validity
+    (``Contours``, (B, V, N, ...); points and jac are not formed: None);  used: (B, V) edgels
+    with weight per view
     """
     rows: torch.Tensor
     target: torch.Tensor
@@ -128,74 +181,100 @@ class Tracker:
         self.dofset = DofSet.named(self.config.dof)
         self.dofs = torch.tensor(self.dofset.indices, device=model.device)
         self.parts = self.dofset.part_indices
+        self.limits = self.model.lower[self.dofs], self.model.upper[self.dofs]   # (D,) each
         self.pixels_per_metre = self.cams.pixels_per_metre(reference)
         # the predicted edges of every part, for the ambiguity test (the same at every level)
         self.edges = ContourTemplate.polylines(model, self.parts).to(model.device, model.dtype)
         self.edge_part = self.edges.part[self.edges.segments[:, 0]]
+        # the rigid motions world -> camera, to move the DOF twists into each camera's frame
+        bottom = torch.eye(4, dtype=model.dtype, device=model.device)[3:].expand(len(cams), 1, 4)
+        self.extrinsics = torch.cat([torch.cat([self.cams.R, self.cams.T[..., None]], -1), bottom], 1)   # (V, 4, 4)
         self.levels = []
         for f in config.levels():
             samples = config.template(model, self.parts, self.pixels_per_metre, f).to(model.device, model.dtype)
             both, inner = ContourTemplate.joined(samples, self.edges)
-            self.levels.append(_Level(f, self.cams.scaled(f), samples, both, inner, sample_chunks(samples.part)))
+            plan = SamplePlan.of(model, both if self.config.ambiguity else samples)
+            self.levels.append(_Level(f, self.cams.scaled(f), samples, both, inner, sample_chunks(samples.part), plan))
 
     def fit(self, pose: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, FitInfo]:
         """Coarse-to-fine fit. pose: (B, 29) prediction;  masks: (V, H, W) full-size silhouettes,
         or (S, V, H, W) for S sequences of this rig and body fitted in lockstep (B = S * K,
         sequence-major)  ->  fitted pose (B, 29) and FitInfo."""
         lead = masks.shape[:-2]
-        pyramid = mask_pyramid(masks.to(self.model.device).flatten(0, -3), [lv.factor for lv in self.levels])
+        pyramid = cropped_pyramid(masks.to(self.model.device).flatten(0, -3), [lv.factor for lv in self.levels])
         info = FitInfo()
         pose = pose.clone()
-        for level, m in zip(self.levels, pyramid):
+        for level, (m, origin) in zip(self.levels, pyramid):
             m = m.reshape(*lead, *m.shape[-2:]).to(self.model.dtype)
+            S = origin.shape[0] // len(self.cams)                          # per hypothesis: (B, V, 1, 2)
+            origin = origin.to(self.model.dtype).reshape(S, 1, len(self.cams), 1, 2).expand(
+                S, pose.shape[0] // S, -1, -1, -1).flatten(0, 1)
             for _ in range(self.config.iterations):
-                pose, used = self.step(pose, m, level)
+                pose, used = self.step(pose, m, level, origin)
             info.edgels.append(used)
         return pose, info
 
-    def linearize(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level) -> Linearization:
+    def linearize(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level,
+                  origin: torch.Tensor | None = None) -> Linearization:
         """The residual rows of one Gauss-Newton iteration at one level (paper eq. 9-11).
-        pose: (B, 29);  masks: (V, h, w) or (S, V, h, w) -> Linearization (rows over the active DOFs)."""
-        cfg, model = self.config, self.model
+        pose: (B, 29);  masks: (V, h, w) or (S, V, h, w), the level's images or crops of them
+        (``cropped_pyramid``) whose pixel [0, 0] is level pixel ``origin`` (B or 1, V, 1, 2) (x, y)
+        -> Linearization (rows over the active DOFs)."""
+        cfg, model, B = self.config, self.model, pose.shape[0]
         kin = forward_kinematics(model, pose)
-        both = occluding_contours(model, kin, level.cams, level.both if cfg.ambiguity else level.samples)
-        c = both.subset(level.inner) if cfg.ambiguity else both
-        disp, found = search_edges(masks, c.uv, c.normals, cfg.window)
+        # contours in each camera's frame, coordinates first (3, B, V, N); the samples are ``inner``
+        cs = level.plan.camera_frame(kin, level.cams)
+        uv, dj = level.cams.project_camera_frame(cs.points)
+        normals = image_normals(dj, cs.tangent, cs.radial)
+        inner = level.inner if cfg.ambiguity else slice(None)
+        aos = lambda x: x[..., inner].movedim(0, -1)                      # -> (B, V, N, k)
+        c = Contours(None, aos(uv), aos(normals), None, cs.valid[..., inner])
+        at = c.uv if origin is None else c.uv - origin
+        disp, found = search_edges(masks, at, c.normals, cfg.window)
         parts = level.samples.part
-        dirs = (c.normals[..., None, :] @ c.jac)[..., 0, :]                      # n^T d(uv)/dX
         keep = found & c.valid
         if cfg.shadows:
-            keep = keep & ~floor_facing(c.points[..., 2], -dirs[..., 2], parts)
-        w = keep.to(pose.dtype)
+            # the feet's shadows (torchtrack.shadows); world +z in each camera's frame is R's 3rd column
+            up = level.cams.R[:, :, 2].T[:, None, :, None]                           # (3, 1, V, 1)
+            height = ((cs.points - level.cams.T.T[:, None, :, None]) * up).sum(0)     # world z (B, V, N)
+            down = -(normals * dj.apply(up)).sum(0)                                  # n^T d(uv)/d(-z)
+            keep = keep & ~floor_facing(height[..., inner], down[..., inner], parts)
+        w = keep.view(torch.uint8).to(pose.dtype)                     # (via uint8: 6x faster than bool -> float)
         if cfg.ambiguity:
-            s0, s1 = level.both.segments[:, 0], level.both.segments[:, 1]
+            s0, s1 = level.both.segments.unbind(1)
+            ends = uv.movedim(0, -1)
             edgels = c.uv + disp[..., None] * c.normals
-            w = w * ambiguity_weights(edgels, disp, parts, both.uv[:, :, s0], both.uv[:, :, s1], self.edge_part,
-                                      both.valid[:, :, s0] & both.valid[:, :, s1], reach=float(cfg.window),
+            w = w * ambiguity_weights(edgels, disp, parts, ends[:, :, s0], ends[:, :, s1], self.edge_part,
+                                      cs.valid[:, :, s0] & cs.valid[:, :, s1], reach=float(cfg.window),
                                       chunks=level.chunks)
-        V = disp.shape[1]
-        all_parts = parts.repeat(V)
-        points = c.points.flatten(1, 2)
+        # rows in each camera's frame: a . (w x x + v) is the same in any frame once the twists are moved there
+        twists = adjoint_apply(self.extrinsics[None, :, None], kin.twists[:, None])   # (B, V, 29, 6)
+        cam_kin = Kinematics(None, None, None, twists.flatten(0, 1))
+        flat = lambda x: x[..., inner].permute(1, 2, 3, 0).flatten(0, 1)     # (3, B, V, N) -> (B V, N, 3)
+        points = flat(cs.points)
+        row = lambda dirs: directional_jacobian(cam_kin, model, points, flat(dirs), parts,
+                                                self.dofs).reshape(B, -1, len(self.dofs))
         if cfg.residual == "line":
-            rows = directional_jacobian(kin, model, points, dirs.flatten(1, 2), all_parts, self.dofs)
+            rows = row(dj.apply_transposed(normals))                            # n^T d(uv)/d(x_cam)
             target, weight = disp.flatten(1), w.flatten(1)
         elif cfg.residual == "point":
-            rows = torch.cat([directional_jacobian(kin, model, points, c.jac[..., i, :].flatten(1, 2), all_parts,
-                                                   self.dofs) for i in range(2)], 1)
+            axes = torch.eye(2, dtype=pose.dtype, device=pose.device).reshape(2, 2, *[1] * (uv.dim() - 1))
+            rows = torch.cat([row(dj.apply_transposed(axes[i].expand_as(uv))) for i in range(2)], 1)
             target = torch.cat([(disp * c.normals[..., i]).flatten(1) for i in range(2)], 1)
             weight = w.flatten(1).repeat(1, 2)
         else:
             raise ValueError(f"unknown residual {cfg.residual!r} (expected 'line' or 'point')")
-        return Linearization(rows, target, weight, c, (w > 0).sum(-1))
+        return Linearization(rows, target, weight, c, w.bool().sum(-1))
 
-    def step(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level) -> tuple[torch.Tensor, torch.Tensor]:
+    def step(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level,
+             origin: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """One Gauss-Newton iteration at one level. pose: (B, 29);  masks: (V, h, w) or (S, V, h, w)
-        -> new pose (B, 29) and the number of edgels used per hypothesis and view (B, V)."""
-        lin = self.linearize(pose, masks, level)
+        (crops at ``origin``: see ``linearize``) -> new pose (B, 29) and the number of edgels
+        used per hypothesis and view (B, V)."""
+        lin = self.linearize(pose, masks, level, origin)
         H, g = normal_equations(lin.rows, lin.target, lin.weight)
         theta = pose[:, self.dofs]
-        lo, hi = self.model.lower[self.dofs], self.model.upper[self.dofs]
-        mu, gp = limit_penalty(theta, lo, hi, H, self.config.limit_stiffness)
+        mu, gp = limit_penalty(theta, *self.limits, H, self.config.limit_stiffness)
         delta = compute_delta(H + torch.diag_embed(mu), g + gp, self.config.damping)
         pose = pose.clone()
         pose[:, self.dofs] = theta + delta
