@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 
 from .model import NUM_DOFS, PART_INDEX, BodyModel
-from .twists import adjoint_apply, twist_exp
+from .twists import adjoint_apply, exp_from_terms
 from ..checks import check_shape
 
 
@@ -37,15 +37,15 @@ def forward_kinematics(model: BodyModel, pose: torch.Tensor) -> Kinematics:
     check_shape(pose, ("B", NUM_DOFS), "pose")
     B = pose.shape[0]
     xi = model.twists                                         # (29, 6) rest twists
-    E = twist_exp(xi.expand(B, -1, -1), pose)                 # (B, 29, 4, 4)
-    eye = torch.eye(4, dtype=pose.dtype, device=pose.device)
+    E = exp_from_terms(model.exp_terms, pose)                 # (B, 29, 4, 4)
     parent = torch.empty(B, NUM_DOFS, 4, 4, dtype=pose.dtype, device=pose.device)
-    G = torch.empty_like(parent)
+    G = torch.empty(B, NUM_DOFS + 1, 4, 4, dtype=pose.dtype, device=pose.device)
+    G[:, NUM_DOFS] = torch.eye(4, dtype=pose.dtype, device=pose.device)   # the roots' parent
     for level in model.levels:
-        par = model.parent_dof[level]
-        prev = torch.where((par >= 0)[None, :, None, None], G[:, par.clamp(min=0)], eye)
+        prev = G[:, model.parent_slot[level]]
         parent[:, level] = prev
         G[:, level] = prev @ E[:, level]
+    G = G[:, :NUM_DOFS]
     motions = G[:, model.part_dof]                                         # (B, P, 4, 4)
     frames = motions @ model.rest_frames
     jm = motions[:, model.joint_part]                                      # (B, 17, 4, 4)

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .twists import prismatic_twist, revolute_twist
+from .twists import exp_terms, prismatic_twist, revolute_twist
 
 PART_NAMES = [
     "torso", "head",
@@ -344,6 +344,9 @@ class BodyModel:
         self.levels = [torch.nonzero(self.dof_depth == d)[:, 0] for d in range(int(max(depth)) + 1)]
         self.twists = torch.where(self.prismatic[:, None], prismatic_twist(self.axes),   # (29, 6) at rest
                                   revolute_twist(self.axes, self.axis_points))
+        self.exp_terms = exp_terms(self.twists)             # (3, 29, 4, 4), see twists.exp_terms
+        # parent DOF of each DOF into a list of the 29 motions followed by the identity (index 29)
+        self.parent_slot = torch.where(self.parent_dof >= 0, self.parent_dof, NUM_DOFS)
 
     def to(self, dtype=None, device=None) -> "BodyModel":
         return BodyModel(self.shape, dtype or self.dtype, device or self.device)

@@ -31,27 +31,41 @@ def twist_hat(xi: torch.Tensor) -> torch.Tensor:
     return torch.cat([top, torch.zeros_like(top[..., :1, :])], -2)
 
 
-def twist_exp(xi: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
-    """``exp(hat(xi) * theta)`` for unit-axis revolute twists and unit prismatic twists.
+def exp_terms(xi: torch.Tensor) -> torch.Tensor:
+    """The pose-independent parts of ``exp(hat(xi) theta)``, so that (Murray, Li & Sastry eq.
+    2.36, with R = Rodrigues(w, theta) and p = (I - R)(w x v) + w w^T v theta)
 
-    Closed form (Murray, Li & Sastry eq. 2.36): R = Rodrigues(w, theta),
-    p = (I - R)(w x v) + w w^T v theta; for w = 0, R = I and p = v theta.
+        exp(hat(xi) theta) = I + sin(theta) T[0] + (1 - cos(theta)) T[1] + theta T[2]
 
-    xi: (..., 6) with |w| in {0, 1};  theta: (...) -> (..., 4, 4)
-    """
+    T[0] = [hat(w) | -hat(w)(w x v)], T[1] = [hat(w)^2 | -hat(w)^2 (w x v)], T[2] = [0 | w w^T v]
+    (bottom rows zero); for a prismatic twist (w = 0) T[2] = [0 | v].
+
+    xi: (..., 6) with |w| in {0, 1} -> T: (3, ..., 4, 4)"""
     v, w = xi[..., :3], xi[..., 3:]
-    th = theta[..., None, None]
     W = hat(w)
-    eye = torch.eye(3, dtype=xi.dtype, device=xi.device).expand(W.shape)
-    R = eye + torch.sin(th) * W + (1 - torch.cos(th)) * (W @ W)
-    wv = torch.cross(w, v, dim=-1)
-    p = ((eye - R) @ wv[..., None])[..., 0] + w * (w * v).sum(-1, keepdim=True) * theta[..., None]
+    W2 = W @ W
+    wv = torch.cross(w, v, dim=-1)[..., None]
     is_prismatic = (w.abs().sum(-1, keepdim=True) == 0)
-    p = torch.where(is_prismatic, v * theta[..., None], p)
-    top = torch.cat([R, p[..., None]], -1)
-    bottom = torch.zeros_like(top[..., :1, :])
-    bottom[..., 0, 3] = 1
-    return torch.cat([top, bottom], -2)
+    lin = torch.where(is_prismatic, v, w * (w * v).sum(-1, keepdim=True))[..., None]
+    T = torch.zeros(3, *xi.shape[:-1], 4, 4, dtype=xi.dtype, device=xi.device)
+    T[0, ..., :3, :3], T[0, ..., :3, 3:] = W, -(W @ wv)
+    T[1, ..., :3, :3], T[1, ..., :3, 3:] = W2, -(W2 @ wv)
+    T[2, ..., :3, 3:] = lin
+    return T
+
+
+def exp_from_terms(T: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """``exp(hat(xi) theta)`` from ``exp_terms(xi)``: T (3, ..., 4, 4);  theta (...) broadcast
+    against T's "..." -> (..., 4, 4)"""
+    th = theta[..., None, None]
+    eye = torch.eye(4, dtype=T.dtype, device=T.device)
+    return eye + torch.sin(th) * T[0] + (1 - torch.cos(th)) * T[1] + th * T[2]
+
+
+def twist_exp(xi: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """``exp(hat(xi) * theta)`` for unit-axis revolute twists and unit prismatic twists
+    (closed form, ``exp_terms``). xi: (..., 6) with |w| in {0, 1};  theta: (...) -> (..., 4, 4)"""
+    return exp_from_terms(exp_terms(xi), theta)
 
 
 def adjoint_apply(g: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
