@@ -34,6 +34,8 @@ def format_summary(summary: dict) -> str:
         ("ankle error mean", num("ankle_px_mean", "{:.1f} px")),
         ("ankle error RMS", num("ankle_px_rms", "{:.1f} px")),
         ("MPJPE", num("mpjpe_mm", "{:.0f} mm")),
+        ("elbow / wrist error", "n/a" if summary.get("elbow_mm_mean") is None
+         else f"{summary['elbow_mm_mean']:.0f} / {summary['wrist_mm_mean']:.0f} mm"),
         ("leg swaps", num("leg_swaps", "{:d}")),
         ("failures (> 40 px)", num("failures", "{:d}")),
         ("tracking", num("ms_per_frame", "{:.1f} ms/frame")),
@@ -106,6 +108,7 @@ def run_demo(out_dir: str | Path = "demo_out", frames: int = 120, views=DEFAULT_
         "es_percent": metrics.get("es_percent"),
         "ankle_px_mean": metrics.get("ankle_px_mean"), "ankle_px_rms": metrics.get("ankle_px_rms"),
         "mpjpe_mm": metrics.get("mpjpe_mm"),
+        "elbow_mm_mean": metrics.get("elbow_mm_mean"), "wrist_mm_mean": metrics.get("wrist_mm_mean"),
         "leg_swaps": metrics.get("leg_swaps"), "failures": metrics.get("failures"),
         "ms_per_frame": 1000 * track.seconds_per_frame,
         "seconds": time.perf_counter() - t_start,

@@ -4,7 +4,8 @@
   resolution, in %, averaged over frames, for every view of the sequence.
 * Ankle error: 2D distance in pixels at full resolution between projected tracked and
   ground-truth ankles, over both feet, all frames and the tracking views; mean and RMS.
-* MPJPE (mm) over the 12 limb joints; leg swaps (frames where exchanging the legs fits the
+* MPJPE (mm) over the 12 limb joints; elbow and wrist errors (3D, mm, both sides: what the
+  arms' DOFs are judged by); leg swaps (frames where exchanging the legs fits the
   ground truth better); failures (frames whose mean ankle error exceeds 40 px).
 """
 from __future__ import annotations
@@ -29,6 +30,14 @@ def ankle_errors(cams, joints: torch.Tensor, truth: torch.Tensor) -> torch.Tenso
     the truth is unknown."""
     idx = [JOINT_INDEX["l_ankle"], JOINT_INDEX["r_ankle"]]
     return (cams.project_known(joints[:, idx]) - cams.project_known(truth[:, idx])).norm(dim=-1)
+
+
+def joint_errors_mm(joints: torch.Tensor, truth: torch.Tensor, names: list[str]) -> float:
+    """Mean 3D distance in mm over the named joints and all frames where the truth is known.
+    joints, truth: (F, 17, 3) metres"""
+    idx = [JOINT_INDEX[n] for n in names]
+    err = (joints[:, idx] - truth[:, idx]).norm(dim=-1)
+    return round(float(err[torch.isfinite(err)].mean() * 1000), 2)
 
 
 def leg_swaps(joints: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
@@ -77,13 +86,13 @@ def evaluate(seq: Sequence, track: Track, views: list[str] | None = None, progre
     ank = ankle_errors(seq.cameras.select(track.views).to(dtype=torch.float64), joints, truth)  # (F, V, 2)
     valid = torch.isfinite(ank)
     per_frame = ank.nanmean(dim=(1, 2))
-    limb = [JOINT_INDEX[n] for n in LIMB_JOINTS]
-    jerr = (joints[:, limb] - truth[:, limb]).norm(dim=-1)
     result.update({
         "ankle_px_mean": round(float(ank[valid].mean()), 3),
         "ankle_px_rms": round(float(ank[valid].pow(2).mean().sqrt()), 3),
         "ankle_px_per_view": {v: round(float(ank[:, i][valid[:, i]].mean()), 3) for i, v in enumerate(track.views)},
-        "mpjpe_mm": round(float(jerr[torch.isfinite(jerr)].mean() * 1000), 2),
+        "mpjpe_mm": joint_errors_mm(joints, truth, LIMB_JOINTS),
+        "elbow_mm_mean": joint_errors_mm(joints, truth, ["l_elbow", "r_elbow"]),
+        "wrist_mm_mean": joint_errors_mm(joints, truth, ["l_wrist", "r_wrist"]),
         "leg_swaps": int(leg_swaps(joints, truth).sum()),
         "failures": int((per_frame > FAILURE_PX).sum()),
         "failure_threshold_px": FAILURE_PX,
