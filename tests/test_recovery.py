@@ -14,7 +14,7 @@ from torchtrack.data.sequence import Sequence
 from torchtrack.data.synth import synthesize
 from torchtrack.metrics import ankle_errors
 from torchtrack.pipeline import track_sequence
-from torchtrack.recovery import JUMP, HealthMonitor, is_blank
+from torchtrack.recovery import JUMP, JUMP_POINTS, HealthMonitor, is_blank
 from torchtrack.tracker import TrackerConfig
 
 VIEWS = ["vr03", "vr05", "vr13"]
@@ -31,6 +31,15 @@ def test_health_judges_jumps_against_the_recent_healthy_median():
     assert not bad.healthy and bad.ratio > JUMP
     monitor.accept(bad)                       # an unhealthy frame does not move the reference
     assert monitor.recent == [0.30, 0.32, 0.31]
+
+
+def test_health_of_a_well_explained_body_judges_points_above_the_median():
+    """Where the model explains most of the silhouette (E_S ~22 %), a ratio above ``JUMP`` that
+    is within ``JUMP_POINTS`` is a pose's variation, not a loss."""
+    monitor = HealthMonitor(recent=[0.21, 0.22, 0.23])
+    wide = monitor.judge(0.22 + JUMP_POINTS - 0.005)
+    assert wide.healthy and wide.ratio > JUMP
+    assert not monitor.judge(0.22 + JUMP_POINTS + 0.005).healthy
 
 
 def test_blank_frames():

@@ -32,6 +32,7 @@ from .checks import InputError
 from .data.sequence import Sequence
 from .init import from_groundtruth
 from .render import silhouette_error_at
+from .stages import make_tracker
 from .tracker import Tracker, TrackerConfig
 
 log = logging.getLogger(__name__)
@@ -54,7 +55,7 @@ def _timed(fn):
 class Bench:
     """The shared setup: sequence, sized model, masks and predictions of ``frames`` frames."""
 
-    def __init__(self, seq: Sequence, frames: int, device: str = "cpu"):
+    def __init__(self, seq: Sequence, frames: int, device: str = "cpu", dof: str = "auto"):
         if seq.groundtruth is None:
             raise InputError(f"{seq.path}: bench needs a groundtruth.json (the model is sized from frame 0)")
         missing = [v for v in VIEW_ORDER if v not in seq.views]
@@ -62,7 +63,7 @@ class Bench:
             raise InputError(f"{seq.path}: bench needs views {', '.join(VIEW_ORDER)} (lacks {', '.join(missing)})")
         if seq.num_frames < frames:
             raise InputError(f"{seq.path}: has {seq.num_frames} frames, --frames asks for {frames}")
-        self.seq, self.frames, self.device = seq, frames, device
+        self.seq, self.frames, self.device, self.dof = seq, frames, device, dof
         start = from_groundtruth(seq.groundtruth[0], device=device)
         self.model, self.start = start.model, start.pose
         self.masks = torch.stack(list(seq.stream(range(frames), list(VIEW_ORDER)))).to(device)  # (F, 4, H, W)
@@ -77,8 +78,8 @@ class Bench:
 
     def tracker(self, views: int, iterations: int, hypotheses: int = 1) -> Tracker:
         cams = self.seq.cameras.select(list(VIEW_ORDER[:views]))
-        return Tracker(self.model, cams, TrackerConfig(iterations=iterations, hypotheses=hypotheses),
-                       self.start[0, :3].cpu())
+        return make_tracker(self.model, cams, TrackerConfig(iterations=iterations, hypotheses=hypotheses, dof=self.dof),
+                            self.start[0, :3].cpu())
 
     def fit_row(self, views: int, iterations: int, K: int) -> dict:
         """Batched fit of K hypotheses per frame against fitting each alone."""
@@ -155,8 +156,9 @@ class Bench:
 
 
 def run_bench(seq_path: str | Path | None = None, frames: int = 8, quick: bool = False, device: str = "cpu",
-              full: bool = False) -> dict:
-    """All the rows (see the module docstring) as a JSON-ready dict. By default hypotheses
+              full: bool = False, dof: str = "auto") -> dict:
+    """All the rows (see the module docstring) as a JSON-ready dict, the fit of DOF set ``dof``
+    (``auto``: the default of each view count). By default hypotheses
     >= ``LARGE`` are timed at 4 views x 3 iterations only (one 1024-hypothesis fit takes
     tens of seconds on a CPU core); ``full``: at every views x iterations cell."""
     grid = dict(views=VIEWS, iterations=ITERATIONS, hypotheses=HYPOTHESES, sequences=SEQUENCES)
@@ -168,8 +170,8 @@ def run_bench(seq_path: str | Path | None = None, frames: int = 8, quick: bool =
             log.info("bench: synthesizing a %d-frame 4-view walk", frames)
             seq_path = synthesize(Path(tmp) / "walk", frames=frames, views=list(VIEW_ORDER))
         seq = Sequence.open(seq_path)
-        bench = Bench(seq, frames, device)
-    result = dict(sequence=str(seq_path), frames=frames, device=device, torch=torch.__version__,
+        bench = Bench(seq, frames, device, dof)
+    result = dict(sequence=str(seq_path), frames=frames, device=device, dof=dof, torch=torch.__version__,
                   threads=torch.get_num_threads(), machine=platform.machine(), processor=platform.processor(),
                   tolerance=TOLERANCE, fit=[], sequences=[], init=[], select=[])
     for v in grid["views"]:

@@ -33,8 +33,9 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-ambiguity", action="store_true", help="switch off ambiguous-edge de-weighting (§4.4)")
     p.add_argument("--dof", default="auto", choices=("auto",) + DOF_SETS,
                    help="walk: the paper's 7 DOFs; gait: walk + hip ab/adduction; gait_rot: gait + hip rotation; "
-                        "legs: gait_rot + ankles and feet; full: 29 DOFs, 14 parts; auto (default): gait_rot with "
-                        "3 views or more, gait with 2")
+                        "legs: gait_rot + ankles and feet; body: the whole body (torso orientation, head, shoulders, "
+                        "elbows, ankles besides the legs; trunk and legs solved first, then the rest given them); "
+                        "full: 29 DOFs, 14 parts; auto (default): body with 3 views or more, gait with 2")
     p.add_argument("--residual", default="line", choices=["line", "point"],
                    help="line: distance along the normal (default); point: the paper's two rows per edgel")
     p.add_argument("--hypotheses", type=int, default=1,
@@ -184,7 +185,7 @@ def cmd_bench(args) -> int:
     from .bench import format_tables, run_bench
     if args.frames < 1:
         raise InputError(f"--frames: must be at least 1, got {args.frames}")
-    result = run_bench(args.seq, args.frames, args.quick, _check_device(args.device), args.full)
+    result = run_bench(args.seq, args.frames, args.quick, _check_device(args.device), args.full, args.dof)
     print(json.dumps(result, indent=2) if args.json else format_tables(result), end="" if not args.json else "\n")
     if not result["all_equal"]:
         log.error("bench: batched poses differ from the per-hypothesis loop by more than %g", result["tolerance"])
@@ -258,6 +259,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                       "too (default: at 4 views x 3 iterations; ~10 min on 2 cores)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.add_argument("--dof", default="auto", choices=("auto",) + DOF_SETS,
+                   help="DOF set timed (default auto: the default for each view count)")
     p.set_defaults(func=cmd_bench)
     p = add("experiment", help="batched evaluation over every sequence under a folder (the paper's tables)")
     p.add_argument("name", help="table1: views x ambiguity x scales (+ iterations, 7-DOF rows); track: every "

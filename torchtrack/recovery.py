@@ -2,9 +2,14 @@
 pose only).
 
 Health: a frame's E_S (mean over the tracking views, full size) is compared with the median of
-the last ``WINDOW`` healthy frames; a jump by more than ``JUMP`` (relative) marks the frame
-unhealthy. E_S itself varies by a factor of 1.5 over a walk with the pose (dev_cmu131: 32 %
-standing, 52 % with a knee raised), but a loss shows as a jump of 1.3-1.6 within a few frames.
+the last ``WINDOW`` healthy frames; a jump by more than ``JUMP`` (relative) and by more than
+``JUMP_POINTS`` (absolute) marks the frame unhealthy. E_S itself varies by a factor of 1.5 over
+a walk with the pose (dev_cmu131: 32 % standing, 52 % with a knee raised), but a loss shows as
+a jump of 1.3-1.6 within a few frames. A lost leg leaves about as many pixels unexplained
+whatever the rest of the body explains, so where the model explains more (``--dof body``: E_S
+~22 % on dev_walk1 against ~35 % without arms) the same loss is a larger ratio, and healthy
+frames of the whole body reach 1.37x their median (6-8 points): the points' threshold is the
+relative one at 35 %.
 A frame whose silhouettes are (nearly) empty in most views is blank: nothing is fitted and it
 is listed as lost.
 
@@ -33,6 +38,7 @@ log = logging.getLogger(__name__)
 
 WINDOW = 15
 JUMP = 1.25
+JUMP_POINTS = 0.0875          # E_S fraction above the median: (JUMP - 1) x 35 %
 MIN_FOREGROUND = 50           # pixels; fewer in a view: that view sees no one
 RECOVERY_HIP = (-0.4, 0.0, 0.4, 0.8, 1.2, 1.6)
 RECOVERY_KNEE = (0.05, 0.5, 1.0, 1.5)
@@ -43,7 +49,7 @@ REFINE = 8
 @dataclass
 class FrameHealth:
     """es: mean E_S over the tracking views (fraction);  ratio: es over the recent healthy
-    median;  healthy: ratio within ``JUMP``;  blank: no silhouette to fit;  recovered: a
+    median;  healthy: ratio within ``JUMP`` or es within ``JUMP_POINTS`` above the median;  blank: no silhouette to fit;  recovered: a
     recovery hypothesis replaced the tracked pose"""
     es: float
     ratio: float
@@ -60,7 +66,7 @@ class HealthMonitor:
     def judge(self, es: float) -> FrameHealth:
         ref = statistics.median(self.recent) if self.recent else es
         ratio = es / max(ref, 1e-6)
-        return FrameHealth(es, ratio, ratio <= JUMP)
+        return FrameHealth(es, ratio, ratio <= JUMP or es - ref <= JUMP_POINTS)
 
     def accept(self, health: FrameHealth) -> None:
         """Take a healthy frame's E_S into the reference window."""

@@ -118,15 +118,16 @@ JOINT_PART = {
 
 
 DEFAULT_DOF_SET = "gait"
-DOF_SETS = ("walk", "gait", "gait_rot", "legs", "full")
+DOF_SETS = ("walk", "gait", "gait_rot", "legs", "body", "full")
 
 
 def default_dof_set(views: int) -> str:
-    """The DOF set tracked by default with this many views: ``gait_rot`` from three views on
-    (dev_cmu131, ground-truth init, 4 views: 8.97 -> 3.83 px; dev_walk1 2.7 -> 1.9 px), ``gait``
-    with two, where the hip rotation is unconstrained and the legs swapped (dev_walk1, 2 views:
-    3.1 -> 16.1 px, 44 swapped frames)."""
-    return "gait_rot" if views >= 3 else "gait"
+    """The DOF set tracked by default with this many views: ``body`` from three views on (the
+    whole body, staged; against ``gait_rot``, which it extends, the ankles and E_S improved on
+    both dev sequences, see the README), ``gait`` with two, where the hip rotation is
+    unconstrained and the legs swapped (dev_walk1, 2 views: 3.1 -> 16.1 px with ``gait_rot``,
+    44 swapped frames)."""
+    return "body" if views >= 3 else "gait"
 
 
 @dataclass(frozen=True)
@@ -139,11 +140,18 @@ class DofSet:
     rotation, which turned-out feet and raised knees need, but which two views do not
     constrain (11 DOFs; ``default_dof_set`` picks it for three views or more); ``legs`` adds the
     ankles with the feet to ``gait_rot`` (13 DOFs, 8 parts);
+    ``body`` tracks the whole visible body (26 DOFs, all 14 parts) in two ``stages`` solved one
+    after the other in each Gauss-Newton iteration (``torchtrack.stages``): the trunk and legs
+    (translation, torso orientation, hips, knees, from the torso, head, thighs and calves),
+    then, given them, the head, arms and feet (neck flexion and tilt, shoulders, elbows,
+    ankles, from the head, arms, hands and feet); the neck's rotation and the wrists stay as
+    initialized;
     ``full`` frees every DOF and uses all 14 parts.
     """
     name: str
     dofs: tuple
     parts: tuple
+    stages: tuple = ()
 
     @property
     def indices(self) -> list[int]:
@@ -161,11 +169,19 @@ class DofSet:
             return DofSet("walk", walk, six)
         if name == "gait":
             return DofSet("gait", walk + ("l_hip_abd", "r_hip_abd"), six)
+        gait_rot = DofSet("gait_rot", walk + ("l_hip_abd", "r_hip_abd", "l_hip_rot", "r_hip_rot"), six)
         if name == "gait_rot":
-            return DofSet("gait_rot", walk + ("l_hip_abd", "r_hip_abd", "l_hip_rot", "r_hip_rot"), six)
+            return gait_rot
         if name == "legs":
-            gait = DofSet.named("gait_rot")
-            return DofSet("legs", gait.dofs + ("l_ankle_flex", "r_ankle_flex"), six + ("l_foot", "r_foot"))
+            return DofSet("legs", gait_rot.dofs + ("l_ankle_flex", "r_ankle_flex"), six + ("l_foot", "r_foot"))
+        if name == "body":
+            trunk = DofSet("body:trunk", ("tx", "ty", "tz", "rz", "ry", "rx") + gait_rot.dofs[3:], six)
+            ends = DofSet("body:ends", ("neck_flex", "neck_lat") + tuple(
+                f"{s}_{d}" for d in ("shoulder_flex", "shoulder_abd", "shoulder_rot", "elbow_flex", "ankle_flex") for s in "lr"),
+                ("head", "l_upper_arm", "r_upper_arm", "l_lower_arm", "r_lower_arm", "l_hand", "r_hand",
+                 "l_foot", "r_foot"))
+            dofs = [d for d in DOF_NAMES if d in trunk.dofs + ends.dofs]
+            return DofSet("body", tuple(dofs), tuple(PART_NAMES), (trunk, ends))
         if name == "full":
             return DofSet("full", tuple(DOF_NAMES), tuple(PART_NAMES))
         raise ValueError(f"unknown DOF set {name!r} (expected one of {', '.join(DOF_SETS)})")

@@ -1,0 +1,76 @@
+"""The staged fit of the whole body (``--dof body``, ``torchtrack.stages``) on model-rendered
+masks: the arms' and feet's DOFs recover a perturbation, and the arm stage leaves the legs
+where the trunk stage alone puts them."""
+import math
+
+import pytest
+import torch
+
+from torchtrack.body.model import DOF_INDEX, PART_NAMES, BodyModel
+from torchtrack.render import render_silhouettes
+from torchtrack.stages import StagedTracker, make_tracker
+from torchtrack.tracker import TrackerConfig
+
+ARMS = ("l_shoulder_flex", "r_shoulder_flex", "l_shoulder_abd", "r_shoulder_abd", "l_elbow_flex", "r_elbow_flex")
+LEGS = ("l_hip_flex", "r_hip_flex", "l_knee_flex", "r_knee_flex", "l_hip_abd", "r_hip_abd")
+
+
+@pytest.fixture(scope="module")
+def scene(make_cameras):
+    """A default body mid-stride, arms swinging and bent, seen by four cameras (side, front
+    oblique, front, rear oblique); its silhouettes rendered with all 14 parts."""
+    cams = make_cameras(azimuths_deg=(-90.0, -45.0, 0.0, -135.0), distance=5.0, focal=1000.0, size=(486, 640),
+                        dist=(-0.12, 0.05, 0.0, 0.0, 0.0), dtype=torch.float32)
+    model = BodyModel(dtype=torch.float64)
+    truth = model.rest_pose(1)
+    for name, value in (("l_hip_flex", 0.35), ("r_hip_flex", -0.2), ("l_knee_flex", 0.3), ("r_knee_flex", 0.6),
+                        ("l_hip_abd", 0.05), ("l_shoulder_flex", -0.35), ("r_shoulder_flex", 0.4),
+                        ("l_shoulder_abd", 0.12), ("r_shoulder_abd", 0.15), ("l_elbow_flex", 0.3),
+                        ("r_elbow_flex", 0.7), ("l_ankle_flex", 0.15), ("r_ankle_flex", -0.2)):
+        truth[0, DOF_INDEX[name]] = value
+    masks = render_silhouettes(model, truth, cams.to(dtype=torch.float64), list(range(len(PART_NAMES))))[0]
+    return cams, truth.float(), masks
+
+
+def _staged(scene) -> StagedTracker:
+    cams, truth, _ = scene
+    tracker = make_tracker(BodyModel(dtype=torch.float32), cams, TrackerConfig(dof="body"), truth[0, :3])
+    assert isinstance(tracker, StagedTracker)
+    return tracker
+
+
+def _degrees(pose, truth, names):
+    return [abs(math.degrees(float((pose - truth)[0, DOF_INDEX[n]]))) for n in names]
+
+
+def test_arm_and_ankle_dofs_recover_a_perturbation(scene):
+    _, truth, masks = scene
+    start = truth.clone()
+    for name, deg in (("l_shoulder_flex", 12), ("r_shoulder_flex", -10), ("l_shoulder_abd", 8),
+                      ("r_elbow_flex", -15), ("l_elbow_flex", 12), ("r_ankle_flex", 10)):
+        start[0, DOF_INDEX[name]] += math.radians(deg)
+    fitted, _ = _staged(scene).fit(start, masks)
+    assert max(_degrees(fitted, truth, ARMS + ("r_ankle_flex",))) < 3.0
+    assert max(_degrees(fitted, truth, LEGS)) < 1.5
+    assert float((fitted - truth)[0, :3].norm()) < 0.01
+    assert max(_degrees(start, truth, ARMS)) > 14                       # the start was really off
+
+
+def test_arm_stage_leaves_the_legs_unchanged(scene):
+    """Arms already right, legs perturbed: the arm stage alone changes no trunk or leg DOF
+    and keeps the arms; with the trunk stage before it the legs are recovered."""
+    _, truth, masks = scene
+    start = truth.clone()
+    for name, deg in (("r_knee_flex", 8), ("l_hip_flex", -6)):
+        start[0, DOF_INDEX[name]] += math.radians(deg)
+    staged = _staged(scene)
+    fitted, _ = staged.fit(start, masks)
+    assert max(_degrees(fitted, truth, LEGS)) < 1.0
+    assert max(_degrees(fitted, truth, ARMS)) < 1.0
+    assert max(_degrees(start, truth, LEGS)) > 7
+    trunk, ends = staged.blocks
+    staged.blocks = [ends]                                              # the arm stage alone
+    arms_only, _ = staged.fit(start, masks)
+    kept = [i for i in range(start.shape[1]) if i not in set(staged.dofs[ends[0]].tolist())]
+    assert torch.equal(arms_only[0, kept], start[0, kept])
+    assert max(_degrees(arms_only, truth, ARMS)) < 1.0
