@@ -8,8 +8,7 @@ import torch
 
 from torchtrack.body.model import DOF_INDEX, PART_NAMES, BodyModel
 from torchtrack.render import render_silhouettes
-from torchtrack.stages import StagedTracker, make_tracker
-from torchtrack.tracker import TrackerConfig
+from torchtrack.tracker import Tracker, TrackerConfig
 
 ARMS = ("l_shoulder_flex", "r_shoulder_flex", "l_shoulder_abd", "r_shoulder_abd", "l_elbow_flex", "r_elbow_flex")
 LEGS = ("l_hip_flex", "r_hip_flex", "l_knee_flex", "r_knee_flex", "l_hip_abd", "r_hip_abd")
@@ -32,10 +31,10 @@ def scene(make_cameras):
     return cams, truth.float(), masks
 
 
-def _staged(scene) -> StagedTracker:
+def _staged(scene) -> Tracker:
     cams, truth, _ = scene
-    tracker = make_tracker(BodyModel(dtype=torch.float32), cams, TrackerConfig(dof="body"), truth[0, :3])
-    assert isinstance(tracker, StagedTracker)
+    tracker = Tracker(BodyModel(dtype=torch.float32), cams, TrackerConfig(dof="body"), truth[0, :3])
+    assert len(tracker.blocks) == 2
     return tracker
 
 

@@ -32,7 +32,6 @@ from .checks import InputError
 from .data.sequence import Sequence
 from .init import from_groundtruth
 from .render import silhouette_error_at
-from .stages import make_tracker
 from .tracker import Tracker, TrackerConfig
 
 log = logging.getLogger(__name__)
@@ -78,8 +77,8 @@ class Bench:
 
     def tracker(self, views: int, iterations: int, hypotheses: int = 1) -> Tracker:
         cams = self.seq.cameras.select(list(VIEW_ORDER[:views]))
-        return make_tracker(self.model, cams, TrackerConfig(iterations=iterations, hypotheses=hypotheses, dof=self.dof),
-                            self.start[0, :3].cpu())
+        return Tracker(self.model, cams, TrackerConfig(iterations=iterations, hypotheses=hypotheses, dof=self.dof),
+                       self.start[0, :3].cpu())
 
     def fit_row(self, views: int, iterations: int, K: int) -> dict:
         """Batched fit of K hypotheses per frame against fitting each alone."""

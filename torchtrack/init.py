@@ -27,7 +27,6 @@ from .camera import Cameras
 from .checks import InputError
 from .render import silhouette_error_at
 from .shapefit import fit_shape, select_frames
-from .stages import make_tracker
 from .tracker import Tracker, TrackerConfig
 
 log = logging.getLogger(__name__)
@@ -161,7 +160,7 @@ def standing_start(model: BodyModel, cams: Cameras, masks: torch.Tensor, config:
     n = len(best)
     best = best.repeat(len(LEAN), 1)
     best[:, DOF_INDEX["ry"]] = torch.tensor(LEAN, dtype=best.dtype, device=best.device).repeat_interleave(n)
-    tracker = make_tracker(model, cams, config, centre.to(model.dtype))
+    tracker = Tracker(model, cams, config, centre.to(model.dtype))
     fitted, _ = tracker.fit(best, masks)
     es = tracker.score(fitted, masks)
     i = int(torch.argmin(es))
@@ -212,7 +211,7 @@ def facing(a: Initialization, b: Initialization, cams: Cameras, frame_masks, num
     count = min(frames, num_frames)
     totals = []
     for start in (a, b):
-        tracker = make_tracker(start.model, cams, config, start.pose[0, :3].detach().cpu())
+        tracker = Tracker(start.model, cams, config, start.pose[0, :3].detach().cpu())
         p, total = start.pose, 0.0
         for i in range(count):
             m = frame_masks(i).to(start.model.device)
@@ -262,7 +261,7 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
     model = BodyModel(fit.shape, dtype=model.dtype, device=model.device)
     pose = fit.poses[:1]                                          # chosen[0] is frame 0
     log.info("body fitted to frames %s: %s", chosen, ", ".join(f"{k} x{v:.3f}" for k, v in fit.factors.items()))
-    tracker = make_tracker(model, cams, tracking, reference)
+    tracker = Tracker(model, cams, tracking, reference)
     first_pose = fit.poses.mean(0, keepdim=True)
     if len(cams) < 3:                     # two views: the fitted heading drifts, keep the searched one
         first_pose[:, DOF_INDEX["rz"]] = start.pose[:, DOF_INDEX["rz"]]

@@ -24,8 +24,7 @@ from .data.sequence import Sequence
 from .export import write_json_atomic, write_track
 from .metrics import evaluate
 from .pipeline import Progress, TrackLog, TrackState, initialize, track_frame
-from .stages import make_tracker
-from .tracker import TrackerConfig
+from .tracker import Tracker, TrackerConfig
 
 log = logging.getLogger(__name__)
 
@@ -94,7 +93,7 @@ def _lockstep(seqs, starts, inits, out_dirs, views, config, device, save_every, 
     """One batch: sequences of one rig and one body, frame by frame until each ends."""
     model = starts[0].model
     cams = seqs[0].cameras.select(views)
-    tracker = make_tracker(model, cams, config, rig_centre(cams).to(model.dtype))
+    tracker = Tracker(model, cams, config, rig_centre(cams).to(model.dtype))
     cams_full = cams.to(dtype=model.dtype, device=device)
     S = len(seqs)
     pose = torch.cat([s.pose for s in starts])                              # (S, 29)

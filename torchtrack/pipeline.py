@@ -20,7 +20,6 @@ from .export import Track, write_track
 from .init import Initialization, automatic, fit_body, from_groundtruth
 from .recovery import HealthMonitor, is_blank, recover
 from .render import silhouette_error_at
-from .stages import make_tracker
 from .tracker import Tracker, TrackerConfig
 
 log = logging.getLogger(__name__)
@@ -178,7 +177,7 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
     first = seq.masks(frames[0], views)
     start = initialize(seq, views, config, init, frames, first, dtype, device, fit_body_dimensions)
     model, pose = start.model, start.pose
-    tracker = make_tracker(model, cams, config, pose[0, :3].detach().cpu())
+    tracker = Tracker(model, cams, config, pose[0, :3].detach().cpu())
     cams_full = cams.to(dtype=dtype, device=device)
     states = [TrackState(torch.Generator().manual_seed(config.seed))]
     log_ = TrackLog(seq, views, model, frames[0], dict(asdict(config), init=init, device=device, views=list(views),

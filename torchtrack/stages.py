@@ -11,6 +11,7 @@ order, each a batched damped Gauss-Newton step with limit penalties on its own D
 its own parts' rows only: the trunk and legs first, then the head, arms and feet given
 them, their targets moved by what the trunk's step predicts for them (``J_trunk delta``, a
 block Gauss-Seidel step). The later stages' rows never reach the earlier stages' DOFs.
+``Tracker`` takes this step for any DOF set with stages (``Tracker.blocks``).
 
 Fitting the stages one after the other, each a whole coarse-to-fine fit, gave the same
 accuracy on dev_walk1 frames 0-59 (ankle 1.29 px, elbows 41 mm, wrists 54 mm) for twice the
@@ -18,53 +19,44 @@ Gauss-Newton steps (2.3x ``gait``'s fit time against 1.6x).
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 
-from .body.model import PART_NAMES, BodyModel, DofSet
-from .camera import Cameras
+from .body.model import PART_NAMES, DofSet
 from .solver import compute_delta, limit_penalty, normal_equations
-from .tracker import Tracker, TrackerConfig, _Level
+
+if TYPE_CHECKING:
+    from .tracker import Tracker, _Level
 
 
-class StagedTracker(Tracker):
-    """A ``Tracker`` of a staged DOF set: ``step`` solves the stages in turn on one
-    linearization; hypotheses, scoring and parts are the whole set's."""
-
-    def __init__(self, model: BodyModel, cams: Cameras, config: TrackerConfig, reference: torch.Tensor):
-        """As ``Tracker``; ``config.dof`` (resolved for the views) must name a staged set."""
-        super().__init__(model, cams, config, reference)
-        if not self.dofset.stages:
-            raise ValueError(f"DOF set {self.dofset.name!r} has no stages")
-        dev = model.device
-        #: per stage: its columns among ``self.dofs`` (D_s,) and which parts' rows it uses (P,) bool
-        self.blocks = [(torch.tensor([self.dofset.dofs.index(d) for d in stage.dofs], device=dev),
-                        torch.isin(torch.arange(len(PART_NAMES), device=dev), torch.tensor(stage.part_indices, device=dev)))
-                       for stage in self.dofset.stages]
-
-    def step(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level) -> tuple[torch.Tensor, torch.Tensor]:
-        """One staged Gauss-Newton iteration at one level (module docstring). pose: (B, 29);
-        masks: (V, h, w) or (S, V, h, w) -> new pose (B, 29), edgels used per hypothesis and view (B, V)."""
-        lin = self.linearize(pose, masks, level)
-        part = level.samples.part.to(pose.device)
-        part = part.repeat(lin.rows.shape[1] // len(part))                     # (M,) the part of each row
-        theta = pose[:, self.dofs]
-        lo, hi = self.model.lower[self.dofs], self.model.upper[self.dofs]
-        delta = torch.zeros_like(theta)
-        target = lin.target
-        for cols, in_stage in self.blocks:
-            J = lin.rows[..., cols]                                             # (B, M, D_s)
-            H, g = normal_equations(J, target, lin.weight * in_stage[part].to(lin.weight.dtype))
-            mu, gp = limit_penalty(theta[:, cols], lo[cols], hi[cols], H, self.config.limit_stiffness)
-            d = compute_delta(H + torch.diag_embed(mu), g + gp, self.config.damping)
-            delta[:, cols] = d
-            target = target - (J @ d[..., None])[..., 0]                        # what is left for later stages
-        pose = pose.clone()
-        pose[:, self.dofs] = theta + delta
-        return pose, lin.used
+def stage_blocks(dofset: DofSet, device) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Per stage of ``dofset`` (none for an unstaged set): its columns among the set's DOFs
+    (D_s,) and which parts' rows it solves from, (P,) bool over ``PART_NAMES``."""
+    parts = torch.arange(len(PART_NAMES), device=device)
+    return [(torch.tensor([dofset.dofs.index(d) for d in stage.dofs], device=device),
+             torch.isin(parts, torch.tensor(stage.part_indices, device=device))) for stage in dofset.stages]
 
 
-def make_tracker(model: BodyModel, cams: Cameras, config: TrackerConfig, reference: torch.Tensor) -> Tracker:
-    """The tracker for ``config.dof`` with these cameras: a ``StagedTracker`` for a staged set,
-    else a plain ``Tracker``."""
-    staged = DofSet.named(config.resolved(len(cams)).dof).stages
-    return (StagedTracker if staged else Tracker)(model, cams, config, reference)
+def staged_step(tracker: "Tracker", pose: torch.Tensor, masks: torch.Tensor,
+                level: "_Level") -> tuple[torch.Tensor, torch.Tensor]:
+    """One staged Gauss-Newton iteration at one level (module docstring) over
+    ``tracker.blocks``. pose: (B, 29);  masks: (V, h, w) or (S, V, h, w) -> new pose (B, 29),
+    edgels used per hypothesis and view (B, V)."""
+    lin = tracker.linearize(pose, masks, level)
+    part = level.samples.part.to(pose.device)
+    part = part.repeat(lin.rows.shape[1] // len(part))                         # (M,) the part of each row
+    theta = pose[:, tracker.dofs]
+    lo, hi = tracker.model.lower[tracker.dofs], tracker.model.upper[tracker.dofs]
+    delta = torch.zeros_like(theta)
+    target = lin.target
+    for cols, in_stage in tracker.blocks:
+        J = lin.rows[..., cols]                                                 # (B, M, D_s)
+        H, g = normal_equations(J, target, lin.weight * in_stage[part].to(lin.weight.dtype))
+        mu, gp = limit_penalty(theta[:, cols], lo[cols], hi[cols], H, tracker.config.limit_stiffness)
+        d = compute_delta(H + torch.diag_embed(mu), g + gp, tracker.config.damping)
+        delta[:, cols] = d
+        target = target - (J @ d[..., None])[..., 0]                            # what is left for later stages
+    pose = pose.clone()
+    pose[:, tracker.dofs] = theta + delta
+    return pose, lin.used

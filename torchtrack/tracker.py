@@ -20,6 +20,7 @@ from .edges import ambiguity_weights, sample_chunks, search_edges
 from .pyramid import mask_pyramid
 from .render import silhouette_error_at
 from .solver import compute_delta, limit_penalty, normal_equations
+from .stages import stage_blocks, staged_step
 
 
 _LEFT_LEG = [i for i, n in enumerate(DOF_NAMES) if n.startswith("l_") and n[2:].split("_")[0] in LEG_JOINTS]
@@ -120,6 +121,7 @@ class Tracker:
         self.dofset = DofSet.named(self.config.dof)
         self.dofs = torch.tensor(self.dofset.indices, device=model.device)
         self.parts = self.dofset.part_indices
+        self.blocks = stage_blocks(self.dofset, model.device)   # a staged set's stages (torchtrack.stages)
         self.pixels_per_metre = self.cams.pixels_per_metre(reference)
         # the predicted edges of every part, for the ambiguity test (the same at every level)
         self.edges = ContourTemplate.polylines(model, self.parts).to(model.device, model.dtype)
@@ -180,6 +182,8 @@ class Tracker:
     def step(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level) -> tuple[torch.Tensor, torch.Tensor]:
         """One Gauss-Newton iteration at one level. pose: (B, 29);  masks: (V, h, w) or (S, V, h, w)
         -> new pose (B, 29) and the number of edgels used per hypothesis and view (B, V)."""
+        if self.blocks:
+            return staged_step(self, pose, masks, level)
         lin = self.linearize(pose, masks, level)
         H, g = normal_equations(lin.rows, lin.target, lin.weight)
         theta = pose[:, self.dofs]
