@@ -13,6 +13,12 @@ are checked equal to the loop's (the reference path) within ``TOLERANCE``.
 - select: choosing the best of K fitted hypotheses by coarse ranking with only the best
   ``FEW`` at full size (``Tracker.best(few=FEW)``) against full-size E_S of all K.
 
+DOF set: ``gait`` unless asked (``--dof``), the legs' model that earlier tables timed. The
+whole body's (``body``) batched and looped poses can differ by up to ~3e-2 rad: a random
+hypothesis clamped onto a joint limit (an ankle at 0.7 rad, a straight elbow) or along a
+direction the silhouettes barely see (shoulder rotation of a straight arm) takes another path
+on float32 rounding, so its check fails there although nothing is coupled across the batch.
+
 Data: SEQ if given (the model sized and posed from its ground truth, the paper's protocol),
 else a synthetic 4-view walk written to a temporary folder. The predictions of each frame
 are the poses tracked with one hypothesis, so every configuration fits the same problems.
@@ -54,7 +60,7 @@ def _timed(fn):
 class Bench:
     """The shared setup: sequence, sized model, masks and predictions of ``frames`` frames."""
 
-    def __init__(self, seq: Sequence, frames: int, device: str = "cpu", dof: str = "auto"):
+    def __init__(self, seq: Sequence, frames: int, device: str = "cpu", dof: str = "gait"):
         if seq.groundtruth is None:
             raise InputError(f"{seq.path}: bench needs a groundtruth.json (the model is sized from frame 0)")
         missing = [v for v in VIEW_ORDER if v not in seq.views]
@@ -155,9 +161,9 @@ class Bench:
 
 
 def run_bench(seq_path: str | Path | None = None, frames: int = 8, quick: bool = False, device: str = "cpu",
-              full: bool = False, dof: str = "auto") -> dict:
+              full: bool = False, dof: str = "gait") -> dict:
     """All the rows (see the module docstring) as a JSON-ready dict, the fit of DOF set ``dof``
-    (``auto``: the default of each view count). By default hypotheses
+    (``auto``: the tracking default of each view count). By default hypotheses
     >= ``LARGE`` are timed at 4 views x 3 iterations only (one 1024-hypothesis fit takes
     tens of seconds on a CPU core); ``full``: at every views x iterations cell."""
     grid = dict(views=VIEWS, iterations=ITERATIONS, hypotheses=HYPOTHESES, sequences=SEQUENCES)

@@ -259,8 +259,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                       "too (default: at 4 views x 3 iterations; ~10 min on 2 cores)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
-    p.add_argument("--dof", default="auto", choices=("auto",) + DOF_SETS,
-                   help="DOF set timed (default auto: the default for each view count)")
+    p.add_argument("--dof", default="gait", choices=("auto",) + DOF_SETS,
+                   help="DOF set timed (default gait; auto: the tracking default for each view count)")
     p.set_defaults(func=cmd_bench)
     p = add("experiment", help="batched evaluation over every sequence under a folder (the paper's tables)")
     p.add_argument("name", help="table1: views x ambiguity x scales (+ iterations, 7-DOF rows); track: every "
