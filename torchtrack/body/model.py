@@ -126,7 +126,7 @@ def default_dof_set(views: int) -> str:
     whole body, staged; against ``gait_rot``, which it extends, the ankles and E_S improved on
     both dev sequences, see the README), ``gait`` with two, where the hip rotation is
     unconstrained and the legs swapped (dev_walk1, 2 views: 3.1 -> 16.1 px with ``gait_rot``,
-    44 swapped frames)."""
+    44 swapped frames; 14.1 px, 67 frames with ``body``)."""
     return "body" if views >= 3 else "gait"
 
 
