@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from torchtrack.body.model import DOF_INDEX, PART_NAMES, BodyModel
+from torchtrack.body.model import DOF_INDEX, PART_NAMES, BodyModel, DofSet
 from torchtrack.render import render_silhouettes
 from torchtrack.tracker import Tracker, TrackerConfig
 
@@ -73,3 +73,14 @@ def test_arm_stage_leaves_the_legs_unchanged(scene):
     kept = [i for i in range(start.shape[1]) if i not in set(staged.dofs[ends[0]].tolist())]
     assert torch.equal(arms_only[0, kept], start[0, kept])
     assert max(_degrees(arms_only, truth, ARMS)) < 1.0
+
+
+def test_body_stages_split_its_dofs_and_cover_every_part():
+    body = DofSet.named("body")
+    trunk, ends = body.stages
+    assert sorted(trunk.dofs + ends.dofs) == sorted(body.dofs) and not set(trunk.dofs) & set(ends.dofs)
+    assert set(trunk.parts) | set(ends.parts) == set(PART_NAMES) == set(body.parts)
+    root = {"tx", "ty", "tz", "rz", "ry", "rx"}
+    assert not [d for d in ends.dofs if d in root or "hip" in d or "knee" in d]
+    assert {"rz", "ry", "rx", "l_hip_rot", "r_knee_flex"} <= set(trunk.dofs)
+    assert {"l_shoulder_rot", "r_elbow_flex", "l_ankle_flex", "neck_flex"} <= set(ends.dofs)
