@@ -71,7 +71,8 @@ class ContourTemplate:
         """The predicted edges as polylines (for distances to them): a contour generator is
         one segment (a straight line in 3D), the head's contour ``arc_segments``, an end's rim
         (a hand's or a foot's visible half ellipse, a few cm across) ``rim_segments``: 4 keep
-        within 0.08 of its radius, ~1 px at full size, at a third of the ambiguity test's cost of 12."""
+        within 0.08 of its radius, under 1 px at full size (with 12 the whole body's ambiguity
+        test took 6.6 instead of 5.4 ms per frame)."""
         count = lambda kind, length: 1 if kind in (GEN0, GEN1) else rim_segments if kind in (RIM0, RIM1) else arc_segments
         return ContourTemplate._make(model, parts, count, polyline=True)
 
