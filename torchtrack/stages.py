@@ -2,9 +2,9 @@
 
 Tracking the arms and feet in one Gauss-Newton system with the legs lets their edgels pull
 the legs: an arm swinging in front of the torso in a side view, or a foot's shadow, moves the
-whole chain through the root and the hips (the 24 DOFs of ``body`` fitted jointly tracked
-dev_walk1's ankles at 2.9 px over frames 0-59 against 1.3 px staged; ``--dof full`` 5.2 px
-over the whole walk). Here every iteration linearizes the whole body once (``Tracker.linearize``:
+whole chain through the root and the hips (the 26 DOFs of ``body`` fitted jointly tracked
+dev_walk1's ankles at 4.9 px against 1.5 px staged, 3.7 px with the later stages' rows
+weighted 0.3; ``--dof full`` 5.2 px). Here every iteration linearizes the whole body once (``Tracker.linearize``:
 contours, edge search and ambiguity weights of all parts, so the trunk's edgels next to an
 arm and an arm's next to the trunk are down-weighted, §4.4) and then solves the stages in
 order, each a batched damped Gauss-Newton step with limit penalties on its own DOFs from
@@ -15,7 +15,7 @@ block Gauss-Seidel step). The later stages' rows never reach the earlier stages'
 
 Fitting the stages one after the other, each a whole coarse-to-fine fit, gave the same
 accuracy on dev_walk1 frames 0-59 (ankle 1.29 px, elbows 41 mm, wrists 54 mm) for twice the
-Gauss-Newton steps (2.3x ``gait``'s fit time against 1.6x).
+Gauss-Newton steps (2.3x ``gait``'s fit time against 1.6-1.7x).
 """
 from __future__ import annotations
 
