@@ -13,6 +13,12 @@ are checked equal to the loop's (the reference path) within ``TOLERANCE``.
 - select: choosing the best of K fitted hypotheses by coarse ranking with only the best
   ``FEW`` at full size (``Tracker.best(few=FEW)``) against full-size E_S of all K.
 
+DOF set: ``gait`` unless asked (``--dof``), the legs' model that earlier tables timed. The
+whole body's (``body``) batched and looped poses can differ by up to ~3e-2 rad: a random
+hypothesis clamped onto a joint limit (an ankle at 0.7 rad, a straight elbow) or along a
+direction the silhouettes barely see (shoulder rotation of a straight arm) takes another path
+on float32 rounding, so its check fails there although nothing is coupled across the batch.
+
 Data: SEQ if given (the model sized and posed from its ground truth, the paper's protocol),
 else a synthetic 4-view walk written to a temporary folder. The predictions of each frame
 are the poses tracked with one hypothesis, so every configuration fits the same problems.
@@ -54,7 +60,7 @@ def _timed(fn):
 class Bench:
     """The shared setup: sequence, sized model, masks and predictions of ``frames`` frames."""
 
-    def __init__(self, seq: Sequence, frames: int, device: str = "cpu"):
+    def __init__(self, seq: Sequence, frames: int, device: str = "cpu", dof: str = "gait"):
         if seq.groundtruth is None:
             raise InputError(f"{seq.path}: bench needs a groundtruth.json (the model is sized from frame 0)")
         missing = [v for v in VIEW_ORDER if v not in seq.views]
@@ -62,7 +68,7 @@ class Bench:
             raise InputError(f"{seq.path}: bench needs views {', '.join(VIEW_ORDER)} (lacks {', '.join(missing)})")
         if seq.num_frames < frames:
             raise InputError(f"{seq.path}: has {seq.num_frames} frames, --frames asks for {frames}")
-        self.seq, self.frames, self.device = seq, frames, device
+        self.seq, self.frames, self.device, self.dof = seq, frames, device, dof
         start = from_groundtruth(seq.groundtruth[0], device=device)
         self.model, self.start = start.model, start.pose
         self.masks = torch.stack(list(seq.stream(range(frames), list(VIEW_ORDER)))).to(device)  # (F, 4, H, W)
@@ -77,7 +83,7 @@ class Bench:
 
     def tracker(self, views: int, iterations: int, hypotheses: int = 1) -> Tracker:
         cams = self.seq.cameras.select(list(VIEW_ORDER[:views]))
-        return Tracker(self.model, cams, TrackerConfig(iterations=iterations, hypotheses=hypotheses),
+        return Tracker(self.model, cams, TrackerConfig(iterations=iterations, hypotheses=hypotheses, dof=self.dof),
                        self.start[0, :3].cpu())
 
     def fit_row(self, views: int, iterations: int, K: int) -> dict:
@@ -155,8 +161,9 @@ class Bench:
 
 
 def run_bench(seq_path: str | Path | None = None, frames: int = 8, quick: bool = False, device: str = "cpu",
-              full: bool = False) -> dict:
-    """All the rows (see the module docstring) as a JSON-ready dict. By default hypotheses
+              full: bool = False, dof: str = "gait") -> dict:
+    """All the rows (see the module docstring) as a JSON-ready dict, the fit of DOF set ``dof``
+    (``auto``: the tracking default of each view count). By default hypotheses
     >= ``LARGE`` are timed at 4 views x 3 iterations only (one 1024-hypothesis fit takes
     tens of seconds on a CPU core); ``full``: at every views x iterations cell."""
     grid = dict(views=VIEWS, iterations=ITERATIONS, hypotheses=HYPOTHESES, sequences=SEQUENCES)
@@ -168,8 +175,8 @@ def run_bench(seq_path: str | Path | None = None, frames: int = 8, quick: bool =
             log.info("bench: synthesizing a %d-frame 4-view walk", frames)
             seq_path = synthesize(Path(tmp) / "walk", frames=frames, views=list(VIEW_ORDER))
         seq = Sequence.open(seq_path)
-        bench = Bench(seq, frames, device)
-    result = dict(sequence=str(seq_path), frames=frames, device=device, torch=torch.__version__,
+        bench = Bench(seq, frames, device, dof)
+    result = dict(sequence=str(seq_path), frames=frames, device=device, dof=dof, torch=torch.__version__,
                   threads=torch.get_num_threads(), machine=platform.machine(), processor=platform.processor(),
                   tolerance=TOLERANCE, fit=[], sequences=[], init=[], select=[])
     for v in grid["views"]:

@@ -24,6 +24,7 @@ from .pyramid import mask_pyramid
 from .render import silhouette_error_at
 from .shadows import floor_facing
 from .solver import compute_delta, limit_penalty, normal_equations
+from .stages import stage_blocks, staged_step
 
 
 _LEFT_LEG = [i for i, n in enumerate(DOF_NAMES) if n.startswith("l_") and n[2:].split("_")[0] in LEG_JOINTS]
@@ -182,6 +183,7 @@ class Tracker:
         self.dofs = torch.tensor(self.dofset.indices, device=model.device)
         self.parts = self.dofset.part_indices
         self.limits = self.model.lower[self.dofs], self.model.upper[self.dofs]   # (D,) each
+        self.blocks = stage_blocks(self.dofset, model.device)   # a staged set's stages (torchtrack.stages)
         self.pixels_per_metre = self.cams.pixels_per_metre(reference)
         # the predicted edges of every part, for the ambiguity test (the same at every level)
         self.edges = ContourTemplate.polylines(model, self.parts).to(model.device, model.dtype)
@@ -271,6 +273,8 @@ class Tracker:
         """One Gauss-Newton iteration at one level. pose: (B, 29);  masks: (V, h, w) or (S, V, h, w)
         (crops at ``origin``: see ``linearize``) -> new pose (B, 29) and the number of edgels
         used per hypothesis and view (B, V)."""
+        if self.blocks:
+            return staged_step(self, pose, masks, level, origin)
         lin = self.linearize(pose, masks, level, origin)
         H, g = normal_equations(lin.rows, lin.target, lin.weight)
         theta = pose[:, self.dofs]
