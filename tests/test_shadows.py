@@ -90,3 +90,26 @@ def test_shadows_are_dropped_by_default_from_three_views_on():
     assert cfg.resolved(2).shadows is False and cfg.resolved(3).shadows is True
     assert TrackerConfig(shadows=False).resolved(4).shadows is False
     assert TrackerConfig(shadows=True).resolved(2).shadows is True
+
+
+def test_the_body_fit_drops_the_shadows_with_two_views_too(tmp_path, monkeypatch):
+    """track_sequence resolves the config for tracking (two views: shadows kept) but hands the
+    body fit the config as asked, so that it still drops them; --keep-soles reaches it."""
+    from torchtrack import pipeline
+    from torchtrack.data.sequence import Sequence
+    from torchtrack.data.synth import synthesize
+    from torchtrack.init import from_groundtruth
+    seq = Sequence.open(synthesize(tmp_path / "s", frames=2, views=["vr03", "vr13"], noise=0.0, seed=1))
+    seen = []
+    monkeypatch.setattr(pipeline, "automatic", lambda cams, first, config, dtype, device, **kw:
+                        from_groundtruth(seq.groundtruth[0], dtype, device))
+
+    def fit_body(start, cams, frame_masks, n, config):
+        seen.append(config.shadows)
+        return start
+    monkeypatch.setattr(pipeline, "fit_body", fit_body)
+    for asked in (None, False):
+        track = pipeline.track_sequence(seq, ["vr03", "vr13"], TrackerConfig(shadows=asked), init="auto",
+                                        frames=range(1))
+        assert track.config["shadows"] is False                 # tracking with two views keeps them
+    assert seen == [None, False]                                # fit_body: None -> dropped, False -> kept

@@ -244,7 +244,8 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
     45 deg steps of the search (a fast synthetic walk: 45 -> 0 deg, 5.1 -> 0.7 px) where three
     views or more constrain it; with two it drifted by 29 deg (dev_cmu131: 15.8 -> 30.7 px), so
     there the searched heading is kept. The lower legs' floor-facing edges are dropped here
-    whatever the views (``torchtrack.shadows``) unless ``config.shadows`` is False."""
+    whatever the views (``torchtrack.shadows``) unless ``config.shadows`` is False: pass the
+    config as asked for, not ``resolved`` (which turns None into False for two views)."""
     tracking = config
     config = replace(config, dof=FIT_DOF, hypotheses=1, shadows=config.shadows is not False)
     model, pose = start.model, start.pose

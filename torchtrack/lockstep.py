@@ -71,12 +71,12 @@ def track_together(paths: list[str], out_dirs: list[str], config: TrackerConfig 
     if todo:
         seqs = {i: Sequence.open(paths[i]) for i in todo}
         views = seqs[todo[0]].default_views()
-        config = config.resolved(len(views))
+        asked, config = config, config.resolved(len(views))  # initialize resolves for itself
         dtype = torch.float32
         starts, inits = {}, {}
         for i in todo:
             inits[i] = "groundtruth" if seqs[i].groundtruth is not None else "auto"
-            starts[i] = initialize(seqs[i], views, config, inits[i], range(seqs[i].num_frames),
+            starts[i] = initialize(seqs[i], views, asked, inits[i], range(seqs[i].num_frames),
                                    seqs[i].masks(0, views), dtype, device)
         groups: list[list[int]] = []
         for i in todo:

@@ -171,11 +171,11 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
     every ``save_every`` frames and on any exit (Ctrl-C included), ``track.bvh`` at the end.
     ``fit_body_dimensions``: see ``initialize``."""
     frames = frames if frames is not None else range(seq.num_frames)
-    config = config.resolved(len(views))
+    asked, config = config, config.resolved(len(views))      # initialize resolves for itself
     dtype = torch.float32
     cams = seq.cameras.select(views)
     first = seq.masks(frames[0], views)
-    start = initialize(seq, views, config, init, frames, first, dtype, device, fit_body_dimensions)
+    start = initialize(seq, views, asked, init, frames, first, dtype, device, fit_body_dimensions)
     model, pose = start.model, start.pose
     tracker = Tracker(model, cams, config, pose[0, :3].detach().cpu())
     cams_full = cams.to(dtype=dtype, device=device)
