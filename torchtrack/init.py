@@ -207,17 +207,16 @@ def facing(a: Initialization, b: Initialization, cams: Cameras, frame_masks, num
     """Of two initializations facing opposite ways, the one that tracks the first ``frames``
     frames with the lower mean E_S. From one frame a body facing backwards with its legs
     exchanged outlines much the same (a synthetic fast walk started at 195 deg and swapped
-    the legs in every frame); over a few frames the knees, which bend one way only, tell."""
+    the legs in every frame); over a few frames the knees, which bend one way only, tell.
+    Both are tracked in one batch with ``a``'s body model, which ``b`` must share."""
     count = min(frames, num_frames)
-    totals = []
-    for start in (a, b):
-        tracker = Tracker(start.model, cams, config, start.pose[0, :3].detach().cpu())
-        p, total = start.pose, 0.0
-        for i in range(count):
-            m = frame_masks(i).to(start.model.device)
-            p, _ = tracker.fit(p, m)
-            total += float(tracker.score(p, m)[0])
-        totals.append(total / count)
+    tracker = Tracker(a.model, cams, config, a.pose[0, :3].detach().cpu())
+    p, total = torch.cat([a.pose, b.pose]), 0.0                  # both tracked in one batch
+    for i in range(count):
+        m = frame_masks(i).to(a.model.device)
+        p, _ = tracker.fit(p, m)
+        total = total + tracker.score(p, m)
+    totals = (total / count).tolist()
     log.debug("heading: mean E_S %.1f%% facing %.0f deg, %.1f%% facing %.0f deg", 100 * totals[0],
               np.degrees(float(a.pose[0, DOF_INDEX["rz"]])), 100 * totals[1], np.degrees(float(b.pose[0, DOF_INDEX["rz"]])))
     return a if totals[0] <= totals[1] else b

@@ -105,14 +105,14 @@ def fit_shape(base: dict, cams: Cameras, masks: list[torch.Tensor], poses: torch
     sigma = prior_sigma(indices)
     poses = poses.to(dtype=dtype, device=device).clone()
     for li, factor in enumerate(config.levels()):
-        pyr = [mask_pyramid(m.to(device), [factor])[0].to(dtype) for m in masks]
+        pyr = torch.stack([mask_pyramid(m.to(device), [factor])[0].to(dtype) for m in masks])   # (K, V, h, w)
         for _ in range(iterations):
             model = BodyModel(apply_shape(base, s, indices), dtype=dtype, device=device)
             tracker = Tracker(model, cams, config, reference)
             level, dofs = tracker.levels[li], tracker.dofs
             D, S = len(dofs), len(indices)
-            lins = [tracker.linearize(poses[k:k + 1], pyr[k], level) for k in range(K)]
-            normals = torch.cat([lin.contours.normals for lin in lins])
+            lin = tracker.linearize(poses, pyr, level)                   # the K frames as K sequences
+            normals = lin.contours.normals
             # the small (S + K D) system is assembled and solved on the CPU in float64
             Js, Jz = (x.double().cpu() for x in _shape_rows(base, s, indices, model, poses, level, normals))
             below, Rz = (x.double().cpu() for x in _floor_rows(model, poses, dofs))
@@ -124,8 +124,8 @@ def fit_shape(base: dict, cams: Cameras, masks: list[torch.Tensor], poses: torch
             g[:S] = -PRIOR_WEIGHT * s / sigma ** 2
             lo, hi = model.lower[dofs].double().cpu(), model.upper[dofs].double().cpu()
             theta = poses[:, dofs].double().cpu()
-            for k, lin in enumerate(lins):
-                R, t, w = (x[0].double().cpu() for x in (lin.rows, lin.target, lin.weight))
+            for k in range(K):
+                R, t, w = (x[k].double().cpu() for x in (lin.rows, lin.target, lin.weight))
                 w = w * (1 - (t / ROBUST_PX) ** 2).clamp(min=0) ** 2
                 Jw, Jsw = R * w[:, None], Js[k] * w[:, None]
                 b = slice(S + k * D, S + (k + 1) * D)
