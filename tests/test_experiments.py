@@ -22,6 +22,15 @@ def test_find_sequences_native_and_mobo(data_root):
     assert [p.relative_to(data_root).as_posix() for p in found] == ["a", "b/moboBgSub/synth01/slowWalk"]
 
 
+def test_find_sequences_follows_links_once(data_root, tmp_path):
+    """A data root of symbolic links to recordings elsewhere finds them; a link back up the
+    tree neither loops nor finds a sequence twice."""
+    (tmp_path / "subject1").symlink_to(data_root / "a", target_is_directory=True)
+    (tmp_path / "up").symlink_to(tmp_path, target_is_directory=True)
+    found = experiments.find_sequences(tmp_path)
+    assert [p.relative_to(tmp_path).as_posix() for p in found] == ["subject1"]
+
+
 def test_experiment_runs_every_sequence_resumes_and_tables(data_root, tmp_path, monkeypatch):
     tiny = lambda: [experiments.Run("v2", ("vr03", "vr13"), TrackerConfig(iterations=1)),
                     experiments.Run("v2-noamb", ("vr03", "vr13"), TrackerConfig(iterations=1, ambiguity=False))]

@@ -58,9 +58,16 @@ EXPERIMENTS = {"table1": _table1}
 
 
 def find_sequences(root: Path) -> list[Path]:
-    """Native sequence folders (with masks/) and MoBo condition folders (with <view>_7/)."""
-    found = []
-    for dirpath, dirnames, _ in os.walk(root):
+    """Native sequence folders (with masks/) and MoBo condition folders (with <view>_7/).
+    Symbolic links to folders are followed (a data root of links to recordings elsewhere),
+    each real folder visited once, so a link back up the tree does not loop."""
+    found, seen = [], set()
+    for dirpath, dirnames, _ in os.walk(root, followlinks=True):
+        real = os.path.realpath(dirpath)
+        if real in seen:
+            dirnames[:] = []
+            continue
+        seen.add(real)
         d = Path(dirpath)
         if "masks" in dirnames or any(n.endswith("_7") for n in dirnames):
             found.append(d)
