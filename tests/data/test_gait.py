@@ -69,3 +69,21 @@ def test_speed_and_cadence_override_and_errors():
     assert a.dtype == torch.float32 and torch.isfinite(a).all() and torch.isfinite(b).all()
     with pytest.raises(ValueError, match="preset"):
         gait_poses(10, preset="jog")
+
+
+def test_crouch_gait_keeps_the_knees_bent_the_feet_on_the_floor_and_leans():
+    """The crouch preset: knees never straighter than ~30 deg, the pelvis lower than a normal
+    walk's (the feet still touch the floor), the trunk leaning forwards, thighs' swing kept."""
+    model = BodyModel(dtype=torch.float64)
+    crouch = gait_poses(90, preset="crouch", model=model, dtype=torch.float64)
+    normal = gait_poses(90, preset="slow", model=model, dtype=torch.float64)
+    assert torch.equal(model.clamp_to_limits(crouch)[:, 6:], crouch[:, 6:])   # inside the joint limits
+    knee = crouch[:, DOF_INDEX["l_knee_flex"]]
+    assert float(knee.min()) > math.radians(28) > float(normal[:, DOF_INDEX["l_knee_flex"]].min())
+    tz = lambda p: p[:, DOF_INDEX["tz"]]
+    assert float(tz(crouch).max()) < float(tz(normal).min()) and float(tz(normal).mean() - tz(crouch).mean()) > 0.03
+    assert foot_heights(model, crouch).min(-1).values.abs().max() < 1e-9
+    assert float(crouch[0, DOF_INDEX["ry"]]) > math.radians(10)
+    swing = lambda p: float(np.ptp(p[:, DOF_INDEX["l_hip_flex"]].numpy()))
+    assert abs(swing(crouch) - swing(gait_poses(90, preset=None, speed=0.9, cadence=100.0, model=model,
+                                                 dtype=torch.float64))) < 1e-9

@@ -52,9 +52,11 @@ REFERENCE_SPEED = 1.3   # m/s of the tabulated curves (free walking)
 
 @dataclass(frozen=True)
 class GaitParams:
-    """speed in m/s, cadence in steps per minute (None: from the speed)."""
+    """speed in m/s, cadence in steps per minute (None: from the speed); crouch: degrees of
+    knee flexion added over the whole cycle (``crouch_offsets``)."""
     speed: float = 1.3
     cadence: float | None = None
+    crouch: float = 0.0
 
     @property
     def steps_per_minute(self) -> float:
@@ -71,7 +73,21 @@ PRESETS = {
     "slow": GaitParams(speed=1.0, cadence=96.0),
     "normal": GaitParams(speed=1.3, cadence=108.0),
     "fast": GaitParams(speed=1.5, cadence=118.0),
+    "crouch": GaitParams(speed=0.9, cadence=100.0, crouch=30.0),
 }
+
+
+def crouch_offsets(crouch: float) -> dict[str, float]:
+    """Degrees added to the normal curves by a crouch gait of ``crouch`` degrees of extra knee
+    flexion (the pathological gait of, e.g., cerebral palsy: knees bent 30-40 deg or more
+    through stance, hips flexed, ankles dorsiflexed, the trunk leaning forwards; Sutherland &
+    Davids, *Clin. Orthop.* 288, 1993; Rodda et al., *J Bone Joint Surg* 86-B, 2004). The
+    bent knee tilts the shank back, so the thigh tilts forwards by half of it and the ankle
+    dorsiflexes by half of it to keep the foot under the body; the trunk leans by 0.4 of it,
+    and the hips flex by as much again to keep the thighs where they were (``ry`` tilts the
+    whole body). Keys: knee_flex, hip_flex, ankle_flex, lean (the root's ``ry``)."""
+    lean = 0.4 * crouch
+    return {"knee_flex": crouch, "hip_flex": 0.5 * crouch + lean, "ankle_flex": 0.5 * crouch, "lean": lean}
 
 
 def _fourier(table) -> tuple[np.ndarray, np.ndarray, float]:
@@ -138,7 +154,8 @@ def gait_poses(frames: int, fps: float = 30.0, preset: str | None = "slow", spee
                dtype=torch.float32) -> torch.Tensor:
     """Full poses of a treadmill walk: (frames, 29) in ``DOF_NAMES`` order.
 
-    ``preset`` ('slow' ~1.0 m/s, 'normal' ~1.3, 'fast' ~1.5) gives speed and cadence; ``speed``
+    ``preset`` ('slow' ~1.0 m/s, 'normal' ~1.3, 'fast' ~1.5; 'crouch' 0.9 m/s with the knees
+    30 deg more bent, ``crouch_offsets``) gives speed, cadence and crouch; ``speed``
     and ``cadence`` override it. ``phase0`` is the left leg's gait phase at frame 0 (0 = left
     heel strike). The pelvis height is set per frame so that the lowest point of the feet of
     ``model`` (default: the default body) touches the floor z = 0; the subject faces +x."""
@@ -146,7 +163,8 @@ def gait_poses(frames: int, fps: float = 30.0, preset: str | None = "slow", spee
         raise ValueError(f"unknown gait preset {preset!r} (expected one of {', '.join(PRESETS)})")
     base = PRESETS[preset] if preset is not None else GaitParams()
     params = GaitParams(speed if speed is not None else base.speed,
-                        cadence if cadence is not None else (base.cadence if speed is None else None))
+                        cadence if cadence is not None else (base.cadence if speed is None else None), base.crouch)
+    crouch = crouch_offsets(params.crouch)
     if frames < 1 or fps <= 0:
         raise ValueError(f"frames must be >= 1 and fps > 0 (got {frames}, {fps})")
     model = model or BodyModel(dtype=torch.float64)
@@ -157,17 +175,17 @@ def gait_poses(frames: int, fps: float = 30.0, preset: str | None = "slow", spee
     for side, ph in (("l", phase_l), ("r", phase_l + 0.5)):
         a = gait_angles(ph, params.speed)
         arm = "r" if side == "l" else "l"
-        pose[:, DOF_INDEX[f"{side}_hip_flex"]] = np.radians(a["hip_flex"])
+        pose[:, DOF_INDEX[f"{side}_hip_flex"]] = np.radians(a["hip_flex"] + crouch["hip_flex"])
         pose[:, DOF_INDEX[f"{side}_hip_abd"]] = np.radians(a["hip_abd"])
-        pose[:, DOF_INDEX[f"{side}_knee_flex"]] = np.radians(a["knee_flex"])
-        pose[:, DOF_INDEX[f"{side}_ankle_flex"]] = np.radians(a["ankle_flex"])
+        pose[:, DOF_INDEX[f"{side}_knee_flex"]] = np.radians(a["knee_flex"] + crouch["knee_flex"])
+        pose[:, DOF_INDEX[f"{side}_ankle_flex"]] = np.radians(a["ankle_flex"] + crouch["ankle_flex"])
         pose[:, DOF_INDEX[f"{arm}_shoulder_flex"]] = np.radians(a["shoulder_flex"])
         pose[:, DOF_INDEX[f"{arm}_elbow_flex"]] = np.radians(a["elbow_flex"])
         pose[:, DOF_INDEX[f"{arm}_shoulder_abd"]] = deg(6.0)     # arms hang clear of the torso
     cyc = 2 * math.pi * phase_l
     pose[:, DOF_INDEX["ty"]] = 0.02 * np.cos(cyc - 2 * math.pi * 0.25)     # over the stance leg
     pose[:, DOF_INDEX["rz"]] = -deg(2.0) * np.cos(cyc)                      # leading hip forward
-    pose[:, DOF_INDEX["ry"]] = deg(2.0)                                     # slight forward lean
+    pose[:, DOF_INDEX["ry"]] = deg(2.0 + crouch["lean"])                    # slight forward lean
     pose[:, DOF_INDEX["neck_flex"]] = -deg(2.0)                             # head upright
     pose[:, DOF_INDEX["tz"]] = model.shape["pelvis_height"]
     p = torch.tensor(pose, dtype=torch.float64)
