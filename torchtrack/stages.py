@@ -10,7 +10,11 @@ arm and an arm's next to the trunk are down-weighted, §4.4) and then solves the
 order, each a batched damped Gauss-Newton step with limit penalties on its own DOFs from
 its own parts' rows only: the trunk and legs first, then the head, arms and feet given
 them, their targets moved by what the trunk's step predicts for them (``J_trunk delta``, a
-block Gauss-Seidel step). The later stages' rows never reach the earlier stages' DOFs.
+block Gauss-Seidel step). The later stages' rows never reach the earlier stages' DOFs. Each
+stage's system comes from one product over all the set's columns, its parts' rows weighted
+(``F_s = J^T W_s J``): its own block and, for the moved targets, the blocks against the
+earlier stages' columns (no column gathers of the rows: the solve 6.6-8.0 -> 4.1-4.7 ms per
+step at one hypothesis, 47-58 -> 45-51 ms at 16, dev_walk1 full size).
 ``Tracker`` takes this step for any DOF set with stages (``Tracker.blocks``).
 
 Fitting the stages one after the other, each a whole coarse-to-fine fit, gave the same
@@ -24,7 +28,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from .body.model import PART_NAMES, DofSet
-from .solver import compute_delta, limit_penalty, normal_equations
+from .solver import compute_delta, limit_penalty
 
 if TYPE_CHECKING:
     from .tracker import Tracker, _Level
@@ -49,14 +53,21 @@ def staged_step(tracker: "Tracker", pose: torch.Tensor, masks: torch.Tensor, lev
     theta = pose[:, tracker.dofs]
     lo, hi = tracker.limits
     delta = torch.zeros_like(theta)
-    target = lin.target
+    Jw = lin.rows * lin.weight[..., None]                                      # (B, M, D)
+    done = []                                                                  # (columns, step) of earlier stages
     for cols, in_stage in tracker.blocks:
-        J = lin.rows[..., cols]                                                 # (B, M, D_s)
-        H, g = normal_equations(J, target, lin.weight * in_stage[part].to(lin.weight.dtype))
+        # the stage's normal equations over all D columns from its parts' rows: H_s and, for the
+        # targets moved by the earlier stages' steps (t - J_r d_r), the cross blocks H_s[cols, cols_r]
+        Ws = Jw * in_stage[part].to(Jw.dtype)[:, None]
+        F = Ws.transpose(1, 2) @ lin.rows                                       # (B, D, D)
+        g = (Ws.transpose(1, 2) @ lin.target[..., None])[:, cols, 0]
+        for c, d in done:
+            g = g - (F[:, cols][:, :, c] @ d[..., None])[..., 0]
+        H = F[:, cols][:, :, cols]
         mu, gp = limit_penalty(theta[:, cols], lo[cols], hi[cols], H, tracker.config.limit_stiffness)
         d = compute_delta(H + torch.diag_embed(mu), g + gp, tracker.config.damping)
         delta[:, cols] = d
-        target = target - (J @ d[..., None])[..., 0]                            # what is left for later stages
+        done.append((cols, d))
     pose = pose.clone()
     pose[:, tracker.dofs] = theta + delta
     return pose, lin.used
