@@ -225,8 +225,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("synth", help="write a MoBo-like synthetic sequence with ground truth")
     p.add_argument("--out", required=True)
     p.add_argument("--motion", default="gait", help="gait (built-in) or a BVH file")
-    p.add_argument("--gait", default="slow", choices=list(GAIT_PRESETS), help="preset of the built-in gait (crouch: knees 30 deg more bent, "
-                   "trunk leaning forwards)")
+    p.add_argument("--gait", default="slow", choices=list(GAIT_PRESETS),
+                   help="preset of the built-in gait (crouch: knees 30 deg more bent, trunk leaning forwards)")
     p.add_argument("--build", default="average", choices=list(BUILDS),
                    help="body proportions (girths, leg/torso lengths) after the random perturbation (default average)")
     p.add_argument("--views", help="comma-separated, of vr03 vr05 vr07 vr13 vr16 vr17 (default all)")
