@@ -6,13 +6,14 @@ import torch
 
 from torchtrack.body.fit import shape_from_joints
 from torchtrack.body.kinematics import forward_kinematics, sole_points
-from torchtrack.body.model import BodyModel, DofSet, default_shape
+from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet, default_shape
 from torchtrack.body.shape import SHAPE_NAMES, apply_shape, parameters_for
 from torchtrack.contour import ContourTemplate, occluding_contours
 from torchtrack.data.sequence import Sequence
 from torchtrack.data.synth import synthesize
-from torchtrack.init import automatic, fit_body
-from torchtrack.shapefit import _shape_rows, select_frames
+import torchtrack.init as init_module
+from torchtrack.init import FIT_WORSE, automatic, fit_body
+from torchtrack.shapefit import ShapeFit, _shape_rows, select_frames
 from torchtrack.tracker import Tracker, TrackerConfig
 
 VIEWS = ["vr03", "vr05", "vr07", "vr13"]
@@ -92,3 +93,20 @@ def test_fitted_lengths_come_within_3_cm_of_the_truth(long_legged):
     after = sum(abs(fitted.model.shape[k] - truth[k]) for k in ("thigh_length", "calf_length", "torso_length"))
     assert after < 0.5 * before          # measured: 9.5 -> 3.1 cm summed over the three
     assert set(fitted.body_factors) >= {"leg_length", "torso_length"}
+    assert fitted.es <= start.es + FIT_WORSE
+
+
+def test_a_body_fit_that_explains_frame_0_worse_is_rejected(long_legged, monkeypatch):
+    """A fit whose poses come out tipped over (as one did with two views and the feet tracked)
+    explains frame 0 far worse than the start: fit_body hands back the start unchanged."""
+    seq = long_legged
+    cams, cfg = seq.cameras.select(VIEWS), TrackerConfig()
+    start = automatic(cams, seq.masks(0, VIEWS), cfg)
+
+    def tipped(base, cams, masks, poses, *args, **kwargs):
+        poses = poses.clone()
+        poses[:, DOF_INDEX["ry"]] += 2.3
+        return ShapeFit(dict(base), {"leg_length": 1.0}, poses)
+
+    monkeypatch.setattr(init_module, "fit_shape", tipped)
+    assert fit_body(start, cams, lambda i: seq.masks(i, VIEWS), 5, cfg) is start

@@ -39,6 +39,7 @@ COARSE_HIP_FLEX, COARSE_KNEE_FLEX = (-0.3, 0.0, 0.3), (0.3,)   # the first, coar
 LEAN = (0.0, 0.08, 0.16)  # torso pitch forwards (rad) tried when refining
 FIT_DOF = "full"
 HEIGHT_SPREAD = 0.06      # heights searched around the one the silhouettes' top implies (m)
+FIT_WORSE = 0.05          # E_S fraction by which a body fit may explain frame 0 worse before it is rejected
 KEEP = 3                  # (height, heading) pairs of the coarse stage searched in full
 
 
@@ -244,7 +245,11 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
     views or more constrain it; with two it drifted by 29 deg (dev_cmu131: 15.8 -> 30.7 px), so
     there the searched heading is kept. The lower legs' floor-facing edges are dropped here
     whatever the views (``torchtrack.shadows``) unless ``config.shadows`` is False: pass the
-    config as asked for, not ``resolved`` (which turns None into False for two views)."""
+    config as asked for, not ``resolved`` (which turns None into False for two views).
+    A fit whose result explains frame 0 worse than ``start`` by more than ``FIT_WORSE`` (E_S with
+    the tracking config) is rejected and ``start`` returned: with two views and the feet tracked
+    the fit once tipped the torso 131 deg forwards (frame 0 E_S ~90 %), and the tracking, which
+    keeps the torso's pitch with two views, never recovered."""
     tracking = config
     config = replace(config, dof=FIT_DOF, hypotheses=1, shadows=config.shadows is not False)
     model, pose = start.model, start.pose
@@ -267,5 +272,12 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
     if len(cams) < 3:                     # two views: the fitted heading drifts, keep the searched one
         first_pose[:, DOF_INDEX["rz"]] = start.pose[:, DOF_INDEX["rz"]]
     first_pose[:, tracker.dofs] = pose[:, tracker.dofs]
-    first_pose, _ = tracker.fit(first_pose, frame_masks(0).to(model.device))
-    return Initialization(model, first_pose, float("nan"), fit.factors)
+    masks0 = frame_masks(0).to(model.device)
+    first_pose, _ = tracker.fit(first_pose, masks0)
+    es = float(tracker.score(first_pose, masks0)[0])
+    log.debug("body fit: frame 0's E_S %.1f%% against %.1f%% before it", 100 * es, 100 * start.es)
+    if es > start.es + FIT_WORSE:        # NaN start.es (no score to compare with): the fit is kept
+        log.warning("body fit rejected: it explains frame 0 worse than the body it started from (E_S %.1f%% "
+                    "against %.1f%%); tracking with that one", 100 * es, 100 * start.es)
+        return start
+    return Initialization(model, first_pose, es, fit.factors)
