@@ -85,16 +85,19 @@ def test_a_shadow_under_the_feet_does_not_pull_the_legs_down(stride):
     assert drift[False] > 5 * drift[True] and drift[False] > 0.006, drift   # the blob did pull
 
 
-def test_shadows_are_dropped_by_default_from_three_views_on():
+def test_shadows_are_dropped_by_default_from_three_views_on_or_where_the_feet_are_fitted():
     cfg = TrackerConfig()
-    assert cfg.resolved(2).shadows is False and cfg.resolved(3).shadows is True
+    assert cfg.resolved(2).dof == "gait_feet" and cfg.resolved(2).shadows is True
+    assert cfg.resolved(3).shadows is True
+    assert TrackerConfig(dof="gait").resolved(2).shadows is False      # no feet: the calves keep the legs apart
+    assert TrackerConfig(dof="gait").resolved(3).shadows is True
     assert TrackerConfig(shadows=False).resolved(4).shadows is False
-    assert TrackerConfig(shadows=True).resolved(2).shadows is True
+    assert TrackerConfig(dof="gait", shadows=True).resolved(2).shadows is True
 
 
 def test_the_body_fit_drops_the_shadows_with_two_views_too(tmp_path, monkeypatch):
-    """track_sequence resolves the config for tracking (two views: shadows kept) but hands the
-    body fit the config as asked, so that it still drops them; --keep-soles reaches it."""
+    """track_sequence resolves the config for tracking (two views, ``gait``: shadows kept) but
+    hands the body fit the config as asked, so that it still drops them; --keep-soles reaches it."""
     from torchtrack import pipeline
     from torchtrack.data.sequence import Sequence
     from torchtrack.data.synth import synthesize
@@ -109,7 +112,7 @@ def test_the_body_fit_drops_the_shadows_with_two_views_too(tmp_path, monkeypatch
         return start
     monkeypatch.setattr(pipeline, "fit_body", fit_body)
     for asked in (None, False):
-        track = pipeline.track_sequence(seq, ["vr03", "vr13"], TrackerConfig(shadows=asked), init="auto",
+        track = pipeline.track_sequence(seq, ["vr03", "vr13"], TrackerConfig(dof="gait", shadows=asked), init="auto",
                                         frames=range(1))
         assert track.config["shadows"] is False                 # tracking with two views keeps them
     assert seen == [None, False]                                # fit_body: None -> dropped, False -> kept

@@ -36,10 +36,11 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                    help="also fit the lower legs' edges that face the floor (dropped by default: background "
                         "subtraction keeps the feet's shadows there); for masks without shadows")
     p.add_argument("--dof", default="auto", choices=("auto",) + DOF_SETS,
-                   help="walk: the paper's 7 DOFs; gait: walk + hip ab/adduction; gait_rot: gait + hip rotation; "
-                        "legs: gait_rot + ankles and feet; body: the whole body (torso orientation, head, shoulders, "
-                        "elbows, ankles besides the legs; trunk and legs solved first, then the rest given them); "
-                        "full: 29 DOFs, 14 parts; auto (default): body with 3 views or more, gait with 2")
+                   help="walk: the paper's 7 DOFs; gait: walk + hip ab/adduction; gait_feet: gait + ankles and "
+                        "feet; gait_rot: gait + hip rotation; legs: gait_rot + ankles and feet; body: the whole body "
+                        "(torso orientation, head, shoulders, elbows, ankles besides the legs; trunk and legs solved "
+                        "first, then the rest given them); full: 29 DOFs, 14 parts; auto (default): body with 3 "
+                        "views or more, gait_feet with 2")
     p.add_argument("--residual", default="line", choices=["line", "point"],
                    help="line: distance along the normal (default); point: the paper's two rows per edgel")
     p.add_argument("--hypotheses", type=int, default=1,

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from .body.kinematics import Kinematics, directional_jacobian, forward_kinematics
-from .body.model import DOF_INDEX, DOF_NAMES, LEG_JOINTS, BodyModel, DofSet, default_dof_set
+from .body.model import DOF_INDEX, DOF_NAMES, LEG_JOINTS, PART_INDEX, BodyModel, DofSet, default_dof_set
 from .body.twists import adjoint_apply
 from .camera import Cameras
 from .contour import ContourTemplate, Contours, SamplePlan, image_normals
@@ -67,9 +67,11 @@ class TrackerConfig:
 
     def resolved(self, views: int) -> "TrackerConfig":
         """This config with ``dof`` "auto" replaced by the default set for ``views`` views, and
-        ``shadows`` None by whether there are three views or more."""
+        ``shadows`` None by whether there are three views or more or the set fits the feet
+        (whose other sides then place them; ``torchtrack.shadows``)."""
         dof = default_dof_set(views) if self.dof == "auto" else self.dof
-        return replace(self, dof=dof, shadows=views >= 3 if self.shadows is None else self.shadows)
+        feet = PART_INDEX["l_foot"] in DofSet.named(dof).part_indices
+        return replace(self, dof=dof, shadows=(views >= 3 or feet) if self.shadows is None else self.shadows)
 
     def template(self, model: BodyModel, parts: list[int], pixels_per_metre: float, factor: float) -> ContourTemplate:
         """The contour samples of the pyramid level ``factor``: ``spacing`` pixels apart at the

@@ -118,16 +118,18 @@ JOINT_PART = {
 
 
 DEFAULT_DOF_SET = "gait"
-DOF_SETS = ("walk", "gait", "gait_rot", "legs", "body", "full")
+DOF_SETS = ("walk", "gait", "gait_feet", "gait_rot", "legs", "body", "full")
 
 
 def default_dof_set(views: int) -> str:
     """The DOF set tracked by default with this many views: ``body`` from three views on (the
     whole body, staged; against ``gait_rot``, which it extends, the ankles and E_S improved on
-    both dev sequences, see the README), ``gait`` with two, where the hip rotation is
+    both dev sequences, see the README), ``gait_feet`` with two, where the hip rotation is
     unconstrained and the legs swapped (dev_walk1, 2 views: 3.1 -> 16.1 px with ``gait_rot``,
-    44 swapped frames; 14.1 px, 67 frames with ``body``)."""
-    return "body" if views >= 3 else "gait"
+    44 swapped frames; 14.1 px, 67 frames with ``body``). Against ``gait`` with two views the
+    feet took dev_cmu131 from 11.4 to 6.0 px (its calves no longer reach into the shoes) and a
+    synthetic fast walk from 41.6 px and 50 swapped frames to 0.8 px and none (README)."""
+    return "body" if views >= 3 else "gait_feet"
 
 
 @dataclass(frozen=True)
@@ -138,8 +140,9 @@ class DofSet:
     components (torso, head, thighs, calves). ``gait`` adds hip ab/adduction, which walks that
     place the feet off straight lines need (9 DOFs, the same six parts); ``gait_rot`` adds hip
     rotation, which turned-out feet and raised knees need, but which two views do not
-    constrain (11 DOFs; ``default_dof_set`` picks it for three views or more); ``legs`` adds the
-    ankles with the feet to ``gait_rot`` (13 DOFs, 8 parts);
+    constrain (11 DOFs); ``gait_feet`` adds the ankles with the feet to ``gait`` (11 DOFs, 8
+    parts; the default with two views); ``legs`` adds the ankles with the feet to ``gait_rot``
+    (13 DOFs, 8 parts);
     ``body`` tracks the whole visible body (26 DOFs, all 14 parts) in two ``stages`` solved one
     after the other in each Gauss-Newton iteration (``torchtrack.stages``): the trunk and legs
     (translation, torso orientation, hips, knees, from the torso, head, thighs and calves),
@@ -169,6 +172,9 @@ class DofSet:
             return DofSet("walk", walk, six)
         if name == "gait":
             return DofSet("gait", walk + ("l_hip_abd", "r_hip_abd"), six)
+        if name == "gait_feet":
+            return DofSet("gait_feet", walk + ("l_hip_abd", "r_hip_abd", "l_ankle_flex", "r_ankle_flex"),
+                          six + ("l_foot", "r_foot"))
         gait_rot = DofSet("gait_rot", walk + ("l_hip_abd", "r_hip_abd", "l_hip_rot", "r_hip_rot"), six)
         if name == "gait_rot":
             return gait_rot
