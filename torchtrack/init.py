@@ -210,6 +210,8 @@ def facing(a: Initialization, b: Initialization, cams: Cameras, frame_masks, num
     exchanged outlines much the same (a synthetic fast walk started at 195 deg and swapped
     the legs in every frame); over a few frames the knees, which bend one way only, tell.
     Both are tracked in one batch with ``a``'s body model, which ``b`` must share."""
+    if b.model is not a.model:
+        raise ValueError("facing: both initializations must share one body model")
     count = min(frames, num_frames)
     tracker = Tracker(a.model, cams, config, a.pose[0, :3].detach().cpu())
     p, total = torch.cat([a.pose, b.pose]), 0.0                  # both tracked in one batch
@@ -248,7 +250,7 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
     config as asked for, not ``resolved`` (which turns None into False for two views).
     A fit whose result explains frame 0 worse than ``start`` by more than ``FIT_WORSE`` (E_S with
     the tracking config) is rejected and ``start`` returned: with two views and the feet tracked
-    the fit once tipped the torso 131 deg forwards (frame 0 E_S ~90 %), and the tracking, which
+    the fit once tipped the torso 131 deg forwards (frame 0 E_S 107 % against 30 %), and the tracking, which
     keeps the torso's pitch with two views, never recovered."""
     tracking = config
     config = replace(config, dof=FIT_DOF, hypotheses=1, shadows=config.shadows is not False)
