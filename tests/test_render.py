@@ -128,3 +128,30 @@ def test_error_at_equals_rendered_masks_xor(cams, dtype):
     half = mask_pyramid(observed[0], [0.5])[0] > 0.5
     ref_half = silhouette_error(render_silhouettes(model, pose, cams.scaled(0.5), ALL, size=half.shape[-2:]), half)
     assert torch.equal(silhouette_error_at(model, pose, cams, ALL, observed[0], 0.5), ref_half)
+
+
+def test_product_of_leg_alternatives_equals_scoring_every_pose(cams, dtype):
+    """silhouette_error_product (each leg drawn once per alternative) gives exactly the E_S of
+    every combined pose, at full size and at a pyramid level; a part moved by two groups is refused."""
+    import itertools
+    from torchtrack.render import silhouette_error_at, silhouette_error_product
+    model = BodyModel(dtype=dtype)
+    g = torch.Generator().manual_seed(2)
+    base = model.rest_pose(1)[0]
+    base[3:] += torch.randn(26, generator=g, dtype=dtype) * 0.1
+    observed = render_silhouettes(model, (base + 0.03)[None], cams, ALL)[0]
+    left = [DOF_INDEX["l_hip_flex"], DOF_INDEX["l_knee_flex"]]
+    right = [DOF_INDEX["r_hip_flex"], DOF_INDEX["r_knee_flex"], DOF_INDEX["r_ankle_flex"]]
+    lv = torch.tensor(list(itertools.product((-0.4, 0.1, 0.5), (0.1, 0.8))), dtype=dtype)          # (6, 2)
+    rv = torch.tensor([(0.2, 0.3, 0.0), (-0.3, 1.0, 0.2)], dtype=dtype)                           # (2, 3)
+    poses = base.repeat(12, 1)
+    poses[:, left] = lv.repeat_interleave(2, 0)
+    poses[:, right] = rv.repeat(6, 1)
+    for factor in (1.0, 0.5):
+        ref = silhouette_error_at(model, poses, cams, ALL, observed, factor).reshape(6, 2, -1)
+        got = silhouette_error_product(model, base, [(left, lv), (right, rv)], cams, ALL, observed, factor)
+        assert got.shape == ref.shape
+        assert torch.equal(got, ref)
+        assert float(ref.std()) > 0.01                      # the alternatives do differ
+    with pytest.raises(ValueError, match="two groups"):
+        silhouette_error_product(model, base, [(left, lv), ([DOF_INDEX["l_knee_flex"]], lv[:, :1])], cams, ALL, observed)

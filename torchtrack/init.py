@@ -25,7 +25,7 @@ from .body.model import DOF_INDEX, BodyModel, DofSet, default_shape
 from .body.shape import parameters_for
 from .camera import Cameras
 from .checks import InputError
-from .render import silhouette_error_at
+from .render import silhouette_error_at, silhouette_error_product
 from .shapefit import fit_shape, select_frames
 from .tracker import Tracker, TrackerConfig
 
@@ -121,10 +121,14 @@ def _head_top(shape: dict[str, float]) -> float:
 HEAD_TOP = _head_top(default_shape(1.0))   # of the body height
 
 
+LEG_DOFS = tuple([DOF_INDEX[f"{side}_hip_flex"], DOF_INDEX[f"{side}_knee_flex"]] for side in "lr")
+
+
 def leg_hypotheses(model: BodyModel, centre: torch.Tensor, heading: float = 0.0,
                    hips=HIP_FLEX, knees=KNEE_FLEX) -> torch.Tensor:
     """Poses standing at ``centre`` (x, y), facing ``heading`` (rad about z from +x), with every
-    combination of the hip and knee grid of both legs: (len(hips)^2 * len(knees)^2, 29)."""
+    combination of the hip and knee grid of both legs: (len(hips)^2 * len(knees)^2, 29),
+    ordered (left hip, right hip, left knee, right knee) as ``itertools.product``."""
     combos = torch.tensor(list(itertools.product(hips, hips, knees, knees)), dtype=model.dtype)
     pose = model.rest_pose(len(combos))
     pose[:, 0] = float(centre[0])
@@ -150,6 +154,17 @@ class CoarseScorer:
         """poses: (B, 29) -> (B,)"""
         return silhouette_error_at(model, poses, self.cams, self.parts, self.masks, self.factor).mean(-1)
 
+    def legs(self, model: BodyModel, centre: torch.Tensor, heading: float, hips=HIP_FLEX, knees=KNEE_FLEX) -> torch.Tensor:
+        """The scores of ``leg_hypotheses(model, centre, heading, hips, knees)``, in its order,
+        each leg drawn once per (hip, knee) pair (``silhouette_error_product``; 10x faster for
+        the full grid). -> (len(hips)^2 * len(knees)^2,)"""
+        base = leg_hypotheses(model, centre, heading, hips[:1], knees[:1])[0]
+        one_leg = torch.tensor(list(itertools.product(hips, knees)), dtype=model.dtype)
+        es = silhouette_error_product(model, base, [(dofs, one_leg) for dofs in LEG_DOFS], self.cams, self.parts,
+                                      self.masks, self.factor).mean(-1)          # (left (hip, knee), right (hip, knee))
+        nh, nk = len(hips), len(knees)
+        return es.reshape(nh, nk, nh, nk).permute(0, 2, 1, 3).flatten()
+
 
 def standing_start(model: BodyModel, cams: Cameras, masks: torch.Tensor, config: TrackerConfig,
                    score: CoarseScorer, centre: torch.Tensor, heading: float, starts: int = 8) -> Initialization:
@@ -157,7 +172,7 @@ def standing_start(model: BodyModel, cams: Cameras, masks: torch.Tensor, config:
     level, its ``starts`` best fitted by the tracker, each also at the forward leans of ``LEAN``
     (walkers lean forwards; the grid is upright), the lowest E_S at the finest level kept."""
     poses = leg_hypotheses(model, centre, heading)
-    best = poses[torch.argsort(score(model, poses))[:starts]]
+    best = poses[torch.argsort(score.legs(model, centre, heading).to(poses.device))[:starts]]
     n = len(best)
     best = best.repeat(len(LEAN), 1)
     best[:, DOF_INDEX["ry"]] = torch.tensor(LEAN, dtype=best.dtype, device=best.device).repeat_interleave(n)
@@ -183,8 +198,7 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
     coarse = []                                                   # (E_S, height, heading)
     for height in heights:
         model = BodyModel(default_shape(float(height)), dtype=dtype, device=device)
-        poses = torch.cat([leg_hypotheses(model, centre, h, COARSE_HIP_FLEX, COARSE_KNEE_FLEX) for h in HEADINGS])
-        es = score(model, poses).reshape(len(HEADINGS), -1).amin(-1)
+        es = [float(score.legs(model, centre, h, COARSE_HIP_FLEX, COARSE_KNEE_FLEX).min()) for h in HEADINGS]
         coarse += [(float(e), float(height), h) for e, h in zip(es, HEADINGS)]
     best = None
     for _, height, heading in sorted(coarse)[:KEEP]:

@@ -32,15 +32,22 @@ def _outline_pixels(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: 
     return np.round(np.nan_to_num(uv, nan=-1e4).clip(-1e5, 1e5) * (1 << _SHIFT)).astype(np.int32)
 
 
+def _fill_layers(layers: np.ndarray, hulls: list, origin: tuple[int, int] = (0, 0)) -> None:
+    """Draw the convex ``hulls`` (fixed point, image pixels) into the four ``layers`` (4, h, w),
+    each moved half a pixel one way (module docstring); ``layers[:, 0, 0]`` is image pixel
+    ``origin`` (x, y). Their AND is the fill: ``_fill``."""
+    shifts = _HALF_PIXEL[:, None, None, :] - (np.array(origin, np.int32) << _SHIFT)    # (4, 1, 1, 2)
+    for h in hulls:
+        for layer, moved in zip(layers, h[None] + shifts):                # (n, 1, 2) each: one numpy op per hull
+            cv2.fillConvexPoly(layer, moved, 1, lineType=cv2.LINE_8, shift=_SHIFT)
+
+
 def _fill(canvas: np.ndarray, hulls: list, origin: tuple[int, int] = (0, 0)) -> None:
     """Set to 1 the pixels of ``canvas`` whose centres lie inside any of the convex ``hulls``
     (fixed point, image pixels; ``canvas[0, 0]`` is image pixel ``origin`` (x, y)): the
     intersection of four fills moved half a pixel each way (module docstring)."""
     layers = np.zeros((len(_HALF_PIXEL),) + canvas.shape, np.uint8)
-    shifts = _HALF_PIXEL[:, None, None, :] - (np.array(origin, np.int32) << _SHIFT)    # (4, 1, 1, 2)
-    for h in hulls:
-        for layer, moved in zip(layers, h[None] + shifts):                # (n, 1, 2) each: one numpy op per hull
-            cv2.fillConvexPoly(layer, moved, 1, lineType=cv2.LINE_8, shift=_SHIFT)
+    _fill_layers(layers, hulls, origin)
     np.bitwise_and.reduce(layers, axis=0, out=canvas)
 
 
@@ -109,30 +116,92 @@ def silhouette_error(model_masks: torch.Tensor, observed: torch.Tensor) -> torch
     return (xor / area).reshape(B, V)
 
 
-def silhouette_error_at(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int],
-                        observed: torch.Tensor, factor: float = 1.0) -> torch.Tensor:
-    """E_S at a pyramid level: the one place E_S is computed from poses (tracking, selection
-    among hypotheses, initialization, metrics). The observed masks are area-averaged to
-    ``factor`` (1, 1/2, 1/4, ...) and thresholded at 0.5; the model is rendered with the
-    cameras of that level at the same size.
-
-    pose: (B, 29);  cams: full-resolution;  observed: (V, H, W) or (S, V, H, W) full-size
-    silhouettes (sequence-major, B = S * K)  ->  (B, V) fractions"""
+def _observed_at(cams: Cameras, observed: torch.Tensor, factor: float) -> tuple[Cameras, np.ndarray, np.ndarray]:
+    """The cameras and silhouettes of pyramid level ``factor``: the observed masks area-averaged
+    and thresholded at 0.5. observed: (V, H, W) or (S, V, H, W) full size -> cameras, (S, V, h, w)
+    uint8 {0, 1} and their areas (S, V) (``_areas``)."""
     if factor != 1.0:
         lead = observed.shape[:-2]
         small = mask_pyramid(observed.flatten(0, -3), [factor])[0]
         observed = (small > 0.5).reshape(*lead, *small.shape[-2:])
         cams = cams.scaled(factor)
     obs = _binary(observed)
-    obs = obs.reshape(-1, *obs.shape[-3:]).cpu().numpy()                 # (S, V, H, W)
+    obs = np.ascontiguousarray(obs.reshape(-1, *obs.shape[-3:]).cpu().numpy())       # (S, V, H, W)
     if len(cams) != obs.shape[1]:
         raise ValueError(f"observed: {obs.shape[1]} views, cameras: {len(cams)}")
-    obs = np.ascontiguousarray(obs)
-    area = _areas(obs)
+    return cams, obs, _areas(obs)
+
+
+def silhouette_error_at(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int],
+                        observed: torch.Tensor, factor: float = 1.0) -> torch.Tensor:
+    """E_S at a pyramid level: the one place E_S is computed from poses (tracking, selection
+    among hypotheses, initialization, metrics; ``silhouette_error_product`` is the same for a
+    grid of poses). The observed masks are area-averaged to ``factor`` (1, 1/2, 1/4, ...) and
+    thresholded at 0.5; the model is rendered with the cameras of that level at the same size.
+
+    pose: (B, 29);  cams: full-resolution;  observed: (V, H, W) or (S, V, H, W) full-size
+    silhouettes (sequence-major, B = S * K)  ->  (B, V) fractions"""
+    cams, obs, area = _observed_at(cams, observed, factor)
     xor = _xor_counts(_outline_pixels(model, pose, cams, parts), obs, area)
     area = area.clip(min=1)
     K = pose.shape[0] // obs.shape[0]
     return torch.from_numpy(xor / np.repeat(area, K, axis=0)).to(pose.device)
+
+
+def silhouette_error_product(model: BodyModel, base: torch.Tensor, groups: list[tuple[list[int], torch.Tensor]],
+                             cams: Cameras, parts: list[int], observed: torch.Tensor,
+                             factor: float = 1.0) -> torch.Tensor:
+    """``silhouette_error_at`` of every combination of independent alternatives, each part drawn
+    once per alternative of the group that moves it instead of once per combination: for a
+    grid of both legs' poses (initialization) 15 + 15 renders of three parts replace 225 of
+    all. Equal to ``silhouette_error_at`` on the combined poses: the four half-pixel layers
+    (``_fill_layers``) of the groups are OR-ed before their AND, as one pose's parts are.
+
+    base: (29,) the pose outside the groups;  groups: G pairs (DOF indices d_g, values (n_g, d_g)),
+    the DOFs of different groups moving different ``parts``;  observed: (V, H, W) full size
+    ->  (n_1, ..., n_G, V) fractions"""
+    cams, obs, area = _observed_at(cams, observed, factor)
+    obs, area = obs[0], area[0]
+    moved = [model.ancestors[parts][:, dofs].any(1).tolist() for dofs, _ in groups]    # per group: (len(parts),)
+    if any(sum(col) > 1 for col in zip(*moved)):
+        raise ValueError("silhouette_error_product: a part is moved by two groups")
+    V, (H, W) = obs.shape[0], obs.shape[-2:]
+
+    def pixels(poses, chosen):                                            # (n, V, len(chosen), M, 2)
+        return _outline_pixels(model, poses, cams, chosen) if chosen else np.zeros((len(poses), V, 0, 1, 2), np.int32)
+
+    rest = pixels(base[None], [p for i, p in enumerate(parts) if not any(m[i] for m in moved)])
+    drawn = []
+    for (dofs, values), m in zip(groups, moved):
+        poses = base.expand(len(values), -1).clone()
+        poses[:, dofs] = values.to(poses)
+        drawn.append(pixels(poses, [p for p, keep in zip(parts, m) if keep]))
+    counts = [len(values) for _, values in groups]
+    out = np.empty((V, *counts), np.float64)
+    present = [r for r in [rest, *drawn] if r.shape[2]]
+    for v in range(V):
+        if present:                                                       # the box around every outline
+            lo = np.floor(np.min([r[:, v].min(axis=(0, 1, 2)) for r in present], 0) / (1 << _SHIFT)).astype(int) - 2
+            hi = np.ceil(np.max([r[:, v].max(axis=(0, 1, 2)) for r in present], 0) / (1 << _SHIFT)).astype(int) + 3
+            x0, y0, x1, y1 = max(lo[0], 0), max(lo[1], 0), min(hi[0], W), min(hi[1], H)
+        if not present or x1 <= x0 or y1 <= y0:
+            out[v] = area[v]
+            continue
+        box = (len(_HALF_PIXEL), y1 - y0, x1 - x0)
+        combined = np.zeros(box, np.uint8)
+        _fill_layers(combined, [cv2.convexHull(q) for q in rest[0, v]], (x0, y0))
+        for g, r in enumerate(drawn):
+            layers = np.zeros((len(r), *box), np.uint8)
+            for k in range(len(r)):
+                _fill_layers(layers[k], [cv2.convexHull(q) for q in r[k, v]], (x0, y0))
+            shape = [1] * len(groups) + list(box)
+            shape[g] = len(r)
+            combined = combined | layers.reshape(shape)                   # (n_1 or 1, ..., 4, h, w)
+        o = obs[v, y0:y1, x0:x1]
+        xor = np.bitwise_and.reduce(combined, axis=-3) ^ o
+        out[v] = area[v] - cv2.countNonZero(o) + xor.sum(axis=(-1, -2), dtype=np.int64)
+    out /= area.clip(min=1).reshape(V, *[1] * len(groups))
+    return torch.from_numpy(np.moveaxis(out, 0, -1)).to(base.device)
 
 
 def _binary(mask: torch.Tensor) -> torch.Tensor:
