@@ -22,6 +22,7 @@ Frames and conventions (stated once; every other module refers here):
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -265,17 +266,18 @@ def _rest_joints(shape: dict[str, float]) -> dict[str, tuple[float, float, float
     return pts
 
 
-def _frame(origin, z_axis, x_hint) -> torch.Tensor:
-    """A rest shape frame (4, 4) with the given origin, z along ``z_axis``, x near ``x_hint``."""
-    z = torch.tensor(z_axis, dtype=torch.float64)
-    z = z / z.norm()
-    x = torch.tensor(x_hint, dtype=torch.float64)
-    x = x - (x @ z) * z
-    x = x / x.norm()
-    y = torch.cross(z, x, dim=0)
-    m = torch.eye(4, dtype=torch.float64)
-    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, z, torch.tensor(origin, dtype=torch.float64)
-    return m
+def _frame(origin, z_axis, x_hint) -> list[list[float]]:
+    """A rest shape frame (4 x 4, rows) with the given origin, z along ``z_axis``, x near
+    ``x_hint`` (in Python floats: 14 frames of small tensor ops took half a model's construction)."""
+    norm = lambda v: math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    n = norm(z_axis)
+    z = [c / n for c in z_axis]
+    dot = x_hint[0] * z[0] + x_hint[1] * z[1] + x_hint[2] * z[2]
+    x = [h - dot * c for h, c in zip(x_hint, z)]
+    n = norm(x)
+    x = [c / n for c in x]
+    y = [z[1] * x[2] - z[2] * x[1], z[2] * x[0] - z[0] * x[2], z[0] * x[1] - z[1] * x[0]]
+    return [[x[i], y[i], z[i], float(origin[i])] for i in range(3)] + [[0.0, 0.0, 0.0, 1.0]]
 
 
 def _shape_frames(shape: dict[str, float], pts) -> tuple[torch.Tensor, torch.Tensor]:
@@ -310,7 +312,50 @@ def _shape_frames(shape: dict[str, float], pts) -> tuple[torch.Tensor, torch.Ten
             params.append((s["head_c"], s["head_a"], s["head_b"], 1.0))
         else:
             params.append((h, s[f"{kind}_a"], s[f"{kind}_b"], s[f"{kind}_m"]))
-    return torch.stack(frames), torch.tensor(params, dtype=torch.float64)
+    return torch.tensor(frames, dtype=torch.float64), torch.tensor(params, dtype=torch.float64)
+
+
+@dataclass(frozen=True)
+class _Tree:
+    """The shape-independent structure ``BodyModel`` compiles (lists over the 29 DOFs, in
+    ``DOF_NAMES`` order): rest axis, the joint its axis passes through, kind, parent DOF (-1
+    for the first), limits, depth; the last DOF of each part; ancestors (P x 29) bool."""
+    axes: list
+    at: list
+    prismatic: list
+    parent_dof: list
+    lower: list
+    upper: list
+    depth: list
+    part_dof: list
+    ancestors: list
+
+
+@functools.cache
+def _tree() -> _Tree:
+    axes, at, prismatic, parent_dof, lower, upper = [], [], [], [], [], []
+    last_dof = {}
+    for j in JOINTS:
+        prev = last_dof[j.parent] if j.parent else -1
+        for name, (kind, axis), lo, hi in j.dofs:
+            axes.append(axis)
+            at.append(j.at)
+            prismatic.append(kind == "prismatic")
+            parent_dof.append(prev)
+            lower.append(lo)
+            upper.append(hi)
+            prev = DOF_INDEX[name]
+        last_dof[j.name] = prev
+    depth = []
+    for p in parent_dof:
+        depth.append(0 if p < 0 else depth[p] + 1)
+    part_dof = [last_dof[next(j.name for j in JOINTS if j.part == p)] for p in PART_NAMES]
+    ancestors = [[False] * NUM_DOFS for _ in PART_NAMES]
+    for i, d in enumerate(part_dof):
+        while d >= 0:
+            ancestors[i][d] = True
+            d = parent_dof[d]
+    return _Tree(axes, at, prismatic, parent_dof, lower, upper, depth, part_dof, ancestors)
 
 
 class BodyModel:
@@ -324,28 +369,10 @@ class BodyModel:
         self.shape = dict(default_shape() if shape is None else shape)
         self.dtype, self.device = dtype, torch.device(device)
         pts = _rest_joints(self.shape)
-        axes, points, prismatic, parent_dof, lower, upper = [], [], [], [], [], []
-        last_dof = {}
-        for j in JOINTS:
-            prev = last_dof[j.parent] if j.parent else -1
-            for name, (kind, axis), lo, hi in j.dofs:
-                axes.append(axis)
-                points.append(pts[j.at])
-                prismatic.append(kind == "prismatic")
-                parent_dof.append(prev)
-                lower.append(lo)
-                upper.append(hi)
-                prev = DOF_INDEX[name]
-            last_dof[j.name] = prev
-        depth = []
-        for p in parent_dof:
-            depth.append(0 if p < 0 else depth[p] + 1)
-        part_dof = [last_dof[next(j.name for j in JOINTS if j.part == p)] for p in PART_NAMES]
-        ancestors = torch.zeros(len(PART_NAMES), NUM_DOFS, dtype=torch.bool)
-        for i, d in enumerate(part_dof):
-            while d >= 0:
-                ancestors[i, d] = True
-                d = parent_dof[d]
+        tree = _tree()
+        axes, prismatic, parent_dof, lower, upper = tree.axes, tree.prismatic, tree.parent_dof, tree.lower, tree.upper
+        points = [pts[at] for at in tree.at]
+        depth, part_dof, ancestors = tree.depth, tree.part_dof, torch.tensor(tree.ancestors)
         frames, params = _shape_frames(self.shape, pts)
 
         f = dict(dtype=dtype, device=self.device)
