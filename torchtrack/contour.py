@@ -63,6 +63,12 @@ class ContourTemplate:
         return ContourTemplate(self.part.to(device), self.kind.to(device), self.u.to(device, dtype or self.u.dtype),
                                self.segments.to(device))
 
+    def subset(self, keep: torch.Tensor) -> "ContourTemplate":
+        """The samples where ``keep`` (N,) bool, in order (a template without segments)."""
+        if len(self.segments):
+            raise ValueError("subset: a template with segments (polylines) cannot be cut")
+        return ContourTemplate(self.part[keep], self.kind[keep], self.u[keep], self.segments)
+
     @staticmethod
     def build(model: BodyModel, parts: list[int], samples_per_metre: float, spacing: float = 1.0,
               min_samples: int = 3) -> "ContourTemplate":

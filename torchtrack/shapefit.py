@@ -63,21 +63,35 @@ def select_frames(num_frames: int, k: int) -> list[int]:
     return sorted({round(i * (num_frames - 1) / max(k - 1, 1)) for i in range(k)})
 
 
+def moved_parts(a: BodyModel, b: BodyModel) -> torch.Tensor:
+    """Which parts two bodies place or shape differently in some pose: (P,) bool (a part
+    moves with any DOF above it whose twist differs)."""
+    dof = (a.twists != b.twists).any(-1)                                  # (29,)
+    return ((a.rest_frames != b.rest_frames).flatten(1).any(1) | (a.part_params != b.part_params).any(1)
+            | (a.ancestors & dof).any(1))
+
+
 def _shape_rows(base: dict, s: torch.Tensor, indices: list[int], model: BodyModel, poses: torch.Tensor, level,
                 normals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Forward differences per shape factor of the samples' displacement along their normals
-    and of the soles' heights. poses: (K, 29);  normals: (K, V, N, 2) -> (K, V*N, S), (K, 4, S)"""
+    and of the soles' heights. poses: (K, 29);  normals: (K, V, N, 2) -> (K, V*N, S), (K, 4, S).
+    Only the samples of the parts a factor changes are evaluated again (the others' rows are 0:
+    a factor of the head moves no leg)."""
     kin = forward_kinematics(model, poses)
     uv0 = occluding_contours(model, kin, level.cams, level.samples, normals=False).uv
     z0 = sole_points(model, kin)[..., 2]
+    part = level.samples.part
     cols, zcols = [], []
     for j in range(len(indices)):
         sj = s.clone()
         sj[j] += FD_STEP
         mj = BodyModel(apply_shape(base, sj, indices), dtype=model.dtype, device=model.device)
         kj = forward_kinematics(mj, poses)
-        uv = occluding_contours(mj, kj, level.cams, level.samples, normals=False).uv
-        cols.append(((uv - uv0) * normals).sum(-1).flatten(1) / FD_STEP)
+        keep = moved_parts(model, mj)[part]                                # (N,)
+        uv = occluding_contours(mj, kj, level.cams, level.samples.subset(keep), normals=False).uv
+        col = torch.zeros(normals.shape[:-1], dtype=normals.dtype, device=normals.device)   # (K, V, N)
+        col[..., keep] = ((uv - uv0[:, :, keep]) * normals[:, :, keep]).sum(-1) / FD_STEP
+        cols.append(col.flatten(1))
         zcols.append((sole_points(mj, kj)[..., 2] - z0) / FD_STEP)
     return torch.stack(cols, -1), torch.stack(zcols, -1)
 
