@@ -53,12 +53,11 @@ def staged_step(tracker: "Tracker", pose: torch.Tensor, masks: torch.Tensor, lev
     theta = pose[:, tracker.dofs]
     lo, hi = tracker.limits
     delta = torch.zeros_like(theta)
-    Jw = lin.rows * lin.weight[..., None]                                      # (B, M, D)
     done = []                                                                  # (columns, step) of earlier stages
     for cols, in_stage in tracker.blocks:
         # the stage's normal equations over all D columns from its parts' rows: H_s and, for the
         # targets moved by the earlier stages' steps (t - J_r d_r), the cross blocks H_s[cols, cols_r]
-        Ws = Jw * in_stage[part].to(Jw.dtype)[:, None]
+        Ws = lin.rows * (lin.weight * in_stage[part].to(lin.weight.dtype))[..., None]   # (B, M, D): one pass
         F = Ws.transpose(1, 2) @ lin.rows                                       # (B, D, D)
         g = (Ws.transpose(1, 2) @ lin.target[..., None])[:, cols, 0]
         for c, d in done:
