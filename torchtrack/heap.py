@@ -5,7 +5,12 @@ frame (masks, pyramid levels, rendered silhouettes, edge-search samples). glibc'
 raises its mmap threshold each time such a block is freed, after which blocks of that size
 come from the heap instead and fragment it: ``track`` of a 4-view synthetic walk grew from
 356 MB at frame 100 to 765 MB at frame 600 with no live data growing. A fixed threshold
-(what ``MALLOC_MMAP_THRESHOLD_=131072`` does) keeps it at 339 MB.
+stops that. It is fixed high (32 MB), not at glibc's 128 kB start: with 128 kB every block
+above it was mapped and unmapped, each time faulting in fresh zeroed pages, and a batch of
+24 hypotheses (initialization) fitted 2.3x slower (7.5 against 3.3 s for the four standing
+starts of dev_walk1, 7.1 against 0.8 s of system time). ``track`` of a 1200-frame 4-view
+synthetic walk (automatic init) peaked at 371 MB against 368 MB for 300 frames with 32 MB;
+with 128 kB 358 MB for 300 frames, 12 % slower.
 """
 from __future__ import annotations
 
@@ -15,20 +20,23 @@ import logging
 
 log = logging.getLogger(__name__)
 
-_M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter number
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameter numbers
 _done = False
 
 
-def steady_heap(threshold: int = 128 * 1024) -> bool:
-    """Serve blocks of ``threshold`` bytes and more by mmap, always (glibc only; elsewhere a
-    no-op). -> whether it was applied. Idempotent; call once per process before tracking."""
+def steady_heap(threshold: int = 32 * 1024 * 1024) -> bool:
+    """Serve blocks of ``threshold`` bytes and more by mmap, always, and keep up to twice that
+    free at the heap's top instead of returning it at once (what glibc's own adjustment would
+    set; system time of the four standing starts 1.5 -> 0.5 s). glibc only, elsewhere a no-op.
+    -> whether it was applied. Idempotent; call once per process before tracking."""
     global _done
     if _done:
         return True
     name = ctypes.util.find_library("c")
     try:
         libc = ctypes.CDLL(name) if name else None
-        _done = bool(libc is not None and hasattr(libc, "mallopt") and libc.mallopt(_M_MMAP_THRESHOLD, threshold))
+        _done = bool(libc is not None and hasattr(libc, "mallopt") and libc.mallopt(_M_MMAP_THRESHOLD, threshold)
+                     and libc.mallopt(_M_TRIM_THRESHOLD, 2 * threshold))
     except OSError:
         _done = False
     if not _done:
