@@ -38,13 +38,12 @@ def forward_kinematics(model: BodyModel, pose: torch.Tensor) -> Kinematics:
     B = pose.shape[0]
     xi = model.twists                                         # (29, 6) rest twists
     E = exp_from_terms(model.exp_terms, pose)                 # (B, 29, 4, 4)
-    parent = torch.empty(B, NUM_DOFS, 4, 4, dtype=pose.dtype, device=pose.device)
     G = torch.empty(B, NUM_DOFS + 1, 4, 4, dtype=pose.dtype, device=pose.device)
     G[:, NUM_DOFS] = torch.eye(4, dtype=pose.dtype, device=pose.device)   # the roots' parent
-    for level in model.levels:
-        prev = G[:, model.parent_slot[level]]
-        parent[:, level] = prev
-        G[:, level] = prev @ E[:, level]
+    for level, up in zip(model.levels, model.level_parents):   # index_select/_copy_: a few ops a level
+        prev = G.index_select(1, up).flatten(0, 1)
+        G.index_copy_(1, level, torch.bmm(prev, E.index_select(1, level).flatten(0, 1)).view(B, -1, 4, 4))
+    parent = G.index_select(1, model.parent_slot)                          # (B, 29, 4, 4)
     G = G[:, :NUM_DOFS]
     motions = G[:, model.part_dof]                                         # (B, P, 4, 4)
     frames = motions @ model.rest_frames

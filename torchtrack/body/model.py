@@ -396,6 +396,7 @@ class BodyModel:
         self.exp_terms = exp_terms(self.twists)             # (3, 29, 4, 4), see twists.exp_terms
         # parent DOF of each DOF into a list of the 29 motions followed by the identity (index 29)
         self.parent_slot = torch.where(self.parent_dof >= 0, self.parent_dof, NUM_DOFS)
+        self.level_parents = [self.parent_slot[level] for level in self.levels]   # per level (n,)
 
     def to(self, dtype=None, device=None) -> "BodyModel":
         return BodyModel(self.shape, dtype or self.dtype, device or self.device)
