@@ -83,3 +83,23 @@ def test_the_subject_is_found_again_after_20_blank_frames(gap):
     assert float(per_frame[:8].max()) < 5
     assert float(per_frame[38:].max()) < 5, per_frame[28:].tolist()   # within 10 frames of reappearing
     assert not set(range(38, 45)) & set(track.lost)
+
+
+def test_recovery_hypotheses_are_scored_as_each_pose_alone(gap):
+    """The recovery's leg grids, scored a leg at a time, score what each pose scores alone
+    (``CoarseScorer``), all within the joint limits; here the centroid moved (frame 30, the pose
+    0.4 m away), so the standing grid is among them."""
+    from torchtrack.init import CoarseScorer
+    from torchtrack.recovery import recovery_hypotheses
+    from torchtrack.tracker import Tracker
+    model = BodyModel(shape_from_joints(gap.groundtruth[0]))
+    pose = pose_from_joints(model, gap.groundtruth[:1])
+    pose[0, DOF_INDEX["l_knee_flex"]] = -0.2                    # outside its limit: clamped in every hypothesis
+    cams = gap.cameras.select(VIEWS)
+    tracker = Tracker(model, cams, TrackerConfig(dof="body"), pose[0, :3])
+    masks = gap.masks(30, VIEWS)
+    hyps, scores = recovery_hypotheses(tracker, pose, pose, masks)
+    assert len(hyps) > 2 + 2 * 24                               # the standing grid is in
+    assert torch.equal(hyps, model.clamp_to_limits(hyps))
+    alone = CoarseScorer(cams, masks, tracker.config, model.dtype, model.device)(model, hyps)
+    assert torch.equal(scores, alone)

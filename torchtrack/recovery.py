@@ -86,35 +86,43 @@ def is_blank(masks: torch.Tensor) -> bool:
 
 
 def recovery_hypotheses(tracker: Tracker, pose: torch.Tensor, previous: torch.Tensor | None,
-                        masks: torch.Tensor) -> torch.Tensor:
-    """Candidate poses for a frame where tracking from ``pose`` failed (module docstring).
+                        masks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Candidate poses for a frame where tracking from ``pose`` failed (module docstring),
+    within the joint limits, and their E_S at the coarsest level; each leg's grid is scored
+    as that leg drawn once per (hip, knee) pair (``CoarseScorer.product``, equal to scoring each pose).
 
     pose, previous: (1, 29) last healthy pose and the one before it;  masks: (V, H, W)
-    -> (K, 29)"""
-    hyps = [tracker.hypotheses(pose, None, previous, kinds=("swap", "velocity"))]
+    -> (K, 29), (K,)"""
+    model = tracker.model
+    scorer = CoarseScorer(tracker.cams, masks, tracker.config, model.dtype, model.device)
+    first = model.clamp_to_limits(tracker.hypotheses(pose, None, previous, kinds=("swap", "velocity")))
+    hyps, scores = [first], [scorer(model, first)]
+    base = model.clamp_to_limits(pose)[0]
+    grid = torch.tensor(list(itertools.product(RECOVERY_HIP, RECOVERY_KNEE)), dtype=pose.dtype, device=pose.device)
     for side in "lr":
-        grid = torch.tensor(list(itertools.product(RECOVERY_HIP, RECOVERY_KNEE)), dtype=pose.dtype)
-        p = pose.repeat(len(grid), 1)
-        p[:, DOF_INDEX[f"{side}_hip_flex"]] = grid[:, 0].to(pose.device)
-        p[:, DOF_INDEX[f"{side}_knee_flex"]] = grid[:, 1].to(pose.device)
+        dofs = [DOF_INDEX[f"{side}_hip_flex"], DOF_INDEX[f"{side}_knee_flex"]]
+        values = torch.maximum(torch.minimum(grid, model.upper[dofs]), model.lower[dofs])   # as clamp_to_limits
+        p = base.repeat(len(grid), 1)
+        p[:, dofs] = values
         hyps.append(p)
+        scores.append(scorer.product(model, base, [(dofs, values)]))
     try:
         centre = triangulate_centroid(tracker.cams, masks).to(pose)
     except InputError:
         centre = None
     if centre is not None and float((centre[:2] - pose[0, :2]).norm()) > MOVED:
-        hyps.append(leg_hypotheses(tracker.model, centre, float(pose[0, DOF_INDEX["rz"]])))
-    return tracker.model.clamp_to_limits(torch.cat(hyps))
+        heading = float(pose[0, DOF_INDEX["rz"]])
+        hyps.append(leg_hypotheses(model, centre, heading))               # within the limits
+        scores.append(scorer.legs(model, centre, heading))
+    return torch.cat(hyps), torch.cat(scores).to(pose.device)
 
 
 def recover(tracker: Tracker, pose: torch.Tensor, previous: torch.Tensor | None,
             masks: torch.Tensor) -> tuple[torch.Tensor, float]:
     """The best recovery hypothesis after refinement and its E_S at the finest level.
     pose, previous: (1, 29);  masks: (V, H, W) full size -> (1, 29), E_S"""
-    hyps = recovery_hypotheses(tracker, pose, previous, masks)
-    model = tracker.model
-    scorer = CoarseScorer(tracker.cams, masks, tracker.config, model.dtype, model.device)
-    order = torch.argsort(scorer(model, hyps))[:REFINE]
+    hyps, scores = recovery_hypotheses(tracker, pose, previous, masks)
+    order = torch.argsort(scores)[:REFINE]
     fitted, _ = tracker.fit(hyps[order], masks)
     es = tracker.score(fitted, masks)
     i = int(torch.argmin(es))
