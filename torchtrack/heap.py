@@ -8,9 +8,9 @@ come from the heap instead and fragment it: ``track`` of a 4-view synthetic walk
 stops that. It is fixed high (32 MB), not at glibc's 128 kB start: with 128 kB every block
 above it was mapped and unmapped, each time faulting in fresh zeroed pages, and a batch of
 24 hypotheses (initialization) fitted 2.3x slower (7.5 against 3.3 s for the four standing
-starts of dev_walk1, 7.1 against 0.8 s of system time). ``track`` of a 1200-frame 4-view
-synthetic walk (automatic init) peaked at 371 MB against 368 MB for 300 frames with 32 MB;
-with 128 kB 358 MB for 300 frames, 12 % slower.
+starts of dev_walk1, 7.1 against 0.8 s of system time). ``track`` of a 3000-frame 4-view
+synthetic walk (automatic init) peaked at 380 MB against 379 MB for its first 300 frames with
+32 MB; with 128 kB 358 MB for 300 frames of another, 12 % slower.
 """
 from __future__ import annotations
 
