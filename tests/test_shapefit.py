@@ -74,6 +74,34 @@ def test_shape_rows_match_a_direct_difference(make_cameras):
     assert torch.allclose(zrows[0, :, 0], torch.full((4,), -leg, dtype=torch.float64), atol=0.015)
 
 
+def test_shape_rows_of_a_factor_move_only_its_parts_and_a_factor_at_its_bound_none(make_cameras):
+    """A head factor's column is zero on every leg sample (only the parts a factor changes are
+    evaluated again) and equals the difference of whole contours; a factor at its bound moves
+    nothing: its column is zero, without error."""
+    from torchtrack.body.model import PART_INDEX
+    from torchtrack.body.shape import BOUND
+    cams = make_cameras(dtype=torch.float64)
+    base = default_shape(1.75)
+    idx = [SHAPE_NAMES.index("head_size"), SHAPE_NAMES.index("calf_girth")]
+    s = torch.tensor([0.0, BOUND], dtype=torch.float64)                 # the calf girth at its bound
+    model = BodyModel(apply_shape(base, s, idx), dtype=torch.float64)
+    pose = model.rest_pose(1)
+    tracker = Tracker(model, cams, TrackerConfig(dof="body"), pose[0, :3])
+    level = tracker.levels[-1]
+    c = occluding_contours(model, forward_kinematics(model, pose), level.cams, level.samples)
+    rows, _ = _shape_rows(base, s, idx, model, pose, level, c.normals)
+    head = (level.samples.part == PART_INDEX["head"]).repeat(len(cams))   # (V N,)
+    finite = torch.isfinite(rows[0, :, 0])
+    assert bool((rows[0, ~head, 0] == 0).all()) and float(rows[0, head & finite, 0].abs().max()) > 1
+    sj = s.clone()
+    sj[0] += 1e-2
+    bigger = BodyModel(apply_shape(base, sj, idx), dtype=torch.float64)
+    uv = occluding_contours(bigger, forward_kinematics(bigger, pose), level.cams, level.samples, normals=False).uv
+    whole = ((uv - c.uv) * c.normals).sum(-1).flatten(1)[0] / 1e-2
+    assert torch.allclose(rows[0, finite, 0], whole[finite], atol=1e-6)
+    assert bool((rows[0, :, 1] == 0).all())
+
+
 @pytest.fixture(scope="module")
 def long_legged(tmp_path_factory):
     """A walk of a long-legged, short-torso body unlike the anthropometric one."""

@@ -87,10 +87,11 @@ def _shape_rows(base: dict, s: torch.Tensor, indices: list[int], model: BodyMode
         sj[j] += FD_STEP
         mj = BodyModel(apply_shape(base, sj, indices), dtype=model.dtype, device=model.device)
         kj = forward_kinematics(mj, poses)
-        keep = moved_parts(model, mj)[part]                                # (N,)
-        uv = occluding_contours(mj, kj, level.cams, level.samples.subset(keep), normals=False).uv
+        keep = moved_parts(model, mj)[part]                                # (N,); none at its bound
         col = torch.zeros(normals.shape[:-1], dtype=normals.dtype, device=normals.device)   # (K, V, N)
-        col[..., keep] = ((uv - uv0[:, :, keep]) * normals[:, :, keep]).sum(-1) / FD_STEP
+        if bool(keep.any()):
+            uv = occluding_contours(mj, kj, level.cams, level.samples.subset(keep), normals=False).uv
+            col[..., keep] = ((uv - uv0[:, :, keep]) * normals[:, :, keep]).sum(-1) / FD_STEP
         cols.append(col.flatten(1))
         zcols.append((sole_points(mj, kj)[..., 2] - z0) / FD_STEP)
     return torch.stack(cols, -1), torch.stack(zcols, -1)
