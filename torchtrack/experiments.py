@@ -97,7 +97,7 @@ def run_one(seq_path: str, run: Run, out_dir: str) -> dict:
         raise InputError(f"{seq_path}: lacks views {sorted(set(run.views) - set(views))} of run {run.name}")
     init = "groundtruth" if seq.groundtruth is not None else "auto"
     track = track_sequence(seq, views, run.config, init=init, out_dir=out)
-    metrics = dict(evaluate(seq, track), run=run.name, init=init)
+    metrics = dict(evaluate(seq, track, tracked=True), run=run.name, init=init)
     write_json_atomic(done, metrics)
     return metrics
 

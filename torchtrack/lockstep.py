@@ -135,7 +135,7 @@ def _lockstep(seqs, starts, inits, out_dirs, views, config, device, save_every, 
 def _finish(seq: Sequence, tlog: TrackLog, out_dir: str, init: str) -> dict:
     track = tlog.track()
     write_track(out_dir, track, bvh=True)
-    metrics = dict(evaluate(seq, track), init=init)
+    metrics = dict(evaluate(seq, track, tracked=True), init=init)
     write_json_atomic(Path(out_dir) / "metrics.json", metrics)
     log.info("%s: %d frames, E_S %.1f%%, ankle %s px", seq.name, track.num_frames, metrics.get("es_percent") or 0,
              metrics.get("ankle_px_mean", "—"))

@@ -49,27 +49,44 @@ def leg_swaps(joints: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     return swap < same
 
 
-def silhouette_errors(seq: Sequence, track: Track, views: list[str], progress=None) -> torch.Tensor:
+def silhouette_errors(seq: Sequence, track: Track, views: list[str], progress=None,
+                      tracked: bool = False) -> torch.Tensor:
     """E_S (fractions) of every tracked frame in the given views: (F, V).
-    ``progress(i, n)`` is called after each frame."""
+    ``tracked``: the tracking views' columns are ``track.es``, which tracking computed with
+    the same function at full size from the unrounded poses (for a track just made in this
+    process: nothing is drawn twice); only the other views are drawn. Read from a file, a
+    track's E_S is not trusted: it is drawn again. ``progress(i, n)`` is called after each frame."""
+    out = torch.zeros(track.num_frames, len(views), dtype=torch.float64)
+    known = {v: i for i, v in enumerate(track.views)} if tracked else {}
+    for j, v in enumerate(views):
+        if v in known:
+            out[:, j] = track.es[:, known[v]].double()
+    drawn = [j for j, v in enumerate(views) if v not in known]
+    frames = range(track.first_frame, track.first_frame + track.num_frames)
+    if not drawn:
+        if progress:
+            progress(track.num_frames, track.num_frames)
+        return out
     model = track.model(torch.float64)
     parts = track.parts
-    cams = seq.cameras.select(views).to(dtype=torch.float64)
-    out = torch.zeros(track.num_frames, len(views), dtype=torch.float64)
-    frames = range(track.first_frame, track.first_frame + track.num_frames)
-    for i, obs in enumerate(seq.stream(frames, views)):
-        out[i] = silhouette_error_at(model, track.poses[i:i + 1].double(), cams, parts, obs)[0]
+    draw = [views[j] for j in drawn]
+    cams = seq.cameras.select(draw).to(dtype=torch.float64)
+    for i, obs in enumerate(seq.stream(frames, draw)):
+        out[i, drawn] = silhouette_error_at(model, track.poses[i:i + 1].double(), cams, parts, obs)[0]
         if progress:
             progress(i + 1, track.num_frames)
     return out
 
 
-def evaluate(seq: Sequence, track: Track, views: list[str] | None = None, progress=None) -> dict:
+def evaluate(seq: Sequence, track: Track, views: list[str] | None = None, progress=None,
+             tracked: bool = False) -> dict:
     """All metrics of SPEC §5 as a JSON-ready dict. ``views``: views for E_S (default all of
-    the sequence); the ankle error uses the track's views. ``progress(i, n)`` is called per frame."""
+    the sequence); the ankle error uses the track's views. ``tracked``: the track was just
+    made in this process, its E_S of the tracking views is used (``silhouette_errors``).
+    ``progress(i, n)`` is called per frame."""
     views = views or seq.views
     F = track.num_frames
-    es = silhouette_errors(seq, track, views, progress) * 100
+    es = silhouette_errors(seq, track, views, progress, tracked) * 100
     result = {
         "sequence": track.sequence, "frames": F, "first_frame": track.first_frame,
         "tracking_views": list(track.views), "es_views": list(views),
