@@ -203,7 +203,7 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
     for height in heights:
         model = BodyModel(default_shape(float(height)), dtype=dtype, device=device)
         es = [float(score.legs(model, centre, h, COARSE_HIP_FLEX, COARSE_KNEE_FLEX).min()) for h in HEADINGS]
-        coarse += [(float(e), float(height), h) for e, h in zip(es, HEADINGS)]
+        coarse += [(e, float(height), h) for e, h in zip(es, HEADINGS)]
     best = None
     for _, height, heading in sorted(coarse)[:KEEP]:
         model = BodyModel(default_shape(height), dtype=dtype, device=device)

@@ -101,7 +101,7 @@ def recovery_hypotheses(tracker: Tracker, pose: torch.Tensor, previous: torch.Te
     grid = torch.tensor(list(itertools.product(RECOVERY_HIP, RECOVERY_KNEE)), dtype=pose.dtype, device=pose.device)
     for side in "lr":
         dofs = [DOF_INDEX[f"{side}_hip_flex"], DOF_INDEX[f"{side}_knee_flex"]]
-        values = torch.maximum(torch.minimum(grid, model.upper[dofs]), model.lower[dofs])   # as clamp_to_limits
+        values = model.clamp_to_limits(grid, dofs)
         p = base.repeat(len(grid), 1)
         p[:, dofs] = values
         hyps.append(p)

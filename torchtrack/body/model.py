@@ -407,6 +407,8 @@ class BodyModel:
         pose[:, DOF_INDEX["tz"]] = self.shape["pelvis_height"]
         return pose
 
-    def clamp_to_limits(self, pose: torch.Tensor) -> torch.Tensor:
-        """pose: (B, 29) -> (B, 29) with every angle inside its limits."""
-        return torch.maximum(torch.minimum(pose, self.upper), self.lower)
+    def clamp_to_limits(self, pose: torch.Tensor, dofs: list[int] | None = None) -> torch.Tensor:
+        """pose: (B, 29) -> (B, 29) with every angle inside its limits; with ``dofs``, pose is
+        (B, len(dofs)), values of those DOFs."""
+        lower, upper = (self.lower, self.upper) if dofs is None else (self.lower[dofs], self.upper[dofs])
+        return torch.maximum(torch.minimum(pose, upper), lower)
