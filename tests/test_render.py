@@ -4,7 +4,7 @@ import torch
 
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, PART_NAMES, BodyModel
+from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, PART_NAMES, BodyModel, default_shape
 from torchtrack.render import render_silhouettes, silhouette_error
 
 ALL = list(range(len(PART_NAMES)))
@@ -155,3 +155,38 @@ def test_product_of_leg_alternatives_equals_scoring_every_pose(cams, dtype):
         assert float(ref.std()) > 0.01                      # the alternatives do differ
     with pytest.raises(ValueError, match="two groups"):
         silhouette_error_product(model, base, [(left, lv), ([DOF_INDEX["l_knee_flex"]], lv[:, :1])], cams, ALL, observed)
+
+
+def test_torso_reaches_above_the_neck_and_keeps_its_outline_below():
+    """``torso_top``: the torso's frustum ends that far above the neck joint, widening at the
+    rate of one ending at the neck (same outline below it); a body saved without the key
+    (older tracks) ends at the neck as before."""
+    shape = default_shape(1.75)
+    old = {k: v for k, v in shape.items() if k != "torso_top"}
+    new, before = BodyModel(shape, dtype=torch.float64), BodyModel(old, dtype=torch.float64)
+    t = PART_NAMES.index("torso")
+    (h, a, b, m), (h0, a0, b0, m0) = new.part_params[t].tolist(), before.part_params[t].tolist()
+    assert shape["torso_top"] > 0.03 and h == pytest.approx(h0 + shape["torso_top"])
+    assert (a, b) == (a0, b0) and m0 == pytest.approx(shape["torso_m"])
+    assert b * (1 + (m - 1) * h0 / h) == pytest.approx(b0 * m0)             # the same width at the neck
+    pose = new.rest_pose(1)
+    neck = forward_kinematics(new, pose).joints[0, JOINT_INDEX["neck"], 2]
+    top = forward_kinematics(new, pose).frames[0, t, 2, 3] + h                # the shape frame's z is up
+    assert float(top - neck) == pytest.approx(shape["torso_top"])
+
+
+def test_shoulders_above_the_neck_explain_dev_walk1_better(dev_seq):
+    """At the ground-truth poses (model sized from the joints) the torso reaching above the neck
+    joint explains the independent renderer's silhouettes better in every view; measured over
+    frames 0, 15, ..., 330: E_S 22.9 -> 21.1 % (dev_cmu131 24.9 -> 24.0 %)."""
+    frames = [0, 60, 120]
+    joints = dev_seq.groundtruth[frames].double()
+    shape = shape_from_joints(dev_seq.groundtruth[0])
+    cams = dev_seq.cameras.to(dtype=torch.float64)
+    es = []
+    for s in (shape, {k: v for k, v in shape.items() if k != "torso_top"}):
+        model = BodyModel(s, dtype=torch.float64)
+        pose = pose_from_joints(model, joints)
+        es.append(torch.stack([silhouette_error(render_silhouettes(model, pose[i:i + 1], cams, ALL),
+                                                dev_seq.masks(f))[0] for i, f in enumerate(frames)]).mean(0))
+    assert bool((es[0] < es[1]).all()), es

@@ -112,8 +112,9 @@ def long_legged(tmp_path_factory):
 def test_fitted_lengths_come_within_3_cm_of_the_truth(long_legged):
     seq = long_legged
     cams, cfg = seq.cameras.select(VIEWS), TrackerConfig()
-    start = automatic(cams, seq.masks(0, VIEWS), cfg)
-    fitted = fit_body(start, cams, lambda i: seq.masks(i, VIEWS), seq.num_frames, cfg)
+    frame_masks = lambda i: seq.masks(i, VIEWS)
+    start = automatic(cams, frame_masks(0), cfg, frame_masks=frame_masks, num_frames=seq.num_frames)  # as `track` does
+    fitted = fit_body(start, cams, frame_masks, seq.num_frames, cfg)
     truth = shape_from_joints(seq.groundtruth)
     for key in ("thigh_length", "calf_length", "torso_length"):
         assert abs(fitted.model.shape[key] - truth[key]) < 0.03, key

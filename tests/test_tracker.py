@@ -57,8 +57,10 @@ def test_one_scale_two_row_residual_and_no_ambiguity_also_converge(scene):
     start[0, DOF_INDEX["l_hip_flex"]] -= math.radians(8)
     start[0, DOF_INDEX["tz"]] += 0.03
     # the paper's two-row form also asks for no motion along the contour, so it slides the
-    # (vertical) leg contours up and down reluctantly: it only has to halve the height error
-    for kw, tz_tol in (({"scales": 1, "iterations": 6}, 0.01), ({"residual": "point"}, 0.015),
+    # (vertical) leg and torso contours up and down reluctantly: with 5 iterations per level
+    # it only has to halve the height error (3 iterations: 14.7 mm, 16.9 mm with the torso
+    # reaching above the neck, ``torso_top``)
+    for kw, tz_tol in (({"scales": 1, "iterations": 6}, 0.01), ({"residual": "point", "iterations": 5}, 0.015),
                        ({"ambiguity": False}, 0.01)):
         fitted, _ = _tracker(scene, **kw).fit(start, masks)
         assert abs(math.degrees(float((fitted - truth)[0, DOF_INDEX["l_hip_flex"]]))) < 2, kw

@@ -19,7 +19,7 @@ from .body.model import DEFAULT_DOF_SET, DOF_NAMES, JOINT_NAMES, BodyModel, DofS
 from .checks import InputError
 
 FORMAT = "torchtrack-track/1"
-OPTIONAL_BODY_KEYS = {"ankle_height"}   # added later; older tracks' bodies derive it (body.model)
+OPTIONAL_BODY_KEYS = {"ankle_height", "torso_top"}   # added later; older tracks' bodies derive them (body.model)
 
 
 @dataclass

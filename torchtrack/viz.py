@@ -61,7 +61,7 @@ def overlay(mask: np.ndarray, uv: np.ndarray, valid: np.ndarray, part: np.ndarra
     pixels of the (left, right) ankle, ground truth (crosses) and tracked (circles), NaN rows
     skipped;  label: text at the top left  ->  (H, W, 3) uint8 BGR image.
     The pixel nearest each valid sample always gets its part's colour (unless an ankle marker
-    or the label is drawn over it)."""
+    or the label is drawn over it, or a sample of a later part shares the pixel)."""
     mask = np.asarray(mask)
     if mask.ndim != 2:
         raise ValueError(f"mask: expected (H, W), got {mask.shape}")

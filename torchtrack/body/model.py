@@ -202,6 +202,8 @@ _LENGTH_RATIOS = {
     "upper_arm_length": 0.172, "lower_arm_length": 0.157, "hand_length": 0.09,
     "thigh_length": 0.245, "calf_length": 0.246, "ankle_to_toe": 0.085,
     "ankle_height": 0.0435,   # ankle joint above the sole: the toe tip 16 deg below the ankle
+    "torso_top": 0.025,       # the torso's top above the neck joint: the shoulders' tops (acromion,
+                              # trapezius) lie above the shoulder joints' centres
 }
 _GIRTH_RATIOS = {  # (a: front-back, b: lateral, m: far-end magnification)
     "torso": (0.06, 0.085, 1.1), "upper_arm": (0.026, 0.026, 0.8), "lower_arm": (0.022, 0.022, 0.7),
@@ -288,9 +290,14 @@ def _shape_frames(shape: dict[str, float], pts) -> tuple[torch.Tensor, torch.Ten
     for name in PART_NAMES:
         kind = name[2:] if name[1] == "_" else name
         if name == "torso":
-            below = 0.25 * s["torso_length"]  # the pelvis and buttocks reach below the hip joints
+            # the pelvis and buttocks reach below the hip joints, the shoulders' tops above the neck
+            # joint (``torso_top``; bodies saved before it have none): the frustum runs from
+            # ``below`` under the pelvis to ``top`` over the neck, widening at the same rate as
+            # one ending at the neck, whose outline below the neck it keeps
+            below = 0.25 * s["torso_length"]
             o, tip = (0.0, 0.0, -below), pts["neck"]
             h = tip[2] - o[2]
+            top = s.get("torso_top", 0.0)
             frames.append(_frame(o, _Z, _X))
         elif name == "head":
             o = pts["head"]
@@ -310,6 +317,8 @@ def _shape_frames(shape: dict[str, float], pts) -> tuple[torch.Tensor, torch.Ten
             frames.append(_frame(o, _NZ, _X))
         if name == "head":
             params.append((s["head_c"], s["head_a"], s["head_b"], 1.0))
+        elif name == "torso":
+            params.append((h + top, s["torso_a"], s["torso_b"], 1 + (s["torso_m"] - 1) * (h + top) / h))
         else:
             params.append((h, s[f"{kind}_a"], s[f"{kind}_b"], s[f"{kind}_m"]))
     return torch.tensor(frames, dtype=torch.float64), torch.tensor(params, dtype=torch.float64)

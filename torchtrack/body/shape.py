@@ -55,8 +55,9 @@ BOUND = math.log(1.33)
 #: Not fitted, these follow the height the legs imply: the girths, and the dimensions that
 #: silhouettes do not separate from a fitted one (the ankle's height above the sole from the
 #: calf, the head's distance above the torso from the torso's length: the neck is not modelled
-#: and a free torso grew into it by 5 cm on both development sequences).
-FOLLOW_HEIGHT = GIRTH_KEYS | {"ankle_height", "neck_to_head", "hand_length", "shoulder_half_width"}
+#: and a free torso grew into it by 5 cm on both development sequences; the torso's top above
+#: the neck, whose rim is not tracked: tracking it took dev_walk1's ankles 2.1 -> 2.2 px).
+FOLLOW_HEIGHT = GIRTH_KEYS | {"ankle_height", "neck_to_head", "hand_length", "shoulder_half_width", "torso_top"}
 
 
 def parameters_for(parts: list[int], girths: bool = False) -> list[int]:
