@@ -175,18 +175,22 @@ def test_torso_reaches_above_the_neck_and_keeps_its_outline_below():
     assert float(top - neck) == pytest.approx(shape["torso_top"])
 
 
-def test_shoulders_above_the_neck_explain_dev_walk1_better(dev_seq):
-    """At the ground-truth poses (model sized from the joints) the torso reaching above the neck
-    joint explains the independent renderer's silhouettes better in every view; measured over
-    frames 0, 15, ..., 330: E_S 22.9 -> 21.1 % (dev_cmu131 24.9 -> 24.0 %)."""
+def test_shoulders_and_hands_explain_dev_walk1_better(dev_seq):
+    """At the ground-truth poses (model sized from the joints) the independent renderer's
+    silhouettes are explained better in every view by the torso reaching above the neck joint
+    (``torso_top``) and by hands of 0.063 H rather than 0.09 H (relaxed, fingers curled); over
+    frames 0, 15, ..., 330: E_S 22.9 -> 21.1 % with the torso's top, -> 20.4 % with the hands
+    too (dev_cmu131 24.9 -> 24.0 -> 23.6 %)."""
     frames = [0, 60, 120]
     joints = dev_seq.groundtruth[frames].double()
     shape = shape_from_joints(dev_seq.groundtruth[0])
+    no_top = {k: v for k, v in shape.items() if k != "torso_top"}
+    long_hands = dict(shape, hand_length=shape["hand_length"] * 0.09 / 0.063)
     cams = dev_seq.cameras.to(dtype=torch.float64)
     es = []
-    for s in (shape, {k: v for k, v in shape.items() if k != "torso_top"}):
+    for s in (shape, no_top, long_hands):
         model = BodyModel(s, dtype=torch.float64)
         pose = pose_from_joints(model, joints)
         es.append(torch.stack([silhouette_error(render_silhouettes(model, pose[i:i + 1], cams, ALL),
                                                 dev_seq.masks(f))[0] for i, f in enumerate(frames)]).mean(0))
-    assert bool((es[0] < es[1]).all()), es
+    assert bool((es[0] < es[1]).all()) and bool((es[0] < es[2]).all()), es

@@ -199,7 +199,8 @@ class DofSet:
 _LENGTH_RATIOS = {
     "torso_length": 0.28, "hip_half_width": 0.052,
     "shoulder_half_width": 0.105, "shoulder_drop": 0.0, "neck_to_head": 0.10,
-    "upper_arm_length": 0.172, "lower_arm_length": 0.157, "hand_length": 0.09,
+    "upper_arm_length": 0.172, "lower_arm_length": 0.157,
+    "hand_length": 0.063,     # wrist to the tip of a relaxed hand, fingers curled (open: 0.108)
     "thigh_length": 0.245, "calf_length": 0.246, "ankle_to_toe": 0.085,
     "ankle_height": 0.0435,   # ankle joint above the sole: the toe tip 16 deg below the ankle
     "torso_top": 0.025,       # the torso's top above the neck joint: the shoulders' tops (acromion,
