@@ -36,13 +36,17 @@ _LEGS = ("l_thigh", "r_thigh", "l_calf", "r_calf", "l_foot", "r_foot")
 _ARMS = ("l_upper_arm", "r_upper_arm", "l_lower_arm", "r_lower_arm", "l_hand", "r_hand")
 # The leg's length is well seen in silhouettes, where the knee sits along it much less (a
 # straight leg shows no knee): the split between thigh and calf has its own, narrow prior.
+# The arms' length against the legs' varies more between people than the prior of 0.08 that
+# the legs have allowed for (dev_cmu131's skeleton: arms 18 % shorter than the anthropometric
+# ones for its legs; fitted from its true poses the factor stopped at 0.95 with 0.08, 0.87
+# with 0.24), and arms hanging bent tell little of their length: a wide prior.
 SHAPE_PARAMETERS = (
     ShapeParameter("leg_length", (("thigh_length", 1), ("calf_length", 1)), _LEGS, 0.08, True),
     ShapeParameter("thigh_calf_ratio", (("thigh_length", 1), ("calf_length", -1)), _LEGS, 0.02, True),
     ShapeParameter("torso_length", (("torso_length", 1),), ("torso", "head") + _ARMS, 0.1, True),
     ShapeParameter("foot_length", (("ankle_to_toe", 1),), ("l_foot", "r_foot"), 0.1, True),
     ShapeParameter("hip_width", (("hip_half_width", 1),), _LEGS, 0.1, True),
-    ShapeParameter("arm_length", (("upper_arm_length", 1), ("lower_arm_length", 1)), _ARMS, 0.08, True),
+    ShapeParameter("arm_length", (("upper_arm_length", 1), ("lower_arm_length", 1)), _ARMS, 0.2, True),
     ShapeParameter("head_size", (("head_a", 1), ("head_b", 1), ("head_c", 1)), ("head",), 0.1),
     ShapeParameter("torso_girth", (("torso_a", 1), ("torso_b", 1)), ("torso",), 0.15),
     ShapeParameter("thigh_girth", (("thigh_a", 1), ("thigh_b", 1)), ("l_thigh", "r_thigh"), 0.15),
