@@ -14,7 +14,13 @@ block Gauss-Seidel step). The later stages' rows never reach the earlier stages'
 stage's system comes from one product over all the set's columns, its parts' rows weighted
 (``F_s = J^T W_s J``): its own block and, for the moved targets, the blocks against the
 earlier stages' columns (no column gathers of the rows: the solve 6.6-8.0 -> 4.1-4.7 ms per
-step at one hypothesis, 47-58 -> 45-51 ms at 16, dev_walk1 full size).
+step at one hypothesis, 47-58 -> 45-51 ms at 16, dev_walk1 full size), and that product runs
+over the stage's own rows only: the rows and targets are scaled by sqrt(w) once and each
+stage's rows gathered (``stage_rows``, fixed per level), instead of weighting all rows once per
+stage and multiplying all of them (whole fits of dev_walk1 frame 1 from ground truth, 4 views,
+alternated, medians of 5: 1.11-1.20x at one hypothesis, 1.23-1.41x at 16, 1.11-1.14x at 64;
+poses equal to 2e-6 at one hypothesis; of 64 random hypotheses 9 moved by more than 1e-4, up to
+3e-3 rad, float32 rounding in poorly seen directions; dev_walk1's whole track the same to the digit).
 ``Tracker`` takes this step for any DOF set with stages (``Tracker.blocks``).
 
 Fitting the stages one after the other, each a whole coarse-to-fine fit, gave the same
@@ -42,24 +48,35 @@ def stage_blocks(dofset: DofSet, device) -> list[tuple[torch.Tensor, torch.Tenso
              torch.isin(parts, torch.tensor(stage.part_indices, device=device))) for stage in dofset.stages]
 
 
+def stage_rows(blocks: list, part: torch.Tensor, repeats: int) -> list[torch.Tensor]:
+    """Per stage of ``blocks`` (``stage_blocks``), which of a level's M residual rows come from
+    its parts: (M_s,) indices. part: (N,) the part of each sample;  repeats: M // N (the views,
+    twice for the two-row residual: rows run over the samples once per view and row kind)."""
+    N = len(part)
+    offsets = torch.arange(repeats, device=part.device)[:, None] * N
+    return [(offsets + in_stage[part].nonzero()[:, 0]).flatten() for _, in_stage in blocks]
+
+
 def staged_step(tracker: "Tracker", pose: torch.Tensor, masks: torch.Tensor, level: "_Level",
                 origin: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """One staged Gauss-Newton iteration at one level (module docstring) over
     ``tracker.blocks``. pose: (B, 29);  masks: (V, h, w) or (S, V, h, w), crops at ``origin``
     (``Tracker.linearize``) -> new pose (B, 29), edgels used per hypothesis and view (B, V)."""
     lin = tracker.linearize(pose, masks, level, origin)
-    part = level.samples.part.to(pose.device)
-    part = part.repeat(lin.rows.shape[1] // len(part))                         # (M,) the part of each row
     theta = pose[:, tracker.dofs]
     lo, hi = tracker.limits
     delta = torch.zeros_like(theta)
+    # rows and targets scaled by sqrt(w) once (weights are >= 0), then each stage's rows gathered:
+    # its normal equations cost a product over its own rows, not over all of them
+    root = lin.weight.sqrt()
+    rows = torch.cat([lin.rows * root[..., None], (lin.target * root)[..., None]], -1)   # (B, M, D + 1)
     done = []                                                                  # (columns, step) of earlier stages
-    for cols, in_stage in tracker.blocks:
+    for (cols, _), index in zip(tracker.blocks, level.stage_rows):
         # the stage's normal equations over all D columns from its parts' rows: H_s and, for the
         # targets moved by the earlier stages' steps (t - J_r d_r), the cross blocks H_s[cols, cols_r]
-        Ws = lin.rows * (lin.weight * in_stage[part].to(lin.weight.dtype))[..., None]   # (B, M, D): one pass
-        F = Ws.transpose(1, 2) @ lin.rows                                       # (B, D, D)
-        g = (Ws.transpose(1, 2) @ lin.target[..., None])[:, cols, 0]
+        Rs = rows.index_select(1, index)                                         # (B, M_s, D + 1)
+        Fg = Rs.transpose(1, 2) @ Rs[..., :-1]                                   # (B, D + 1, D)
+        F, g = Fg[:, :-1], Fg[:, -1, cols]
         for c, d in done:
             g = g - (F[:, cols][:, :, c] @ d[..., None])[..., 0]
         H = F[:, cols][:, :, cols]

@@ -24,7 +24,7 @@ from .pyramid import mask_pyramid
 from .render import silhouette_error_at
 from .shadows import floor_facing
 from .solver import compute_delta, limit_penalty, normal_equations
-from .stages import stage_blocks, staged_step
+from .stages import stage_blocks, stage_rows, staged_step
 
 
 _LEFT_LEG = [i for i, n in enumerate(DOF_NAMES) if n.startswith("l_") and n[2:].split("_")[0] in LEG_JOINTS]
@@ -139,7 +139,8 @@ class _Level:
     both: the samples and the predicted-edge polylines in one template (one contour call per
     step);  inner: where the samples sit in it;  chunks: (C, L) sample runs for the
     ambiguity culling (``edges.sample_chunks``);  plan: ``both`` (with ambiguity, else
-    ``samples``) bound to the model (``contour.SamplePlan``)"""
+    ``samples``) bound to the model (``contour.SamplePlan``);  stage_rows: a staged set's rows
+    of each stage (``stages.stage_rows``)"""
     factor: float
     cams: Cameras
     samples: ContourTemplate
@@ -147,6 +148,7 @@ class _Level:
     inner: slice
     chunks: torch.Tensor
     plan: SamplePlan
+    stage_rows: list
 
 
 @dataclass
@@ -198,7 +200,9 @@ class Tracker:
             samples = config.template(model, self.parts, self.pixels_per_metre, f).to(model.device, model.dtype)
             both, inner = ContourTemplate.joined(samples, self.edges)
             plan = SamplePlan.of(model, both if self.config.ambiguity else samples)
-            self.levels.append(_Level(f, self.cams.scaled(f), samples, both, inner, sample_chunks(samples.part), plan))
+            rows = stage_rows(self.blocks, samples.part, len(cams) * (2 if self.config.residual == "point" else 1))
+            self.levels.append(_Level(f, self.cams.scaled(f), samples, both, inner, sample_chunks(samples.part), plan,
+                                      rows))
 
     def fit(self, pose: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, FitInfo]:
         """Coarse-to-fine fit. pose: (B, 29) prediction;  masks: (V, H, W) full-size silhouettes,
