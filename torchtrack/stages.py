@@ -69,7 +69,10 @@ def staged_step(tracker: "Tracker", pose: torch.Tensor, masks: torch.Tensor, lev
     # rows and targets scaled by sqrt(w) once (weights are >= 0), then each stage's rows gathered:
     # its normal equations cost a product over its own rows, not over all of them
     root = lin.weight.sqrt()
-    rows = torch.cat([lin.rows * root[..., None], (lin.target * root)[..., None]], -1)   # (B, M, D + 1)
+    B, M, D = lin.rows.shape
+    rows = torch.empty(B, M, D + 1, dtype=lin.rows.dtype, device=lin.rows.device)      # (B, M, D + 1)
+    torch.mul(lin.rows, root[..., None], out=rows[..., :D])                            # no cat: written in place
+    torch.mul(lin.target, root, out=rows[..., D])
     done = []                                                                  # (columns, step) of earlier stages
     for (cols, _), index in zip(tracker.blocks, level.stage_rows):
         # the stage's normal equations over all D columns from its parts' rows: H_s and, for the
