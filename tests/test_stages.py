@@ -84,3 +84,18 @@ def test_body_stages_split_its_dofs_and_cover_every_part():
     assert not [d for d in ends.dofs if d in root or "hip" in d or "knee" in d]
     assert {"rz", "ry", "rx", "l_hip_rot", "r_knee_flex"} <= set(trunk.dofs)
     assert {"l_shoulder_rot", "r_elbow_flex", "l_ankle_flex", "neck_flex"} <= set(ends.dofs)
+
+
+@pytest.mark.parametrize("residual", ["line", "point"])
+def test_stage_rows_are_the_rows_of_each_stages_parts(scene, residual):
+    """``stage_rows``: each stage's indices pick exactly the residual rows (V views, twice for
+    the two-row form, each a run over the level's samples) whose sample lies on its parts."""
+    cams, truth, masks = scene
+    tracker = Tracker(BodyModel(dtype=torch.float32), cams, TrackerConfig(dof="body", residual=residual), truth[0, :3])
+    level = tracker.levels[-1]
+    lin = tracker.linearize(truth, masks, level)
+    part = level.samples.part.repeat(lin.rows.shape[1] // len(level.samples.part))       # (M,) per row
+    assert lin.rows.shape[1] == len(level.samples.part) * len(cams) * (2 if residual == "point" else 1)
+    for stage, index in zip(DofSet.named("body").stages, level.stage_rows):
+        wanted = torch.isin(part, torch.tensor(stage.part_indices)).nonzero()[:, 0]
+        assert torch.equal(index, wanted)
