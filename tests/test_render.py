@@ -169,9 +169,9 @@ def test_torso_reaches_above_the_neck_and_keeps_its_outline_below():
     assert shape["torso_top"] > 0.03 and h == pytest.approx(h0 + shape["torso_top"])
     assert (a, b) == (a0, b0) and m0 == pytest.approx(shape["torso_m"])
     assert b * (1 + (m - 1) * h0 / h) == pytest.approx(b0 * m0)             # the same width at the neck
-    pose = new.rest_pose(1)
-    neck = forward_kinematics(new, pose).joints[0, JOINT_INDEX["neck"], 2]
-    top = forward_kinematics(new, pose).frames[0, t, 2, 3] + h                # the shape frame's z is up
+    kin = forward_kinematics(new, new.rest_pose(1))
+    neck = kin.joints[0, JOINT_INDEX["neck"], 2]
+    top = kin.frames[0, t, 2, 3] + h                                          # the shape frame's z is up
     assert float(top - neck) == pytest.approx(shape["torso_top"])
 
 

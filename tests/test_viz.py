@@ -63,11 +63,14 @@ def test_overlay_draws_the_tracked_contour_where_it_projects(tracked):
     idx = np.nonzero(valid[0, 0])[0]
     assert len(idx) > 100
     pix = np.round(uv[0, 0]).astype(int)
+    checked = 0
     for i in idx[:: max(1, len(idx) // 25)]:
         x, y = pix[i]
         shared = valid[0, 0] & (pix == pix[i]).all(-1) & (part != part[i])   # another part's sample on that pixel
         if not shared.any():
             assert tuple(img[y, x]) == viz.part_colour(int(part[i])), (i, x, y)
+            checked += 1
+    assert checked >= 20                                  # the skip is the exception
     # the tracked contour hugs the silhouette: most samples are within a few pixels of its edge
     edge = cv2.morphologyEx(mask, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8))
     dist = cv2.distanceTransform((edge == 0).astype(np.uint8), cv2.DIST_L2, 3)

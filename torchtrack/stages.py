@@ -18,7 +18,7 @@ step at one hypothesis, 47-58 -> 45-51 ms at 16, dev_walk1 full size), and that 
 over the stage's own rows only: the rows and targets are scaled by sqrt(w) once and each
 stage's rows gathered (``stage_rows``, fixed per level), instead of weighting all rows once per
 stage and multiplying all of them (whole fits of dev_walk1 frame 1 from ground truth, 4 views,
-alternated, medians of 5: 1.11-1.20x at one hypothesis, 1.23-1.41x at 16, 1.11-1.14x at 64;
+alternated, medians of 5, three runs: 1.05-1.20x at one hypothesis, 1.22-1.41x at 16, 1.11-1.26x at 64;
 poses equal to 2e-6 at one hypothesis; of 64 random hypotheses 9 moved by more than 1e-4, up to
 3e-3 rad, float32 rounding in poorly seen directions; dev_walk1's whole track the same to the digit).
 ``Tracker`` takes this step for any DOF set with stages (``Tracker.blocks``).
