@@ -47,6 +47,9 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                    help="poses fitted in parallel per frame, the best E_S kept: 1 (default) the previous pose; "
                         "2 adds the constant-velocity prediction (from the second frame on; the legs swapped in "
                         "the first); 3 adds the legs swapped; each more adds a random perturbation of it")
+    p.add_argument("--no-arm-search", action="store_true",
+                   help="switch off re-searching a folded forearm (elbow flexed 2.2 rad or more) over shoulder "
+                        "rotation x elbow flexion by E_S after each frame's fit (torchtrack.arms)")
     p.add_argument("--no-body-fit", action="store_true",
                    help="with --init auto: keep the anthropometric body of the best height instead of fitting "
                         "its dimensions to the first frames' silhouettes")
@@ -64,7 +67,8 @@ def _tracker_config(args):
         raise InputError(f"--finest: must be 1, 0.5, 0.25 or 0.125 (the pyramid halves), got {args.finest}")
     return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=args.finest,
                          ambiguity=not args.no_ambiguity, dof=args.dof, residual=args.residual,
-                         hypotheses=args.hypotheses, shadows=False if args.keep_soles else None)
+                         hypotheses=args.hypotheses, shadows=False if args.keep_soles else None,
+                         arm_search=not args.no_arm_search)
 
 
 def _check_device(name: str) -> str:

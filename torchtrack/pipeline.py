@@ -18,6 +18,7 @@ from .checks import InputError
 from .data.sequence import Sequence
 from .export import Track, write_track
 from .init import Initialization, automatic, fit_body, from_groundtruth
+from .arms import forearm_candidate, tracks_forearms
 from .recovery import HealthMonitor, is_blank, recover
 from .render import silhouette_error_at
 from .tracker import Tracker, TrackerConfig
@@ -103,8 +104,8 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     """One frame of S sequences of one rig and body, in lockstep (S = 1: one sequence):
     each sequence's hypotheses around its prediction (its own generator, so a sequence draws
     the same hypotheses alone or batched), one batched fit, the best of each by E_S; then each
-    sequence's frame health, and recovery where it failed (``torchtrack.recovery``). A blank
-    frame keeps the pose.
+    sequence's frame health, and recovery where it failed (``torchtrack.recovery``), else the
+    folded forearms' re-search (``torchtrack.arms``). A blank frame keeps the pose.
 
     pose: (S, 29) predictions;  masks: (S, V, H, W), or (V, H, W) when S = 1;  cams: the
     tracking views at full size  ->  poses (S, 29), E_S (S, V) at full size, joints (S, 17, 3),
@@ -115,6 +116,7 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     new = fitted[tracker.best(fitted, masks)] if len(hyps) > len(pose) else fitted
     es = silhouette_error_at(tracker.model, new, cams, tracker.parts, masks)
     lost = []
+    search_arms = tracker.config.arm_search and tracks_forearms(tracker)
     for s, st in enumerate(states):
         if is_blank(per_seq[s]):
             new[s], es[s] = pose[s], silhouette_error_at(tracker.model, pose[s:s + 1], cams, tracker.parts,
@@ -129,6 +131,14 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
                 new[s], es[s] = candidate[0], candidate_es
                 health = st.monitor.judge(float(candidate_es.mean()))
             log.debug("E_S jumped x%.2f; recovery %s", health.ratio, "held" if health.healthy else "failed")
+        elif search_arms:
+            candidate = forearm_candidate(tracker, new[s:s + 1], per_seq[s])
+            if candidate is not None:
+                candidate, _ = tracker.fit(candidate, per_seq[s])
+                candidate_es = silhouette_error_at(tracker.model, candidate, cams, tracker.parts, per_seq[s])[0]
+                if float(candidate_es.mean()) < float(es[s].mean()):
+                    new[s], es[s] = candidate[0], candidate_es
+                    health = st.monitor.judge(float(candidate_es.mean()))
         st.monitor.accept(health)
         st.previous = pose[s:s + 1].clone()
         lost.append(not health.healthy)

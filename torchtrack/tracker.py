@@ -49,7 +49,9 @@ class TrackerConfig:
     legs' samples that face the floor, where the feet's shadows are (``torchtrack.shadows``);
     None (the default): with three views or more -- with two, the calves' lower ends were
     what kept the legs apart (dev_walk1, vr03+vr13, ground-truth init: 3.19 px kept, 6.15 px
-    and 13 failed frames dropped), and the body fit (``init.fit_body``) drops them anyway.
+    and 13 failed frames dropped), and the body fit (``init.fit_body``) drops them anyway;
+    arm_search: re-search folded forearms after each frame's fit (``torchtrack.arms``; with
+    DOF sets that track them).
     """
     scales: int = 2
     iterations: int = 3
@@ -64,6 +66,7 @@ class TrackerConfig:
     limit_stiffness: float = 10.0
     seed: int = 0
     shadows: bool | None = None
+    arm_search: bool = True
 
     def resolved(self, views: int) -> "TrackerConfig":
         """This config with ``dof`` "auto" replaced by the default set for ``views`` views, and
