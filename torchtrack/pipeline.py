@@ -11,6 +11,7 @@ from pathlib import Path
 
 import torch
 
+from .arms import forearm_candidate, tracks_forearms
 from .body.kinematics import forward_kinematics
 from .body.model import BodyModel
 from .camera import Cameras
@@ -18,7 +19,6 @@ from .checks import InputError
 from .data.sequence import Sequence
 from .export import Track, write_track
 from .init import Initialization, automatic, fit_body, from_groundtruth
-from .arms import forearm_candidate, tracks_forearms
 from .recovery import HealthMonitor, is_blank, recover
 from .render import silhouette_error_at
 from .tracker import Tracker, TrackerConfig
@@ -124,21 +124,20 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
             lost.append(True)
             continue
         health = st.monitor.judge(float(es[s].mean()))
-        if not health.healthy:
+        candidate, recovering = None, not health.healthy   # another pose for the frame, kept if E_S is lower
+        if recovering:
             candidate, _ = recover(tracker, pose[s:s + 1], st.previous, per_seq[s])
-            candidate_es = silhouette_error_at(tracker.model, candidate, cams, tracker.parts, per_seq[s])[0]
-            if float(candidate_es.mean()) < float(es[s].mean()):
-                new[s], es[s] = candidate[0], candidate_es
-                health = st.monitor.judge(float(candidate_es.mean()))
-            log.debug("E_S jumped x%.2f; recovery %s", health.ratio, "held" if health.healthy else "failed")
         elif search_arms:
             candidate = forearm_candidate(tracker, new[s:s + 1], per_seq[s])
             if candidate is not None:
                 candidate, _ = tracker.fit(candidate, per_seq[s])
-                candidate_es = silhouette_error_at(tracker.model, candidate, cams, tracker.parts, per_seq[s])[0]
-                if float(candidate_es.mean()) < float(es[s].mean()):
-                    new[s], es[s] = candidate[0], candidate_es
-                    health = st.monitor.judge(float(candidate_es.mean()))
+        if candidate is not None:
+            candidate_es = silhouette_error_at(tracker.model, candidate, cams, tracker.parts, per_seq[s])[0]
+            if float(candidate_es.mean()) < float(es[s].mean()):
+                new[s], es[s] = candidate[0], candidate_es
+                health = st.monitor.judge(float(candidate_es.mean()))
+        if recovering:
+            log.debug("E_S jumped x%.2f; recovery %s", health.ratio, "held" if health.healthy else "failed")
         st.monitor.accept(health)
         st.previous = pose[s:s + 1].clone()
         lost.append(not health.healthy)
