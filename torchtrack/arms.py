@@ -6,12 +6,17 @@ six frames while the tracked elbow stays at its limit (2.6 rad) for the next 40.
 forearm's contour lies within the upper arm's, its edgels are ambiguous (§4.4) and the real
 forearm, beyond the window, attracts nothing. So a forearm whose elbow is flexed by
 ``FOLDED`` or more is scored, after the frame's fit, over a grid of shoulder rotation x
-elbow flexion -- the two DOFs that place the forearm about a fixed upper arm -- at the
-coarsest level (``CoarseScorer.product``: the arm drawn once per grid pose, the rest of the
-body once); when the best grid pose explains clearly more of the silhouettes (by
-``MARGIN`` of E_S), the changed pose is refitted and kept if its full-size E_S is lower.
-Unfolded arms are not searched: searched every frame, E_S's preference among arms in front
-of the torso flung the other arm into the air (dev_cmu131, 4 views: elbows 45 -> 87 mm).
+elbow flexion -- the two DOFs that place the forearm about a fixed upper arm -- and, where
+none of those gains, over a coarse grid of the whole arm (``WHOLE_ARM``), at the coarsest level
+(``CoarseScorer.product``: the arm drawn once per grid pose, the rest of the body once);
+when a grid pose explains clearly more of the silhouettes (by ``MARGIN`` of E_S), the
+changed pose is refitted and kept if its full-size E_S is lower. Unfolded arms are not
+searched: searched every frame, E_S's preference among arms in front of the torso flung the
+other arm into the air (dev_cmu131, 4 views: elbows 45 -> 87 mm). dev_cmu131, automatic
+init, starts at frames 0 / 2 / 4, without -> the forearm grid alone -> with the whole arm's
+after it: wrists 130 / 111 / 139 -> 108 / 97 / 112 -> 95 / 93 / 114 mm, elbows 45 / 48 / 62
+-> 59 / 47 / 65 -> 48 / 47 / 54 mm, E_S 22.7 / 22.6 / 23.2 -> 22.7 / 22.4 / 23.0 -> 22.0 /
+22.2 / 22.5 %; the whole arm's grid alone: wrists 125 / 103 / 151 mm.
 """
 from __future__ import annotations
 
@@ -26,8 +31,12 @@ from .tracker import Tracker
 
 log = logging.getLogger(__name__)
 
-SHOULDER_ROT = (-1.2, -0.6, 0.0, 0.6, 1.2)
-ELBOW_FLEX = (0.0, 0.6, 1.2, 1.8, 2.5)
+#: The forearm about the tracked upper arm (5 x 5); where that gains nothing, the whole arm
+#: (4 x 3 x 3 x 3: too coarse to beat a nearly right arm, it moves one whose upper arm was lost
+#: with the forearm; the tracking of the frames after refines its forearm)
+FOREARM = (("shoulder_rot", "elbow_flex"), list(itertools.product((-1.2, -0.6, 0.0, 0.6, 1.2), (0.0, 0.6, 1.2, 1.8, 2.5))))
+WHOLE_ARM = (("shoulder_flex", "shoulder_abd", "shoulder_rot", "elbow_flex"),
+             list(itertools.product((-0.6, 0.2, 1.0, 1.8), (0.2, 1.0, 1.8), (-0.8, 0.0, 0.8), (0.2, 1.2, 2.2))))
 MARGIN = 0.005           # coarse E_S (fraction) a grid pose must gain over the tracked one
 FOLDED = 2.2             # elbow flexion (rad; the limit is 2.6) from which a forearm is re-searched
 
@@ -39,9 +48,11 @@ def tracks_forearms(tracker: Tracker) -> bool:
         and all(PART_INDEX[f"{s}_lower_arm"] in tracker.parts for s in "lr")
 
 
-def forearm_candidate(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor) -> torch.Tensor | None:
-    """The tracked pose with each folded forearm moved to its best grid pose, when that explains
-    the silhouettes better by more than ``MARGIN`` at the coarsest level; else None.
+def forearm_candidate(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor,
+                      whole_arm: bool = True) -> torch.Tensor | None:
+    """The tracked pose with each folded arm moved to its best grid pose (``FOREARM``, else
+    ``WHOLE_ARM`` when ``whole_arm``), when that explains the silhouettes better by more than
+    ``MARGIN`` at the coarsest level; else None.
 
     pose: (1, 29) the tracked pose;  masks: (V, H, W) full size  ->  (1, 29) or None"""
     model = tracker.model
@@ -51,14 +62,20 @@ def forearm_candidate(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor)
     scorer = CoarseScorer(tracker.cams, masks, tracker.config, model.dtype, model.device)
     base = pose[0].clone()
     current = start = float(scorer(model, pose)[0])
-    grid = torch.tensor(list(itertools.product(SHOULDER_ROT, ELBOW_FLEX)), dtype=pose.dtype, device=pose.device)
-    for side in folded:
-        dofs = [DOF_INDEX[f"{side}_shoulder_rot"], DOF_INDEX[f"{side}_elbow_flex"]]
-        values = model.clamp_to_limits(grid, dofs)
+    def search(side: str, names: tuple, grid: list) -> bool:
+        nonlocal current
+        dofs = [DOF_INDEX[f"{side}_{d}"] for d in names]
+        values = model.clamp_to_limits(torch.tensor(grid, dtype=pose.dtype, device=pose.device), dofs)
         es = scorer.product(model, base, [(dofs, values)])
         i = int(torch.argmin(es))
-        if float(es[i]) < current - MARGIN:
-            base[dofs], current = values[i], float(es[i])
+        if float(es[i]) >= current - MARGIN:
+            return False
+        base[dofs], current = values[i], float(es[i])
+        return True
+
+    for side in folded:
+        if not search(side, *FOREARM) and whole_arm:
+            search(side, *WHOLE_ARM)
     if current >= start - MARGIN:
         return None
     log.debug("forearm grid: coarse E_S %.1f -> %.1f %%", 100 * start, 100 * current)
