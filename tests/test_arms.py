@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from torchtrack.arms import FOLDED, forearm_candidate
+from torchtrack.arms import FOLDED, folded_arm_candidate, tracks_arms
 from torchtrack.body.kinematics import forward_kinematics
 from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, PART_NAMES, BodyModel
 from torchtrack.pipeline import TrackState, track_frame
@@ -63,7 +63,7 @@ def test_a_folded_forearm_is_found_where_the_fit_leaves_it(scene):
     tracker = _tracker(scene)
     fitted, _ = tracker.fit(_folded(truth), masks)
     assert float(fitted[0, DOF_INDEX["r_elbow_flex"]]) > FOLDED         # the fit alone keeps it folded
-    candidate = forearm_candidate(tracker, fitted, masks)
+    candidate = folded_arm_candidate(tracker, fitted, masks)
     assert candidate is not None
     refitted, _ = tracker.fit(candidate, masks)
     assert max(_degrees(refitted, truth)) < 3.0
@@ -81,8 +81,8 @@ def test_an_arm_lost_with_its_forearm_is_found_by_the_whole_arms_grid(cameras):
     start[0, DOF_INDEX["r_shoulder_flex"]], start[0, DOF_INDEX["r_shoulder_abd"]] = -0.3, 0.1
     fitted, _ = tracker.fit(start, masks)
     assert float(fitted[0, DOF_INDEX["r_elbow_flex"]]) > FOLDED
-    assert forearm_candidate(tracker, fitted, masks, whole_arm=False) is None
-    refitted, _ = tracker.fit(forearm_candidate(tracker, fitted, masks), masks)
+    assert folded_arm_candidate(tracker, fitted, masks, whole_arm=False) is None
+    refitted, _ = tracker.fit(folded_arm_candidate(tracker, fitted, masks), masks)
     joints = lambda p: forward_kinematics(tracker.model, p).joints[0]
     err = lambda p, name: float((joints(p)[JOINT_INDEX[name]] - joints(truth)[JOINT_INDEX[name]]).norm())
     assert err(fitted, "r_elbow") > 0.3 and err(refitted, "r_elbow") < 0.05          # metres: the upper arm found
@@ -95,10 +95,10 @@ def test_an_arm_lost_with_its_forearm_is_found_by_the_whole_arms_grid(cameras):
 def test_an_arm_that_is_not_folded_is_not_searched(scene):
     _, truth, masks = scene
     tracker = _tracker(scene)
-    assert forearm_candidate(tracker, truth, masks) is None
+    assert folded_arm_candidate(tracker, truth, masks) is None
     start = truth.clone()
     start[0, DOF_INDEX["r_elbow_flex"]] = FOLDED - 0.05                # bent, wrongly, but not folded
-    assert forearm_candidate(tracker, start, masks) is None
+    assert folded_arm_candidate(tracker, start, masks) is None
 
 
 @pytest.mark.parametrize("search", [False, True])
@@ -112,3 +112,10 @@ def test_track_frame_runs_the_search_as_configured(scene, search):
         assert elbow < 3.0 and not lost[0]
     else:
         assert elbow > math.degrees(FOLDED - 0.7)
+
+
+@pytest.mark.parametrize("dof, searched", [("body", True), ("full", True), ("gait", False), ("gait_feet", False),
+                                           ("legs", False)])
+def test_only_sets_that_track_every_searched_arm_dof_search(scene, dof, searched):
+    cams, truth, _ = scene
+    assert tracks_arms(Tracker(BodyModel(dtype=torch.float32), cams, TrackerConfig(dof=dof), truth[0, :3])) is searched

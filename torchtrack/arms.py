@@ -41,15 +41,16 @@ MARGIN = 0.005           # coarse E_S (fraction) a grid pose must gain over the 
 FOLDED = 2.2             # elbow flexion (rad; the limit is 2.6) from which a forearm is re-searched
 
 
-def tracks_forearms(tracker: Tracker) -> bool:
-    """Whether the tracker's DOF set moves both forearms by shoulder rotation and elbow flexion."""
+def tracks_arms(tracker: Tracker) -> bool:
+    """Whether the tracker's DOF set tracks every DOF the searches move (``FOREARM``,
+    ``WHOLE_ARM``) and the arms' parts: a search must not move what tracking keeps fixed."""
     dofs = set(tracker.dofset.indices)
-    return all(DOF_INDEX[f"{s}_{d}"] in dofs for s in "lr" for d in ("shoulder_rot", "elbow_flex")) \
-        and all(PART_INDEX[f"{s}_lower_arm"] in tracker.parts for s in "lr")
+    return all(DOF_INDEX[f"{s}_{d}"] in dofs for s in "lr" for d in WHOLE_ARM[0] + FOREARM[0]) \
+        and all(PART_INDEX[f"{s}_{p}"] in tracker.parts for s in "lr" for p in ("upper_arm", "lower_arm"))
 
 
-def forearm_candidate(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor,
-                      whole_arm: bool = True) -> torch.Tensor | None:
+def folded_arm_candidate(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor,
+                         whole_arm: bool = True) -> torch.Tensor | None:
     """The tracked pose with each folded arm moved to its best grid pose (``FOREARM``, else
     ``WHOLE_ARM`` when ``whole_arm``), when that explains the silhouettes better by more than
     ``MARGIN`` at the coarsest level; else None.
@@ -62,7 +63,9 @@ def forearm_candidate(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor,
     scorer = CoarseScorer(tracker.cams, masks, tracker.config, model.dtype, model.device)
     base = pose[0].clone()
     current = start = float(scorer(model, pose)[0])
+
     def search(side: str, names: tuple, grid: list) -> bool:
+        """Move ``side``'s DOFs ``names`` to the best pose of ``grid`` if it gains ``MARGIN``."""
         nonlocal current
         dofs = [DOF_INDEX[f"{side}_{d}"] for d in names]
         values = model.clamp_to_limits(torch.tensor(grid, dtype=pose.dtype, device=pose.device), dofs)
@@ -78,5 +81,5 @@ def forearm_candidate(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor,
             search(side, *WHOLE_ARM)
     if current >= start - MARGIN:
         return None
-    log.debug("forearm grid: coarse E_S %.1f -> %.1f %%", 100 * start, 100 * current)
+    log.debug("folded arm search: coarse E_S %.1f -> %.1f %%", 100 * start, 100 * current)
     return base[None]

@@ -48,8 +48,9 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                         "2 adds the constant-velocity prediction (from the second frame on; the legs swapped in "
                         "the first); 3 adds the legs swapped; each more adds a random perturbation of it")
     p.add_argument("--no-arm-search", action="store_true",
-                   help="switch off re-searching a folded forearm (elbow flexed 2.2 rad or more) over shoulder "
-                        "rotation x elbow flexion by E_S after each frame's fit (torchtrack.arms)")
+                   help="switch off re-searching a folded arm (elbow flexed 2.2 rad or more) by E_S after each "
+                        "frame's fit: the forearm over shoulder rotation x elbow flexion, else the whole arm "
+                        "(torchtrack.arms)")
     p.add_argument("--no-body-fit", action="store_true",
                    help="with --init auto: keep the anthropometric body of the best height instead of fitting "
                         "its dimensions to the first frames' silhouettes")

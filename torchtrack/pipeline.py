@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-from .arms import forearm_candidate, tracks_forearms
+from .arms import folded_arm_candidate, tracks_arms
 from .body.kinematics import forward_kinematics
 from .body.model import BodyModel
 from .camera import Cameras
@@ -116,7 +116,7 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     new = fitted[tracker.best(fitted, masks)] if len(hyps) > len(pose) else fitted
     es = silhouette_error_at(tracker.model, new, cams, tracker.parts, masks)
     lost = []
-    search_arms = tracker.config.arm_search and tracks_forearms(tracker)
+    search_arms = tracker.config.arm_search and tracks_arms(tracker)
     for s, st in enumerate(states):
         if is_blank(per_seq[s]):
             new[s], es[s] = pose[s], silhouette_error_at(tracker.model, pose[s:s + 1], cams, tracker.parts,
@@ -128,7 +128,7 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
         if recovering:
             candidate, _ = recover(tracker, pose[s:s + 1], st.previous, per_seq[s])
         elif search_arms:
-            candidate = forearm_candidate(tracker, new[s:s + 1], per_seq[s])
+            candidate = folded_arm_candidate(tracker, new[s:s + 1], per_seq[s])
             if candidate is not None:
                 candidate, _ = tracker.fit(candidate, per_seq[s])
         if candidate is not None:
