@@ -106,3 +106,18 @@ def test_track_experiment_on_ray_matches_processes(rig_root, tmp_path):
     experiments.run_experiment("track", rig_root, tmp_path / "proc", workers=2)
     timeless = lambda rows: {k: {c: v for c, v in r.items() if c != "ms_per_frame"} for k, r in rows.items()}
     assert timeless(_rows(tmp_path / "ray")) == timeless(_rows(tmp_path / "proc"))
+
+
+def test_lockstep_batches_give_every_worker_one():
+    """Batches of at most ``batch`` per rig, nearly equal; split further until each worker has
+    one, never below one sequence, never mixing rigs; every sequence exactly once, in order."""
+    one_rig = [list(range(16))]
+    assert [len(b) for b in experiments.lockstep_batches(one_rig, 16)] == [16]
+    assert [len(b) for b in experiments.lockstep_batches(one_rig, 16, workers=2)] == [8, 8]
+    assert [len(b) for b in experiments.lockstep_batches(one_rig, 16, workers=3)] == [6, 5, 5]
+    assert [len(b) for b in experiments.lockstep_batches(one_rig, 6, workers=1)] == [6, 5, 5]
+    two_rigs = [list("abcdefghij"), list("xy")]
+    batches = experiments.lockstep_batches(two_rigs, 16, workers=4)
+    assert [len(b) for b in batches] == [4, 3, 3, 2] and sum(batches, []) == two_rigs[0] + two_rigs[1]
+    assert all(set(b) <= set(two_rigs[0]) or set(b) <= set(two_rigs[1]) for b in batches)
+    assert [len(b) for b in experiments.lockstep_batches([list("ab")], 16, workers=8)] == [1, 1]

@@ -205,11 +205,31 @@ SUMMARY_COLUMNS = ("sequence", "frames", "tracking_views", "init", "es_percent",
                    "mpjpe_mm", "leg_swaps", "failures", "ms_per_frame")
 
 
+def lockstep_batches(rigs: list[list], batch: int, workers: int = 1) -> list[list]:
+    """Each rig's sequences in lockstep batches of at most ``batch``, nearly equal in size; with
+    fewer batches than ``workers``, the largest are split further (down to one sequence each)
+    so that every worker has one: 16 sequences of one rig and two workers give 8 + 8, not one
+    batch of 16 and an idle worker."""
+    counts = [-(-len(members) // batch) for members in rigs]                # batches per rig
+    largest = lambda r: -(-len(rigs[r]) // counts[r])
+    while sum(counts) < workers:
+        r = max(range(len(rigs)), key=largest)
+        if largest(r) <= 1:
+            break
+        counts[r] += 1
+    out = []
+    for members, k in zip(rigs, counts):
+        size, extra = divmod(len(members), k)
+        starts = [i * size + min(i, extra) for i in range(k + 1)]
+        out += [members[a:b] for a, b in zip(starts, starts[1:])]
+    return out
+
+
 def run_track(data: Path, seqs: list[Path], out: Path, workers: int = 1, ray_address: str | None = None,
               batch: int = 16) -> str:
     """``experiment track``: every sequence with the default settings, tracked and evaluated;
     sequences sharing a rig in lockstep batches of at most ``batch`` (``lockstep``), the
-    batches spread over ``workers`` processes or Ray. Results in ``out/runs/<sequence>/``
+    batches spread over ``workers`` processes (``lockstep_batches``: at least one each) or Ray. Results in ``out/runs/<sequence>/``
     (finished ones are skipped on a rerun); ``out/summary.md`` and ``.csv``, one row each."""
     from .data.sequence import Sequence
     from .lockstep import rig_key
@@ -217,11 +237,8 @@ def run_track(data: Path, seqs: list[Path], out: Path, workers: int = 1, ray_add
     for s in seqs:
         seq = Sequence.open(s)
         rigs.setdefault(rig_key(seq, seq.default_views()), []).append(s)
-    jobs = []
-    for members in rigs.values():
-        for c in range(0, len(members), batch):
-            chunk = members[c:c + batch]
-            jobs.append(([str(s) for s in chunk], [str(out / "runs" / _folder(data, s)) for s in chunk]))
+    jobs = [([str(s) for s in chunk], [str(out / "runs" / _folder(data, s)) for s in chunk])
+            for chunk in lockstep_batches(list(rigs.values()), batch, 1 if ray_address else workers)]
     log.info("track: %d sequences, %d rig(s), %d batch(es) of at most %d, %s", len(seqs), len(rigs), len(jobs), batch,
              f"Ray at {ray_address}" if ray_address else f"{workers} worker(s)")
     rows = []

@@ -190,6 +190,9 @@ class Tracker:
         self.dofs = torch.tensor(self.dofset.indices, device=model.device)
         self.parts = self.dofset.part_indices
         self.limits = self.model.lower[self.dofs], self.model.upper[self.dofs]   # (D,) each
+        # the random hypotheses' spread per active DOF (``hypotheses``): 3 cm, 0.15 rad
+        self.perturbation = torch.tensor([0.03 if d in ("tx", "ty", "tz") else 0.15 for d in self.dofset.dofs],
+                                         dtype=model.dtype, device=model.device)   # (D,)
         self.blocks = stage_blocks(self.dofset, model.device)   # a staged set's stages (torchtrack.stages)
         self.pixels_per_metre = self.cams.pixels_per_metre(reference)
         # the predicted edges of every part, for the ambiguity test (the same at every level)
@@ -307,6 +310,8 @@ class Tracker:
         K = self.config.hypotheses if count is None else count
         hyps = [pose]
         for kind in kinds:
+            if "random" in kinds and len(hyps) >= K:                    # the count is reached: no more
+                break
             if kind == "velocity" and previous is not None:
                 p = pose.clone()
                 p[:, self.dofs] += pose[:, self.dofs] - previous[:, self.dofs]
@@ -318,10 +323,8 @@ class Tracker:
             elif kind == "random" and K > len(hyps):
                 rest = K - len(hyps)
                 noise = torch.randn(rest, len(self.dofs), generator=generator, dtype=pose.dtype).to(pose.device)
-                is_translation = torch.tensor([d in ("tx", "ty", "tz") for d in self.dofset.dofs])
-                scale = torch.where(is_translation, 0.03, 0.15).to(pose)
                 p = pose.expand(rest, -1).clone()
-                p[:, self.dofs] += noise * scale
+                p[:, self.dofs] += noise * self.perturbation.to(pose)
                 hyps.append(self.model.clamp_to_limits(p))
         return torch.cat(hyps)[:max(K, 1)] if "random" in kinds else torch.cat(hyps)
 
