@@ -100,7 +100,7 @@ def test_track_experiment_on_ray_matches_processes(rig_root, tmp_path):
     with pytest.raises(InputError, match="no Ray cluster"):                # nothing running yet
         experiments.run_experiment("track", rig_root, tmp_path / "auto", ray_address="auto")
     try:
-        experiments.run_experiment("track", rig_root, tmp_path / "ray", ray_address="local")
+        experiments.run_experiment("track", rig_root, tmp_path / "ray", ray_address="local", workers=2)
     finally:
         ray.shutdown()
     experiments.run_experiment("track", rig_root, tmp_path / "proc", workers=2)

@@ -278,7 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
                                 "sequence with the default settings, one row each in DIR/summary.md and .csv")
     p.add_argument("--data", required=True, help="folder holding sequences (native or MoBo layout)")
     p.add_argument("--out", required=True)
-    p.add_argument("--workers", type=int, default=1, help="parallel processes (one PyTorch thread each)")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes (one PyTorch thread each); track: "
+                                                           "lockstep batches are split so each worker (or, with "
+                                                           "--ray, each of this many tasks) has one")
     p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster at ADDRESS: auto (a running cluster), "
                                                     "local (start one here), or host:port (needs torchtrack[ray])")
     p.add_argument("--batch", type=int, default=16, help="track: most sequences of one rig tracked in lockstep "

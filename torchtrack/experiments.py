@@ -229,7 +229,8 @@ def run_track(data: Path, seqs: list[Path], out: Path, workers: int = 1, ray_add
               batch: int = 16) -> str:
     """``experiment track``: every sequence with the default settings, tracked and evaluated;
     sequences sharing a rig in lockstep batches of at most ``batch`` (``lockstep``), the
-    batches spread over ``workers`` processes (``lockstep_batches``: at least one each) or Ray. Results in ``out/runs/<sequence>/``
+    batches spread over ``workers`` processes or Ray tasks (``lockstep_batches``: at least
+    ``workers`` batches where the sequences allow, with Ray too). Results in ``out/runs/<sequence>/``
     (finished ones are skipped on a rerun); ``out/summary.md`` and ``.csv``, one row each."""
     from .data.sequence import Sequence
     from .lockstep import rig_key
@@ -238,7 +239,7 @@ def run_track(data: Path, seqs: list[Path], out: Path, workers: int = 1, ray_add
         seq = Sequence.open(s)
         rigs.setdefault(rig_key(seq, seq.default_views()), []).append(s)
     jobs = [([str(s) for s in chunk], [str(out / "runs" / _folder(data, s)) for s in chunk])
-            for chunk in lockstep_batches(list(rigs.values()), batch, 1 if ray_address else workers)]
+            for chunk in lockstep_batches(list(rigs.values()), batch, workers)]
     log.info("track: %d sequences, %d rig(s), %d batch(es) of at most %d, %s", len(seqs), len(rigs), len(jobs), batch,
              f"Ray at {ray_address}" if ray_address else f"{workers} worker(s)")
     rows = []

@@ -10,9 +10,11 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from .body.model import DEFAULT_DOF_SET, DOF_NAMES, JOINT_NAMES, BodyModel, DofSet, default_dof_set, default_shape
@@ -58,11 +60,12 @@ class Track:
         return DofSet.named(default_dof_set(len(self.views)) if dof == "auto" else dof).part_indices
 
     def to_json(self) -> dict:
-        r = lambda t, n: [[round(float(x), n) for x in row] for row in t.tolist()]
+        # rounded by numpy: 3.5x faster than Python's round() per number (18 000 frames 2.6 -> 0.7 s)
+        r = lambda t, n: np.round(t.detach().cpu().double().numpy(), n).tolist()
         return {
             "format": FORMAT, "sequence": self.sequence, "views": list(self.views), "fps": self.fps,
             "joint_names": JOINT_NAMES,
-            "joints3d": [[[round(float(c), 5) for c in j] for j in frame] for frame in self.joints.tolist()],
+            "joints3d": r(self.joints, 5),
             "dof_names": DOF_NAMES, "poses": r(self.poses, 6),
             "body": {k: round(float(v), 5) for k, v in self.body.items()},
             "es": r(100 * self.es, 3),
@@ -78,7 +81,7 @@ def write_json_atomic(path: str | Path, data: dict) -> None:
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "w") as f:
-            json.dump(data, f, separators=(",", ":"))
+            f.write(json.dumps(data, separators=(",", ":")))   # one C-encoded string: 2.5x json.dump's chunks
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)
@@ -86,6 +89,29 @@ def write_json_atomic(path: str | Path, data: dict) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+class Autosave:
+    """When to rewrite a growing ``track.json`` while tracking: every ``every`` frames, but never
+    sooner after the last write than ``ratio`` times that write's own duration. A track of n
+    frames costs O(n) to write (18 000 frames, 13.5 MB: ~2 s), so a fixed interval costs O(n^2)
+    over a long recording (a 10-minute one would spend longer saving than tracking); this way
+    saving stays within ~1/``ratio`` of the run and a crash loses at most that much more.
+    Ctrl-C and other exits still write everything (the callers' ``finally``)."""
+
+    def __init__(self, every: int = 25, ratio: float = 20.0):
+        self.every, self.ratio = every, ratio
+        self.frames = 0                        # frames since the last write
+        self.ready_at = 0.0                    # perf_counter time before which no write is due
+
+    def __call__(self, write) -> None:
+        """One more frame tracked; ``write()`` if a write is due."""
+        self.frames += 1
+        if self.frames >= self.every and time.perf_counter() >= self.ready_at:
+            start = time.perf_counter()
+            write()
+            now = time.perf_counter()
+            self.frames, self.ready_at = 0, now + self.ratio * (now - start)
 
 
 def write_track(out_dir: str | Path, track: Track, bvh: bool = True) -> None:

@@ -21,7 +21,7 @@ import torch
 
 from .camera import Cameras
 from .data.sequence import Sequence
-from .export import write_json_atomic, write_track
+from .export import Autosave, write_json_atomic, write_track
 from .metrics import evaluate
 from .pipeline import Progress, TrackLog, TrackState, initialize, track_frame
 from .tracker import Tracker, TrackerConfig
@@ -56,8 +56,8 @@ def track_together(paths: list[str], out_dirs: list[str], config: TrackerConfig 
     """Track and evaluate sequences of one rig (the same default views) in lockstep.
 
     Sequences whose ``out_dir/metrics.json`` exists are finished and not redone. Each
-    sequence's ``track.json`` is saved every ``save_every`` frames and, with ``track.bvh``
-    and ``metrics.json``, when it ends. -> the metrics of every sequence, in order."""
+    sequence's ``track.json`` is saved every ``save_every`` frames (``export.Autosave``) and,
+    with ``track.bvh`` and ``metrics.json``, when it ends. -> the metrics of every sequence, in order."""
     config = config or TrackerConfig()
     torch.set_num_threads(1)
     results: dict[int, dict] = {}
@@ -104,6 +104,7 @@ def _lockstep(seqs, starts, inits, out_dirs, views, config, device, save_every, 
                                                 lockstep=S, pixels_per_metre=tracker.pixels_per_metre))
             for seq, init in zip(seqs, inits)]
     streams = [seq.stream(range(seq.num_frames), views) for seq in seqs]
+    saves = [Autosave(save_every) for _ in seqs]
     length = max(seq.num_frames for seq in seqs)
     progress = Progress(f"tracking {S} sequence(s) in lockstep ({', '.join(s.name for s in seqs[:3])}"
                         f"{', ...' if S > 3 else ''})", length)
@@ -118,8 +119,7 @@ def _lockstep(seqs, starts, inits, out_dirs, views, config, device, save_every, 
             dt = (time.perf_counter() - t0) / len(active)                        # per sequence-frame
             for k, s in enumerate(active):
                 logs[s].add(new[k], es[k], joints[k], dt, lost[k])
-                if (n + 1) % save_every == 0:
-                    write_track(out_dirs[s], logs[s].track(), bvh=False)
+                saves[s](lambda: write_track(out_dirs[s], logs[s].track(), bvh=False))
             progress(n + 1)
             for s in [s for s in active if n + 1 == seqs[s].num_frames]:
                 out[ids[s]] = _finish(seqs[s], logs[s], out_dirs[s], inits[s])

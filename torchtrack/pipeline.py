@@ -17,7 +17,7 @@ from .body.model import BodyModel
 from .camera import Cameras
 from .checks import InputError
 from .data.sequence import Sequence
-from .export import Track, write_track
+from .export import Autosave, Track, write_track
 from .init import Initialization, automatic, fit_body, from_groundtruth
 from .recovery import HealthMonitor, is_blank, recover
 from .render import silhouette_error_at
@@ -177,7 +177,8 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
                    save_every: int = 25, fit_body_dimensions: bool = True) -> Track:
     """Track ``frames`` of the sequence in ``views`` (``config.dof`` "auto": the set of
     ``default_dof_set`` for that many views); with ``out_dir``, ``track.json`` is rewritten
-    every ``save_every`` frames and on any exit (Ctrl-C included), ``track.bvh`` at the end.
+    every ``save_every`` frames (less often once writing it takes long: ``export.Autosave``)
+    and on any exit (Ctrl-C included), ``track.bvh`` at the end.
     ``fit_body_dimensions``: see ``initialize``."""
     frames = frames if frames is not None else range(seq.num_frames)
     asked, config = config, config.resolved(len(views))      # initialize resolves for itself
@@ -193,6 +194,7 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
                                                        body_factors=start.body_factors,
                                                        pixels_per_metre=tracker.pixels_per_metre))
     progress = Progress(f"tracking {seq.name}", len(frames))
+    autosave = Autosave(save_every)
     rest = seq.stream(frames[1:], views)  # read ahead on a thread, a few frames held at a time
     try:
         for n, f in enumerate(frames):
@@ -201,8 +203,8 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
             pose, es, joints, lost = track_frame(tracker, cams_full, pose, masks, states)
             log_.add(pose[0], es[0], joints[0], time.perf_counter() - t0, lost[0])
             progress(n + 1)
-            if out_dir and (n + 1) % save_every == 0:
-                write_track(out_dir, log_.track(), bvh=False)
+            if out_dir:
+                autosave(lambda: write_track(out_dir, log_.track(), bvh=False))
     finally:
         rest.close()
         track = log_.track()

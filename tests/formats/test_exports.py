@@ -110,3 +110,42 @@ def test_export_cli_defaults_and_errors(track, tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "c3d", None)                         # the optional extra missing
     with pytest.raises(InputError, match=r"torchtrack\[c3d\]"):
         export_track(track, "c3d", tmp_path / "x.c3d")
+
+
+def test_track_json_rounds_as_stated(track, tmp_path):
+    """track.json holds poses to 6 decimals, joints to 5, E_S in % to 3 (numpy's rounding;
+    Python's round() per number gave the same values) and reads back to them."""
+    from torchtrack.export import read_track
+    noisy = Track(track.sequence, track.views, track.fps, track.body, track.poses + 1.23456789e-4,
+                  track.joints + 9.87654321e-5, torch.full((F, 1), 0.123456789), FIRST)
+    d = noisy.to_json()
+    assert d["poses"] == [[round(float(x), 6) for x in row] for row in noisy.poses.tolist()]
+    assert d["joints3d"] == [[[round(float(c), 5) for c in j] for j in f] for f in noisy.joints.tolist()]
+    assert d["es"][0] == [12.346]
+    write_track(tmp_path, noisy, bvh=False)
+    back = read_track(tmp_path)
+    assert torch.allclose(back.poses, noisy.poses, atol=5e-7) and torch.allclose(back.joints, noisy.joints, atol=5e-6)
+
+
+def test_autosave_spaces_writes_by_their_own_cost(monkeypatch):
+    """Every ``every`` frames while writing is quick; once a write takes long, the next one
+    waits ``ratio`` times as long (a clock the test moves)."""
+    import torchtrack.export as export
+    clock = [0.0]
+    monkeypatch.setattr(export.time, "perf_counter", lambda: clock[0])
+    writes, cost = [], [0.0]
+
+    def write():
+        writes.append(frame)
+        clock[0] += cost[0]
+
+    save = export.Autosave(every=5, ratio=10.0)
+    for frame in range(1, 21):                    # 0.1 s a frame, writes free: every 5 frames
+        clock[0] += 0.1
+        save(write)
+    assert writes == [5, 10, 15, 20]
+    cost[0] = 2.0                                 # a write now takes 2 s: the next is 20 s after it
+    for frame in range(21, 700):
+        clock[0] += 0.1
+        save(write)
+    assert writes[4] == 25 and writes[5] - writes[4] == 200 and writes[6] - writes[5] == 200
