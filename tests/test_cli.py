@@ -67,6 +67,8 @@ def test_evaluate_prints_and_writes_metrics(seq_dir, tracked, capsys):
     (["track", "{seq}", "--out", "{out}", "--frames", "::2"], "step"),
     (["track", "{seq}", "--out", "{out}", "--frames", "1:2:3:4"], "--frames"),
     (["track", "{seq}", "--out", "{out}", "--threads", "0"], "--threads"),
+    (["experiment", "track", "--data", "{seq}", "--out", "{out}", "--workers", "0"], "--workers"),
+    (["experiment", "track", "--data", "{seq}", "--out", "{out}", "--workers", "two"], "--workers"),
 ])
 def test_bad_input_is_one_line_and_exit_2(seq_dir, tmp_path, capsys, argv, needle):
     fill = {"missing": str(tmp_path / "nope"), "out": str(tmp_path / "o"), "seq": str(seq_dir)}
@@ -214,3 +216,11 @@ def test_broken_groundtruth_is_an_input_error(seq_dir, tmp_path):
     (copy / "groundtruth.json").write_text(json.dumps(gt))
     with pytest.raises(InputError, match="groundtruth.json"):
         Sequence.open(copy)
+
+
+def test_workers_auto_is_one_per_usable_cpu(monkeypatch):
+    """``--workers auto`` (the default): the CPUs this process may run on; with --ray, 1."""
+    from torchtrack import cli
+    monkeypatch.setattr(cli.os, "sched_getaffinity", lambda pid: {0, 3, 5}, raising=False)
+    assert cli.parse_workers("auto", None) == 3 and cli.parse_workers("auto", "local") == 1
+    assert cli.parse_workers("4", None) == 4

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -181,13 +182,27 @@ def cmd_view(args) -> int:
     return 0
 
 
+def parse_workers(text: str, ray: str | None) -> int:
+    """``--workers``: a count >= 1, or "auto": the CPUs this process may use (one PyTorch thread
+    per worker), 1 with ``--ray`` (Ray spreads the batches there are). InputError otherwise."""
+    if text == "auto":
+        return 1 if ray else max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                                 else os.cpu_count() or 1)
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise InputError(f"--workers: expected a count of at least 1 or 'auto', got {text!r}")
+    return n
+
+
 def cmd_experiment(args) -> int:
     from .experiments import run_experiment
-    if args.workers < 1:
-        raise InputError(f"--workers: must be at least 1, got {args.workers}")
+    workers = parse_workers(args.workers, args.ray)
     if args.batch < 1:
         raise InputError(f"--batch: must be at least 1, got {args.batch}")
-    print(run_experiment(args.name, args.data, output_folder(args.out), args.workers, args.ray, args.batch), end="")
+    print(run_experiment(args.name, args.data, output_folder(args.out), workers, args.ray, args.batch), end="")
     return 0
 
 
@@ -278,9 +293,9 @@ def build_parser() -> argparse.ArgumentParser:
                                 "sequence with the default settings, one row each in DIR/summary.md and .csv")
     p.add_argument("--data", required=True, help="folder holding sequences (native or MoBo layout)")
     p.add_argument("--out", required=True)
-    p.add_argument("--workers", type=int, default=1, help="parallel processes (one PyTorch thread each); track: "
-                                                           "lockstep batches are split so each worker (or, with "
-                                                           "--ray, each of this many tasks) has one")
+    p.add_argument("--workers", default="auto", help="parallel processes, one PyTorch thread each (default auto: "
+                                                      "one per CPU; 1 with --ray); track: lockstep batches are split "
+                                                      "so each worker (or, with --ray, each of this many tasks) has one")
     p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster at ADDRESS: auto (a running cluster), "
                                                     "local (start one here), or host:port (needs torchtrack[ray])")
     p.add_argument("--batch", type=int, default=16, help="track: most sequences of one rig tracked in lockstep "

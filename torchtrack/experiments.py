@@ -140,7 +140,8 @@ def _track_job(job: tuple) -> list[dict]:
 def _spread(fn, jobs: list, workers: int = 1, ray_address: str | None = None):
     """fn over jobs, in order: in this process, a pool of ``workers`` spawned processes, or
     the Ray cluster at ``ray_address`` ("local" starts one here, "auto" finds a running one).
-    A generator; its pool is terminated when it is closed."""
+    A generator; its pool is terminated when it is closed. No more processes than jobs start."""
+    workers = min(workers, len(jobs))
     if ray_address:
         try:
             import ray
