@@ -94,7 +94,7 @@ def write_json_atomic(path: str | Path, data: dict) -> None:
 class Autosave:
     """When to rewrite a growing ``track.json`` while tracking: every ``every`` frames, but never
     sooner after the last write than ``ratio`` times that write's own duration. A track of n
-    frames costs O(n) to write (18 000 frames, 13.5 MB: ~2 s), so a fixed interval costs O(n^2)
+    frames costs O(n) to write (18 000 frames, 13.5 MB: 1.7 s), so a fixed interval costs O(n^2)
     over a long recording (a 10-minute one would spend longer saving than tracking); this way
     saving stays within ~1/``ratio`` of the run and a crash loses at most that much more.
     Ctrl-C and other exits still write everything (the callers' ``finally``)."""
