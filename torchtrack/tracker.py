@@ -304,13 +304,14 @@ class Tracker:
         ``previous`` is given), the legs swapped (every hip, knee and ankle DOF exchanged
         between the sides) and random perturbations of the active angles (0.15 rad) and
         translation (3 cm) filling the rest. ``count`` defaults to ``config.hypotheses``; with
-        "random" in ``kinds`` exactly ``count`` poses come out, else at most that many.
+        "random" in ``kinds`` exactly ``count`` poses come out (at least one), else one of each kind.
 
         pose, previous: (1, 29) -> (K, 29)"""
         K = self.config.hypotheses if count is None else count
+        fill = "random" in kinds                                         # exactly K: none built beyond
         hyps = [pose]
         for kind in kinds:
-            if "random" in kinds and len(hyps) >= K:                    # the count is reached: no more
+            if fill and len(hyps) >= K:
                 break
             if kind == "velocity" and previous is not None:
                 p = pose.clone()
@@ -320,13 +321,13 @@ class Tracker:
                 swapped = pose.clone()
                 swapped[:, _LEFT_LEG], swapped[:, _RIGHT_LEG] = pose[:, _RIGHT_LEG], pose[:, _LEFT_LEG]
                 hyps.append(swapped)
-            elif kind == "random" and K > len(hyps):
+            elif kind == "random":
                 rest = K - len(hyps)
                 noise = torch.randn(rest, len(self.dofs), generator=generator, dtype=pose.dtype).to(pose.device)
                 p = pose.expand(rest, -1).clone()
                 p[:, self.dofs] += noise * self.perturbation.to(pose)
                 hyps.append(self.model.clamp_to_limits(p))
-        return torch.cat(hyps)[:max(K, 1)] if "random" in kinds else torch.cat(hyps)
+        return torch.cat(hyps)
 
     def score(self, pose: torch.Tensor, masks: torch.Tensor, few: int | None = None) -> torch.Tensor:
         """E_S at the finest tracking level, averaged over views.
