@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import signal
 import sys
 import threading
@@ -182,28 +181,11 @@ def cmd_view(args) -> int:
     return 0
 
 
-WORKER_BYTES = 600 * 2 ** 20   # what one experiment worker may peak at (0.35-0.5 GB measured)
-
-
-def _available_memory() -> int | None:
-    """Bytes the system can still give (Linux's MemAvailable), None where unknown."""
-    try:
-        with open("/proc/meminfo") as f:
-            return next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
-    except (OSError, StopIteration, ValueError, IndexError):
-        return None
-
-
 def parse_workers(text: str, ray: str | None) -> int:
-    """``--workers``: a count >= 1, or "auto": the CPUs this process may use (one PyTorch thread
-    per worker), no more than the available memory holds (``WORKER_BYTES`` each), 1 with
-    ``--ray`` (Ray spreads the batches there are). InputError otherwise."""
+    """``--workers``: a count >= 1, or "auto" (``experiments.auto_workers``). InputError otherwise."""
     if text == "auto":
-        if ray:
-            return 1
-        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-        memory = _available_memory()
-        return max(1, min(cpus, int(memory // WORKER_BYTES) if memory is not None else cpus))
+        from .experiments import auto_workers
+        return auto_workers(ray)
     try:
         n = int(text)
     except ValueError:

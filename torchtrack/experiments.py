@@ -137,6 +137,29 @@ def _track_job(job: tuple) -> list[dict]:
     return track_together(*job)
 
 
+WORKER_BYTES = 600 * 2 ** 20   # what one worker process may peak at (0.35-0.5 GB measured)
+
+
+def _available_memory() -> int | None:
+    """Bytes the system can still give (Linux's MemAvailable), None where unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            return next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
+    except (OSError, StopIteration, ValueError, IndexError):
+        return None
+
+
+def auto_workers(ray_address: str | None = None) -> int:
+    """How many worker processes ``--workers auto`` means: one per CPU this process may use
+    (one PyTorch thread each), no more than the available memory holds at ``WORKER_BYTES``
+    each; 1 with Ray, which spreads the batches there are over its cluster."""
+    if ray_address:
+        return 1
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    memory = _available_memory()
+    return max(1, min(cpus, int(memory // WORKER_BYTES) if memory is not None else cpus))
+
+
 def _spread(fn, jobs: list, workers: int = 1, ray_address: str | None = None):
     """fn over jobs, in order: in this process, a pool of ``workers`` spawned processes, or
     the Ray cluster at ``ray_address`` ("local" starts one here, "auto" finds a running one).
