@@ -1,7 +1,21 @@
-"""Edge search along normals and ambiguity weights (paper §4.1, §4.4)."""
+"""Edge search along normals and ambiguity weights (paper §4.1, §4.4), each test run on both
+paths: the fused CPU kernels (``torchtrack.fused``) and the PyTorch reference."""
+import pytest
 import torch
 
+from torchtrack import fused
 from torchtrack.edges import ambiguity_weights, point_segment_distance2, sample_chunks, search_edges
+
+
+@pytest.fixture(autouse=True, params=["fused", "reference"])
+def path(request):
+    if request.param == "reference":
+        with fused.reference():
+            yield
+    else:
+        if fused.library() is None:
+            pytest.skip("no C++ compiler here: the fused kernels are not built")
+        yield
 
 
 def _step_mask(edge_col: float, H=40, W=60):

@@ -19,6 +19,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from . import fused
+
 
 def search_edges(masks: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor, window: int = 8
                  ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -30,7 +32,11 @@ def search_edges(masks: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor, w
     masks: (V, H, W) float in [0, 1], or (S, V, H, W) for S sequences whose hypotheses are
     batched together (B = S * K, sequence-major);  uv, normals: (B, V, N, 2) pixels / unit
     vectors  ->  displacement (B, V, N) in pixels (positive = outwards), found (B, V, N) bool
+
+    On the CPU this runs as one fused loop (``torchtrack.fused``); what follows is the reference.
     """
+    if window <= fused.MAX_WINDOW and fused.usable(uv, normals) and masks.device == uv.device:
+        return fused.search_edges(masks.to(uv.dtype), uv, normals, window)
     B, V, N, _ = uv.shape
     H, W = masks.shape[-2:]
     S = masks.shape[0] if masks.dim() == 4 else 1
@@ -111,9 +117,13 @@ def ambiguity_weights(edgels: torch.Tensor, disp: torch.Tensor, sample_part: tor
 
     edgels: (B, V, N, 2);  disp: (B, V, N);  sample_part: (N,);  seg_a, seg_b: (B, V, S, 2)
     segment ends;  seg_part: (S,);  seg_valid: (B, V, S);  chunks: (C, L)  ->  (B, V, N)
+
+    On the CPU this runs as one fused loop (``torchtrack.fused``); what follows is the reference.
     """
     B, V, N, _ = edgels.shape
     chunks = sample_chunks(sample_part) if chunks is None else chunks
+    if fused.usable(edgels, disp, seg_a, seg_b):
+        return fused.ambiguity_weights(edgels, disp, sample_part, seg_a, seg_b, seg_part, seg_valid, reach, chunks)
     filled = torch.where(chunks >= 0, chunks, chunks[:, :1])             # padding repeats the chunk's first sample
     pts = edgels[:, :, filled]                                           # (B, V, C, L, 2)
     lo = pts.nan_to_num(nan=torch.inf).amin(3)                           # chunk boxes (B, V, C, 2), NaN edgels left out

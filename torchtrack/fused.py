@@ -1,0 +1,126 @@
+"""Fused CPU kernels for the edge search and the ambiguity weights (``fused.cpp``).
+
+``torchtrack.edges.search_edges`` and ``ambiguity_weights`` are each a few dozen PyTorch
+operations. With one hypothesis their cost is the operations' overhead (~7 us a call, a
+quarter of a fit), with many it is the full-size intermediates (a sample's search stops at
+the first edge here; the reference samples the whole window). ``fused.cpp`` computes the
+same in one loop over the samples: plain C++ on contiguous arrays, no torch headers, built
+with the system's C++ compiler the first time it is needed (about a second) into
+``$XDG_CACHE_HOME/torchtrack`` (default ``~/.cache/torchtrack``), keyed by the source's hash,
+and called through ``ctypes``. ``torch.utils.cpp_extension`` was the alternative: it needs
+ninja and compiles the torch headers (about a minute per build).
+
+The PyTorch functions stay the reference and the code that runs wherever this does not: on
+CUDA, for tensors that need gradients, without a compiler (one log line says why), or with
+``TORCHTRACK_FUSED=0`` in the environment; ``reference()`` switches it off within a block
+(tests and ``bench`` compare both). The two agree to float rounding (``tests/test_fused.py``).
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import functools
+import hashlib
+import logging
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).with_name("fused.cpp")
+FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-ffp-contract=off")
+MAX_WINDOW = 64                # the kernel's per-sample buffer of window values
+_enabled = os.environ.get("TORCHTRACK_FUSED", "1") != "0"
+_P, _I, _D = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "torchtrack"
+
+
+@functools.cache
+def library() -> ctypes.CDLL | None:
+    """The built kernels, or None (logged once) where no compiler builds them."""
+    compiler = os.environ.get("CXX", "c++")
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(source + " ".join((compiler,) + FLAGS).encode()).hexdigest()[:16]
+    path = cache_dir() / f"fused-{key}.so"
+    try:
+        if not path.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            # built beside its final name and renamed: processes building at once never load half a file
+            fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
+            os.close(fd)
+            try:
+                subprocess.run([compiler, *FLAGS, str(SOURCE), "-o", tmp], check=True, capture_output=True, text=True)
+                os.replace(tmp, path)
+            finally:
+                if os.path.exists(tmp):
+                    os.unlink(tmp)
+        lib = ctypes.CDLL(str(path))
+    except (OSError, subprocess.CalledProcessError) as e:
+        detail = e.stderr.strip().splitlines()[-1:] if isinstance(e, subprocess.CalledProcessError) else [str(e)]
+        log.info("fused kernels not built (%s): the PyTorch reference runs", " ".join(detail) or e)
+        return None
+    for dtype in ("f32", "f64"):
+        getattr(lib, f"search_edges_{dtype}").argtypes = [_P, _P, _P] + [_I] * 7 + [_P, _P]
+        getattr(lib, f"ambiguity_weights_{dtype}").argtypes = ([_P] * 7 + [_I] * 4 + [_P, _I, _I, _D, _P, _P])
+    return lib
+
+
+@contextlib.contextmanager
+def reference():
+    """Within this block the PyTorch reference runs everywhere."""
+    global _enabled
+    before, _enabled = _enabled, False
+    try:
+        yield
+    finally:
+        _enabled = before
+
+
+def usable(*tensors: torch.Tensor) -> bool:
+    """Whether the kernels take these floating tensors: on, built, CPU, one float dtype, no gradients."""
+    dtype = tensors[0].dtype
+    return (_enabled and dtype in (torch.float32, torch.float64)
+            and all(t.device.type == "cpu" and t.dtype == dtype and not t.requires_grad for t in tensors)
+            and library() is not None)
+
+
+def _suffix(dtype: torch.dtype) -> str:
+    return "f32" if dtype == torch.float32 else "f64"
+
+
+def search_edges(masks: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor, window: int
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``torchtrack.edges.search_edges`` (same arguments and results)."""
+    B, V, N, _ = uv.shape
+    H, W = masks.shape[-2:]
+    S = masks.shape[0] if masks.dim() == 4 else 1
+    m, uv, normals = masks.contiguous(), uv.contiguous(), normals.contiguous()
+    disp = torch.empty(B, V, N, dtype=uv.dtype)
+    found = torch.empty(B, V, N, dtype=torch.bool)
+    getattr(library(), f"search_edges_{_suffix(uv.dtype)}")(
+        m.data_ptr(), uv.data_ptr(), normals.data_ptr(), S, B // S, V, N, H, W, window, disp.data_ptr(),
+        found.data_ptr())
+    return disp, found
+
+
+def ambiguity_weights(edgels: torch.Tensor, disp: torch.Tensor, sample_part: torch.Tensor, seg_a: torch.Tensor,
+                      seg_b: torch.Tensor, seg_part: torch.Tensor, seg_valid: torch.Tensor, reach: float,
+                      chunks: torch.Tensor) -> torch.Tensor:
+    """``torchtrack.edges.ambiguity_weights`` (same arguments and result; ``chunks`` given)."""
+    B, V, N, _ = edgels.shape
+    Sg = seg_a.shape[2]
+    args = [x.contiguous() for x in (edgels, disp, sample_part.long(), seg_a, seg_b, seg_part.long(),
+                                     seg_valid.expand(B, V, Sg), chunks.long())]
+    nearest = torch.empty(B, V, N, dtype=edgels.dtype)
+    weight = torch.empty(B, V, N, dtype=edgels.dtype)
+    getattr(library(), f"ambiguity_weights_{_suffix(edgels.dtype)}")(
+        *(a.data_ptr() for a in args[:7]), B, V, N, Sg, args[7].data_ptr(), *chunks.shape, float(reach),
+        nearest.data_ptr(), weight.data_ptr())
+    return weight
