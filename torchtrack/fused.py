@@ -12,8 +12,9 @@ ninja and compiles the torch headers (about a minute per build).
 
 The PyTorch functions stay the reference and the code that runs wherever this does not: on
 CUDA, for tensors that need gradients, without a compiler (one log line says why), or with
-``TORCHTRACK_FUSED=0`` in the environment; ``reference()`` switches it off within a block
-(tests and ``bench`` compare both). The two agree to float rounding (``tests/test_fused.py``).
+``TORCHTRACK_FUSED=0`` in the environment (``TORCHTRACK_FUSED=0 torchtrack bench`` times the
+reference); ``reference()`` switches it off within a block (the tests compare both paths). The
+two agree to float rounding (``tests/test_fused.py``).
 """
 from __future__ import annotations
 
