@@ -35,7 +35,7 @@ def search_edges(masks: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor, w
 
     On the CPU this runs as one fused loop (``torchtrack.fused``); what follows is the reference.
     """
-    if window <= fused.MAX_WINDOW and fused.usable(uv, normals) and masks.device == uv.device:
+    if fused.usable(uv, normals) and masks.device == uv.device:
         return fused.search_edges(masks.to(uv.dtype), uv, normals, window)
     B, V, N, _ = uv.shape
     H, W = masks.shape[-2:]

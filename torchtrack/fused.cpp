@@ -54,7 +54,6 @@ template <typename T>
 void search_edges(const T* masks, const T* uv, const T* normals, int64_t S, int64_t K, int64_t V, int64_t N,
                   int64_t H, int64_t W, int64_t window, T* disp, uint8_t* found) {
     const T sx = T(2) / T(W > 1 ? W - 1 : 1), sy = T(2) / T(H > 1 ? H - 1 : 1);
-    T vals[64];
     for (int64_t s = 0; s < S; ++s)
         for (int64_t k = 0; k < K; ++k)
             for (int64_t v = 0; v < V; ++v) {
@@ -67,14 +66,15 @@ void search_edges(const T* masks, const T* uv, const T* normals, int64_t S, int6
                     const T inside = at_least_half(v0), sign = 2 * inside - 1;
                     const T stx = sign * (normals[2 * i] * sx), sty = sign * (normals[2 * i + 1] * sy);
                     // offsets on p's side before the first one beyond (the reference samples them all;
-                    // the answer depends on the first beyond and the one before it only)
+                    // the answer depends on the first beyond, v2, and the one before it, v1, only)
                     int64_t j = 0;
+                    T v1 = v0, v2 = v0;
                     for (; j < window; ++j) {
-                        vals[j] = bilinear(img, H, W, cx + T(j + 1) * stx, cy + T(j + 1) * sty);
-                        if ((1 - inside) + at_least_half(vals[j]) * sign == 0) break;
+                        v2 = bilinear(img, H, W, cx + T(j + 1) * stx, cy + T(j + 1) * sty);
+                        if ((1 - inside) + at_least_half(v2) * sign == 0) break;
+                        v1 = v2;
                     }
                     if (j == window) { disp[i] = 0; found[i] = 0; continue; }
-                    const T v2 = vals[j], v1 = j > 0 ? vals[j - 1] : v0;
                     T denom = v1 - v2;
                     if (std::fabs(denom) < T(1e-6)) denom = T(1e-6);
                     T frac = (v1 - T(0.5)) / denom;

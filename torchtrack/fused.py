@@ -34,7 +34,6 @@ log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("fused.cpp")
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-ffp-contract=off")
-MAX_WINDOW = 64                # the kernel's per-sample buffer of window values
 _enabled = os.environ.get("TORCHTRACK_FUSED", "1") != "0"
 _P, _I, _D = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
 
