@@ -1,7 +1,9 @@
-"""The fused CPU kernels (``torchtrack.fused``) against their PyTorch references in
-``torchtrack.edges``, on inputs with every case the tracker meets (fractional mask pixels,
-lockstep layouts, samples off the image, NaN edgels, invalid and degenerate segments), and the fallback
-where no compiler builds them."""
+"""The fused CPU kernels (``torchtrack.fused``) against their PyTorch references (in
+``torchtrack.edges``, ``contour``, ``body.kinematics``, ``solver`` and ``tracker``), on inputs
+with every case the tracker meets (fractional mask pixels, lockstep layouts, samples off the
+image or behind a camera, NaN edgels, invalid and degenerate segments, rims and the head's
+ellipsoid, lens distortion, limit violations, failed factorizations), and the fallback where
+no compiler builds them."""
 import logging
 import math
 
@@ -9,8 +11,11 @@ import pytest
 import torch
 
 from torchtrack import fused
-from torchtrack.body.model import DOF_INDEX, BodyModel
+from torchtrack.body.kinematics import forward_kinematics
+from torchtrack.body.model import DOF_INDEX, BodyModel, default_shape
+from torchtrack.contour import ContourTemplate, SamplePlan
 from torchtrack.edges import ambiguity_weights, sample_chunks, search_edges
+from torchtrack.solver import damped_step
 from torchtrack.render import render_silhouettes
 from torchtrack.tracker import Tracker, TrackerConfig
 
@@ -96,6 +101,108 @@ def test_ambiguity_equals_the_reference(dtype, atol):
                        chunks=sample_chunks(sample_part, length))
         assert 0.2 < float((ref < 1).double().mean()) < 0.9
         assert w.dtype == dtype and torch.allclose(w, ref, atol=atol)
+
+
+def _poses(model: BodyModel, B: int, seed: int, spread: float = 0.4) -> torch.Tensor:
+    """B random poses around the rest pose: (B, 29) in the model's dtype."""
+    g = torch.Generator().manual_seed(seed)
+    pose = model.rest_pose(B).double()
+    pose[:, 3:] += spread * torch.randn(B, 26, generator=g, dtype=torch.float64)
+    pose[:, :3] += 0.1 * torch.randn(B, 3, generator=g, dtype=torch.float64)
+    return pose.to(model.dtype)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_forward_kinematics_equals_the_reference(dtype):
+    shape = default_shape(1.62)
+    shape["thigh_length"] *= 1.1
+    model = BodyModel(shape, dtype=dtype)
+    pose = _poses(model, 5, 11, spread=1.0)
+    kin, ref = _both(forward_kinematics, model, pose)
+    atol = 1e-12 if dtype == torch.float64 else 2e-6
+    for name in ("motions", "frames", "joints", "twists"):
+        a, b = getattr(kin, name), getattr(ref, name)
+        assert a.shape == b.shape and a.dtype == dtype and torch.allclose(a, b, atol=atol), name
+    assert (ref.joints[0] - ref.joints[1]).abs().max() > 0.1                  # the poses differ
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_projected_samples_equal_the_reference(make_cameras, dtype):
+    """Contour generators, rims (hands, feet), the head's ellipsoid and the predicted-edge
+    polylines, with lens distortion and a skewed K, one view with parts behind the camera."""
+    cams = make_cameras(azimuths_deg=(-90.0, 0.0, 150.0), distance=4.0, focal=900.0,
+                        dist=(-0.2, 0.05, 1e-3, -2e-3, 0.01), dtype=dtype)
+    cams.K[:, 0, 1] = 3.0
+    cams.T[2, 2] = 0.2                                        # the third camera inside the subject
+    model = BodyModel(dtype=dtype)
+    parts = list(range(len(model.part_params)))
+    samples = ContourTemplate.build(model, parts, 200.0)
+    both, _ = ContourTemplate.joined(samples, ContourTemplate.polylines(model, parts))
+    plan = SamplePlan.of(model, both.to("cpu", dtype))
+    kin = forward_kinematics(model, _poses(model, 6, 3))
+    out, ref = _both(plan.projected, kin, cams)
+    assert plan.num_frusta < len(plan.part)                                     # an ellipsoid's samples too
+    assert torch.equal(out.valid, ref.valid)
+    assert 0.2 < float(ref.valid[:, 2].double().mean()) < 0.9                   # some behind the third camera
+    assert float(ref.valid[:, :2].double().mean()) > 0.9
+    rtol, atol = (1e-9, 1e-9) if dtype == torch.float64 else (2e-3, 2e-3)
+    ok = ref.valid
+    for name in ("points", "uv", "normals", "jtn"):
+        a, b = getattr(out, name), getattr(ref, name)
+        assert a.shape == b.shape and torch.allclose(a[:, ok], b[:, ok], rtol=rtol, atol=atol), name
+    for name in ("M", "xy", "inv_z"):
+        a, b = getattr(out.dj, name), getattr(ref.dj, name)
+        assert torch.allclose(a[..., ok], b[..., ok], rtol=rtol, atol=atol), name
+
+
+def _rendered(make_cameras, dtype, dof, B):
+    cams = make_cameras(azimuths_deg=(-90.0, -45.0, 0.0, -135.0), distance=5.0, focal=1000.0, size=(486, 640),
+                        dtype=dtype)
+    model = BodyModel(dtype=dtype)
+    truth = model.rest_pose(1)
+    truth[0, DOF_INDEX["l_hip_flex"]], truth[0, DOF_INDEX["r_knee_flex"]] = 0.3, 0.5
+    tracker = Tracker(model, cams, TrackerConfig(dof=dof), truth[0, :3])
+    masks = render_silhouettes(model.to(torch.float64), truth.double(), cams.to(dtype=torch.float64),
+                               tracker.parts)[0].to(dtype)
+    start = truth.repeat(B, 1)
+    start[1:, 6:] += (0.08 * torch.randn(B - 1, 23, generator=torch.Generator().manual_seed(1))).to(dtype)
+    return tracker, masks, start
+
+
+@pytest.mark.parametrize("dof", ["gait", "body"])
+def test_normal_systems_equal_the_reference(make_cameras, dof):
+    """The summed normal equations per stage against the rows multiplied (float64)."""
+    tracker, masks, start = _rendered(make_cameras, torch.float64, dof, 3)
+    level = tracker.levels[-1]
+    (F, used), (ref, rused) = _both(tracker.normal_systems, start, masks, level)
+    D = len(tracker.dofs)
+    assert F.shape == (3, max(len(tracker.blocks), 1), D + 1, D + 1) and torch.equal(used, rused)
+    assert torch.allclose(F, F.transpose(-1, -2)) and float(ref[..., :D, D].abs().max()) > 1
+    assert torch.allclose(F, ref, rtol=1e-9, atol=1e-6 * float(ref.abs().max()))
+
+
+def test_damped_step_equals_the_reference():
+    """Limit violations, a system whose first factorization fails (indefinite: the damped retry
+    solves it) and one that fails both (the step is zero)."""
+    g = torch.Generator().manual_seed(8)
+    B, D = 6, 9
+    A = torch.randn(B, 3 * D, D, generator=g, dtype=torch.float64)
+    H = A.transpose(1, 2) @ A
+    # indefinite by a coupling the damping outweighs at 100 x 1e-2 only; indefinite at both
+    H[1] = torch.diag_embed(H[1].diagonal())
+    H[1, 0, 1] = H[1, 1, 0] = 1.05 * (H[1, 0, 0] * H[1, 1, 1]).sqrt()
+    H[2, 0, 0] = -5.0 * H[2, 0, 0]
+    grad = torch.randn(B, D, generator=g, dtype=torch.float64)
+    theta = torch.randn(B, D, generator=g, dtype=torch.float64)
+    lower, upper = -torch.ones(D, dtype=torch.float64) * 0.5, torch.ones(D, dtype=torch.float64) * 0.5
+    delta, ref = _both(damped_step, H, grad, theta, lower, upper, 10.0, 1e-2)
+    assert torch.allclose(delta, ref, rtol=1e-9, atol=1e-12)
+    assert (ref[2] == 0).all() and (ref[0] != 0).all() and (ref[1] != 0).all()
+    with fused.reference():
+        # retried: the step of damping 100 x 1e-2 from the start
+        assert torch.allclose(damped_step(H[1:2], grad[1:2], theta[1:2], lower, upper, 10.0, 1.0)[0], ref[1])
+    delta32, ref32 = _both(damped_step, H.float(), grad.float(), theta.float(), lower.float(), upper.float(), 10.0)
+    assert torch.allclose(delta32, ref32, rtol=1e-3, atol=1e-4)
 
 
 def test_a_fit_is_the_same_on_both_paths(make_cameras):

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from . import fused
 from .body.kinematics import Kinematics
 from .body.model import PART_INDEX, BodyModel
 from .camera import Cameras, PixelJacobian, matvec
@@ -256,6 +257,20 @@ class SamplePlan:
     def num_frusta(self) -> int:
         return self.frustum.shape[1]
 
+    def projected(self, kin: Kinematics, cams: Cameras) -> "ProjectedSamples":
+        """The samples in each camera's frame, projected, with their image normals and the
+        rows' directions J^T n (what a Gauss-Newton step needs of them). On the CPU one fused
+        loop (``torchtrack.fused``); the reference is ``camera_frame``, then
+        ``Cameras.project_camera_frame``, ``image_normals`` and ``PixelJacobian.apply_transposed``."""
+        if fused.usable(kin.frames, cams.K) and self.frustum.dtype == kin.frames.dtype:
+            out, valid = fused.project_samples(self, kin.frames, cams)
+            points, uv, normals, M, xy, inv_z, jtn = out.split([3, 2, 2, 4, 2, 1, 3])
+            return ProjectedSamples(points, uv, normals, valid, PixelJacobian(M.unflatten(0, (2, 2)), xy, inv_z[0]), jtn)
+        cs = self.camera_frame(kin, cams)
+        uv, dj = cams.project_camera_frame(cs.points)
+        normals = image_normals(dj, cs.tangent, cs.radial)
+        return ProjectedSamples(cs.points, uv, normals, cs.valid, dj, dj.apply_transposed(normals))
+
     def camera_frame(self, kin: Kinematics, cams: Cameras) -> "CameraSamples":
         """The samples' contour points, tangents and radial directions in each camera's frame."""
         ext = torch.cat([cams.R, cams.T[..., None]], -1)                     # (V, 3, 4)
@@ -317,6 +332,20 @@ class CameraSamples:
     tangent: torch.Tensor
     radial: torch.Tensor
     valid: torch.Tensor
+
+
+@dataclass
+class ProjectedSamples:
+    """Contour samples projected into their views, coordinates first: points (3, B, V, N)
+    camera frame;  uv (2, B, V, N) pixels;  normals (2, B, V, N) unit outward image normals;
+    valid (B, V, N);  dj d(uv)/d(points) (``PixelJacobian``);  jtn (3, B, V, N) ``dj``
+    transposed applied to the normals (the camera-frame direction of a line residual's row)."""
+    points: torch.Tensor
+    uv: torch.Tensor
+    normals: torch.Tensor
+    valid: torch.Tensor
+    dj: PixelJacobian
+    jtn: torch.Tensor
 
 
 def image_normals(dj: PixelJacobian, tangent: torch.Tensor, radial: torch.Tensor) -> torch.Tensor:

@@ -9,9 +9,11 @@
 //
 // Layouts (row-major, contiguous): masks (S*V, H, W); uv, normals, edgels, segment ends
 // (B, V, N or Sg, 2); per-sample outputs (B, V, N). B = S * K hypotheses, sequence-major.
+// The contour samples' outputs are coordinates first, as torchtrack/contour.py has them.
 #include <cmath>
 #include <cstdint>
 #include <limits>
+#include <vector>
 
 namespace {
 
@@ -136,6 +138,326 @@ void ambiguity_weights(const T* edgels, const T* disp, const int64_t* sample_par
     }
 }
 
+
+// Occluding contours, projection, image normals and J^T n of every sample of a SamplePlan
+// (torchtrack/contour.py: SamplePlan.camera_frame, _frustum, _ellipsoid_local, then
+// Cameras.project_camera_frame, image_normals and PixelJacobian.apply_transposed).
+// frames (B, P, 4, 4) shape frames; R (V, 3, 3), Tr (V, 3) world -> camera; K (V, 3, 3);
+// dist (V, 5); part (N,); frustum rows (16, nf) as FRUSTUM_ROWS; is_gen (nf,); the ellipsoid
+// samples' axes (3, N - nf), cos and sin (N - nf,). out (17, B, V, N): camera-frame point (3),
+// pixel (2), normal (2), M = K2 Jd row-major (4), normalized xy (2), 1/z (1), J^T n (3); valid (B, V, N).
+template <typename T>
+void project_samples(const T* frames, const T* R, const T* Tr, const T* K, const T* dist, const int64_t* part,
+                     const T* fr, const T* is_gen, const T* axes, const T* ecos, const T* esin, int64_t B, int64_t P,
+                     int64_t V, int64_t N, int64_t nf, T* out, uint8_t* valid) {
+    const int64_t E = N - nf, BVN = B * V * N;
+    const T two_pi = T(2 * M_PI);
+    std::vector<T> Gp(P * 15);                                     // per part: G (3 x 4), C (3)
+    for (int64_t b = 0; b < B; ++b)
+        for (int64_t v = 0; v < V; ++v) {
+            const T *Rv = R + v * 9, *Tv = Tr + v * 3, *Kv = K + v * 9, *dv = dist + v * 5;
+            for (int64_t p = 0; p < P; ++p) {                      // shape frame -> camera: [R | T] @ frame
+                const T* F = frames + (b * P + p) * 16;
+                T* G = Gp.data() + p * 15;
+                for (int r = 0; r < 3; ++r)
+                    for (int c = 0; c < 4; ++c)
+                        G[r * 4 + c] = Rv[r * 3] * F[c] + Rv[r * 3 + 1] * F[4 + c] + Rv[r * 3 + 2] * F[8 + c] + Tv[r] * F[12 + c];
+                for (int j = 0; j < 3; ++j)                        // the camera centre in the shape frame
+                    G[12 + j] = -(G[j] * G[3] + G[4 + j] * G[7] + G[8 + j] * G[11]);
+            }
+            const T k1 = dv[0], k2 = dv[1], p1 = dv[2], p2 = dv[3], k3 = dv[4];
+            for (int64_t n = 0; n < N; ++n) {
+                const T* G = Gp.data() + part[n] * 15;
+                const T C0 = G[12], C1 = G[13], C2 = G[14];
+                T L[7];                                            // shape frame: point, tangent, axis point's z
+                bool ok;
+                if (n < nf) {
+                    const T* f = fr + n;
+                    const T hb = f[0], ha = f[nf], abh = f[2 * nf], abk = f[3 * nf], cap_z = f[4 * nf],
+                            cap_sign = f[5 * nf], gen_sign = f[6 * nf], rim_u = f[7 * nf], sa = f[8 * nf],
+                            sb = f[9 * nf], sh = f[10 * nf], tx_cos = f[11 * nf], tx_sin = f[12 * nf],
+                            ty_cos = f[13 * nf], ty_sin = f[14 * nf], tz = f[15 * nf];
+                    const T gen = is_gen[n];
+                    const T A = hb * C0, Bq = ha * C1, Rn = std::sqrt(A * A + Bq * Bq);
+                    const T ratio = (abh + abk * C2) / max_(Rn, T(1e-12));
+                    const T ca = min_(max_(ratio, T(-1)), T(1));       // cos(alpha)
+                    T co, si;
+                    if (gen != 0) {
+                        // phi = phi0 + gen_sign alpha by the angle sum (no trigonometric calls, which
+                        // were most of this loop's time): cos, sin phi0 = (A, Bq) / R, sin alpha >= 0
+                        ok = (T(1 - 1e-6) - std::fabs(ratio)) > 0;
+                        const T c0 = Rn > 0 ? A / Rn : T(1), s0 = Rn > 0 ? Bq / Rn : T(0);   // atan2(0, 0) = 0
+                        const T sa_ = gen_sign * std::sqrt(max_(1 - ca * ca, T(0)));
+                        co = c0 * ca - s0 * sa_;
+                        si = s0 * ca + c0 * sa_;
+                    } else {
+                        const T alpha = std::acos(ca);
+                        const T front = (C2 - cap_z) * cap_sign > 0 ? T(1) : T(0);
+                        const T two_alpha = 2 * alpha;
+                        const T arc = two_alpha + front * (two_pi - 2 * two_alpha);
+                        const T phi = std::atan2(Bq, A) + (gen_sign + (2 * front - 1)) * alpha + rim_u * arc;
+                        ok = arc - T(1e-6) > 0;
+                        co = std::cos(phi);
+                        si = std::sin(phi);
+                    }
+                    L[0] = sa * co; L[1] = sb * si; L[2] = sh;
+                    L[3] = tx_cos * co + tx_sin * si; L[4] = ty_cos * co + ty_sin * si; L[5] = tz; L[6] = sh;
+                } else {                                           // ellipsoid: the polar-plane construction
+                    const int64_t e = n - nf;
+                    const T a[3] = {axes[e], axes[E + e], axes[2 * E + e]};
+                    const T co = ecos[e], si = esin[e];
+                    const T y[3] = {C0 / a[0], C1 / a[1], C2 / a[2]};
+                    const T r2 = max_(y[0] * y[0] + y[1] * y[1] + y[2] * y[2], T(1e-12));
+                    ok = r2 > T(1 + 1e-9);
+                    const T inv = 1 / r2, radius = std::sqrt(max_(1 - inv, T(0))), s = std::sqrt(inv);
+                    const T d[3] = {y[0] * s, y[1] * s, y[2] * s};
+                    const T zf = T(0.9) - std::fabs(d[2]) > 0 ? T(1) : T(0), xf = 1 - zf;   // helper axis z, else x
+                    T e1[3] = {zf * d[1], xf * d[2] - zf * d[0], -xf * d[1]};
+                    const T l1 = std::sqrt(e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2]);
+                    for (T& c : e1) c /= l1;
+                    const T e2[3] = {d[1] * e1[2] - d[2] * e1[1], d[2] * e1[0] - d[0] * e1[2], d[0] * e1[1] - d[1] * e1[0]};
+                    for (int c = 0; c < 3; ++c) {
+                        L[c] = a[c] * (y[c] * inv + radius * (e1[c] * co + e2[c] * si));
+                        L[3 + c] = a[c] * radius * (e2[c] * co - e1[c] * si);
+                    }
+                    L[6] = 0;
+                }
+                T pt[3], tg[3], rd[3];                             // camera frame
+                for (int r = 0; r < 3; ++r) {
+                    const T* g = G + r * 4;
+                    const T cp = g[0] * L[0] + g[1] * L[1] + g[2] * L[2];
+                    tg[r] = g[0] * L[3] + g[1] * L[4] + g[2] * L[5];
+                    pt[r] = cp + g[3];
+                    rd[r] = cp - g[2] * L[6];
+                }
+                ok = ok && pt[2] > T(1e-2);                        // in front of the camera
+                // projection with OpenCV's distortion; M = K2 @ d(distorted)/d(x, y)
+                const T iz = 1 / max_(pt[2], T(1e-3)), x = pt[0] * iz, y = pt[1] * iz;
+                const T xx = x * x, yy = y * y, xy = x * y, r2 = xx + yy;
+                const T radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3));
+                const T xd = x * radial + 2 * p1 * xy + p2 * (r2 + 2 * xx);
+                const T yd = y * radial + 2 * p2 * xy + p1 * (r2 + 2 * yy);
+                const T dr = k1 + r2 * (2 * k2 + r2 * (3 * k3));
+                const T jxx = radial + 2 * xx * dr + 2 * p1 * y + 6 * p2 * x;
+                const T jxy = 2 * xy * dr + 2 * p1 * x + 2 * p2 * y;
+                const T jyy = radial + 2 * yy * dr + 6 * p1 * y + 2 * p2 * x;
+                const T M00 = Kv[0] * jxx + Kv[1] * jxy, M01 = Kv[0] * jxy + Kv[1] * jyy;
+                const T M10 = Kv[3] * jxx + Kv[4] * jxy, M11 = Kv[3] * jxy + Kv[4] * jyy;
+                // image velocities of the tangent and the radial direction; the normal
+                const T te0 = (tg[0] - x * tg[2]) * iz, te1 = (tg[1] - y * tg[2]) * iz;
+                const T t0 = M00 * te0 + M01 * te1, t1 = M10 * te0 + M11 * te1;
+                const T re0 = (rd[0] - x * rd[2]) * iz, re1 = (rd[1] - y * rd[2]) * iz;
+                const T q0 = M00 * re0 + M01 * re1, q1 = M10 * re0 + M11 * re1;
+                const T tl = max_(std::sqrt(t0 * t0 + t1 * t1), T(1e-12));
+                T n0 = -t1 / tl, n1 = t0 / tl;
+                if (-(q0 * n0 + q1 * n1) > 0) { n0 = -n0; n1 = -n1; }    // out of the part
+                const T m0 = (M00 * n0 + M10 * n1) * iz, m1 = (M01 * n0 + M11 * n1) * iz;
+                const int64_t i = (b * V + v) * N + n;
+                const T o[17] = {pt[0], pt[1], pt[2], Kv[0] * xd + Kv[1] * yd + Kv[2], Kv[3] * xd + Kv[4] * yd + Kv[5],
+                                 n0, n1, M00, M01, M10, M11, x, y, iz, m0, m1, -(m0 * x + m1 * y)};
+                for (int c = 0; c < 17; ++c) out[c * BVN + i] = o[c];
+                valid[i] = ok;
+            }
+        }
+}
+
+// Forward kinematics by the product of exponentials (torchtrack/body/kinematics.py:
+// forward_kinematics, with twists.exp_from_terms and twists.adjoint_apply). pose (B, D);
+// terms (3, D, 4, 4) as twists.exp_terms; order (D,) the DOFs with every parent before its
+// children; parent (D,) the parent DOF or -1; xi (D, 6) rest twists; part_dof (P,);
+// rest_frames (P, 4, 4); joint_part (J,); rest_joints (J, 3). Out: motions, frames (B, P, 4, 4),
+// joints (B, J, 3), twists (B, D, 6). Transforms are affine: bottom rows (0, 0, 0, 1).
+template <typename T>
+void forward_kinematics(const T* pose, const T* terms, const int64_t* order, const int64_t* parent, const T* xi,
+                        const int64_t* part_dof, const T* rest_frames, const int64_t* joint_part, const T* rest_joints,
+                        int64_t B, int64_t D, int64_t P, int64_t J, T* motions, T* frames, T* joints, T* twists) {
+    std::vector<T> G(D * 12);                                      // per DOF: the top 3 x 4 rows
+    static const T I[12] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0};
+    for (int64_t b = 0; b < B; ++b) {
+        for (int64_t o = 0; o < D; ++o) {
+            const int64_t k = order[o];
+            const T th = pose[b * D + k], s = std::sin(th), c1 = 1 - std::cos(th);
+            const T *T0 = terms + k * 16, *T1 = terms + (D + k) * 16, *T2 = terms + (2 * D + k) * 16;
+            T E[12];
+            for (int i = 0; i < 12; ++i) E[i] = I[i] + s * T0[i] + c1 * T1[i] + th * T2[i];
+            const T* Gp = parent[k] >= 0 ? G.data() + parent[k] * 12 : I;
+            T* Gk = G.data() + k * 12;
+            for (int r = 0; r < 3; ++r)
+                for (int c = 0; c < 4; ++c)
+                    Gk[r * 4 + c] = Gp[r * 4] * E[c] + Gp[r * 4 + 1] * E[4 + c] + Gp[r * 4 + 2] * E[8 + c] +
+                                    (c == 3 ? Gp[r * 4 + 3] : T(0));
+            // the world twist Ad(G_parent) xi: w' = R w, v' = R v + p x w'
+            const T* x = xi + k * 6;
+            T Rv[3], Rw[3];
+            for (int r = 0; r < 3; ++r) {
+                Rv[r] = Gp[r * 4] * x[0] + Gp[r * 4 + 1] * x[1] + Gp[r * 4 + 2] * x[2];
+                Rw[r] = Gp[r * 4] * x[3] + Gp[r * 4 + 1] * x[4] + Gp[r * 4 + 2] * x[5];
+            }
+            const T p0 = Gp[3], p1 = Gp[7], p2 = Gp[11];
+            T* tw = twists + (b * D + k) * 6;
+            tw[0] = Rv[0] + (p1 * Rw[2] - p2 * Rw[1]);
+            tw[1] = Rv[1] + (p2 * Rw[0] - p0 * Rw[2]);
+            tw[2] = Rv[2] + (p0 * Rw[1] - p1 * Rw[0]);
+            tw[3] = Rw[0]; tw[4] = Rw[1]; tw[5] = Rw[2];
+        }
+        for (int64_t p = 0; p < P; ++p) {
+            const T* Gm = G.data() + part_dof[p] * 12;
+            T* m = motions + (b * P + p) * 16;
+            T* f = frames + (b * P + p) * 16;
+            const T* Fr = rest_frames + p * 16;
+            for (int i = 0; i < 12; ++i) m[i] = Gm[i];
+            m[12] = m[13] = m[14] = 0; m[15] = 1;
+            for (int r = 0; r < 3; ++r)
+                for (int c = 0; c < 4; ++c)
+                    f[r * 4 + c] = Gm[r * 4] * Fr[c] + Gm[r * 4 + 1] * Fr[4 + c] + Gm[r * 4 + 2] * Fr[8 + c] +
+                                   Gm[r * 4 + 3] * Fr[12 + c];
+            f[12] = f[13] = f[14] = 0; f[15] = 1;
+        }
+        for (int64_t j = 0; j < J; ++j) {
+            const T* Gm = G.data() + part_dof[joint_part[j]] * 12;
+            const T* q = rest_joints + j * 3;
+            for (int r = 0; r < 3; ++r)
+                joints[(b * J + j) * 3 + r] = (Gm[r * 4] * q[0] + Gm[r * 4 + 1] * q[1] + Gm[r * 4 + 2] * q[2]) + Gm[r * 4 + 3];
+        }
+    }
+}
+
+// The normal equations of the line residual, per stage (torchtrack/tracker.py: Tracker.linearize's
+// rows, then solver.normal_equations or stages.staged_step's products): for each hypothesis and
+// stage s, F_s = sum over its parts' samples of w [r; t] [r; t]^T, (D + 1) x (D + 1), with the row
+// r_d = a . v_d + (x x a) . w_d of DOF d's twist (v, w) in the sample's camera frame (zero where
+// d does not move the sample's part), a = J^T n and x the camera-frame point, t the displacement.
+// points, jtn (3, B, V, N) of which samples n0 .. n0 + Ni are the residual's; disp, weight
+// (B, V, Ni); twists (B, 29, 6) world; R (V, 3, 3), Tr (V, 3); dofs (D,); moves (P, D) 0/1;
+// part (Ni,); member (P, St) 0/1. Sums in double. Out F (B, St, D + 1, D + 1).
+template <typename T>
+void normal_systems(const T* points, const T* jtn, int64_t N, int64_t n0, int64_t Ni, const T* disp, const T* weight,
+                    const T* twists, int64_t ND, const T* R, const T* Tr, const int64_t* dofs, int64_t D,
+                    const uint8_t* moves, const int64_t* part, int64_t P, const uint8_t* member, int64_t St,
+                    int64_t B, int64_t V, T* out) {
+    const int64_t BVN = B * V * N, D1 = D + 1;
+    std::vector<int64_t> cols(P * D), ncols(P);                    // per part: the DOFs that move it
+    for (int64_t p = 0; p < P; ++p) {
+        ncols[p] = 0;
+        for (int64_t d = 0; d < D; ++d)
+            if (moves[p * D + d]) cols[p * D + ncols[p]++] = d;
+    }
+    std::vector<double> F(St * D1 * D1);
+    std::vector<T> tw(D * 6), r(D);
+    for (int64_t b = 0; b < B; ++b) {
+        std::fill(F.begin(), F.end(), 0.0);
+        for (int64_t v = 0; v < V; ++v) {
+            const T *Rv = R + v * 9, *Tv = Tr + v * 3;
+            for (int64_t d = 0; d < D; ++d) {                      // the twists in this camera's frame
+                const T* x = twists + (b * ND + dofs[d]) * 6;
+                T Rx[3], Rw[3];
+                for (int c = 0; c < 3; ++c) {
+                    Rx[c] = Rv[c * 3] * x[0] + Rv[c * 3 + 1] * x[1] + Rv[c * 3 + 2] * x[2];
+                    Rw[c] = Rv[c * 3] * x[3] + Rv[c * 3 + 1] * x[4] + Rv[c * 3 + 2] * x[5];
+                }
+                T* t = tw.data() + d * 6;
+                t[0] = Rx[0] + (Tv[1] * Rw[2] - Tv[2] * Rw[1]);
+                t[1] = Rx[1] + (Tv[2] * Rw[0] - Tv[0] * Rw[2]);
+                t[2] = Rx[2] + (Tv[0] * Rw[1] - Tv[1] * Rw[0]);
+                t[3] = Rw[0]; t[4] = Rw[1]; t[5] = Rw[2];
+            }
+            for (int64_t n = 0; n < Ni; ++n) {
+                const int64_t k = (b * V + v) * Ni + n, i = (b * V + v) * N + n0 + n;
+                const T w = weight[k];
+                if (!(w != 0)) continue;                           // no edgel: contributes nothing
+                const T px = points[i], py = points[BVN + i], pz = points[2 * BVN + i];
+                const T ax = jtn[i], ay = jtn[BVN + i], az = jtn[2 * BVN + i];
+                const T a6[6] = {ax, ay, az, py * az - pz * ay, pz * ax - px * az, px * ay - py * ax};
+                const int64_t p = part[n], nc = ncols[p];
+                const int64_t* cp = cols.data() + p * D;
+                for (int64_t j = 0; j < nc; ++j) {
+                    const T* t = tw.data() + cp[j] * 6;
+                    r[j] = a6[0] * t[0] + a6[1] * t[1] + a6[2] * t[2] + a6[3] * t[3] + a6[4] * t[4] + a6[5] * t[5];
+                }
+                const double wd = w, td = disp[k];
+                for (int64_t s = 0; s < St; ++s) {
+                    if (!member[p * St + s]) continue;
+                    double* Fs = F.data() + s * D1 * D1;
+                    for (int64_t j = 0; j < nc; ++j) {
+                        const double wr = wd * r[j];
+                        double* row = Fs + cp[j] * D1;
+                        for (int64_t l = j; l < nc; ++l) row[cp[l]] += wr * r[l];
+                        row[D] += wr * td;
+                    }
+                    Fs[D * D1 + D] += wd * td * td;
+                }
+            }
+        }
+        for (int64_t s = 0; s < St; ++s) {                         // the upper triangle mirrored
+            const double* Fs = F.data() + s * D1 * D1;
+            T* o = out + (b * St + s) * D1 * D1;
+            for (int64_t j = 0; j < D1; ++j)
+                for (int64_t l = j; l < D1; ++l) o[j * D1 + l] = o[l * D1 + j] = T(Fs[j * D1 + l]);
+        }
+    }
+}
+
+// Cholesky factorization and solve of one symmetric positive definite system in place (A's
+// lower triangle, D x D; g -> the solution); false where a pivot is not positive (LAPACK's
+// potrf fails there too).
+template <typename T>
+bool cholesky_solve(T* A, T* g, int64_t D) {
+    for (int64_t j = 0; j < D; ++j) {
+        T d = A[j * D + j];
+        for (int64_t k = 0; k < j; ++k) d -= A[j * D + k] * A[j * D + k];
+        if (!(d > 0)) return false;
+        d = std::sqrt(d);
+        A[j * D + j] = d;
+        for (int64_t i = j + 1; i < D; ++i) {
+            T x = A[i * D + j];
+            for (int64_t k = 0; k < j; ++k) x -= A[i * D + k] * A[j * D + k];
+            A[i * D + j] = x / d;
+        }
+    }
+    for (int64_t i = 0; i < D; ++i) {                              // L y = g
+        T x = g[i];
+        for (int64_t k = 0; k < i; ++k) x -= A[i * D + k] * g[k];
+        g[i] = x / A[i * D + i];
+    }
+    for (int64_t i = D - 1; i >= 0; --i) {                         // L^T x = y
+        T x = g[i];
+        for (int64_t k = i + 1; k < D; ++k) x -= A[k * D + i] * g[k];
+        g[i] = x / A[i * D + i];
+    }
+    return true;
+}
+
+// One damped Gauss-Newton step with limit penalties (torchtrack/solver.py: limit_penalty, then
+// compute_delta). H (B, D, D), g, theta (B, D); lower, upper (D,) -> delta (B, D).
+template <typename T>
+void damped_step(const T* H, const T* g, const T* theta, const T* lower, const T* upper, int64_t B, int64_t D,
+                 T stiffness, T damping, T ridge, T* delta) {
+    std::vector<T> Hp(D * D), gp(D), A(D * D), x(D);
+    for (int64_t b = 0; b < B; ++b) {
+        const T *Hb = H + b * D * D, *gb = g + b * D, *th = theta + b * D;
+        T mean = 0;
+        for (int64_t d = 0; d < D * D; ++d) Hp[d] = Hb[d];
+        for (int64_t d = 0; d < D; ++d) {
+            const T viol = th[d] > upper[d] ? th[d] - upper[d] : (th[d] < lower[d] ? th[d] - lower[d] : T(0));
+            const T mu = viol != 0 ? stiffness * (Hb[d * D + d] + 1) : T(0);
+            Hp[d * D + d] += mu;
+            gp[d] = gb[d] + (-mu * viol);
+            mean += Hp[d * D + d];
+        }
+        const T base = ridge * (1 + mean / T(D));
+        bool ok = false;
+        for (const T lam : {damping, 100 * damping}) {
+            for (int64_t d = 0; d < D * D; ++d) A[d] = Hp[d];
+            for (int64_t d = 0; d < D; ++d) {
+                A[d * D + d] += lam * Hp[d * D + d] + base;
+                x[d] = gp[d];
+            }
+            if ((ok = cholesky_solve(A.data(), x.data(), D))) break;
+        }
+        for (int64_t d = 0; d < D; ++d) delta[b * D + d] = ok && std::isfinite(x[d]) ? x[d] : T(0);
+    }
+}
+
 }  // namespace
 
 extern "C" {
@@ -156,5 +478,47 @@ void ambiguity_weights_f64(const double* e, const double* d, const int64_t* sp, 
                            const int64_t* segp, const uint8_t* valid, int64_t B, int64_t V, int64_t N, int64_t Sg,
                            const int64_t* ch, int64_t C, int64_t L, double reach, double* best, double* w) {
     ambiguity_weights(e, d, sp, a, b, segp, valid, B, V, N, Sg, ch, C, L, reach, best, w);
+}
+void project_samples_f32(const float* fm, const float* R, const float* T, const float* K, const float* d,
+                         const int64_t* part, const float* fr, const float* g, const float* ax, const float* c,
+                         const float* s, int64_t B, int64_t P, int64_t V, int64_t N, int64_t nf, float* o, uint8_t* ok) {
+    project_samples(fm, R, T, K, d, part, fr, g, ax, c, s, B, P, V, N, nf, o, ok);
+}
+void project_samples_f64(const double* fm, const double* R, const double* T, const double* K, const double* d,
+                         const int64_t* part, const double* fr, const double* g, const double* ax, const double* c,
+                         const double* s, int64_t B, int64_t P, int64_t V, int64_t N, int64_t nf, double* o, uint8_t* ok) {
+    project_samples(fm, R, T, K, d, part, fr, g, ax, c, s, B, P, V, N, nf, o, ok);
+}
+void forward_kinematics_f32(const float* pose, const float* terms, const int64_t* order, const int64_t* parent,
+                            const float* xi, const int64_t* part_dof, const float* rf, const int64_t* jp,
+                            const float* rj, int64_t B, int64_t D, int64_t P, int64_t J, float* m, float* f,
+                            float* j, float* tw) {
+    forward_kinematics(pose, terms, order, parent, xi, part_dof, rf, jp, rj, B, D, P, J, m, f, j, tw);
+}
+void forward_kinematics_f64(const double* pose, const double* terms, const int64_t* order, const int64_t* parent,
+                            const double* xi, const int64_t* part_dof, const double* rf, const int64_t* jp,
+                            const double* rj, int64_t B, int64_t D, int64_t P, int64_t J, double* m, double* f,
+                            double* j, double* tw) {
+    forward_kinematics(pose, terms, order, parent, xi, part_dof, rf, jp, rj, B, D, P, J, m, f, j, tw);
+}
+void normal_systems_f32(const float* x, const float* a, int64_t N, int64_t n0, int64_t Ni, const float* d,
+                        const float* w, const float* tw, int64_t ND, const float* R, const float* T, const int64_t* dofs,
+                        int64_t D, const uint8_t* mv, const int64_t* part, int64_t P, const uint8_t* mb, int64_t St,
+                        int64_t B, int64_t V, float* out) {
+    normal_systems(x, a, N, n0, Ni, d, w, tw, ND, R, T, dofs, D, mv, part, P, mb, St, B, V, out);
+}
+void damped_step_f32(const float* H, const float* g, const float* th, const float* lo, const float* hi, int64_t B, int64_t D,
+                     double stiffness, double damping, double ridge, float* delta) {
+    damped_step(H, g, th, lo, hi, B, D, (float)stiffness, (float)damping, (float)ridge, delta);
+}
+void normal_systems_f64(const double* x, const double* a, int64_t N, int64_t n0, int64_t Ni, const double* d,
+                        const double* w, const double* tw, int64_t ND, const double* R, const double* T, const int64_t* dofs,
+                        int64_t D, const uint8_t* mv, const int64_t* part, int64_t P, const uint8_t* mb, int64_t St,
+                        int64_t B, int64_t V, double* out) {
+    normal_systems(x, a, N, n0, Ni, d, w, tw, ND, R, T, dofs, D, mv, part, P, mb, St, B, V, out);
+}
+void damped_step_f64(const double* H, const double* g, const double* th, const double* lo, const double* hi, int64_t B, int64_t D,
+                     double stiffness, double damping, double ridge, double* delta) {
+    damped_step(H, g, th, lo, hi, B, D, (double)stiffness, (double)damping, (double)ridge, delta);
 }
 }

@@ -1,7 +1,9 @@
-"""Fused CPU kernels for the edge search and the ambiguity weights (``fused.cpp``).
+"""Fused CPU kernels for the per-sample chain of a Gauss-Newton step (``fused.cpp``): the
+contour samples with their projection and image normals, the edge search and the ambiguity
+weights.
 
-``torchtrack.edges.search_edges`` and ``ambiguity_weights`` are each a few dozen PyTorch
-operations. With one hypothesis their cost is the operations' overhead (~7 us a call, a
+``torchtrack.contour.SamplePlan.projected``, ``torchtrack.edges.search_edges`` and
+``ambiguity_weights`` are each a few dozen PyTorch operations. With one hypothesis their cost is the operations' overhead (~7 us a call, a
 quarter of a fit), with many it is the full-size intermediates (a sample's search stops at
 the first edge here; the reference samples the whole window). ``fused.cpp`` computes the
 same in one loop over the samples: plain C++ on contiguous arrays, no torch headers, built
@@ -69,6 +71,11 @@ def library() -> ctypes.CDLL | None:
     for dtype in ("f32", "f64"):
         getattr(lib, f"search_edges_{dtype}").argtypes = [_P, _P, _P] + [_I] * 7 + [_P, _P]
         getattr(lib, f"ambiguity_weights_{dtype}").argtypes = ([_P] * 7 + [_I] * 4 + [_P, _I, _I, _D, _P, _P])
+        getattr(lib, f"project_samples_{dtype}").argtypes = [_P] * 11 + [_I] * 5 + [_P, _P]
+        getattr(lib, f"forward_kinematics_{dtype}").argtypes = [_P] * 9 + [_I] * 4 + [_P] * 4
+        getattr(lib, f"normal_systems_{dtype}").argtypes = ([_P, _P, _I, _I, _I, _P, _P, _P, _I, _P, _P, _P, _I, _P,
+                                                             _P, _I, _P, _I, _I, _I, _P])
+        getattr(lib, f"damped_step_{dtype}").argtypes = [_P] * 5 + [_I] * 2 + [_D] * 3 + [_P]
     return lib
 
 
@@ -124,3 +131,72 @@ def ambiguity_weights(edgels: torch.Tensor, disp: torch.Tensor, sample_part: tor
         *(a.data_ptr() for a in args[:7]), B, V, N, Sg, args[7].data_ptr(), *chunks.shape, float(reach),
         nearest.data_ptr(), weight.data_ptr())
     return weight
+
+
+def project_samples(plan, frames: torch.Tensor, cams) -> tuple[torch.Tensor, torch.Tensor]:
+    """``torchtrack.contour.SamplePlan.projected``'s numbers: plan a ``SamplePlan``; frames (B, P, 4, 4)
+    the parts' shape frames; cams the ``Cameras`` -> out (17, B, V, N): camera-frame points (3),
+    pixels (2), normals (2), M row-major (4), xy (2), 1/z (1), J^T n (3); valid (B, V, N) bool."""
+    B, P = frames.shape[:2]
+    V, N, nf = len(cams), len(plan.part), plan.num_frusta
+    dt = frames.dtype
+    axes, cos, sin = plan.ellipsoid
+    args = [x.to(dt).contiguous() for x in (frames, cams.R, cams.T, cams.K, cams.dist)]
+    args += [plan.part.long().contiguous()]
+    args += [x.to(dt).contiguous() for x in (plan.frustum, plan.is_gen, axes, cos, sin)]
+    out = torch.empty(17, B, V, N, dtype=dt)
+    valid = torch.empty(B, V, N, dtype=torch.bool)
+    getattr(library(), f"project_samples_{_suffix(dt)}")(*(a.data_ptr() for a in args), B, P, V, N, nf,
+                                                         out.data_ptr(), valid.data_ptr())
+    return out, valid
+
+
+def forward_kinematics(model, pose: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """``torchtrack.body.kinematics.forward_kinematics``'s numbers: pose (B, D) -> motions,
+    frames (B, P, 4, 4), joints (B, J, 3), twists (B, D, 6)."""
+    B, D = pose.shape
+    P, J = len(model.part_dof), len(model.joint_part)
+    dt = pose.dtype
+    order = torch.cat(model.levels)                                  # parents before children
+    args = [pose.contiguous(), model.exp_terms.to(dt).contiguous(), order.long().contiguous(),
+            model.parent_dof.long().contiguous(), model.twists.to(dt).contiguous(), model.part_dof.long().contiguous(),
+            model.rest_frames.to(dt).contiguous(), model.joint_part.long().contiguous(),
+            model.rest_joints.to(dt).contiguous()]
+    motions, frames = torch.empty(B, P, 4, 4, dtype=dt), torch.empty(B, P, 4, 4, dtype=dt)
+    joints, twists = torch.empty(B, J, 3, dtype=dt), torch.empty(B, D, 6, dtype=dt)
+    getattr(library(), f"forward_kinematics_{_suffix(dt)}")(*(a.data_ptr() for a in args), B, D, P, J,
+                                                            motions.data_ptr(), frames.data_ptr(), joints.data_ptr(),
+                                                            twists.data_ptr())
+    return motions, frames, joints, twists
+
+
+def normal_systems(points: torch.Tensor, jtn: torch.Tensor, inner: slice, disp: torch.Tensor, weight: torch.Tensor,
+                   twists: torch.Tensor, R: torch.Tensor, T: torch.Tensor, dofs: torch.Tensor, moves: torch.Tensor,
+                   part: torch.Tensor, member: torch.Tensor) -> torch.Tensor:
+    """The line residual's normal equations per stage (``torchtrack.tracker.Tracker.normal_systems``):
+    points, jtn (3, B, V, N) camera frame, of which ``inner`` are the residual's Ni samples;
+    disp, weight (B, V, Ni);  twists (B, 29, 6) world;  R (V, 3, 3), T (V, 3) the views;  dofs (D,);
+    moves (P, D) bool;  part (Ni,);  member (P, St) bool  ->  (B, St, D + 1, D + 1)."""
+    _, B, V, N = points.shape
+    n0, n1, _ = inner.indices(N)
+    D, (P, St) = len(dofs), member.shape
+    dt = points.dtype
+    args = [points.contiguous(), jtn.contiguous(), N, n0, n1 - n0, disp.contiguous(), weight.contiguous(),
+            twists.contiguous(), twists.shape[1], R.to(dt).contiguous(), T.to(dt).contiguous(), dofs.long().contiguous(), D,
+            moves.to(torch.uint8).contiguous(), part.long().contiguous(), P, member.to(torch.uint8).contiguous(), St,
+            B, V]
+    out = torch.empty(B, St, D + 1, D + 1, dtype=dt)
+    getattr(library(), f"normal_systems_{_suffix(dt)}")(
+        *(a.data_ptr() if isinstance(a, torch.Tensor) else a for a in args), out.data_ptr())
+    return out
+
+
+def damped_step(H: torch.Tensor, g: torch.Tensor, theta: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
+                stiffness: float, damping: float, ridge: float) -> torch.Tensor:
+    """``torchtrack.solver.damped_step`` (same arguments and result)."""
+    B, D = g.shape
+    args = [x.contiguous() for x in (H, g, theta, lower, upper)]
+    delta = torch.empty(B, D, dtype=g.dtype)
+    getattr(library(), f"damped_step_{_suffix(g.dtype)}")(*(a.data_ptr() for a in args), B, D, float(stiffness),
+                                                          float(damping), float(ridge), delta.data_ptr())
+    return delta

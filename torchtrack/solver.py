@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import torch
 
+from . import fused
+
 
 def normal_equations(J: torch.Tensor, d: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """J: (B, M, D) rows;  d: (B, M) targets;  w: (B, M) weights -> H (B, D, D), g (B, D)."""
@@ -52,3 +54,16 @@ def compute_delta(H: torch.Tensor, g: torch.Tensor, damping: float = 1e-2, ridge
         if not bool(todo.any()):
             break
     return torch.nan_to_num(delta, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def damped_step(H: torch.Tensor, g: torch.Tensor, theta: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
+                stiffness: float, damping: float = 1e-2, ridge: float = 1e-9) -> torch.Tensor:
+    """The step of one damped Gauss-Newton iteration with limit penalties: ``limit_penalty``
+    added to the system, then ``compute_delta`` (on the CPU one fused loop, ``torchtrack.fused``).
+
+    H: (B, D, D), g: (B, D) the data term's normal equations;  theta: (B, D);  lower, upper: (D,)
+    -> D: (B, D)"""
+    if fused.usable(H, g, theta, lower, upper):
+        return fused.damped_step(H, g, theta, lower, upper, stiffness, damping, ridge)
+    mu, gp = limit_penalty(theta, lower, upper, H, stiffness)
+    return compute_delta(H + torch.diag_embed(mu), g + gp, damping, ridge)

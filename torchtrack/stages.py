@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from .body.model import PART_NAMES, DofSet
-from .solver import compute_delta, limit_penalty
+from .solver import damped_step
 
 if TYPE_CHECKING:
     from .tracker import Tracker, _Level
@@ -61,32 +61,24 @@ def staged_step(tracker: "Tracker", pose: torch.Tensor, masks: torch.Tensor, lev
                 origin: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """One staged Gauss-Newton iteration at one level (module docstring) over
     ``tracker.blocks``. pose: (B, 29);  masks: (V, h, w) or (S, V, h, w), crops at ``origin``
-    (``Tracker.linearize``) -> new pose (B, 29), edgels used per hypothesis and view (B, V)."""
-    lin = tracker.linearize(pose, masks, level, origin)
+    (``Tracker.edgels``) -> new pose (B, 29), edgels used per hypothesis and view (B, V)."""
+    F, used = tracker.normal_systems(pose, masks, level, origin)          # (B, St, D + 1, D + 1)
     theta = pose[:, tracker.dofs]
     lo, hi = tracker.limits
+    D = theta.shape[1]
     delta = torch.zeros_like(theta)
-    # rows and targets scaled by sqrt(w) once (weights are >= 0), then each stage's rows gathered:
-    # its normal equations cost a product over its own rows, not over all of them
-    root = lin.weight.sqrt()
-    B, M, D = lin.rows.shape
-    rows = torch.empty(B, M, D + 1, dtype=lin.rows.dtype, device=lin.rows.device)      # (B, M, D + 1)
-    torch.mul(lin.rows, root[..., None], out=rows[..., :D])                            # no cat: written in place
-    torch.mul(lin.target, root, out=rows[..., D])
     done = []                                                                  # (columns, step) of earlier stages
-    for (cols, _), index in zip(tracker.blocks, level.stage_rows):
-        # the stage's normal equations over all D columns from its parts' rows: H_s and, for the
-        # targets moved by the earlier stages' steps (t - J_r d_r), the cross blocks H_s[cols, cols_r]
-        Rs = rows.index_select(1, index)                                         # (B, M_s, D + 1)
-        Fg = Rs.transpose(1, 2) @ Rs[..., :-1]                                   # (B, D + 1, D)
-        F, g = Fg[:, :-1], Fg[:, -1, cols]
+    for s, (cols, _) in enumerate(tracker.blocks):
+        # the stage's system over all D columns from its parts' rows: H_s and, for the targets
+        # moved by the earlier stages' steps (t - J_r d_r), the cross blocks H_s[cols, cols_r]
+        Fs = F[:, s, :D].index_select(1, cols)                                # (B, D_s, D + 1)
+        g = Fs[..., D]
         for c, d in done:
-            g = g - (F[:, cols][:, :, c] @ d[..., None])[..., 0]
-        H = F[:, cols][:, :, cols]
-        mu, gp = limit_penalty(theta[:, cols], lo[cols], hi[cols], H, tracker.config.limit_stiffness)
-        d = compute_delta(H + torch.diag_embed(mu), g + gp, tracker.config.damping)
+            g = g - (Fs.index_select(2, c) @ d[..., None])[..., 0]
+        d = damped_step(Fs.index_select(2, cols), g, theta[:, cols], lo[cols], hi[cols],
+                        tracker.config.limit_stiffness, tracker.config.damping)
         delta[:, cols] = d
         done.append((cols, d))
     pose = pose.clone()
     pose[:, tracker.dofs] = theta + delta
-    return pose, lin.used
+    return pose, used

@@ -18,12 +18,13 @@ from .body.kinematics import Kinematics, directional_jacobian, forward_kinematic
 from .body.model import DOF_INDEX, DOF_NAMES, LEG_JOINTS, PART_INDEX, BodyModel, DofSet, default_dof_set
 from .body.twists import adjoint_apply
 from .camera import Cameras
-from .contour import ContourTemplate, Contours, SamplePlan, image_normals
+from . import fused
+from .contour import ContourTemplate, Contours, ProjectedSamples, SamplePlan
 from .edges import ambiguity_weights, sample_chunks, search_edges
 from .pyramid import mask_pyramid
 from .render import silhouette_error_at
 from .shadows import floor_facing
-from .solver import compute_delta, limit_penalty, normal_equations
+from .solver import damped_step
 from .stages import stage_blocks, stage_rows, staged_step
 
 
@@ -161,6 +162,25 @@ class FitInfo:
 
 
 @dataclass
+class Edgels:
+    """One Gauss-Newton iteration's samples and the edges found for them (``Tracker.edgels``).
+
+    kin: the hypotheses' kinematics;  samples: the level's whole template projected
+    (``contour.ProjectedSamples``, (., B, V, N));  inner: which of them are the residual's Ni;
+    contours: those Ni as ``Contours`` (pixels, normals, validity; (B, V, Ni, ...));  disp,
+    weight: (B, V, Ni) displacement to the found edge (pixels, positive outwards) and its
+    weight;  used: (B, V) edgels kept per view
+    """
+    kin: Kinematics
+    samples: ProjectedSamples
+    inner: slice
+    contours: Contours
+    disp: torch.Tensor
+    weight: torch.Tensor
+    used: torch.Tensor
+
+
+@dataclass
 class Linearization:
     """The weighted residual rows of B hypotheses at one level: M rows per hypothesis.
 
@@ -198,6 +218,10 @@ class Tracker:
         # the predicted edges of every part, for the ambiguity test (the same at every level)
         self.edges = ContourTemplate.polylines(model, self.parts).to(model.device, model.dtype)
         self.edge_part = self.edges.part[self.edges.segments[:, 0]]
+        # which active DOFs move each part (P, D), and each stage's parts (P, St; one stage of all unstaged)
+        self.moves = model.ancestors[:, self.dofs]
+        self.members = (torch.stack([in_stage for _, in_stage in self.blocks], 1) if self.blocks
+                        else torch.ones(len(PART_INDEX), 1, dtype=torch.bool, device=model.device))
         # the rigid motions world -> camera, to move the DOF twists into each camera's frame
         bottom = torch.eye(4, dtype=model.dtype, device=model.device)[3:].expand(len(cams), 1, 4)
         self.extrinsics = torch.cat([torch.cat([self.cams.R, self.cams.T[..., None]], -1), bottom], 1)   # (V, 4, 4)
@@ -228,21 +252,18 @@ class Tracker:
             info.edgels.append(used)
         return pose, info
 
-    def linearize(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level,
-                  origin: torch.Tensor | None = None) -> Linearization:
-        """The residual rows of one Gauss-Newton iteration at one level (paper eq. 9-11).
+    def edgels(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level,
+               origin: torch.Tensor | None = None) -> Edgels:
+        """The samples and their found edges for one Gauss-Newton iteration at one level.
         pose: (B, 29);  masks: (V, h, w) or (S, V, h, w), the level's images or crops of them
-        (``cropped_pyramid``) whose pixel [0, 0] is level pixel ``origin`` (B or 1, V, 1, 2) (x, y)
-        -> Linearization (rows over the active DOFs)."""
-        cfg, model, B = self.config, self.model, pose.shape[0]
-        kin = forward_kinematics(model, pose)
+        (``cropped_pyramid``) whose pixel [0, 0] is level pixel ``origin`` (B or 1, V, 1, 2) (x, y)."""
+        cfg = self.config
+        kin = forward_kinematics(self.model, pose)
         # contours in each camera's frame, coordinates first (3, B, V, N); the samples are ``inner``
-        cs = level.plan.camera_frame(kin, level.cams)
-        uv, dj = level.cams.project_camera_frame(cs.points)
-        normals = image_normals(dj, cs.tangent, cs.radial)
+        cs = level.plan.projected(kin, level.cams)
         inner = level.inner if cfg.ambiguity else slice(None)
         aos = lambda x: x[..., inner].movedim(0, -1)                      # -> (B, V, N, k)
-        c = Contours(None, aos(uv), aos(normals), None, cs.valid[..., inner])
+        c = Contours(None, aos(cs.uv), aos(cs.normals), None, cs.valid[..., inner])
         at = c.uv if origin is None else c.uv - origin
         disp, found = search_edges(masks, at, c.normals, cfg.window)
         parts = level.samples.part
@@ -251,50 +272,86 @@ class Tracker:
             # the feet's shadows (torchtrack.shadows); world +z in each camera's frame is R's 3rd column
             up = level.cams.R[:, :, 2].T[:, None, :, None]                           # (3, 1, V, 1)
             height = ((cs.points - level.cams.T.T[:, None, :, None]) * up).sum(0)     # world z (B, V, N)
-            down = -(normals * dj.apply(up)).sum(0)                                  # n^T d(uv)/d(-z)
+            down = -(cs.jtn * up).sum(0)                                             # n^T d(uv)/d(-z)
             keep = keep & ~floor_facing(height[..., inner], down[..., inner], parts)
         w = keep.view(torch.uint8).to(pose.dtype)                     # (via uint8: 6x faster than bool -> float)
         if cfg.ambiguity:
             s0, s1 = level.both.segments.unbind(1)
-            ends = uv.movedim(0, -1)
+            ends = cs.uv.movedim(0, -1)
             edgels = c.uv + disp[..., None] * c.normals
             w = w * ambiguity_weights(edgels, disp, parts, ends[:, :, s0], ends[:, :, s1], self.edge_part,
                                       cs.valid[:, :, s0] & cs.valid[:, :, s1], reach=float(cfg.window),
                                       chunks=level.chunks)
+        return Edgels(kin, cs, inner, c, disp, w, w.bool().sum(-1))
+
+    def linearize(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level,
+                  origin: torch.Tensor | None = None) -> Linearization:
+        """The residual rows of one Gauss-Newton iteration at one level (paper eq. 9-11); the
+        arguments as ``edgels`` -> Linearization (rows over the active DOFs)."""
+        return self._rows(self.edgels(pose, masks, level, origin), level)
+
+    def _rows(self, e: Edgels, level: _Level) -> Linearization:
+        cfg, model, cs, B = self.config, self.model, e.samples, e.disp.shape[0]
         # rows in each camera's frame: a . (w x x + v) is the same in any frame once the twists are moved there
-        twists = adjoint_apply(self.extrinsics[None, :, None], kin.twists[:, None])   # (B, V, 29, 6)
+        twists = adjoint_apply(self.extrinsics[None, :, None], e.kin.twists[:, None])   # (B, V, 29, 6)
         cam_kin = Kinematics(None, None, None, twists.flatten(0, 1))
-        flat = lambda x: x[..., inner].permute(1, 2, 3, 0).flatten(0, 1)     # (3, B, V, N) -> (B V, N, 3)
+        flat = lambda x: x[..., e.inner].permute(1, 2, 3, 0).flatten(0, 1)     # (3, B, V, N) -> (B V, N, 3)
         points = flat(cs.points)
-        row = lambda dirs: directional_jacobian(cam_kin, model, points, flat(dirs), parts,
+        row = lambda dirs: directional_jacobian(cam_kin, model, points, flat(dirs), level.samples.part,
                                                 self.dofs).reshape(B, -1, len(self.dofs))
         if cfg.residual == "line":
-            rows = row(dj.apply_transposed(normals))                            # n^T d(uv)/d(x_cam)
-            target, weight = disp.flatten(1), w.flatten(1)
+            rows = row(cs.jtn)                                                  # n^T d(uv)/d(x_cam)
+            target, weight = e.disp.flatten(1), e.weight.flatten(1)
         elif cfg.residual == "point":
-            axes = torch.eye(2, dtype=pose.dtype, device=pose.device).reshape(2, 2, *[1] * (uv.dim() - 1))
-            rows = torch.cat([row(dj.apply_transposed(axes[i].expand_as(uv))) for i in range(2)], 1)
-            target = torch.cat([(disp * c.normals[..., i]).flatten(1) for i in range(2)], 1)
-            weight = w.flatten(1).repeat(1, 2)
+            axes = torch.eye(2, dtype=e.disp.dtype, device=e.disp.device).reshape(2, 2, *[1] * (cs.uv.dim() - 1))
+            rows = torch.cat([row(cs.dj.apply_transposed(axes[i].expand_as(cs.uv))) for i in range(2)], 1)
+            target = torch.cat([(e.disp * e.contours.normals[..., i]).flatten(1) for i in range(2)], 1)
+            weight = e.weight.flatten(1).repeat(1, 2)
         else:
             raise ValueError(f"unknown residual {cfg.residual!r} (expected 'line' or 'point')")
-        return Linearization(rows, target, weight, c, w.bool().sum(-1))
+        return Linearization(rows, target, weight, e.contours, e.used)
+
+    def normal_systems(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level,
+                       origin: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The normal equations of one Gauss-Newton iteration at one level, per stage (one for
+        an unstaged set): ``F_s = sum_i w_i [r_i; t_i] [r_i; t_i]^T`` over the rows of the
+        stage's parts (``stages.stage_rows``), so ``H = F_s[:D, :D]`` and ``g = F_s[:D, D]``.
+        The arguments as ``edgels`` -> F (B, St, D + 1, D + 1) and the edgels used per hypothesis
+        and view (B, V). For the line residual on the CPU one fused loop (``torchtrack.fused``)
+        sums them without forming the rows; the reference is ``linearize``'s rows multiplied."""
+        e = self.edgels(pose, masks, level, origin)
+        cs = e.samples
+        if self.config.residual == "line" and fused.usable(cs.points, cs.jtn, e.disp, e.weight, e.kin.twists):
+            return fused.normal_systems(cs.points, cs.jtn, e.inner, e.disp, e.weight, e.kin.twists, self.cams.R,
+                                        self.cams.T, self.dofs, self.moves, level.samples.part, self.members), e.used
+        lin = self._rows(e, level)
+        # rows and targets scaled by sqrt(w) once (weights are >= 0), then each stage's rows gathered:
+        # its product runs over its own rows, not over all of them
+        root = lin.weight.sqrt()
+        B, M, D = lin.rows.shape
+        rows = torch.empty(B, M, D + 1, dtype=lin.rows.dtype, device=lin.rows.device)      # (B, M, D + 1)
+        torch.mul(lin.rows, root[..., None], out=rows[..., :D])                            # no cat: written in place
+        torch.mul(lin.target, root, out=rows[..., D])
+        if not self.blocks:
+            return (rows.transpose(1, 2) @ rows)[:, None], e.used
+        per_stage = [rows.index_select(1, index) for index in level.stage_rows]             # (B, M_s, D + 1)
+        return torch.stack([Rs.transpose(1, 2) @ Rs for Rs in per_stage], 1), e.used
 
     def step(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level,
              origin: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """One Gauss-Newton iteration at one level. pose: (B, 29);  masks: (V, h, w) or (S, V, h, w)
-        (crops at ``origin``: see ``linearize``) -> new pose (B, 29) and the number of edgels
+        (crops at ``origin``: see ``edgels``) -> new pose (B, 29) and the number of edgels
         used per hypothesis and view (B, V)."""
         if self.blocks:
             return staged_step(self, pose, masks, level, origin)
-        lin = self.linearize(pose, masks, level, origin)
-        H, g = normal_equations(lin.rows, lin.target, lin.weight)
+        F, used = self.normal_systems(pose, masks, level, origin)
+        D = len(self.dofs)
         theta = pose[:, self.dofs]
-        mu, gp = limit_penalty(theta, *self.limits, H, self.config.limit_stiffness)
-        delta = compute_delta(H + torch.diag_embed(mu), g + gp, self.config.damping)
+        delta = damped_step(F[:, 0, :D, :D], F[:, 0, :D, D], theta, *self.limits, self.config.limit_stiffness,
+                            self.config.damping)
         pose = pose.clone()
         pose[:, self.dofs] = theta + delta
-        return pose, lin.used
+        return pose, used
 
     def hypotheses(self, pose: torch.Tensor, generator: torch.Generator | None,
                    previous: torch.Tensor | None = None, kinds: tuple = ("velocity", "swap", "random"),

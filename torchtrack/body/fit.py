@@ -9,7 +9,7 @@ from .kinematics import forward_kinematics, point_jacobian
 from .model import (DOF_INDEX, JOINT_INDEX, NUM_DOFS, BodyModel, default_shape, height_from_legs,
                     standing_pelvis_height)
 from ..checks import check_shape
-from ..solver import compute_delta, limit_penalty, normal_equations
+from ..solver import damped_step, normal_equations
 
 
 def _dist(j: torch.Tensor, a: str, b: str) -> torch.Tensor:
@@ -92,8 +92,7 @@ def pose_from_joints(model: BodyModel, joints: torch.Tensor, iterations: int = 6
         J = point_jacobian(kin, model, kin.joints, model.joint_part).reshape(B, -1, NUM_DOFS)
         d = (target - kin.joints).reshape(B, -1)
         H, g = normal_equations(J, d, w)
-        mu, gp = limit_penalty(pose, model.lower, model.upper, H, stiffness=10.0)
-        step = compute_delta(H + torch.diag_embed(mu), g + gp, damping=1e-3)
+        step = damped_step(H, g, pose, model.lower, model.upper, stiffness=10.0, damping=1e-3)
         pose = pose + step
         if float(step.abs().max()) < tol:
             break
