@@ -6,6 +6,7 @@ ellipsoid, lens distortion, limit violations, failed factorizations), and the fa
 no compiler builds them."""
 import logging
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -17,7 +18,7 @@ from torchtrack.contour import ContourTemplate, SamplePlan
 from torchtrack.edges import ambiguity_weights, sample_chunks, search_edges
 from torchtrack.solver import damped_step
 from torchtrack.render import render_silhouettes
-from torchtrack.tracker import Tracker, TrackerConfig
+from torchtrack.tracker import Tracker, TrackerConfig, cropped_pyramid
 
 
 @pytest.fixture(autouse=True)
@@ -179,6 +180,38 @@ def test_normal_systems_equal_the_reference(make_cameras, dof):
     assert F.shape == (3, max(len(tracker.blocks), 1), D + 1, D + 1) and torch.equal(used, rused)
     assert torch.allclose(F, F.transpose(-1, -2)) and float(ref[..., :D, D].abs().max()) > 1
     assert torch.allclose(F, ref, rtol=1e-9, atol=1e-6 * float(ref.abs().max()))
+
+
+@pytest.mark.parametrize("shadows, ambiguity", [(True, True), (False, True), (True, False)])
+def test_edgels_equal_the_reference(make_cameras, shadows, ambiguity):
+    """Search, shadows and ambiguity weights on crops of two sequences' masks in lockstep
+    (each crop's origin), float64; the feet on the floor, so shadowed samples occur; one camera
+    with part of the body behind it (segments with one end invalid)."""
+    cams = make_cameras(azimuths_deg=(-90.0, -45.0, 0.0, 180.0), distance=4.0, focal=900.0, size=(486, 640),
+                        dist=(-0.1, 0.02, 0.0, 0.0, 0.0))
+    cams.T[3, 2] = 0.05                                     # the fourth camera's plane through the subject
+    model = BodyModel(dtype=torch.float64)
+    truth = model.rest_pose(2)
+    truth[1, DOF_INDEX["l_hip_flex"]], truth[1, DOF_INDEX["r_knee_flex"]] = 0.4, 0.6
+    config = TrackerConfig(dof="body", shadows=shadows, ambiguity=ambiguity)
+    tracker = Tracker(model, cams, config, truth[0, :3])
+    masks = render_silhouettes(model, truth, cams, tracker.parts)                     # (S=2, V, H, W)
+    K = 3
+    start = truth.repeat_interleave(K, 0)
+    start[:, 6:] += 0.05 * torch.randn(2 * K, 23, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    level = tracker.levels[-1]
+    crops, origin = cropped_pyramid(masks.flatten(0, 1), [level.factor])[0]
+    crops = crops.reshape(2, len(cams), *crops.shape[-2:]).double()
+    origin = origin.double().reshape(2, 1, len(cams), 1, 2).expand(2, K, -1, -1, -1).flatten(0, 1)
+    e, ref = _both(tracker.edgels, start, crops, level, origin)
+    assert torch.equal(e.used, ref.used) and int(ref.used.sum()) > 100
+    assert torch.allclose(e.disp, ref.disp, atol=1e-9) and torch.allclose(e.weight, ref.weight, atol=1e-9)
+    assert 0 < float((ref.weight == 0).double().mean()) < 0.9
+    if ambiguity:
+        assert bool(((ref.weight > 0) & (ref.weight < 1)).any())                      # de-weighted edgels
+    if shadows:                                                                       # some were dropped
+        unshadowed = Tracker(model, cams, replace(config, shadows=False), truth[0, :3])
+        assert (unshadowed.edgels(start, crops, level, origin).used > e.used).any()
 
 
 def test_damped_step_equals_the_reference():

@@ -76,6 +76,8 @@ def library() -> ctypes.CDLL | None:
         getattr(lib, f"normal_systems_{dtype}").argtypes = ([_P, _P, _I, _I, _I, _P, _P, _P, _I, _P, _P, _P, _I, _P,
                                                              _P, _I, _P, _I, _I, _I, _P])
         getattr(lib, f"damped_step_{dtype}").argtypes = [_P] * 5 + [_I] * 2 + [_D] * 3 + [_P]
+        getattr(lib, f"edgels_{dtype}").argtypes = ([_P] * 5 + [_I] * 5 + [_P, _I, _I, _I, _P, _I, _P, _P, _P, _D, _P, _I]
+                                                    + [_P] * 3 + [_I, _I, _D, _P, _P, _P])
     return lib
 
 
@@ -200,3 +202,40 @@ def damped_step(H: torch.Tensor, g: torch.Tensor, theta: torch.Tensor, lower: to
     getattr(library(), f"damped_step_{_suffix(g.dtype)}")(*(a.data_ptr() for a in args), B, D, float(stiffness),
                                                           float(damping), float(ridge), delta.data_ptr())
     return delta
+
+
+def edgels(points: torch.Tensor, jtn: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor, valid: torch.Tensor,
+           inner: slice, masks: torch.Tensor, origin: torch.Tensor | None, window: int, shadows: tuple | None,
+           ambiguity: tuple | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``torchtrack.tracker.Tracker.edgels``'s search, shadows and weights in one loop.
+
+    points, jtn (3, B, V, N), uv, normals (2, B, V, N), valid (B, V, N): the projected samples
+    (``contour.ProjectedSamples``), of which ``inner`` are the residual's Ni;  masks (V, h, w) or
+    (S, V, h, w) whose pixel [0, 0] is level pixel ``origin`` (B, V, 1, 2) (None: 0);
+    shadows: None or (R (V, 3, 3), T (V, 3), lower (Ni,) bool, floor reach in metres);
+    ambiguity: None or (segments (Sg, 2), segment part (Sg,), sample part (Ni,), chunks (C, L), reach)
+    -> disp, weight (B, V, Ni), used (B, V) int64"""
+    _, B, V, N = points.shape
+    n0, n1, _ = inner.indices(N)
+    Ni, dt = n1 - n0, points.dtype
+    H, W = masks.shape[-2:]
+    S = masks.shape[0] if masks.dim() == 4 else 1
+    keep = [points.contiguous(), jtn.contiguous(), uv.contiguous(), normals.contiguous(), valid.contiguous(),
+            masks.to(dt).contiguous()]
+    o = None if origin is None else origin.to(dt).expand(B, V, 1, 2).contiguous()
+    R, T, lower, floor = shadows if shadows else (None, None, None, 0.0)
+    if shadows:
+        R, T, lower = R.to(dt).contiguous(), T.to(dt).contiguous(), lower.to(torch.uint8).contiguous()
+    segments, seg_part, sample_part, chunks, reach = ambiguity if ambiguity else (None, None, None, None, 0.0)
+    if ambiguity:
+        segments, seg_part, sample_part, chunks = (x.long().contiguous() for x in (segments, seg_part, sample_part,
+                                                                                    chunks))
+    ptr = lambda x: None if x is None else x.data_ptr()
+    disp, weight = torch.empty(B, V, Ni, dtype=dt), torch.empty(B, V, Ni, dtype=dt)
+    used = torch.empty(B, V, dtype=torch.int64)
+    getattr(library(), f"edgels_{_suffix(dt)}")(
+        *(x.data_ptr() for x in keep[:5]), B, V, N, n0, Ni, keep[5].data_ptr(), S, H, W, ptr(o), window, ptr(R),
+        ptr(T), ptr(lower), float(floor), ptr(segments), 0 if segments is None else len(segments), ptr(seg_part),
+        ptr(sample_part), ptr(chunks), *(chunks.shape if ambiguity else (0, 0)), float(reach), disp.data_ptr(),
+        weight.data_ptr(), used.data_ptr())
+    return disp, weight, used

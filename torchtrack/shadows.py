@@ -42,5 +42,9 @@ def floor_facing(height: torch.Tensor, down: torch.Tensor, parts: torch.Tensor) 
 
     height: (B, V, N) the samples' world z;  down: (B, V, N) n^T d(uv)/d(-z), the normal's
     component along that motion;  parts: (N,) part index per sample -> (B, V, N) bool"""
-    lower = torch.isin(parts, torch.tensor([PART_INDEX[p] for p in SHADOW_PARTS], device=parts.device))
-    return (down > 0) & (height < FLOOR_REACH) & lower
+    return (down > 0) & (height < FLOOR_REACH) & shadowed(parts)
+
+
+def shadowed(parts: torch.Tensor) -> torch.Tensor:
+    """Which samples belong to ``SHADOW_PARTS``: parts (N,) part index -> (N,) bool."""
+    return torch.isin(parts, torch.tensor([PART_INDEX[p] for p in SHADOW_PARTS], device=parts.device))

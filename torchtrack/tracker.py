@@ -23,7 +23,7 @@ from .contour import ContourTemplate, Contours, ProjectedSamples, SamplePlan
 from .edges import ambiguity_weights, sample_chunks, search_edges
 from .pyramid import mask_pyramid
 from .render import silhouette_error_at
-from .shadows import floor_facing
+from .shadows import FLOOR_REACH, floor_facing, shadowed
 from .solver import damped_step
 from .stages import stage_blocks, stage_rows, staged_step
 
@@ -144,7 +144,8 @@ class _Level:
     step);  inner: where the samples sit in it;  chunks: (C, L) sample runs for the
     ambiguity culling (``edges.sample_chunks``);  plan: ``both`` (with ambiguity, else
     ``samples``) bound to the model (``contour.SamplePlan``);  stage_rows: a staged set's rows
-    of each stage (``stages.stage_rows``)"""
+    of each stage (``stages.stage_rows``);  shadowed: (N,) bool the samples whose floor-facing
+    edgels are dropped (``shadows.shadowed``)"""
     factor: float
     cams: Cameras
     samples: ContourTemplate
@@ -153,6 +154,7 @@ class _Level:
     chunks: torch.Tensor
     plan: SamplePlan
     stage_rows: list
+    shadowed: torch.Tensor
 
 
 @dataclass
@@ -232,7 +234,7 @@ class Tracker:
             plan = SamplePlan.of(model, both if self.config.ambiguity else samples)
             rows = stage_rows(self.blocks, samples.part, len(cams) * (2 if self.config.residual == "point" else 1))
             self.levels.append(_Level(f, self.cams.scaled(f), samples, both, inner, sample_chunks(samples.part), plan,
-                                      rows))
+                                      rows, shadowed(samples.part)))
 
     def fit(self, pose: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, FitInfo]:
         """Coarse-to-fine fit. pose: (B, 29) prediction;  masks: (V, H, W) full-size silhouettes,
@@ -264,9 +266,17 @@ class Tracker:
         inner = level.inner if cfg.ambiguity else slice(None)
         aos = lambda x: x[..., inner].movedim(0, -1)                      # -> (B, V, N, k)
         c = Contours(None, aos(cs.uv), aos(cs.normals), None, cs.valid[..., inner])
+        parts = level.samples.part
+        if fused.usable(cs.points, cs.jtn, cs.uv, cs.normals, masks) and masks.device == cs.uv.device:
+            # one loop on the CPU (torchtrack.fused); what follows is the reference
+            shadows = (level.cams.R, level.cams.T, level.shadowed, FLOOR_REACH) if cfg.shadows else None
+            ambiguity = ((level.both.segments, self.edge_part, parts, level.chunks, float(cfg.window))
+                         if cfg.ambiguity else None)
+            disp, w, used = fused.edgels(cs.points, cs.jtn, cs.uv, cs.normals, cs.valid, inner, masks, origin,
+                                         cfg.window, shadows, ambiguity)
+            return Edgels(kin, cs, inner, c, disp, w, used)
         at = c.uv if origin is None else c.uv - origin
         disp, found = search_edges(masks, at, c.normals, cfg.window)
-        parts = level.samples.part
         keep = found & c.valid
         if cfg.shadows:
             # the feet's shadows (torchtrack.shadows); world +z in each camera's frame is R's 3rd column
