@@ -154,6 +154,8 @@ def test_projected_samples_equal_the_reference(make_cameras, dtype):
     for name in ("M", "xy", "inv_z"):
         a, b = getattr(out.dj, name), getattr(ref.dj, name)
         assert torch.allclose(a[..., ok], b[..., ok], rtol=rtol, atol=atol), name
+    lean = plan.projected(kin, cams, jacobian=False)                           # what the line residual asks
+    assert lean.dj is None and all(torch.equal(getattr(lean, k), getattr(out, k)) for k in ("points", "uv", "jtn"))
 
 
 def _rendered(make_cameras, dtype, dof, B):

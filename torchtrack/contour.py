@@ -257,15 +257,17 @@ class SamplePlan:
     def num_frusta(self) -> int:
         return self.frustum.shape[1]
 
-    def projected(self, kin: Kinematics, cams: Cameras) -> "ProjectedSamples":
+    def projected(self, kin: Kinematics, cams: Cameras, jacobian: bool = True) -> "ProjectedSamples":
         """The samples in each camera's frame, projected, with their image normals and the
-        rows' directions J^T n (what a Gauss-Newton step needs of them). On the CPU one fused
-        loop (``torchtrack.fused``); the reference is ``camera_frame``, then
+        rows' directions J^T n (what a Gauss-Newton step needs of them); ``jacobian``: also
+        d(uv)/d(points) (``ProjectedSamples.dj``; else None where the fused loop runs). On the
+        CPU one fused loop (``torchtrack.fused``); the reference is ``camera_frame``, then
         ``Cameras.project_camera_frame``, ``image_normals`` and ``PixelJacobian.apply_transposed``."""
         if fused.usable(kin.frames, cams.K) and self.frustum.dtype == kin.frames.dtype:
-            out, valid = fused.project_samples(self, kin.frames, cams)
-            points, uv, normals, M, xy, inv_z, jtn = out.split([3, 2, 2, 4, 2, 1, 3])
-            return ProjectedSamples(points, uv, normals, valid, PixelJacobian(M.unflatten(0, (2, 2)), xy, inv_z[0]), jtn)
+            out, valid = fused.project_samples(self, kin.frames, cams, jacobian)
+            points, uv, normals, jtn = out[:3], out[3:5], out[5:7], out[7:10]
+            dj = PixelJacobian(out[10:14].unflatten(0, (2, 2)), out[14:16], out[16]) if jacobian else None
+            return ProjectedSamples(points, uv, normals, valid, dj, jtn)
         cs = self.camera_frame(kin, cams)
         uv, dj = cams.project_camera_frame(cs.points)
         normals = image_normals(dj, cs.tangent, cs.radial)
@@ -338,7 +340,8 @@ class CameraSamples:
 class ProjectedSamples:
     """Contour samples projected into their views, coordinates first: points (3, B, V, N)
     camera frame;  uv (2, B, V, N) pixels;  normals (2, B, V, N) unit outward image normals;
-    valid (B, V, N);  dj d(uv)/d(points) (``PixelJacobian``);  jtn (3, B, V, N) ``dj``
+    valid (B, V, N);  dj d(uv)/d(points) (``PixelJacobian``; may be None unless asked for,
+    ``SamplePlan.projected``);  jtn (3, B, V, N) ``dj``
     transposed applied to the normals (the camera-frame direction of a line residual's row)."""
     points: torch.Tensor
     uv: torch.Tensor

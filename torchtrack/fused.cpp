@@ -217,12 +217,13 @@ void edgels(const T* points, const T* jtn, const T* uv, const T* normals, const 
 // Cameras.project_camera_frame, image_normals and PixelJacobian.apply_transposed).
 // frames (B, P, 4, 4) shape frames; R (V, 3, 3), Tr (V, 3) world -> camera; K (V, 3, 3);
 // dist (V, 5); part (N,); frustum rows (16, nf) as FRUSTUM_ROWS; is_gen (nf,); the ellipsoid
-// samples' axes (3, N - nf), cos and sin (N - nf,). out (17, B, V, N): camera-frame point (3),
-// pixel (2), normal (2), M = K2 Jd row-major (4), normalized xy (2), 1/z (1), J^T n (3); valid (B, V, N).
+// samples' axes (3, N - nf), cos and sin (N - nf,). out (channels, B, V, N): camera-frame point (3),
+// pixel (2), normal (2), J^T n (3) and, with 17 channels, the pixel Jacobian's factors M = K2 Jd
+// row-major (4), normalized xy (2), 1/z (1) (writing them cost a fifth of the loop); valid (B, V, N).
 template <typename T>
 void project_samples(const T* frames, const T* R, const T* Tr, const T* K, const T* dist, const int64_t* part,
                      const T* fr, const T* is_gen, const T* axes, const T* ecos, const T* esin, int64_t B, int64_t P,
-                     int64_t V, int64_t N, int64_t nf, T* out, uint8_t* valid) {
+                     int64_t V, int64_t N, int64_t nf, int64_t channels, T* out, uint8_t* valid) {
     const int64_t E = N - nf, BVN = B * V * N;
     const T two_pi = T(2 * M_PI);
     std::vector<T> Gp(P * 15);                                     // per part: G (3 x 4), C (3)
@@ -239,6 +240,10 @@ void project_samples(const T* frames, const T* R, const T* Tr, const T* K, const
                     G[12 + j] = -(G[j] * G[3] + G[4 + j] * G[7] + G[8 + j] * G[11]);
             }
             const T k1 = dv[0], k2 = dv[1], p1 = dv[2], p2 = dv[3], k3 = dv[4];
+            // a contour generator's angle is its part's and side's: computed once per run of samples
+            int64_t gen_part = -1;
+            T gen_key = 0, gen_co = 0, gen_si = 0;
+            bool gen_ok = false;
             for (int64_t n = 0; n < N; ++n) {
                 const T* G = Gp.data() + part[n] * 15;
                 const T C0 = G[12], C1 = G[13], C2 = G[14];
@@ -251,27 +256,32 @@ void project_samples(const T* frames, const T* R, const T* Tr, const T* K, const
                             sb = f[9 * nf], sh = f[10 * nf], tx_cos = f[11 * nf], tx_sin = f[12 * nf],
                             ty_cos = f[13 * nf], ty_sin = f[14 * nf], tz = f[15 * nf];
                     const T gen = is_gen[n];
-                    const T A = hb * C0, Bq = ha * C1, Rn = std::sqrt(A * A + Bq * Bq);
-                    const T ratio = (abh + abk * C2) / max_(Rn, T(1e-12));
-                    const T ca = min_(max_(ratio, T(-1)), T(1));       // cos(alpha)
                     T co, si;
-                    if (gen != 0) {
-                        // phi = phi0 + gen_sign alpha by the angle sum (no trigonometric calls, which
-                        // were most of this loop's time): cos, sin phi0 = (A, Bq) / R, sin alpha >= 0
-                        ok = (T(1 - 1e-6) - std::fabs(ratio)) > 0;
-                        const T c0 = Rn > 0 ? A / Rn : T(1), s0 = Rn > 0 ? Bq / Rn : T(0);   // atan2(0, 0) = 0
-                        const T sa_ = gen_sign * std::sqrt(max_(1 - ca * ca, T(0)));
-                        co = c0 * ca - s0 * sa_;
-                        si = s0 * ca + c0 * sa_;
+                    if (gen != 0 && part[n] == gen_part && gen_sign == gen_key) {
+                        co = gen_co; si = gen_si; ok = gen_ok;             // the same ruling as the last sample
                     } else {
-                        const T alpha = std::acos(ca);
-                        const T front = (C2 - cap_z) * cap_sign > 0 ? T(1) : T(0);
-                        const T two_alpha = 2 * alpha;
-                        const T arc = two_alpha + front * (two_pi - 2 * two_alpha);
-                        const T phi = std::atan2(Bq, A) + (gen_sign + (2 * front - 1)) * alpha + rim_u * arc;
-                        ok = arc - T(1e-6) > 0;
-                        co = std::cos(phi);
-                        si = std::sin(phi);
+                        const T A = hb * C0, Bq = ha * C1, Rn = std::sqrt(A * A + Bq * Bq);
+                        const T ratio = (abh + abk * C2) / max_(Rn, T(1e-12));
+                        const T ca = min_(max_(ratio, T(-1)), T(1));   // cos(alpha)
+                        if (gen != 0) {
+                            // phi = phi0 + gen_sign alpha by the angle sum (no trigonometric calls, which
+                            // were most of this loop's time): cos, sin phi0 = (A, Bq) / R, sin alpha >= 0
+                            ok = (T(1 - 1e-6) - std::fabs(ratio)) > 0;
+                            const T c0 = Rn > 0 ? A / Rn : T(1), s0 = Rn > 0 ? Bq / Rn : T(0);   // atan2(0, 0) = 0
+                            const T sa_ = gen_sign * std::sqrt(max_(1 - ca * ca, T(0)));
+                            co = c0 * ca - s0 * sa_;
+                            si = s0 * ca + c0 * sa_;
+                            gen_part = part[n]; gen_key = gen_sign; gen_co = co; gen_si = si; gen_ok = ok;
+                        } else {                                       // a rim: the arc of its cap
+                            const T alpha = std::acos(ca);
+                            const T front = (C2 - cap_z) * cap_sign > 0 ? T(1) : T(0);
+                            const T two_alpha = 2 * alpha;
+                            const T arc = two_alpha + front * (two_pi - 2 * two_alpha);
+                            const T phi = std::atan2(Bq, A) + (gen_sign + (2 * front - 1)) * alpha + rim_u * arc;
+                            ok = arc - T(1e-6) > 0;
+                            co = std::cos(phi);
+                            si = std::sin(phi);
+                        }
                     }
                     L[0] = sa * co; L[1] = sb * si; L[2] = sh;
                     L[3] = tx_cos * co + tx_sin * si; L[4] = ty_cos * co + ty_sin * si; L[5] = tz; L[6] = sh;
@@ -327,8 +337,8 @@ void project_samples(const T* frames, const T* R, const T* Tr, const T* K, const
                 const T m0 = (M00 * n0 + M10 * n1) * iz, m1 = (M01 * n0 + M11 * n1) * iz;
                 const int64_t i = (b * V + v) * N + n;
                 const T o[17] = {pt[0], pt[1], pt[2], Kv[0] * xd + Kv[1] * yd + Kv[2], Kv[3] * xd + Kv[4] * yd + Kv[5],
-                                 n0, n1, M00, M01, M10, M11, x, y, iz, m0, m1, -(m0 * x + m1 * y)};
-                for (int c = 0; c < 17; ++c) out[c * BVN + i] = o[c];
+                                 n0, n1, m0, m1, -(m0 * x + m1 * y), M00, M01, M10, M11, x, y, iz};
+                for (int64_t c = 0; c < channels; ++c) out[c * BVN + i] = o[c];
                 valid[i] = ok;
             }
         }
@@ -554,13 +564,15 @@ void ambiguity_weights_f64(const double* e, const double* d, const int64_t* sp, 
 }
 void project_samples_f32(const float* fm, const float* R, const float* T, const float* K, const float* d,
                          const int64_t* part, const float* fr, const float* g, const float* ax, const float* c,
-                         const float* s, int64_t B, int64_t P, int64_t V, int64_t N, int64_t nf, float* o, uint8_t* ok) {
-    project_samples(fm, R, T, K, d, part, fr, g, ax, c, s, B, P, V, N, nf, o, ok);
+                         const float* s, int64_t B, int64_t P, int64_t V, int64_t N, int64_t nf, int64_t ch, float* o,
+                         uint8_t* ok) {
+    project_samples(fm, R, T, K, d, part, fr, g, ax, c, s, B, P, V, N, nf, ch, o, ok);
 }
 void project_samples_f64(const double* fm, const double* R, const double* T, const double* K, const double* d,
                          const int64_t* part, const double* fr, const double* g, const double* ax, const double* c,
-                         const double* s, int64_t B, int64_t P, int64_t V, int64_t N, int64_t nf, double* o, uint8_t* ok) {
-    project_samples(fm, R, T, K, d, part, fr, g, ax, c, s, B, P, V, N, nf, o, ok);
+                         const double* s, int64_t B, int64_t P, int64_t V, int64_t N, int64_t nf, int64_t ch, double* o,
+                         uint8_t* ok) {
+    project_samples(fm, R, T, K, d, part, fr, g, ax, c, s, B, P, V, N, nf, ch, o, ok);
 }
 void forward_kinematics_f32(const float* pose, const float* terms, const int64_t* order, const int64_t* parent,
                             const float* xi, const int64_t* part_dof, const float* rf, const int64_t* jp,

@@ -71,7 +71,7 @@ def library() -> ctypes.CDLL | None:
     for dtype in ("f32", "f64"):
         getattr(lib, f"search_edges_{dtype}").argtypes = [_P, _P, _P] + [_I] * 7 + [_P, _P]
         getattr(lib, f"ambiguity_weights_{dtype}").argtypes = ([_P] * 7 + [_I] * 4 + [_P, _I, _I, _D, _P, _P])
-        getattr(lib, f"project_samples_{dtype}").argtypes = [_P] * 11 + [_I] * 5 + [_P, _P]
+        getattr(lib, f"project_samples_{dtype}").argtypes = [_P] * 11 + [_I] * 6 + [_P, _P]
         getattr(lib, f"forward_kinematics_{dtype}").argtypes = [_P] * 9 + [_I] * 4 + [_P] * 4
         getattr(lib, f"normal_systems_{dtype}").argtypes = ([_P, _P, _I, _I, _I, _P, _P, _P, _I, _P, _P, _P, _I, _P,
                                                              _P, _I, _P, _I, _I, _I, _P])
@@ -135,10 +135,11 @@ def ambiguity_weights(edgels: torch.Tensor, disp: torch.Tensor, sample_part: tor
     return weight
 
 
-def project_samples(plan, frames: torch.Tensor, cams) -> tuple[torch.Tensor, torch.Tensor]:
+def project_samples(plan, frames: torch.Tensor, cams, jacobian: bool) -> tuple[torch.Tensor, torch.Tensor]:
     """``torchtrack.contour.SamplePlan.projected``'s numbers: plan a ``SamplePlan``; frames (B, P, 4, 4)
-    the parts' shape frames; cams the ``Cameras`` -> out (17, B, V, N): camera-frame points (3),
-    pixels (2), normals (2), M row-major (4), xy (2), 1/z (1), J^T n (3); valid (B, V, N) bool."""
+    the parts' shape frames; cams the ``Cameras`` -> out (C, B, V, N): camera-frame points (3),
+    pixels (2), normals (2), J^T n (3) and with ``jacobian`` (C = 17) M row-major (4), xy (2), 1/z (1);
+    valid (B, V, N) bool."""
     B, P = frames.shape[:2]
     V, N, nf = len(cams), len(plan.part), plan.num_frusta
     dt = frames.dtype
@@ -146,9 +147,10 @@ def project_samples(plan, frames: torch.Tensor, cams) -> tuple[torch.Tensor, tor
     args = [x.to(dt).contiguous() for x in (frames, cams.R, cams.T, cams.K, cams.dist)]
     args += [plan.part.long().contiguous()]
     args += [x.to(dt).contiguous() for x in (plan.frustum, plan.is_gen, axes, cos, sin)]
-    out = torch.empty(17, B, V, N, dtype=dt)
+    C = 17 if jacobian else 10
+    out = torch.empty(C, B, V, N, dtype=dt)
     valid = torch.empty(B, V, N, dtype=torch.bool)
-    getattr(library(), f"project_samples_{_suffix(dt)}")(*(a.data_ptr() for a in args), B, P, V, N, nf,
+    getattr(library(), f"project_samples_{_suffix(dt)}")(*(a.data_ptr() for a in args), B, P, V, N, nf, C,
                                                          out.data_ptr(), valid.data_ptr())
     return out, valid
 

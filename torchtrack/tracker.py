@@ -262,7 +262,7 @@ class Tracker:
         cfg = self.config
         kin = forward_kinematics(self.model, pose)
         # contours in each camera's frame, coordinates first (3, B, V, N); the samples are ``inner``
-        cs = level.plan.projected(kin, level.cams)
+        cs = level.plan.projected(kin, level.cams, jacobian=cfg.residual == "point")
         inner = level.inner if cfg.ambiguity else slice(None)
         aos = lambda x: x[..., inner].movedim(0, -1)                      # -> (B, V, N, k)
         c = Contours(None, aos(cs.uv), aos(cs.normals), None, cs.valid[..., inner])
