@@ -1,15 +1,16 @@
-// Fused CPU kernels for the per-sample chain of a Gauss-Newton step (torchtrack/fused.py).
+// Fused CPU kernels for a Gauss-Newton step of the tracker (torchtrack/fused.py).
 //
-// Each function is the same computation as its PyTorch reference in torchtrack/edges.py,
-// written as one loop over the samples: the reference is a few dozen tensor operations whose
-// per-call overhead is the cost at small batches, and whose full-size intermediates are the
-// cost at large ones. The references define the semantics (and are what runs on CUDA or
-// without a compiler); tests/test_fused.py checks these against them. No torch headers: plain
-// C++ on contiguous arrays, called through ctypes, so a build takes about a second.
+// Each function is the same computation as its PyTorch reference (named above it), written as
+// one loop: the reference is a few dozen tensor operations whose per-call overhead is the cost
+// at small batches, and whose full-size intermediates are the cost at large ones. The
+// references define the semantics (and are what runs on CUDA or without a compiler);
+// tests/test_fused.py checks these against them. No torch headers: plain C++ on contiguous
+// arrays, called through ctypes, so a build takes about a second.
 //
 // Layouts (row-major, contiguous): masks (S*V, H, W); uv, normals, edgels, segment ends
-// (B, V, N or Sg, 2); per-sample outputs (B, V, N). B = S * K hypotheses, sequence-major.
-// The contour samples' outputs are coordinates first, as torchtrack/contour.py has them.
+// (B, V, N or Sg, 2) in search_edges and ambiguity_weights; per-sample outputs (B, V, N).
+// B = S * K hypotheses, sequence-major. The contour samples (project_samples, edgels,
+// normal_systems) are coordinates first, (k, B, V, N), as torchtrack/contour.py has them.
 #include <cmath>
 #include <cstdint>
 #include <limits>

@@ -1,16 +1,19 @@
-"""Fused CPU kernels for the per-sample chain of a Gauss-Newton step (``fused.cpp``): the
-contour samples with their projection and image normals, the edge search and the ambiguity
-weights.
+"""Fused CPU kernels for a Gauss-Newton step (``fused.cpp``): forward kinematics, the contour
+samples with their projection, image normals and J^T n, the edgels (edge search, the feet's
+shadows, ambiguity weights), the line residual's normal equations per stage and the damped,
+limit-penalized solve -- with them a step is a handful of calls instead of ~650 PyTorch
+operations.
 
-``torchtrack.contour.SamplePlan.projected``, ``torchtrack.edges.search_edges`` and
-``ambiguity_weights`` are each a few dozen PyTorch operations. With one hypothesis their cost is the operations' overhead (~7 us a call, a
-quarter of a fit), with many it is the full-size intermediates (a sample's search stops at
-the first edge here; the reference samples the whole window). ``fused.cpp`` computes the
-same in one loop over the samples: plain C++ on contiguous arrays, no torch headers, built
-with the system's C++ compiler the first time it is needed (about a second) into
-``$XDG_CACHE_HOME/torchtrack`` (default ``~/.cache/torchtrack``), keyed by the source's hash,
-and called through ``ctypes``. ``torch.utils.cpp_extension`` was the alternative: it needs
-ninja and compiles the torch headers (about a minute per build).
+Each PyTorch reference (``body.kinematics.forward_kinematics``, ``contour.SamplePlan.projected``,
+``tracker.Tracker.edgels`` and ``normal_systems``, ``solver.damped_step``; ``edges.search_edges``
+and ``ambiguity_weights`` alone) is a few dozen operations. With one hypothesis their cost was
+the operations' overhead (~5-7 us a call), with many the full-size intermediates (and a
+sample's search stops at the first edge here; the reference samples the whole window).
+``fused.cpp`` computes the same in one loop each: plain C++ on contiguous arrays, no torch
+headers, built with the system's C++ compiler the first time it is needed (about a second)
+into ``$XDG_CACHE_HOME/torchtrack`` (default ``~/.cache/torchtrack``), keyed by the source's
+hash, and called through ``ctypes``. ``torch.utils.cpp_extension`` was the alternative: it
+needs ninja and compiles the torch headers (about a minute per build).
 
 The PyTorch functions stay the reference and the code that runs wherever this does not: on
 CUDA, for tensors that need gradients, without a compiler (one log line says why), or with
@@ -76,8 +79,8 @@ def library() -> ctypes.CDLL | None:
         getattr(lib, f"normal_systems_{dtype}").argtypes = ([_P, _P, _I, _I, _I, _P, _P, _P, _I, _P, _P, _P, _I, _P,
                                                              _P, _I, _P, _I, _I, _I, _P])
         getattr(lib, f"damped_step_{dtype}").argtypes = [_P] * 5 + [_I] * 2 + [_D] * 3 + [_P]
-        getattr(lib, f"edgels_{dtype}").argtypes = ([_P] * 5 + [_I] * 5 + [_P, _I, _I, _I, _P, _I, _P, _P, _P, _D, _P, _I]
-                                                    + [_P] * 3 + [_I, _I, _D, _P, _P, _P])
+        getattr(lib, f"edgels_{dtype}").argtypes = ([_P] * 5 + [_I] * 5 + [_P, _I, _I, _I, _P, _I, _P, _P, _P, _D]
+                                                    + [_P, _I] + [_P] * 3 + [_I, _I, _D, _P, _P, _P])
     return lib
 
 
@@ -100,6 +103,15 @@ def usable(*tensors: torch.Tensor) -> bool:
             and library() is not None)
 
 
+def _arr(t: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """``t`` as a contiguous array of ``dtype`` (bool passes as uint8), without a call into
+    PyTorch where it is one already (a ``.to``/``.contiguous`` call costs microseconds, and a
+    step passes dozens of arrays)."""
+    if (dtype is None or t.dtype == dtype or (dtype == torch.uint8 and t.dtype == torch.bool)) and t.is_contiguous():
+        return t
+    return t.to(dtype or t.dtype).contiguous()
+
+
 def _suffix(dtype: torch.dtype) -> str:
     return "f32" if dtype == torch.float32 else "f64"
 
@@ -110,7 +122,7 @@ def search_edges(masks: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor, w
     B, V, N, _ = uv.shape
     H, W = masks.shape[-2:]
     S = masks.shape[0] if masks.dim() == 4 else 1
-    m, uv, normals = masks.contiguous(), uv.contiguous(), normals.contiguous()
+    m, uv, normals = _arr(masks), _arr(uv), _arr(normals)
     disp = torch.empty(B, V, N, dtype=uv.dtype)
     found = torch.empty(B, V, N, dtype=torch.bool)
     getattr(library(), f"search_edges_{_suffix(uv.dtype)}")(
@@ -125,8 +137,8 @@ def ambiguity_weights(edgels: torch.Tensor, disp: torch.Tensor, sample_part: tor
     """``torchtrack.edges.ambiguity_weights`` (same arguments and result; ``chunks`` given)."""
     B, V, N, _ = edgels.shape
     Sg = seg_a.shape[2]
-    args = [x.contiguous() for x in (edgels, disp, sample_part.long(), seg_a, seg_b, seg_part.long(),
-                                     seg_valid.expand(B, V, Sg), chunks.long())]
+    args = [_arr(edgels), _arr(disp), _arr(sample_part, torch.int64), _arr(seg_a), _arr(seg_b),
+            _arr(seg_part, torch.int64), _arr(seg_valid.expand(B, V, Sg), torch.uint8), _arr(chunks, torch.int64)]
     nearest = torch.empty(B, V, N, dtype=edgels.dtype)
     weight = torch.empty(B, V, N, dtype=edgels.dtype)
     getattr(library(), f"ambiguity_weights_{_suffix(edgels.dtype)}")(
@@ -144,9 +156,9 @@ def project_samples(plan, frames: torch.Tensor, cams, jacobian: bool) -> tuple[t
     V, N, nf = len(cams), len(plan.part), plan.num_frusta
     dt = frames.dtype
     axes, cos, sin = plan.ellipsoid
-    args = [x.to(dt).contiguous() for x in (frames, cams.R, cams.T, cams.K, cams.dist)]
-    args += [plan.part.long().contiguous()]
-    args += [x.to(dt).contiguous() for x in (plan.frustum, plan.is_gen, axes, cos, sin)]
+    args = [_arr(x, dt) for x in (frames, cams.R, cams.T, cams.K, cams.dist)]
+    args += [_arr(plan.part, torch.int64)]
+    args += [_arr(x, dt) for x in (plan.frustum, plan.is_gen, axes, cos, sin)]
     C = 17 if jacobian else 10
     out = torch.empty(C, B, V, N, dtype=dt)
     valid = torch.empty(B, V, N, dtype=torch.bool)
@@ -161,11 +173,10 @@ def forward_kinematics(model, pose: torch.Tensor) -> tuple[torch.Tensor, ...]:
     B, D = pose.shape
     P, J = len(model.part_dof), len(model.joint_part)
     dt = pose.dtype
-    order = torch.cat(model.levels)                                  # parents before children
-    args = [pose.contiguous(), model.exp_terms.to(dt).contiguous(), order.long().contiguous(),
-            model.parent_dof.long().contiguous(), model.twists.to(dt).contiguous(), model.part_dof.long().contiguous(),
-            model.rest_frames.to(dt).contiguous(), model.joint_part.long().contiguous(),
-            model.rest_joints.to(dt).contiguous()]
+    args = [_arr(pose), _arr(model.exp_terms, dt), _arr(model.dof_order, torch.int64),
+            _arr(model.parent_dof, torch.int64),
+            _arr(model.twists, dt), _arr(model.part_dof, torch.int64), _arr(model.rest_frames, dt),
+            _arr(model.joint_part, torch.int64), _arr(model.rest_joints, dt)]
     motions, frames = torch.empty(B, P, 4, 4, dtype=dt), torch.empty(B, P, 4, 4, dtype=dt)
     joints, twists = torch.empty(B, J, 3, dtype=dt), torch.empty(B, D, 6, dtype=dt)
     getattr(library(), f"forward_kinematics_{_suffix(dt)}")(*(a.data_ptr() for a in args), B, D, P, J,
@@ -185,9 +196,9 @@ def normal_systems(points: torch.Tensor, jtn: torch.Tensor, inner: slice, disp: 
     n0, n1, _ = inner.indices(N)
     D, (P, St) = len(dofs), member.shape
     dt = points.dtype
-    args = [points.contiguous(), jtn.contiguous(), N, n0, n1 - n0, disp.contiguous(), weight.contiguous(),
-            twists.contiguous(), twists.shape[1], R.to(dt).contiguous(), T.to(dt).contiguous(), dofs.long().contiguous(), D,
-            moves.to(torch.uint8).contiguous(), part.long().contiguous(), P, member.to(torch.uint8).contiguous(), St,
+    args = [_arr(points), _arr(jtn), N, n0, n1 - n0, _arr(disp), _arr(weight), _arr(twists), twists.shape[1],
+            _arr(R, dt), _arr(T, dt), _arr(dofs, torch.int64), D, _arr(moves, torch.uint8), _arr(part, torch.int64), P,
+            _arr(member, torch.uint8), St,
             B, V]
     out = torch.empty(B, St, D + 1, D + 1, dtype=dt)
     getattr(library(), f"normal_systems_{_suffix(dt)}")(
@@ -199,7 +210,7 @@ def damped_step(H: torch.Tensor, g: torch.Tensor, theta: torch.Tensor, lower: to
                 stiffness: float, damping: float, ridge: float) -> torch.Tensor:
     """``torchtrack.solver.damped_step`` (same arguments and result)."""
     B, D = g.shape
-    args = [x.contiguous() for x in (H, g, theta, lower, upper)]
+    args = [_arr(x) for x in (H, g, theta, lower, upper)]
     delta = torch.empty(B, D, dtype=g.dtype)
     getattr(library(), f"damped_step_{_suffix(g.dtype)}")(*(a.data_ptr() for a in args), B, D, float(stiffness),
                                                           float(damping), float(ridge), delta.data_ptr())
@@ -222,16 +233,15 @@ def edgels(points: torch.Tensor, jtn: torch.Tensor, uv: torch.Tensor, normals: t
     Ni, dt = n1 - n0, points.dtype
     H, W = masks.shape[-2:]
     S = masks.shape[0] if masks.dim() == 4 else 1
-    keep = [points.contiguous(), jtn.contiguous(), uv.contiguous(), normals.contiguous(), valid.contiguous(),
-            masks.to(dt).contiguous()]
-    o = None if origin is None else origin.to(dt).expand(B, V, 1, 2).contiguous()
+    keep = [_arr(points), _arr(jtn), _arr(uv), _arr(normals), _arr(valid, torch.uint8), _arr(masks, dt)]
+    o = None if origin is None else _arr(origin.expand(B, V, 1, 2), dt)
     R, T, lower, floor = shadows if shadows else (None, None, None, 0.0)
     if shadows:
-        R, T, lower = R.to(dt).contiguous(), T.to(dt).contiguous(), lower.to(torch.uint8).contiguous()
+        R, T, lower = _arr(R, dt), _arr(T, dt), _arr(lower, torch.uint8)
     segments, seg_part, sample_part, chunks, reach = ambiguity if ambiguity else (None, None, None, None, 0.0)
     if ambiguity:
-        segments, seg_part, sample_part, chunks = (x.long().contiguous() for x in (segments, seg_part, sample_part,
-                                                                                    chunks))
+        segments, seg_part, sample_part, chunks = (_arr(x, torch.int64) for x in (segments, seg_part, sample_part,
+                                                                                   chunks))
     ptr = lambda x: None if x is None else x.data_ptr()
     disp, weight = torch.empty(B, V, Ni, dtype=dt), torch.empty(B, V, Ni, dtype=dt)
     used = torch.empty(B, V, dtype=torch.int64)

@@ -401,6 +401,7 @@ class BodyModel:
         self.joint_part = torch.tensor([PART_INDEX[JOINT_PART[n]] for n in JOINT_NAMES], device=self.device)
         self.rest_joints = torch.tensor([pts[n] for n in JOINT_NAMES], **f)   # (17, 3)
         self.levels = [torch.nonzero(self.dof_depth == d)[:, 0] for d in range(int(max(depth)) + 1)]
+        self.dof_order = torch.cat(self.levels)                 # (29,) every DOF after its parent
         self.twists = torch.where(self.prismatic[:, None], prismatic_twist(self.axes),   # (29, 6) at rest
                                   revolute_twist(self.axes, self.axis_points))
         self.exp_terms = exp_terms(self.twists)             # (3, 29, 4, 4), see twists.exp_terms
