@@ -216,6 +216,23 @@ def test_edgels_equal_the_reference(make_cameras, shadows, ambiguity):
         assert (unshadowed.edgels(start, crops, level, origin).used > e.used).any()
 
 
+@pytest.mark.parametrize("factors", [[0.5, 1.0], [0.125, 0.25, 1.0]])
+def test_cropped_pyramid_equals_the_reference(factors):
+    """uint8 masks of odd sizes whose silhouettes reach the images' last rows and columns (where
+    the full pyramid drops pixels), any values 0..255, one mask empty: the same crops, bit for bit."""
+    g = torch.Generator().manual_seed(9)
+    masks = (torch.rand(5, 101, 131, generator=g) * 255).to(torch.uint8)
+    masks[:, :9], masks[:, :, :7] = 0, 0
+    masks[1, 60:], masks[1, :, 90:] = 0, 0                                   # one inside the image
+    masks[2] = 0
+    out = cropped_pyramid(masks, factors)
+    with fused.reference():
+        ref = cropped_pyramid(masks, factors)
+    for (crops, origin), (rcrops, rorigin) in zip(out, ref):
+        assert crops.dtype == torch.float32 and torch.equal(crops, rcrops) and torch.equal(origin, rorigin)
+    assert (ref[-1][0][0, -1] == 0).all() and (ref[-1][0] > 0).any()
+
+
 def test_damped_step_equals_the_reference():
     """Limit violations, a system whose first factorization fails (indefinite: the damped retry
     solves it) and one that fails both (the step is zero)."""

@@ -71,6 +71,7 @@ def library() -> ctypes.CDLL | None:
         detail = e.stderr.strip().splitlines()[-1:] if isinstance(e, subprocess.CalledProcessError) else [str(e)]
         log.info("fused kernels not built (%s): the PyTorch reference runs", " ".join(detail) or e)
         return None
+    lib.crop_pyramid_f32.argtypes = [_P] + [_I] * 3 + [_P] + [_I] * 3 + [_P]
     for dtype in ("f32", "f64"):
         getattr(lib, f"search_edges_{dtype}").argtypes = [_P, _P, _P] + [_I] * 7 + [_P, _P]
         getattr(lib, f"ambiguity_weights_{dtype}").argtypes = ([_P] * 7 + [_I] * 4 + [_P, _I, _I, _D, _P, _P])
@@ -93,6 +94,11 @@ def reference():
         yield
     finally:
         _enabled = before
+
+
+def available(device: torch.device) -> bool:
+    """Whether the kernels run for tensors on ``device``: on, built and the CPU."""
+    return _enabled and device.type == "cpu" and library() is not None
 
 
 def usable(*tensors: torch.Tensor) -> bool:
@@ -251,3 +257,16 @@ def edgels(points: torch.Tensor, jtn: torch.Tensor, uv: torch.Tensor, normals: t
         ptr(sample_part), ptr(chunks), *(chunks.shape if ambiguity else (0, 0)), float(reach), disp.data_ptr(),
         weight.data_ptr(), used.data_ptr())
     return disp, weight, used
+
+
+def crop_pyramid(masks: torch.Tensor, origin: torch.Tensor, size: tuple[int, int], levels: int) -> list[torch.Tensor]:
+    """``torchtrack.tracker.cropped_pyramid``'s crops of uint8 masks (M, H, W): each mask's
+    ``size`` (w, h) pixels at ``origin`` (M, 2) (x, y) and ``levels - 1`` halvings of them
+    -> per level l (factor 2^-l) float32 crops (M, h >> l, w >> l), zero past the full pyramid's images."""
+    M, H, W = masks.shape
+    w, h = size
+    shapes = [(M, h >> l, w >> l) for l in range(levels)]
+    out = torch.empty(sum(a * b * c for a, b, c in shapes), dtype=torch.float32)
+    library().crop_pyramid_f32(_arr(masks).data_ptr(), M, H, W, _arr(origin, torch.int64).data_ptr(), h, w, levels,
+                               out.data_ptr())
+    return list(out.split([a * b * c for a, b, c in shapes]))

@@ -120,6 +120,11 @@ def cropped_pyramid(masks: torch.Tensor, factors: list[float]) -> list[tuple[tor
     boxes = _boxes(masks)
     origin = boxes[:, :2] // a * a                                       # (M, 2) x, y
     size = np.maximum(-(-(boxes[:, :2] + boxes[:, 2:] - origin).max(0) // a) * a, a)   # common (w, h)
+    if masks.dtype == torch.uint8 and fused.available(masks.device):          # one loop (torchtrack.fused)
+        levels = fused.crop_pyramid(masks, torch.from_numpy(origin), (int(size[0]), int(size[1])),
+                                    round(math.log2(a)) + 1)
+        return [(levels[round(math.log2(1 / f))].view(M, int(size[1] * f), int(size[0] * f)),
+                 torch.from_numpy((origin * f).round().astype(np.int64))) for f in factors]
     crops = torch.zeros(M, int(size[1]), int(size[0]), dtype=masks.dtype, device=masks.device)
     for m, (x, y) in enumerate(origin.tolist()):
         part = masks[m, y:y + int(size[1]), x:x + int(size[0])]
