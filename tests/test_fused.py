@@ -17,6 +17,7 @@ from torchtrack.body.model import DOF_INDEX, BodyModel, default_shape
 from torchtrack.contour import ContourTemplate, SamplePlan
 from torchtrack.edges import ambiguity_weights, sample_chunks, search_edges
 from torchtrack.solver import damped_step
+from torchtrack.stages import solve_stages
 from torchtrack.render import render_silhouettes
 from torchtrack.tracker import Tracker, TrackerConfig, cropped_pyramid
 
@@ -214,6 +215,24 @@ def test_edgels_equal_the_reference(make_cameras, shadows, ambiguity):
     if shadows:                                                                       # some were dropped
         unshadowed = Tracker(model, cams, replace(config, shadows=False), truth[0, :3])
         assert (unshadowed.edgels(start, crops, level, origin).used > e.used).any()
+
+
+@pytest.mark.parametrize("stages", [[[0, 1, 2, 3, 4, 5, 6, 7, 8]], [[0, 2, 4, 6, 8], [1, 3, 5]]])
+def test_solve_stages_equals_the_reference(stages):
+    """Two stages (the second's target moved by the first's step; DOF 7 in neither) and one."""
+    g = torch.Generator().manual_seed(10)
+    B, D = 5, 9
+    A = torch.randn(B, len(stages), 4 * D, D + 1, generator=g, dtype=torch.float64)
+    F = A.transpose(-1, -2) @ A                                              # (B, St, D + 1, D + 1)
+    theta = torch.randn(B, D, generator=g, dtype=torch.float64)
+    lower, upper = torch.full((D,), -0.6, dtype=torch.float64), torch.full((D,), 0.6, dtype=torch.float64)
+    columns = [torch.tensor(c) for c in stages]
+    delta, ref = _both(solve_stages, F, theta, lower, upper, columns, 10.0, 1e-2)
+    assert torch.allclose(delta, ref, rtol=1e-9, atol=1e-12) and (ref[:, columns[0]] != 0).all()
+    if len(stages) > 1:
+        assert (ref[:, 7] == 0).all()
+        alone = solve_stages(F[:, 1:], theta, lower, upper, columns[1:], 10.0, 1e-2)
+        assert not torch.allclose(alone[:, columns[1]], ref[:, columns[1]])     # the first stage's step counted
 
 
 @pytest.mark.parametrize("factors", [[0.5, 1.0], [0.125, 0.25, 1.0]])

@@ -68,7 +68,7 @@ def test_arm_stage_leaves_the_legs_unchanged(scene):
     assert max(_degrees(fitted, truth, ARMS)) < 1.0
     assert max(_degrees(start, truth, LEGS)) > 7
     trunk, ends = staged.blocks
-    staged.blocks = [ends]                                              # the arm stage alone
+    staged.restrict_stages([1])                                         # the arm stage alone
     arms_only, _ = staged.fit(start, masks)
     kept = [i for i in range(start.shape[1]) if i not in set(staged.dofs[ends[0]].tolist())]
     assert torch.equal(arms_only[0, kept], start[0, kept])

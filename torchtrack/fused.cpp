@@ -106,6 +106,12 @@ void ambiguity_view(const T* e, const T* disp, const int64_t* sample_part, const
                     int64_t C, int64_t L, T reach, T* nearest, T* weight) {
     const T inf = std::numeric_limits<T>::infinity();
     for (int64_t n = 0; n < N; ++n) nearest[n] = inf;
+    std::vector<T> box(4 * Sg);                                    // each segment's box grown by reach
+    for (int64_t s = 0; s < Sg; ++s) {
+        const T ax = a[2 * s], ay = a[2 * s + 1], bx = b[2 * s], by = b[2 * s + 1];
+        box[4 * s] = min_(ax, bx) - reach; box[4 * s + 1] = max_(ax, bx) + reach;
+        box[4 * s + 2] = min_(ay, by) - reach; box[4 * s + 3] = max_(ay, by) + reach;
+    }
     for (int64_t c = 0; c < C; ++c) {
         const int64_t* ch = chunks + c * L;
         T lox = inf, loy = inf, hix = -inf, hiy = -inf;            // the chunk's box, NaN edgels left out
@@ -118,9 +124,9 @@ void ambiguity_view(const T* e, const T* disp, const int64_t* sample_part, const
         const int64_t part = sample_part[ch[0]];
         for (int64_t s = 0; s < Sg; ++s) {
             if (!valid[s] || seg_part[s] == part) continue;
+            const T* g = box.data() + 4 * s;
+            if (!(lox <= g[1] && hix >= g[0] && loy <= g[3] && hiy >= g[2])) continue;
             const T ax = a[2 * s], ay = a[2 * s + 1], bx = b[2 * s], by = b[2 * s + 1];
-            if (!(lox <= max_(ax, bx) + reach && hix >= min_(ax, bx) - reach &&
-                  loy <= max_(ay, by) + reach && hiy >= min_(ay, by) - reach)) continue;
             const T abx = bx - ax, aby = by - ay;
             T len2 = abx * abx + aby * aby;
             if (len2 < T(1e-12)) len2 = T(1e-12);
@@ -426,10 +432,14 @@ void normal_systems(const T* points, const T* jtn, int64_t N, int64_t n0, int64_
         for (int64_t d = 0; d < D; ++d)
             if (moves[p * D + d]) cols[p * D + ncols[p]++] = d;
     }
-    std::vector<double> F(St * D1 * D1);
-    std::vector<T> tw(D * 6), r(D);
+    // sums per part first, over its own columns (dense and contiguous: no scatter per sample), the
+    // target as its last column; then each part's block added to its stages' systems
+    std::vector<int64_t> offset(P + 1, 0);
+    for (int64_t p = 0; p < P; ++p) offset[p + 1] = offset[p] + (ncols[p] + 1) * (ncols[p] + 1);
+    std::vector<double> A(offset[P]), F(St * D1 * D1), r(D + 1);
+    std::vector<T> tw(D * 6);
     for (int64_t b = 0; b < B; ++b) {
-        std::fill(F.begin(), F.end(), 0.0);
+        std::fill(A.begin(), A.end(), 0.0);
         for (int64_t v = 0; v < V; ++v) {
             const T *Rv = R + v * 9, *Tv = Tr + v * 3;
             for (int64_t d = 0; d < D; ++d) {                      // the twists in this camera's frame
@@ -452,24 +462,34 @@ void normal_systems(const T* points, const T* jtn, int64_t N, int64_t n0, int64_
                 const T px = points[i], py = points[BVN + i], pz = points[2 * BVN + i];
                 const T ax = jtn[i], ay = jtn[BVN + i], az = jtn[2 * BVN + i];
                 const T a6[6] = {ax, ay, az, py * az - pz * ay, pz * ax - px * az, px * ay - py * ax};
-                const int64_t p = part[n], nc = ncols[p];
+                const int64_t p = part[n], nc = ncols[p], n1 = nc + 1;
                 const int64_t* cp = cols.data() + p * D;
                 for (int64_t j = 0; j < nc; ++j) {
                     const T* t = tw.data() + cp[j] * 6;
                     r[j] = a6[0] * t[0] + a6[1] * t[1] + a6[2] * t[2] + a6[3] * t[3] + a6[4] * t[4] + a6[5] * t[5];
                 }
-                const double wd = w, td = disp[k];
-                for (int64_t s = 0; s < St; ++s) {
-                    if (!member[p * St + s]) continue;
-                    double* Fs = F.data() + s * D1 * D1;
-                    for (int64_t j = 0; j < nc; ++j) {
-                        const double wr = wd * r[j];
-                        double* row = Fs + cp[j] * D1;
-                        for (int64_t l = j; l < nc; ++l) row[cp[l]] += wr * r[l];
-                        row[D] += wr * td;
-                    }
-                    Fs[D * D1 + D] += wd * td * td;
+                r[nc] = disp[k];
+                double* Ap = A.data() + offset[p];
+                for (int64_t j = 0; j <= nc; ++j) {
+                    const double wr = double(w) * r[j];
+                    double* row = Ap + j * n1;
+                    for (int64_t l = j; l <= nc; ++l) row[l] += wr * r[l];
                 }
+            }
+        }
+        std::fill(F.begin(), F.end(), 0.0);
+        for (int64_t p = 0; p < P; ++p) {
+            const int64_t nc = ncols[p], n1 = nc + 1;
+            const int64_t* cp = cols.data() + p * D;
+            const double* Ap = A.data() + offset[p];
+            for (int64_t s = 0; s < St; ++s) {
+                if (!member[p * St + s]) continue;
+                double* Fs = F.data() + s * D1 * D1;
+                for (int64_t j = 0; j <= nc; ++j)
+                    for (int64_t l = j; l <= nc; ++l) {
+                        const int64_t cj = j < nc ? cp[j] : D, cl = l < nc ? cp[l] : D;   // cj <= cl: ascending
+                        Fs[cj * D1 + cl] += Ap[j * n1 + l];
+                    }
             }
         }
         for (int64_t s = 0; s < St; ++s) {                         // the upper triangle mirrored
@@ -511,34 +531,75 @@ bool cholesky_solve(T* A, T* g, int64_t D) {
     return true;
 }
 
-// One damped Gauss-Newton step with limit penalties (torchtrack/solver.py: limit_penalty, then
-// compute_delta). H (B, D, D), g, theta (B, D); lower, upper (D,) -> delta (B, D).
+// One damped Gauss-Newton step with limit penalties for one system (torchtrack/solver.py:
+// limit_penalty, then compute_delta): H (D, D) with row stride ld, g, th (D,); lower, upper (D,)
+// -> x (D,); Hp, A (D * D) and gp (D) are scratch.
+template <typename T>
+void damped_one(const T* H, int64_t ld, const T* g, const T* th, const T* lower, const T* upper, int64_t D, T stiffness,
+                T damping, T ridge, T* Hp, T* gp, T* A, T* x) {
+    T mean = 0;
+    for (int64_t i = 0; i < D; ++i)
+        for (int64_t j = 0; j < D; ++j) Hp[i * D + j] = H[i * ld + j];
+    for (int64_t d = 0; d < D; ++d) {
+        const T viol = th[d] > upper[d] ? th[d] - upper[d] : (th[d] < lower[d] ? th[d] - lower[d] : T(0));
+        const T mu = viol != 0 ? stiffness * (Hp[d * D + d] + 1) : T(0);
+        Hp[d * D + d] += mu;
+        gp[d] = g[d] + (-mu * viol);
+        mean += Hp[d * D + d];
+    }
+    const T base = ridge * (1 + mean / T(D));
+    bool ok = false;
+    for (const T lam : {damping, 100 * damping}) {
+        for (int64_t d = 0; d < D * D; ++d) A[d] = Hp[d];
+        for (int64_t d = 0; d < D; ++d) {
+            A[d * D + d] += lam * Hp[d * D + d] + base;
+            x[d] = gp[d];
+        }
+        if ((ok = cholesky_solve(A, x, D))) break;
+    }
+    for (int64_t d = 0; d < D; ++d) x[d] = ok && std::isfinite(x[d]) ? x[d] : T(0);
+}
+
+// damped_one for B systems: H (B, D, D), g, theta (B, D) -> delta (B, D).
 template <typename T>
 void damped_step(const T* H, const T* g, const T* theta, const T* lower, const T* upper, int64_t B, int64_t D,
                  T stiffness, T damping, T ridge, T* delta) {
-    std::vector<T> Hp(D * D), gp(D), A(D * D), x(D);
+    std::vector<T> Hp(D * D), gp(D), A(D * D);
+    for (int64_t b = 0; b < B; ++b)
+        damped_one(H + b * D * D, D, g + b * D, theta + b * D, lower, upper, D, stiffness, damping, ridge, Hp.data(),
+                   gp.data(), A.data(), delta + b * D);
+}
+
+// The stages' steps one after the other (torchtrack/stages.py: solve_stages): F (B, St, D + 1,
+// D + 1) each stage's normal equations over all D columns and the target; stage s solves its
+// columns cols[start[s] .. start[s + 1]) from its own system, the target moved by the earlier
+// stages' steps; theta (B, D); lower, upper (D,) -> delta (B, D) (0 outside every stage).
+template <typename T>
+void solve_stages(const T* F, const T* theta, const T* lower, const T* upper, int64_t B, int64_t D, int64_t St,
+                  const int64_t* cols, const int64_t* start, T stiffness, T damping, T ridge, T* delta) {
+    const int64_t D1 = D + 1;
+    std::vector<T> H(D * D), g(D), th(D), lo(D), hi(D), x(D), Hp(D * D), gp(D), A(D * D);
     for (int64_t b = 0; b < B; ++b) {
-        const T *Hb = H + b * D * D, *gb = g + b * D, *th = theta + b * D;
-        T mean = 0;
-        for (int64_t d = 0; d < D * D; ++d) Hp[d] = Hb[d];
-        for (int64_t d = 0; d < D; ++d) {
-            const T viol = th[d] > upper[d] ? th[d] - upper[d] : (th[d] < lower[d] ? th[d] - lower[d] : T(0));
-            const T mu = viol != 0 ? stiffness * (Hb[d * D + d] + 1) : T(0);
-            Hp[d * D + d] += mu;
-            gp[d] = gb[d] + (-mu * viol);
-            mean += Hp[d * D + d];
-        }
-        const T base = ridge * (1 + mean / T(D));
-        bool ok = false;
-        for (const T lam : {damping, 100 * damping}) {
-            for (int64_t d = 0; d < D * D; ++d) A[d] = Hp[d];
-            for (int64_t d = 0; d < D; ++d) {
-                A[d * D + d] += lam * Hp[d * D + d] + base;
-                x[d] = gp[d];
+        T* out = delta + b * D;
+        for (int64_t d = 0; d < D; ++d) out[d] = 0;
+        for (int64_t s = 0; s < St; ++s) {
+            const T* Fs = F + (b * St + s) * D1 * D1;
+            const int64_t* c = cols + start[s];
+            const int64_t Ds = start[s + 1] - start[s];
+            for (int64_t i = 0; i < Ds; ++i) {
+                T gi = Fs[c[i] * D1 + D];
+                for (int64_t r = 0; r < start[s]; ++r)             // t - J_r d_r of the earlier stages
+                    gi -= Fs[c[i] * D1 + cols[r]] * out[cols[r]];
+                g[i] = gi;
+                for (int64_t j = 0; j < Ds; ++j) H[i * Ds + j] = Fs[c[i] * D1 + c[j]];
+                th[i] = theta[b * D + c[i]];
+                lo[i] = lower[c[i]];
+                hi[i] = upper[c[i]];
             }
-            if ((ok = cholesky_solve(A.data(), x.data(), D))) break;
+            damped_one(H.data(), Ds, g.data(), th.data(), lo.data(), hi.data(), Ds, stiffness, damping, ridge, Hp.data(),
+                       gp.data(), A.data(), x.data());
+            for (int64_t i = 0; i < Ds; ++i) out[c[i]] = x[i];
         }
-        for (int64_t d = 0; d < D; ++d) delta[b * D + d] = ok && std::isfinite(x[d]) ? x[d] : T(0);
     }
 }
 
@@ -669,5 +730,15 @@ void edgels_f64(const double* x, const double* a, const double* uv, const double
 void crop_pyramid_f32(const uint8_t* m, int64_t M, int64_t H, int64_t W, const int64_t* o, int64_t h, int64_t w,
                       int64_t L, float* out) {
     crop_pyramid(m, M, H, W, o, h, w, L, out);
+}
+void solve_stages_f32(const float* F, const float* th, const float* lo, const float* hi, int64_t B, int64_t D, int64_t St,
+                      const int64_t* cols, const int64_t* start, double stiffness, double damping, double ridge,
+                      float* delta) {
+    solve_stages(F, th, lo, hi, B, D, St, cols, start, (float)stiffness, (float)damping, (float)ridge, delta);
+}
+void solve_stages_f64(const double* F, const double* th, const double* lo, const double* hi, int64_t B, int64_t D, int64_t St,
+                      const int64_t* cols, const int64_t* start, double stiffness, double damping, double ridge,
+                      double* delta) {
+    solve_stages(F, th, lo, hi, B, D, St, cols, start, (double)stiffness, (double)damping, (double)ridge, delta);
 }
 }

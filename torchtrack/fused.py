@@ -80,6 +80,7 @@ def library() -> ctypes.CDLL | None:
         getattr(lib, f"normal_systems_{dtype}").argtypes = ([_P, _P, _I, _I, _I, _P, _P, _P, _I, _P, _P, _P, _I, _P,
                                                              _P, _I, _P, _I, _I, _I, _P])
         getattr(lib, f"damped_step_{dtype}").argtypes = [_P] * 5 + [_I] * 2 + [_D] * 3 + [_P]
+        getattr(lib, f"solve_stages_{dtype}").argtypes = [_P] * 4 + [_I] * 3 + [_P] * 2 + [_D] * 3 + [_P]
         getattr(lib, f"edgels_{dtype}").argtypes = ([_P] * 5 + [_I] * 5 + [_P, _I, _I, _I, _P, _I, _P, _P, _P, _D]
                                                     + [_P, _I] + [_P] * 3 + [_I, _I, _D, _P, _P, _P])
     return lib
@@ -220,6 +221,23 @@ def damped_step(H: torch.Tensor, g: torch.Tensor, theta: torch.Tensor, lower: to
     delta = torch.empty(B, D, dtype=g.dtype)
     getattr(library(), f"damped_step_{_suffix(g.dtype)}")(*(a.data_ptr() for a in args), B, D, float(stiffness),
                                                           float(damping), float(ridge), delta.data_ptr())
+    return delta
+
+
+def solve_stages(F: torch.Tensor, theta: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, columns: list,
+                 stiffness: float, damping: float, ridge: float = 1e-9) -> torch.Tensor:
+    """``torchtrack.stages.solve_stages`` (same arguments and result)."""
+    B, D = theta.shape
+    cols = _arr(torch.cat(columns) if len(columns) > 1 else columns[0], torch.int64)
+    start = [0]
+    for c in columns:
+        start.append(start[-1] + len(c))
+    start = torch.tensor(start, dtype=torch.int64)
+    args = [_arr(F), _arr(theta), _arr(lower), _arr(upper)]
+    delta = torch.empty(B, D, dtype=theta.dtype)
+    getattr(library(), f"solve_stages_{_suffix(theta.dtype)}")(
+        *(a.data_ptr() for a in args), B, D, len(columns), cols.data_ptr(), start.data_ptr(), float(stiffness),
+        float(damping), float(ridge), delta.data_ptr())
     return delta
 
 

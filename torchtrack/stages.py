@@ -21,7 +21,10 @@ stage and multiplying all of them (whole fits of dev_walk1 frame 1 from ground t
 alternated, medians of 5, three runs: 1.05-1.20x at one hypothesis, 1.22-1.41x at 16, 1.11-1.26x at 64;
 poses equal to 2e-6 at one hypothesis; of 64 random hypotheses 9 moved by more than 1e-4, up to
 3e-3 rad, float32 rounding in poorly seen directions; dev_walk1's whole track the same to the digit).
-``Tracker`` takes this step for any DOF set with stages (``Tracker.blocks``).
+That is the reference (``Tracker.normal_systems``); on the CPU one fused loop sums each
+stage's system from the samples without forming rows, per part over its own columns, and
+``solve_stages`` solves the stages in one more (``torchtrack.fused``). ``Tracker.step`` takes
+this step for every DOF set, an unstaged one being a single stage of all its DOFs.
 
 Fitting the stages one after the other, each a whole coarse-to-fine fit, gave the same
 accuracy on dev_walk1 frames 0-59 (ankle 1.29 px, elbows 41 mm, wrists 54 mm) for twice the
@@ -29,15 +32,11 @@ Gauss-Newton steps (2.3x ``gait``'s fit time against 1.6-1.7x).
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import torch
 
 from .body.model import PART_NAMES, DofSet
+from . import fused
 from .solver import damped_step
-
-if TYPE_CHECKING:
-    from .tracker import Tracker, _Level
 
 
 def stage_blocks(dofset: DofSet, device) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -57,28 +56,30 @@ def stage_rows(blocks: list, part: torch.Tensor, repeats: int) -> list[torch.Ten
     return [(offsets + in_stage[part].nonzero()[:, 0]).flatten() for _, in_stage in blocks]
 
 
-def staged_step(tracker: "Tracker", pose: torch.Tensor, masks: torch.Tensor, level: "_Level",
-                origin: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """One staged Gauss-Newton iteration at one level (module docstring) over
-    ``tracker.blocks``. pose: (B, 29);  masks: (V, h, w) or (S, V, h, w), crops at ``origin``
-    (``Tracker.edgels``) -> new pose (B, 29), edgels used per hypothesis and view (B, V)."""
-    F, used = tracker.normal_systems(pose, masks, level, origin)          # (B, St, D + 1, D + 1)
-    theta = pose[:, tracker.dofs]
-    lo, hi = tracker.limits
+def solve_stages(F: torch.Tensor, theta: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, columns: list,
+                 stiffness: float, damping: float) -> torch.Tensor:
+    """One Gauss-Newton iteration's step, stage after stage (module docstring; one stage of all
+    columns for an unstaged set): each a damped step with limit penalties
+    (``solver.damped_step``) on its own columns from its own system, its target moved by the
+    earlier stages' steps. On the CPU one fused loop (``torchtrack.fused``); what follows is
+    the reference.
+
+    F: (B, St, D + 1, D + 1) each stage's normal equations over all D columns and the target
+    (``Tracker.normal_systems``);  theta: (B, D);  lower, upper: (D,);  columns: St index
+    tensors (D_s,) into the D columns  ->  delta (B, D), 0 in no stage's columns"""
+    if fused.usable(F, theta, lower, upper):
+        return fused.solve_stages(F, theta, lower, upper, columns, stiffness, damping)
     D = theta.shape[1]
     delta = torch.zeros_like(theta)
     done = []                                                                  # (columns, step) of earlier stages
-    for s, (cols, _) in enumerate(tracker.blocks):
+    for s, cols in enumerate(columns):
         # the stage's system over all D columns from its parts' rows: H_s and, for the targets
         # moved by the earlier stages' steps (t - J_r d_r), the cross blocks H_s[cols, cols_r]
         Fs = F[:, s, :D].index_select(1, cols)                                # (B, D_s, D + 1)
         g = Fs[..., D]
         for c, d in done:
             g = g - (Fs.index_select(2, c) @ d[..., None])[..., 0]
-        d = damped_step(Fs.index_select(2, cols), g, theta[:, cols], lo[cols], hi[cols],
-                        tracker.config.limit_stiffness, tracker.config.damping)
+        d = damped_step(Fs.index_select(2, cols), g, theta[:, cols], lower[cols], upper[cols], stiffness, damping)
         delta[:, cols] = d
         done.append((cols, d))
-    pose = pose.clone()
-    pose[:, tracker.dofs] = theta + delta
-    return pose, used
+    return delta

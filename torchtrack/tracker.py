@@ -24,8 +24,7 @@ from .edges import ambiguity_weights, sample_chunks, search_edges
 from .pyramid import mask_pyramid
 from .render import silhouette_error_at
 from .shadows import FLOOR_REACH, floor_facing, shadowed
-from .solver import damped_step
-from .stages import stage_blocks, stage_rows, staged_step
+from .stages import solve_stages, stage_blocks, stage_rows
 
 
 _LEFT_LEG = [i for i, n in enumerate(DOF_NAMES) if n.startswith("l_") and n[2:].split("_")[0] in LEG_JOINTS]
@@ -227,8 +226,7 @@ class Tracker:
         self.edge_part = self.edges.part[self.edges.segments[:, 0]]
         # which active DOFs move each part (P, D), and each stage's parts (P, St; one stage of all unstaged)
         self.moves = model.ancestors[:, self.dofs]
-        self.members = (torch.stack([in_stage for _, in_stage in self.blocks], 1) if self.blocks
-                        else torch.ones(len(PART_INDEX), 1, dtype=torch.bool, device=model.device))
+        self._stages_from_blocks()
         # the rigid motions world -> camera, to move the DOF twists into each camera's frame
         bottom = torch.eye(4, dtype=model.dtype, device=model.device)[3:].expand(len(cams), 1, 4)
         self.extrinsics = torch.cat([torch.cat([self.cams.R, self.cams.T[..., None]], -1), bottom], 1)   # (V, 4, 4)
@@ -240,6 +238,22 @@ class Tracker:
             rows = stage_rows(self.blocks, samples.part, len(cams) * (2 if self.config.residual == "point" else 1))
             self.levels.append(_Level(f, self.cams.scaled(f), samples, both, inner, sample_chunks(samples.part), plan,
                                       rows, shadowed(samples.part)))
+
+    def _stages_from_blocks(self) -> None:
+        """Each stage's columns (a list of (D_s,)) and parts (P, St) bool from ``blocks``; an
+        unstaged set is one stage of all columns and parts."""
+        dev = self.model.device
+        self.stage_columns = [cols for cols, _ in self.blocks] or [torch.arange(len(self.dofs), device=dev)]
+        self.members = (torch.stack([in_stage for _, in_stage in self.blocks], 1) if self.blocks
+                        else torch.ones(len(PART_INDEX), 1, dtype=torch.bool, device=dev))
+
+    def restrict_stages(self, keep: list[int]) -> None:
+        """Solve only the stages ``keep`` (indices into ``blocks``) from now on, in that order:
+        what one stage does alone (the others' DOFs stay where they are)."""
+        self.blocks = [self.blocks[i] for i in keep]
+        for level in self.levels:
+            level.stage_rows = [level.stage_rows[i] for i in keep]
+        self._stages_from_blocks()
 
     def fit(self, pose: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, FitInfo]:
         """Coarse-to-fine fit. pose: (B, 29) prediction;  masks: (V, H, W) full-size silhouettes,
@@ -354,16 +368,14 @@ class Tracker:
 
     def step(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level,
              origin: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """One Gauss-Newton iteration at one level. pose: (B, 29);  masks: (V, h, w) or (S, V, h, w)
-        (crops at ``origin``: see ``edgels``) -> new pose (B, 29) and the number of edgels
-        used per hypothesis and view (B, V)."""
-        if self.blocks:
-            return staged_step(self, pose, masks, level, origin)
+        """One Gauss-Newton iteration at one level, staged for a set with stages
+        (``torchtrack.stages``). pose: (B, 29);  masks: (V, h, w) or (S, V, h, w) (crops at
+        ``origin``: see ``edgels``) -> new pose (B, 29) and the number of edgels used per
+        hypothesis and view (B, V)."""
         F, used = self.normal_systems(pose, masks, level, origin)
-        D = len(self.dofs)
         theta = pose[:, self.dofs]
-        delta = damped_step(F[:, 0, :D, :D], F[:, 0, :D, D], theta, *self.limits, self.config.limit_stiffness,
-                            self.config.damping)
+        delta = solve_stages(F, theta, *self.limits, self.stage_columns, self.config.limit_stiffness,
+                             self.config.damping)
         pose = pose.clone()
         pose[:, self.dofs] = theta + delta
         return pose, used
