@@ -99,11 +99,13 @@ void search_edges(const T* masks, const T* uv, const T* normals, int64_t S, int6
 }
 
 // The ambiguity weights of one view's N edgels e (N, 2) (NaN allowed) given Sg segments a-b
-// (Sg, 2 each) of the parts seg_part, valid or not; nearest (N,) is scratch.
+// (Sg, 2 each) of the parts seg_part, valid or not; nearest (N,) is scratch. With keep (N,)
+// (or null: all), samples where it is 0 are left out (their weight, 1, goes unused): the
+// culling is exact for each sample, so a smaller chunk box changes no kept sample's answer.
 template <typename T>
 void ambiguity_view(const T* e, const T* disp, const int64_t* sample_part, const T* a, const T* b,
                     const int64_t* seg_part, const uint8_t* valid, int64_t N, int64_t Sg, const int64_t* chunks,
-                    int64_t C, int64_t L, T reach, T* nearest, T* weight) {
+                    int64_t C, int64_t L, T reach, const T* keep, T* nearest, T* weight) {
     const T inf = std::numeric_limits<T>::infinity();
     for (int64_t n = 0; n < N; ++n) nearest[n] = inf;
     std::vector<T> box(4 * Sg);                                    // each segment's box grown by reach
@@ -112,15 +114,20 @@ void ambiguity_view(const T* e, const T* disp, const int64_t* sample_part, const
         box[4 * s] = min_(ax, bx) - reach; box[4 * s + 1] = max_(ax, bx) + reach;
         box[4 * s + 2] = min_(ay, by) - reach; box[4 * s + 3] = max_(ay, by) + reach;
     }
+    std::vector<int64_t> idx(L);
     for (int64_t c = 0; c < C; ++c) {
         const int64_t* ch = chunks + c * L;
         T lox = inf, loy = inf, hix = -inf, hiy = -inf;            // the chunk's box, NaN edgels left out
         int64_t len = 0;
-        for (; len < L && ch[len] >= 0; ++len) {
-            const T x = e[2 * ch[len]], y = e[2 * ch[len] + 1];
+        for (int64_t l = 0; l < L && ch[l] >= 0; ++l) {
+            const int64_t n = ch[l];
+            if (keep && keep[n] == 0) continue;
+            idx[len++] = n;
+            const T x = e[2 * n], y = e[2 * n + 1];
             if (!std::isnan(x)) { lox = min_(lox, x); hix = max_(hix, x); }
             if (!std::isnan(y)) { loy = min_(loy, y); hiy = max_(hiy, y); }
         }
+        if (len == 0) continue;
         const int64_t part = sample_part[ch[0]];
         for (int64_t s = 0; s < Sg; ++s) {
             if (!valid[s] || seg_part[s] == part) continue;
@@ -131,7 +138,7 @@ void ambiguity_view(const T* e, const T* disp, const int64_t* sample_part, const
             T len2 = abx * abx + aby * aby;
             if (len2 < T(1e-12)) len2 = T(1e-12);
             for (int64_t l = 0; l < len; ++l) {
-                const int64_t n = ch[l];
+                const int64_t n = idx[l];
                 const T apx = e[2 * n] - ax, apy = e[2 * n + 1] - ay;
                 T t = (apx * abx + apy * aby) / len2;
                 t = t < 0 ? T(0) : (t > 1 ? T(1) : t);
@@ -157,7 +164,8 @@ void ambiguity_weights(const T* edgels, const T* disp, const int64_t* sample_par
                        const int64_t* chunks, int64_t C, int64_t L, T reach, T* best, T* weight) {
     for (int64_t bv = 0; bv < B * V; ++bv)
         ambiguity_view(edgels + bv * N * 2, disp + bv * N, sample_part, seg_a + bv * Sg * 2, seg_b + bv * Sg * 2,
-                       seg_part, seg_valid + bv * Sg, N, Sg, chunks, C, L, reach, best + bv * N, weight + bv * N);
+                       seg_part, seg_valid + bv * Sg, N, Sg, chunks, C, L, reach, static_cast<const T*>(nullptr), best + bv * N,
+                       weight + bv * N);
 }
 
 // The edgels of one Gauss-Newton iteration (torchtrack/tracker.py: Tracker.edgels): each residual
@@ -210,7 +218,7 @@ void edgels(const T* points, const T* jtn, const T* uv, const T* normals, const 
                     seg_valid[s] = valid[j0] && valid[j1];
                 }
                 ambiguity_view(e.data(), d, sample_part, a.data(), bb.data(), seg_part, seg_valid.data(), Ni, Sg, chunks,
-                               C, L, reach, nearest.data(), amb.data());
+                               C, L, reach, w, nearest.data(), amb.data());   // only the kept samples
                 for (int64_t n = 0; n < Ni; ++n) w[n] *= amb[n];
             }
             int64_t count = 0;
@@ -247,10 +255,11 @@ void project_samples(const T* frames, const T* R, const T* Tr, const T* K, const
                     G[12 + j] = -(G[j] * G[3] + G[4 + j] * G[7] + G[8 + j] * G[11]);
             }
             const T k1 = dv[0], k2 = dv[1], p1 = dv[2], p2 = dv[3], k3 = dv[4];
-            // a contour generator's angle is its part's and side's: computed once per run of samples
-            int64_t gen_part = -1;
-            T gen_key = 0, gen_co = 0, gen_si = 0;
-            bool gen_ok = false;
+            // a contour generator's angle is its part's and side's, a rim's arc its part's and end's:
+            // computed once per run of samples
+            int64_t gen_part = -1, rim_part = -1;
+            T gen_key = 0, gen_co = 0, gen_si = 0, rim_key = 0, rim_phase = 0, rim_arc = 0;
+            bool gen_ok = false, rim_ok = false;
             for (int64_t n = 0; n < N; ++n) {
                 const T* G = Gp.data() + part[n] * 15;
                 const T C0 = G[12], C1 = G[13], C2 = G[14];
@@ -266,6 +275,11 @@ void project_samples(const T* frames, const T* R, const T* Tr, const T* K, const
                     T co, si;
                     if (gen != 0 && part[n] == gen_part && gen_sign == gen_key) {
                         co = gen_co; si = gen_si; ok = gen_ok;             // the same ruling as the last sample
+                    } else if (gen == 0 && part[n] == rim_part && cap_sign == rim_key) {
+                        const T phi = rim_phase + rim_u * rim_arc;         // the same rim as the last sample
+                        ok = rim_ok;
+                        co = std::cos(phi);
+                        si = std::sin(phi);
                     } else {
                         const T A = hb * C0, Bq = ha * C1, Rn = std::sqrt(A * A + Bq * Bq);
                         const T ratio = (abh + abk * C2) / max_(Rn, T(1e-12));
@@ -284,10 +298,12 @@ void project_samples(const T* frames, const T* R, const T* Tr, const T* K, const
                             const T front = (C2 - cap_z) * cap_sign > 0 ? T(1) : T(0);
                             const T two_alpha = 2 * alpha;
                             const T arc = two_alpha + front * (two_pi - 2 * two_alpha);
-                            const T phi = std::atan2(Bq, A) + (gen_sign + (2 * front - 1)) * alpha + rim_u * arc;
+                            const T phase = std::atan2(Bq, A) + (gen_sign + (2 * front - 1)) * alpha;
+                            const T phi = phase + rim_u * arc;
                             ok = arc - T(1e-6) > 0;
                             co = std::cos(phi);
                             si = std::sin(phi);
+                            rim_part = part[n]; rim_key = cap_sign; rim_phase = phase; rim_arc = arc; rim_ok = ok;
                         }
                     }
                     L[0] = sa * co; L[1] = sb * si; L[2] = sh;
