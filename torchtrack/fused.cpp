@@ -36,6 +36,15 @@ inline T bilinear(const T* img, int64_t H, int64_t W, T gx, T gy) {
     const int64_t ix = (int64_t)x0, iy = (int64_t)y0;
     const T nw = (x0 + 1 - x) * (y0 + 1 - y), ne = (x - x0) * (y0 + 1 - y);
     const T sw = (x0 + 1 - x) * (y - y0), se = (x - x0) * (y - y0);
+    if (ix >= 0 && ix + 1 < W && iy >= 0 && iy + 1 < H) {   // all four corners inside: no tests each
+        const T* p = img + iy * W + ix;
+        T out = 0;
+        out += p[0] * nw;
+        out += p[1] * ne;
+        out += p[W] * sw;
+        out += p[W + 1] * se;
+        return out;
+    }
     const bool l = ix >= 0, r = ix + 1 < W, t = iy >= 0, b = iy + 1 < H;
     T out = 0;
     if (t && l) out += img[iy * W + ix] * nw;
@@ -46,7 +55,7 @@ inline T bilinear(const T* img, int64_t H, int64_t W, T gx, T gy) {
 }
 
 template <typename T>
-inline T at_least_half(T v) { return v * 2 >= 1 ? T(1) : floor_(v * 2); }   // min(floor(2 v), 1)
+inline T at_least_half(T v) { return v * 2 >= 1 ? T(1) : T(0); }   // min(floor(2 v), 1): masks are in [0, 1]
 
 template <typename T>
 inline T min_(T a, T b) { return b < a ? b : a; }   // std::fmin is a libm call; no NaN reaches these
