@@ -673,97 +673,56 @@ void crop_pyramid(const uint8_t* masks, int64_t M, int64_t H, int64_t W, const i
 
 }  // namespace
 
+// The C entry points, one per kernel and float type (T, suffix); the crop pyramid's only as float.
+#define EXPORTS(T, X)                                                                                                \
+    void search_edges_##X(const T* m, const T* uv, const T* nr, int64_t S, int64_t K, int64_t V, int64_t N,       \
+                          int64_t H, int64_t W, int64_t w, T* d, uint8_t* f) {                                    \
+        search_edges(m, uv, nr, S, K, V, N, H, W, w, d, f);                                                       \
+    }                                                                                                              \
+    void ambiguity_weights_##X(const T* e, const T* d, const int64_t* sp, const T* a, const T* b,                 \
+                               const int64_t* segp, const uint8_t* valid, int64_t B, int64_t V, int64_t N,        \
+                               int64_t Sg, const int64_t* ch, int64_t C, int64_t L, double reach, T* best, T* w) { \
+        ambiguity_weights(e, d, sp, a, b, segp, valid, B, V, N, Sg, ch, C, L, (T)reach, best, w);                 \
+    }                                                                                                              \
+    void project_samples_##X(const T* fm, const T* R, const T* Tr, const T* K, const T* d, const int64_t* part,   \
+                             const T* fr, const T* g, const T* ax, const T* c, const T* s, int64_t B, int64_t P,  \
+                             int64_t V, int64_t N, int64_t nf, int64_t ch, T* o, uint8_t* ok) {                   \
+        project_samples(fm, R, Tr, K, d, part, fr, g, ax, c, s, B, P, V, N, nf, ch, o, ok);                       \
+    }                                                                                                              \
+    void forward_kinematics_##X(const T* pose, const T* terms, const int64_t* order, const int64_t* parent,       \
+                                const T* xi, const int64_t* part_dof, const T* rf, const int64_t* jp, const T* rj, \
+                                int64_t B, int64_t D, int64_t P, int64_t J, T* m, T* f, T* j, T* tw) {            \
+        forward_kinematics(pose, terms, order, parent, xi, part_dof, rf, jp, rj, B, D, P, J, m, f, j, tw);        \
+    }                                                                                                              \
+    void normal_systems_##X(const T* x, const T* a, int64_t N, int64_t n0, int64_t Ni, const T* d, const T* w,    \
+                            const T* tw, int64_t ND, const T* R, const T* Tr, const int64_t* dofs, int64_t D,     \
+                            const uint8_t* mv, const int64_t* part, int64_t P, const uint8_t* mb, int64_t St,    \
+                            int64_t B, int64_t V, T* out) {                                                       \
+        normal_systems(x, a, N, n0, Ni, d, w, tw, ND, R, Tr, dofs, D, mv, part, P, mb, St, B, V, out);            \
+    }                                                                                                              \
+    void damped_step_##X(const T* H, const T* g, const T* th, const T* lo, const T* hi, int64_t B, int64_t D,     \
+                         double stiffness, double damping, double ridge, T* delta) {                              \
+        damped_step(H, g, th, lo, hi, B, D, (T)stiffness, (T)damping, (T)ridge, delta);                           \
+    }                                                                                                              \
+    void solve_stages_##X(const T* F, const T* th, const T* lo, const T* hi, int64_t B, int64_t D, int64_t St,    \
+                          const int64_t* cols, const int64_t* start, double stiffness, double damping,            \
+                          double ridge, T* delta) {                                                               \
+        solve_stages(F, th, lo, hi, B, D, St, cols, start, (T)stiffness, (T)damping, (T)ridge, delta);            \
+    }                                                                                                              \
+    void edgels_##X(const T* x, const T* a, const T* uv, const T* nr, const uint8_t* ok, int64_t B, int64_t V,    \
+                    int64_t N, int64_t n0, int64_t Ni, const T* m, int64_t S, int64_t H, int64_t W, const T* o,   \
+                    int64_t window, const T* R, const T* Tr, const uint8_t* lower, double floor,                  \
+                    const int64_t* seg, int64_t Sg, const int64_t* segp, const int64_t* sp, const int64_t* ch,    \
+                    int64_t C, int64_t L, double reach, T* d, T* w, int64_t* used) {                              \
+        edgels(x, a, uv, nr, ok, B, V, N, n0, Ni, m, S, H, W, o, window, R, Tr, lower, (T)floor, seg, Sg, segp,   \
+               sp, ch, C, L, (T)reach, d, w, used);                                                               \
+    }
+
 extern "C" {
-void search_edges_f32(const float* m, const float* uv, const float* nr, int64_t S, int64_t K, int64_t V, int64_t N,
-                      int64_t H, int64_t W, int64_t w, float* d, uint8_t* f) {
-    search_edges(m, uv, nr, S, K, V, N, H, W, w, d, f);
-}
-void search_edges_f64(const double* m, const double* uv, const double* nr, int64_t S, int64_t K, int64_t V, int64_t N,
-                      int64_t H, int64_t W, int64_t w, double* d, uint8_t* f) {
-    search_edges(m, uv, nr, S, K, V, N, H, W, w, d, f);
-}
-void ambiguity_weights_f32(const float* e, const float* d, const int64_t* sp, const float* a, const float* b,
-                           const int64_t* segp, const uint8_t* valid, int64_t B, int64_t V, int64_t N, int64_t Sg,
-                           const int64_t* ch, int64_t C, int64_t L, double reach, float* best, float* w) {
-    ambiguity_weights(e, d, sp, a, b, segp, valid, B, V, N, Sg, ch, C, L, (float)reach, best, w);
-}
-void ambiguity_weights_f64(const double* e, const double* d, const int64_t* sp, const double* a, const double* b,
-                           const int64_t* segp, const uint8_t* valid, int64_t B, int64_t V, int64_t N, int64_t Sg,
-                           const int64_t* ch, int64_t C, int64_t L, double reach, double* best, double* w) {
-    ambiguity_weights(e, d, sp, a, b, segp, valid, B, V, N, Sg, ch, C, L, reach, best, w);
-}
-void project_samples_f32(const float* fm, const float* R, const float* T, const float* K, const float* d,
-                         const int64_t* part, const float* fr, const float* g, const float* ax, const float* c,
-                         const float* s, int64_t B, int64_t P, int64_t V, int64_t N, int64_t nf, int64_t ch, float* o,
-                         uint8_t* ok) {
-    project_samples(fm, R, T, K, d, part, fr, g, ax, c, s, B, P, V, N, nf, ch, o, ok);
-}
-void project_samples_f64(const double* fm, const double* R, const double* T, const double* K, const double* d,
-                         const int64_t* part, const double* fr, const double* g, const double* ax, const double* c,
-                         const double* s, int64_t B, int64_t P, int64_t V, int64_t N, int64_t nf, int64_t ch, double* o,
-                         uint8_t* ok) {
-    project_samples(fm, R, T, K, d, part, fr, g, ax, c, s, B, P, V, N, nf, ch, o, ok);
-}
-void forward_kinematics_f32(const float* pose, const float* terms, const int64_t* order, const int64_t* parent,
-                            const float* xi, const int64_t* part_dof, const float* rf, const int64_t* jp,
-                            const float* rj, int64_t B, int64_t D, int64_t P, int64_t J, float* m, float* f,
-                            float* j, float* tw) {
-    forward_kinematics(pose, terms, order, parent, xi, part_dof, rf, jp, rj, B, D, P, J, m, f, j, tw);
-}
-void forward_kinematics_f64(const double* pose, const double* terms, const int64_t* order, const int64_t* parent,
-                            const double* xi, const int64_t* part_dof, const double* rf, const int64_t* jp,
-                            const double* rj, int64_t B, int64_t D, int64_t P, int64_t J, double* m, double* f,
-                            double* j, double* tw) {
-    forward_kinematics(pose, terms, order, parent, xi, part_dof, rf, jp, rj, B, D, P, J, m, f, j, tw);
-}
-void normal_systems_f32(const float* x, const float* a, int64_t N, int64_t n0, int64_t Ni, const float* d,
-                        const float* w, const float* tw, int64_t ND, const float* R, const float* T, const int64_t* dofs,
-                        int64_t D, const uint8_t* mv, const int64_t* part, int64_t P, const uint8_t* mb, int64_t St,
-                        int64_t B, int64_t V, float* out) {
-    normal_systems(x, a, N, n0, Ni, d, w, tw, ND, R, T, dofs, D, mv, part, P, mb, St, B, V, out);
-}
-void damped_step_f32(const float* H, const float* g, const float* th, const float* lo, const float* hi, int64_t B, int64_t D,
-                     double stiffness, double damping, double ridge, float* delta) {
-    damped_step(H, g, th, lo, hi, B, D, (float)stiffness, (float)damping, (float)ridge, delta);
-}
-void normal_systems_f64(const double* x, const double* a, int64_t N, int64_t n0, int64_t Ni, const double* d,
-                        const double* w, const double* tw, int64_t ND, const double* R, const double* T, const int64_t* dofs,
-                        int64_t D, const uint8_t* mv, const int64_t* part, int64_t P, const uint8_t* mb, int64_t St,
-                        int64_t B, int64_t V, double* out) {
-    normal_systems(x, a, N, n0, Ni, d, w, tw, ND, R, T, dofs, D, mv, part, P, mb, St, B, V, out);
-}
-void damped_step_f64(const double* H, const double* g, const double* th, const double* lo, const double* hi, int64_t B, int64_t D,
-                     double stiffness, double damping, double ridge, double* delta) {
-    damped_step(H, g, th, lo, hi, B, D, (double)stiffness, (double)damping, (double)ridge, delta);
-}
-void edgels_f32(const float* x, const float* a, const float* uv, const float* nr, const uint8_t* ok, int64_t B, int64_t V,
-               int64_t N, int64_t n0, int64_t Ni, const float* m, int64_t S, int64_t H, int64_t W, const float* o,
-               int64_t window, const float* R, const float* T, const uint8_t* lower, double floor, const int64_t* seg,
-               int64_t Sg, const int64_t* segp, const int64_t* sp, const int64_t* ch, int64_t C, int64_t L,
-               double reach, float* d, float* w, int64_t* used) {
-    edgels(x, a, uv, nr, ok, B, V, N, n0, Ni, m, S, H, W, o, window, R, T, lower, (float)floor, seg, Sg, segp, sp, ch, C,
-           L, (float)reach, d, w, used);
-}
-void edgels_f64(const double* x, const double* a, const double* uv, const double* nr, const uint8_t* ok, int64_t B, int64_t V,
-               int64_t N, int64_t n0, int64_t Ni, const double* m, int64_t S, int64_t H, int64_t W, const double* o,
-               int64_t window, const double* R, const double* T, const uint8_t* lower, double floor, const int64_t* seg,
-               int64_t Sg, const int64_t* segp, const int64_t* sp, const int64_t* ch, int64_t C, int64_t L,
-               double reach, double* d, double* w, int64_t* used) {
-    edgels(x, a, uv, nr, ok, B, V, N, n0, Ni, m, S, H, W, o, window, R, T, lower, (double)floor, seg, Sg, segp, sp, ch, C,
-           L, (double)reach, d, w, used);
-}
+EXPORTS(float, f32)
+EXPORTS(double, f64)
 void crop_pyramid_f32(const uint8_t* m, int64_t M, int64_t H, int64_t W, const int64_t* o, int64_t h, int64_t w,
                       int64_t L, float* out) {
     crop_pyramid(m, M, H, W, o, h, w, L, out);
-}
-void solve_stages_f32(const float* F, const float* th, const float* lo, const float* hi, int64_t B, int64_t D, int64_t St,
-                      const int64_t* cols, const int64_t* start, double stiffness, double damping, double ridge,
-                      float* delta) {
-    solve_stages(F, th, lo, hi, B, D, St, cols, start, (float)stiffness, (float)damping, (float)ridge, delta);
-}
-void solve_stages_f64(const double* F, const double* th, const double* lo, const double* hi, int64_t B, int64_t D, int64_t St,
-                      const int64_t* cols, const int64_t* start, double stiffness, double damping, double ridge,
-                      double* delta) {
-    solve_stages(F, th, lo, hi, B, D, St, cols, start, (double)stiffness, (double)damping, (double)ridge, delta);
 }
 }
