@@ -286,7 +286,7 @@ class Tracker:
         aos = lambda x: x[..., inner].movedim(0, -1)                      # -> (B, V, N, k)
         c = Contours(None, aos(cs.uv), aos(cs.normals), None, cs.valid[..., inner])
         parts = level.samples.part
-        if fused.usable(cs.points, cs.jtn, cs.uv, cs.normals, masks) and masks.device == cs.uv.device:
+        if fused.usable(cs.points, cs.jtn, cs.uv, cs.normals, masks):
             # one loop on the CPU (torchtrack.fused); what follows is the reference
             shadows = (level.cams.R, level.cams.T, level.shadowed, FLOOR_REACH) if cfg.shadows else None
             ambiguity = ((level.both.segments, self.edge_part, parts, level.chunks, float(cfg.window))
