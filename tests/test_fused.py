@@ -293,6 +293,21 @@ def test_a_fit_is_the_same_on_both_paths(make_cameras):
     assert (ref - start).abs().max() > 0.05                                  # the fit moved them
 
 
+def test_threads_give_the_same_fit(make_cameras, monkeypatch):
+    """Batches split over threads (``--threads``) give bit-identical poses."""
+    tracker, masks, start = _rendered(make_cameras, torch.float32, "body", 5)
+    one, _ = tracker.fit(start, masks)
+    monkeypatch.setattr(fused, "PARALLEL_SAMPLES", 0)
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)                                    # uneven ranges: 5 hypotheses over 3 threads
+    try:
+        assert fused._threads(5, 1) == 3
+        three, _ = tracker.fit(start, masks)
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(one, three) and (one - start).abs().max() > 1e-3
+
+
 def test_without_a_compiler_the_reference_runs(monkeypatch, tmp_path, caplog):
     monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))

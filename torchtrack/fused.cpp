@@ -14,6 +14,7 @@
 #include <cmath>
 #include <cstdint>
 #include <limits>
+#include <thread>
 #include <vector>
 
 namespace {
@@ -61,6 +62,19 @@ template <typename T>
 inline T min_(T a, T b) { return b < a ? b : a; }   // std::fmin is a libm call; no NaN reaches these
 template <typename T>
 inline T max_(T a, T b) { return b > a ? b : a; }
+
+// Runs run(b0, b1) over [0, B) split into `threads` contiguous ranges, one std::thread each but
+// the first (the kernels below take ranges of hypotheses, each with its own scratch; hypotheses
+// are independent, so the results do not depend on the split).
+template <typename F>
+void over_hypotheses(int64_t B, int64_t threads, F run) {
+    threads = threads < B ? threads : B;
+    if (threads <= 1) { run(int64_t(0), B); return; }
+    std::vector<std::thread> pool;
+    for (int64_t t = 1; t < threads; ++t) pool.emplace_back(run, B * t / threads, B * (t + 1) / threads);
+    run(int64_t(0), B / threads);
+    for (auto& th : pool) th.join();
+}
 
 // One sample's search from pixel (u, v) along the unit normal (nx, ny) (sx, sy: pixels to
 // grid_sample's normalized units): the signed displacement to the edge, or false if none.
@@ -191,12 +205,12 @@ void edgels(const T* points, const T* jtn, const T* uv, const T* normals, const 
             int64_t N, int64_t n0, int64_t Ni, const T* masks, int64_t S, int64_t H, int64_t W, const T* origin,
             int64_t window, const T* R, const T* Tr, const uint8_t* lower, T floor_reach, const int64_t* segments,
             int64_t Sg, const int64_t* seg_part, const int64_t* sample_part, const int64_t* chunks, int64_t C,
-            int64_t L, T reach, T* disp, T* weight, int64_t* used) {
+            int64_t L, T reach, T* disp, T* weight, int64_t* used, int64_t b0, int64_t b1) {
     const int64_t BVN = B * V * N, K = B / S;
     const T sx = grid_scale<T>(W), sy = grid_scale<T>(H);
     std::vector<T> e(2 * Ni), a(2 * Sg), bb(2 * Sg), nearest(Ni), amb(Ni);
     std::vector<uint8_t> seg_valid(Sg);
-    for (int64_t b = 0; b < B; ++b)
+    for (int64_t b = b0; b < b1; ++b)
         for (int64_t v = 0; v < V; ++v) {
             const int64_t bv = b * V + v, i0 = bv * N + n0;
             const T* img = masks + ((b / K) * V + v) * H * W;
@@ -247,11 +261,12 @@ void edgels(const T* points, const T* jtn, const T* uv, const T* normals, const 
 template <typename T>
 void project_samples(const T* frames, const T* R, const T* Tr, const T* K, const T* dist, const int64_t* part,
                      const T* fr, const T* is_gen, const T* axes, const T* ecos, const T* esin, int64_t B, int64_t P,
-                     int64_t V, int64_t N, int64_t nf, int64_t channels, T* out, uint8_t* valid) {
+                     int64_t V, int64_t N, int64_t nf, int64_t channels, T* out, uint8_t* valid, int64_t b0,
+                     int64_t b1) {
     const int64_t E = N - nf, BVN = B * V * N;
     const T two_pi = T(2 * M_PI);
     std::vector<T> Gp(P * 15);                                     // per part: G (3 x 4), C (3)
-    for (int64_t b = 0; b < B; ++b)
+    for (int64_t b = b0; b < b1; ++b)
         for (int64_t v = 0; v < V; ++v) {
             const T *Rv = R + v * 9, *Tv = Tr + v * 3, *Kv = K + v * 9, *dv = dist + v * 5;
             for (int64_t p = 0; p < P; ++p) {                      // shape frame -> camera: [R | T] @ frame
@@ -449,7 +464,7 @@ template <typename T>
 void normal_systems(const T* points, const T* jtn, int64_t N, int64_t n0, int64_t Ni, const T* disp, const T* weight,
                     const T* twists, int64_t ND, const T* R, const T* Tr, const int64_t* dofs, int64_t D,
                     const uint8_t* moves, const int64_t* part, int64_t P, const uint8_t* member, int64_t St,
-                    int64_t B, int64_t V, T* out) {
+                    int64_t B, int64_t V, T* out, int64_t b0, int64_t b1) {
     const int64_t BVN = B * V * N, D1 = D + 1;
     std::vector<int64_t> cols(P * D), ncols(P);                    // per part: the DOFs that move it
     for (int64_t p = 0; p < P; ++p) {
@@ -463,7 +478,7 @@ void normal_systems(const T* points, const T* jtn, int64_t N, int64_t n0, int64_
     for (int64_t p = 0; p < P; ++p) offset[p + 1] = offset[p] + (ncols[p] + 1) * (ncols[p] + 1);
     std::vector<double> A(offset[P]), F(St * D1 * D1), r(D + 1);
     std::vector<T> tw(D * 6);
-    for (int64_t b = 0; b < B; ++b) {
+    for (int64_t b = b0; b < b1; ++b) {
         std::fill(A.begin(), A.end(), 0.0);
         for (int64_t v = 0; v < V; ++v) {
             const T *Rv = R + v * 9, *Tv = Tr + v * 3;
@@ -686,8 +701,10 @@ void crop_pyramid(const uint8_t* masks, int64_t M, int64_t H, int64_t W, const i
     }                                                                                                              \
     void project_samples_##X(const T* fm, const T* R, const T* Tr, const T* K, const T* d, const int64_t* part,   \
                              const T* fr, const T* g, const T* ax, const T* c, const T* s, int64_t B, int64_t P,  \
-                             int64_t V, int64_t N, int64_t nf, int64_t ch, T* o, uint8_t* ok) {                   \
-        project_samples(fm, R, Tr, K, d, part, fr, g, ax, c, s, B, P, V, N, nf, ch, o, ok);                       \
+                             int64_t V, int64_t N, int64_t nf, int64_t ch, T* o, uint8_t* ok, int64_t threads) { \
+        over_hypotheses(B, threads, [&](int64_t b0, int64_t b1) {                                                 \
+            project_samples(fm, R, Tr, K, d, part, fr, g, ax, c, s, B, P, V, N, nf, ch, o, ok, b0, b1);           \
+        });                                                                                                        \
     }                                                                                                              \
     void forward_kinematics_##X(const T* pose, const T* terms, const int64_t* order, const int64_t* parent,       \
                                 const T* xi, const int64_t* part_dof, const T* rf, const int64_t* jp, const T* rj, \
@@ -697,8 +714,10 @@ void crop_pyramid(const uint8_t* masks, int64_t M, int64_t H, int64_t W, const i
     void normal_systems_##X(const T* x, const T* a, int64_t N, int64_t n0, int64_t Ni, const T* d, const T* w,    \
                             const T* tw, int64_t ND, const T* R, const T* Tr, const int64_t* dofs, int64_t D,     \
                             const uint8_t* mv, const int64_t* part, int64_t P, const uint8_t* mb, int64_t St,    \
-                            int64_t B, int64_t V, T* out) {                                                       \
-        normal_systems(x, a, N, n0, Ni, d, w, tw, ND, R, Tr, dofs, D, mv, part, P, mb, St, B, V, out);            \
+                            int64_t B, int64_t V, T* out, int64_t threads) {                                      \
+        over_hypotheses(B, threads, [&](int64_t b0, int64_t b1) {                                                 \
+            normal_systems(x, a, N, n0, Ni, d, w, tw, ND, R, Tr, dofs, D, mv, part, P, mb, St, B, V, out, b0, b1);\
+        });                                                                                                        \
     }                                                                                                              \
     void damped_step_##X(const T* H, const T* g, const T* th, const T* lo, const T* hi, int64_t B, int64_t D,     \
                          double stiffness, double damping, double ridge, T* delta) {                              \
@@ -713,9 +732,11 @@ void crop_pyramid(const uint8_t* masks, int64_t M, int64_t H, int64_t W, const i
                     int64_t N, int64_t n0, int64_t Ni, const T* m, int64_t S, int64_t H, int64_t W, const T* o,   \
                     int64_t window, const T* R, const T* Tr, const uint8_t* lower, double floor,                  \
                     const int64_t* seg, int64_t Sg, const int64_t* segp, const int64_t* sp, const int64_t* ch,    \
-                    int64_t C, int64_t L, double reach, T* d, T* w, int64_t* used) {                              \
-        edgels(x, a, uv, nr, ok, B, V, N, n0, Ni, m, S, H, W, o, window, R, Tr, lower, (T)floor, seg, Sg, segp,   \
-               sp, ch, C, L, (T)reach, d, w, used);                                                               \
+                    int64_t C, int64_t L, double reach, T* d, T* w, int64_t* used, int64_t threads) {             \
+        over_hypotheses(B, threads, [&](int64_t b0, int64_t b1) {                                                 \
+            edgels(x, a, uv, nr, ok, B, V, N, n0, Ni, m, S, H, W, o, window, R, Tr, lower, (T)floor, seg, Sg,     \
+                   segp, sp, ch, C, L, (T)reach, d, w, used, b0, b1);                                             \
+        });                                                                                                        \
     }
 
 extern "C" {

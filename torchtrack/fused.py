@@ -15,6 +15,10 @@ into ``$XDG_CACHE_HOME/torchtrack`` (default ``~/.cache/torchtrack``), keyed by 
 hash, and called through ``ctypes``. ``torch.utils.cpp_extension`` was the alternative: it
 needs ninja and compiles the torch headers (about a minute per build).
 
+The kernels over many samples (projection, edgels, normal equations) split large batches of
+hypotheses over PyTorch's thread count (``--threads``; 1 by default), each thread a contiguous
+range of hypotheses: the same numbers on any count.
+
 The PyTorch functions stay the reference and the code that runs wherever this does not: on
 CUDA, for tensors that need gradients, without a compiler (one log line says why), or with
 ``TORCHTRACK_FUSED=0`` in the environment (``TORCHTRACK_FUSED=0 torchtrack bench`` times the
@@ -38,7 +42,7 @@ import torch
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("fused.cpp")
-FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-ffp-contract=off")
+FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-fno-math-errno", "-ffp-contract=off")
 _enabled = os.environ.get("TORCHTRACK_FUSED", "1") != "0"
 _P, _I, _D = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
 
@@ -75,14 +79,14 @@ def library() -> ctypes.CDLL | None:
     for dtype in ("f32", "f64"):
         getattr(lib, f"search_edges_{dtype}").argtypes = [_P, _P, _P] + [_I] * 7 + [_P, _P]
         getattr(lib, f"ambiguity_weights_{dtype}").argtypes = ([_P] * 7 + [_I] * 4 + [_P, _I, _I, _D, _P, _P])
-        getattr(lib, f"project_samples_{dtype}").argtypes = [_P] * 11 + [_I] * 6 + [_P, _P]
+        getattr(lib, f"project_samples_{dtype}").argtypes = [_P] * 11 + [_I] * 6 + [_P, _P, _I]
         getattr(lib, f"forward_kinematics_{dtype}").argtypes = [_P] * 9 + [_I] * 4 + [_P] * 4
         getattr(lib, f"normal_systems_{dtype}").argtypes = ([_P, _P, _I, _I, _I, _P, _P, _P, _I, _P, _P, _P, _I, _P,
-                                                             _P, _I, _P, _I, _I, _I, _P])
+                                                             _P, _I, _P, _I, _I, _I, _P, _I])
         getattr(lib, f"damped_step_{dtype}").argtypes = [_P] * 5 + [_I] * 2 + [_D] * 3 + [_P]
         getattr(lib, f"solve_stages_{dtype}").argtypes = [_P] * 4 + [_I] * 3 + [_P] * 2 + [_D] * 3 + [_P]
         getattr(lib, f"edgels_{dtype}").argtypes = ([_P] * 5 + [_I] * 5 + [_P, _I, _I, _I, _P, _I, _P, _P, _P, _D]
-                                                    + [_P, _I] + [_P] * 3 + [_I, _I, _D, _P, _P, _P])
+                                                    + [_P, _I] + [_P] * 3 + [_I, _I, _D, _P, _P, _P, _I])
     return lib
 
 
@@ -117,6 +121,16 @@ def _arr(t: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
     if (dtype is None or t.dtype == dtype or (dtype == torch.uint8 and t.dtype == torch.bool)) and t.is_contiguous():
         return t
     return t.to(dtype or t.dtype).contiguous()
+
+
+#: Batches with fewer samples than this run on one thread (starting threads costs ~50 us).
+PARALLEL_SAMPLES = 16384
+
+
+def _threads(B: int, samples: int) -> int:
+    """Threads for a kernel over B hypotheses and ``samples`` samples in all: PyTorch's thread
+    count (``--threads``; 1 by default) for large batches, else 1."""
+    return torch.get_num_threads() if B > 1 and samples >= PARALLEL_SAMPLES else 1
 
 
 def _suffix(dtype: torch.dtype) -> str:
@@ -170,7 +184,7 @@ def project_samples(plan, frames: torch.Tensor, cams, jacobian: bool) -> tuple[t
     out = torch.empty(C, B, V, N, dtype=dt)
     valid = torch.empty(B, V, N, dtype=torch.bool)
     getattr(library(), f"project_samples_{_suffix(dt)}")(*(a.data_ptr() for a in args), B, P, V, N, nf, C,
-                                                         out.data_ptr(), valid.data_ptr())
+                                                         out.data_ptr(), valid.data_ptr(), _threads(B, B * V * N))
     return out, valid
 
 
@@ -209,7 +223,7 @@ def normal_systems(points: torch.Tensor, jtn: torch.Tensor, inner: slice, disp: 
             B, V]
     out = torch.empty(B, St, D + 1, D + 1, dtype=dt)
     getattr(library(), f"normal_systems_{_suffix(dt)}")(
-        *(a.data_ptr() if isinstance(a, torch.Tensor) else a for a in args), out.data_ptr())
+        *(a.data_ptr() if isinstance(a, torch.Tensor) else a for a in args), out.data_ptr(), _threads(B, B * V * N))
     return out
 
 
@@ -273,7 +287,7 @@ def edgels(points: torch.Tensor, jtn: torch.Tensor, uv: torch.Tensor, normals: t
         *(x.data_ptr() for x in keep[:5]), B, V, N, n0, Ni, keep[5].data_ptr(), S, H, W, ptr(o), window, ptr(R),
         ptr(T), ptr(lower), float(floor), ptr(segments), 0 if segments is None else len(segments), ptr(seg_part),
         ptr(sample_part), ptr(chunks), *(chunks.shape if ambiguity else (0, 0)), float(reach), disp.data_ptr(),
-        weight.data_ptr(), used.data_ptr())
+        weight.data_ptr(), used.data_ptr(), _threads(B, B * V * Ni))
     return disp, weight, used
 
 
