@@ -24,8 +24,8 @@ from torchtrack.tracker import Tracker, TrackerConfig, cropped_pyramid
 
 @pytest.fixture(autouse=True)
 def built():
-    if fused.library() is None:
-        pytest.skip("no C++ compiler here: the fused kernels are not built")
+    if not fused.available(torch.device("cpu")):
+        pytest.skip("the fused kernels are not built here (no C++ compiler) or TORCHTRACK_FUSED=0")
 
 
 def _blobs(n: int, H: int, W: int, g: torch.Generator) -> torch.Tensor:
