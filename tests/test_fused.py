@@ -252,6 +252,39 @@ def test_cropped_pyramid_equals_the_reference(factors):
     assert (ref[-1][0][0, -1] == 0).all() and (ref[-1][0] > 0).any()
 
 
+def test_edgels_kernel_on_segments_with_one_end_invalid():
+    """``fused.edgels`` against the reference's composition (search, then ambiguity with a segment
+    valid only where both its ends are) on made-up samples: a segment of part 1 runs past part 0's
+    edgels, with the far end valid or not -- only a valid segment down-weights them."""
+    H, W, Ni, Sg = 40, 60, 8, 1
+    masks = torch.zeros(1, H, W, dtype=torch.float64)
+    masks[0, :, :30] = 1                                              # the edge at x = 29.5
+    uv = torch.zeros(2, 1, 1, Ni + 2, dtype=torch.float64)
+    uv[0, 0, 0, :Ni] = 27.0                                            # part 0's samples, 2.5 px inside
+    uv[1, 0, 0, :Ni] = torch.arange(Ni, dtype=torch.float64) * 2 + 10
+    uv[:, 0, 0, Ni], uv[:, 0, 0, Ni + 1] = torch.tensor([31.0, 5.0]), torch.tensor([31.0, 35.0])   # segment ends
+    normals = torch.zeros_like(uv)
+    normals[0] = 1.0
+    points, jtn = torch.ones(3, 1, 1, Ni + 2, dtype=torch.float64), torch.zeros(3, 1, 1, Ni + 2, dtype=torch.float64)
+    parts = torch.zeros(Ni, dtype=torch.long)
+    segments, seg_part = torch.tensor([[Ni, Ni + 1]]), torch.ones(Sg, dtype=torch.long)
+    chunks = sample_chunks(parts, 4)
+    for far_valid in (True, False):
+        valid = torch.ones(1, 1, Ni + 2, dtype=torch.bool)
+        valid[0, 0, Ni + 1] = far_valid
+        disp, weight, used = fused.edgels(points, jtn, uv, normals, valid, slice(0, Ni), masks, None, 8, None,
+                                          (segments, seg_part, parts, chunks, 8.0))
+        with fused.reference():
+            rdisp, found = search_edges(masks, uv[..., :Ni].movedim(0, -1), normals[..., :Ni].movedim(0, -1), 8)
+            ends = uv.movedim(0, -1)
+            edgels = ends[..., :Ni, :] + rdisp[..., None] * normals[..., :Ni].movedim(0, -1)
+            amb = ambiguity_weights(edgels, rdisp, parts, ends[:, :, segments[:, 0]], ends[:, :, segments[:, 1]],
+                                    seg_part, valid[:, :, segments[:, 0]] & valid[:, :, segments[:, 1]], 8.0, chunks)
+        assert found.all() and torch.allclose(disp, rdisp) and torch.allclose(weight, amb * found)
+        assert int(used) == Ni
+        assert bool((weight < 1).all()) == far_valid                    # the edgels at 29.5, 1.5 px from x = 31
+
+
 def test_damped_step_equals_the_reference():
     """Limit violations, a system whose first factorization fails (indefinite: the damped retry
     solves it) and one that fails both (the step is zero)."""
