@@ -40,11 +40,13 @@ from .solver import damped_step
 
 
 def stage_blocks(dofset: DofSet, device) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Per stage of ``dofset`` (none for an unstaged set): its columns among the set's DOFs
-    (D_s,) and which parts' rows it solves from, (P,) bool over ``PART_NAMES``."""
+    """Per stage of ``dofset`` (an unstaged set is one stage of all its DOFs and parts): its
+    columns among the set's DOFs (D_s,) and which parts' rows it solves from, (P,) bool over
+    ``PART_NAMES``."""
     parts = torch.arange(len(PART_NAMES), device=device)
+    stages = dofset.stages or (dofset,)
     return [(torch.tensor([dofset.dofs.index(d) for d in stage.dofs], device=device),
-             torch.isin(parts, torch.tensor(stage.part_indices, device=device))) for stage in dofset.stages]
+             torch.isin(parts, torch.tensor(stage.part_indices, device=device))) for stage in stages]
 
 
 def stage_rows(blocks: list, part: torch.Tensor, repeats: int) -> list[torch.Tensor]:

@@ -147,8 +147,8 @@ class _Level:
     both: the samples and the predicted-edge polylines in one template (one contour call per
     step);  inner: where the samples sit in it;  chunks: (C, L) sample runs for the
     ambiguity culling (``edges.sample_chunks``);  plan: ``both`` (with ambiguity, else
-    ``samples``) bound to the model (``contour.SamplePlan``);  stage_rows: a staged set's rows
-    of each stage (``stages.stage_rows``);  shadowed: (N,) bool the samples whose floor-facing
+    ``samples``) bound to the model (``contour.SamplePlan``);  stage_rows: the rows of each
+    stage (``stages.stage_rows``);  shadowed: (N,) bool the samples whose floor-facing
     edgels are dropped (``shadows.shadowed``)"""
     factor: float
     cams: Cameras
@@ -219,13 +219,12 @@ class Tracker:
         # the random hypotheses' spread per active DOF (``hypotheses``): 3 cm, 0.15 rad
         self.perturbation = torch.tensor([0.03 if d in ("tx", "ty", "tz") else 0.15 for d in self.dofset.dofs],
                                          dtype=model.dtype, device=model.device)   # (D,)
-        self.blocks = stage_blocks(self.dofset, model.device)   # a staged set's stages (torchtrack.stages)
+        self.blocks = stage_blocks(self.dofset, model.device)   # the stages (torchtrack.stages); unstaged: one
         self.pixels_per_metre = self.cams.pixels_per_metre(reference)
         # the predicted edges of every part, for the ambiguity test (the same at every level)
         self.edges = ContourTemplate.polylines(model, self.parts).to(model.device, model.dtype)
         self.edge_part = self.edges.part[self.edges.segments[:, 0]]
-        # which active DOFs move each part (P, D), and each stage's parts (P, St; one stage of all unstaged)
-        self.moves = model.ancestors[:, self.dofs]
+        self.moves = model.ancestors[:, self.dofs]              # which active DOFs move each part (P, D)
         self._stages_from_blocks()
         # the rigid motions world -> camera, to move the DOF twists into each camera's frame
         bottom = torch.eye(4, dtype=model.dtype, device=model.device)[3:].expand(len(cams), 1, 4)
@@ -240,12 +239,9 @@ class Tracker:
                                       rows, shadowed(samples.part)))
 
     def _stages_from_blocks(self) -> None:
-        """Each stage's columns (a list of (D_s,)) and parts (P, St) bool from ``blocks``; an
-        unstaged set is one stage of all columns and parts."""
-        dev = self.model.device
-        self.stage_columns = [cols for cols, _ in self.blocks] or [torch.arange(len(self.dofs), device=dev)]
-        self.members = (torch.stack([in_stage for _, in_stage in self.blocks], 1) if self.blocks
-                        else torch.ones(len(PART_INDEX), 1, dtype=torch.bool, device=dev))
+        """Each stage's columns (a list of (D_s,)) and parts (P, St) bool, from ``blocks``."""
+        self.stage_columns = [cols for cols, _ in self.blocks]
+        self.members = torch.stack([in_stage for _, in_stage in self.blocks], 1)
 
     def restrict_stages(self, keep: list[int]) -> None:
         """Solve only the stages ``keep`` (indices into ``blocks``) from now on, in that order:
@@ -361,15 +357,13 @@ class Tracker:
         rows = torch.empty(B, M, D + 1, dtype=lin.rows.dtype, device=lin.rows.device)      # (B, M, D + 1)
         torch.mul(lin.rows, root[..., None], out=rows[..., :D])                            # no cat: written in place
         torch.mul(lin.target, root, out=rows[..., D])
-        if not self.blocks:
-            return (rows.transpose(1, 2) @ rows)[:, None], e.used
         per_stage = [rows.index_select(1, index) for index in level.stage_rows]             # (B, M_s, D + 1)
         return torch.stack([Rs.transpose(1, 2) @ Rs for Rs in per_stage], 1), e.used
 
     def step(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level,
              origin: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """One Gauss-Newton iteration at one level, staged for a set with stages
-        (``torchtrack.stages``). pose: (B, 29);  masks: (V, h, w) or (S, V, h, w) (crops at
+        """One Gauss-Newton iteration at one level, stage by stage (``torchtrack.stages``; an
+        unstaged set is one stage). pose: (B, 29);  masks: (V, h, w) or (S, V, h, w) (crops at
         ``origin``: see ``edgels``) -> new pose (B, 29) and the number of edgels used per
         hypothesis and view (B, V)."""
         F, used = self.normal_systems(pose, masks, level, origin)
