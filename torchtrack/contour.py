@@ -263,7 +263,7 @@ class SamplePlan:
         d(uv)/d(points) (``ProjectedSamples.dj``; else None where the fused loop runs). On the
         CPU one fused loop (``torchtrack.fused``); the reference is ``camera_frame``, then
         ``Cameras.project_camera_frame``, ``image_normals`` and ``PixelJacobian.apply_transposed``."""
-        if fused.usable(kin.frames, cams.K) and self.frustum.dtype == kin.frames.dtype:
+        if fused.usable(kin.frames, cams.K, self.frustum):
             out, valid = fused.project_samples(self, kin.frames, cams, jacobian)
             points, uv, normals, jtn = out[:3], out[3:5], out[5:7], out[7:10]
             dj = PixelJacobian(out[10:14].unflatten(0, (2, 2)), out[14:16], out[16]) if jacobian else None
@@ -347,7 +347,7 @@ class ProjectedSamples:
     uv: torch.Tensor
     normals: torch.Tensor
     valid: torch.Tensor
-    dj: PixelJacobian
+    dj: PixelJacobian | None
     jtn: torch.Tensor
 
 

@@ -122,22 +122,21 @@ void search_edges(const T* masks, const T* uv, const T* normals, int64_t S, int6
 }
 
 // The ambiguity weights of one view's N edgels e (N, 2) (NaN allowed) given Sg segments a-b
-// (Sg, 2 each) of the parts seg_part, valid or not; nearest (N,) is scratch. With keep (N,)
+// (Sg, 2 each) of the parts seg_part, valid or not; nearest (N,), box (4 Sg) and idx (L) are
+// scratch (the callers' own, allocated once a call, not per view). With keep (N,)
 // (or null: all), samples where it is 0 are left out (their weight, 1, goes unused): the
 // culling is exact for each sample, so a smaller chunk box changes no kept sample's answer.
 template <typename T>
 void ambiguity_view(const T* e, const T* disp, const int64_t* sample_part, const T* a, const T* b,
                     const int64_t* seg_part, const uint8_t* valid, int64_t N, int64_t Sg, const int64_t* chunks,
-                    int64_t C, int64_t L, T reach, const T* keep, T* nearest, T* weight) {
+                    int64_t C, int64_t L, T reach, const T* keep, T* nearest, T* box, int64_t* idx, T* weight) {
     const T inf = std::numeric_limits<T>::infinity();
     for (int64_t n = 0; n < N; ++n) nearest[n] = inf;
-    std::vector<T> box(4 * Sg);                                    // each segment's box grown by reach
-    for (int64_t s = 0; s < Sg; ++s) {
+    for (int64_t s = 0; s < Sg; ++s) {                             // each segment's box grown by reach
         const T ax = a[2 * s], ay = a[2 * s + 1], bx = b[2 * s], by = b[2 * s + 1];
         box[4 * s] = min_(ax, bx) - reach; box[4 * s + 1] = max_(ax, bx) + reach;
         box[4 * s + 2] = min_(ay, by) - reach; box[4 * s + 3] = max_(ay, by) + reach;
     }
-    std::vector<int64_t> idx(L);
     for (int64_t c = 0; c < C; ++c) {
         const int64_t* ch = chunks + c * L;
         T lox = inf, loy = inf, hix = -inf, hiy = -inf;            // the chunk's box, NaN edgels left out
@@ -154,7 +153,7 @@ void ambiguity_view(const T* e, const T* disp, const int64_t* sample_part, const
         const int64_t part = sample_part[ch[0]];
         for (int64_t s = 0; s < Sg; ++s) {
             if (!valid[s] || seg_part[s] == part) continue;
-            const T* g = box.data() + 4 * s;
+            const T* g = box + 4 * s;
             if (!(lox <= g[1] && hix >= g[0] && loy <= g[3] && hiy >= g[2])) continue;
             const T ax = a[2 * s], ay = a[2 * s + 1], bx = b[2 * s], by = b[2 * s + 1];
             const T abx = bx - ax, aby = by - ay;
@@ -185,10 +184,12 @@ template <typename T>
 void ambiguity_weights(const T* edgels, const T* disp, const int64_t* sample_part, const T* seg_a, const T* seg_b,
                        const int64_t* seg_part, const uint8_t* seg_valid, int64_t B, int64_t V, int64_t N, int64_t Sg,
                        const int64_t* chunks, int64_t C, int64_t L, T reach, T* best, T* weight) {
+    std::vector<T> box(4 * Sg);
+    std::vector<int64_t> idx(L);
     for (int64_t bv = 0; bv < B * V; ++bv)
         ambiguity_view(edgels + bv * N * 2, disp + bv * N, sample_part, seg_a + bv * Sg * 2, seg_b + bv * Sg * 2,
-                       seg_part, seg_valid + bv * Sg, N, Sg, chunks, C, L, reach, static_cast<const T*>(nullptr), best + bv * N,
-                       weight + bv * N);
+                       seg_part, seg_valid + bv * Sg, N, Sg, chunks, C, L, reach, static_cast<const T*>(nullptr),
+                       best + bv * N, box.data(), idx.data(), weight + bv * N);
 }
 
 // The edgels of one Gauss-Newton iteration (torchtrack/tracker.py: Tracker.edgels): each residual
@@ -208,7 +209,8 @@ void edgels(const T* points, const T* jtn, const T* uv, const T* normals, const 
             int64_t L, T reach, T* disp, T* weight, int64_t* used, int64_t b0, int64_t b1) {
     const int64_t BVN = B * V * N, K = B / S;
     const T sx = grid_scale<T>(W), sy = grid_scale<T>(H);
-    std::vector<T> e(2 * Ni), a(2 * Sg), bb(2 * Sg), nearest(Ni), amb(Ni);
+    std::vector<T> e(2 * Ni), a(2 * Sg), bb(2 * Sg), nearest(Ni), amb(Ni), box(4 * Sg);
+    std::vector<int64_t> idx(L);
     std::vector<uint8_t> seg_valid(Sg);
     for (int64_t b = b0; b < b1; ++b)
         for (int64_t v = 0; v < V; ++v) {
@@ -241,7 +243,7 @@ void edgels(const T* points, const T* jtn, const T* uv, const T* normals, const 
                     seg_valid[s] = valid[j0] && valid[j1];
                 }
                 ambiguity_view(e.data(), d, sample_part, a.data(), bb.data(), seg_part, seg_valid.data(), Ni, Sg, chunks,
-                               C, L, reach, w, nearest.data(), amb.data());   // only the kept samples
+                               C, L, reach, w, nearest.data(), box.data(), idx.data(), amb.data());   // the kept only
                 for (int64_t n = 0; n < Ni; ++n) w[n] *= amb[n];
             }
             int64_t count = 0;

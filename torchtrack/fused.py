@@ -107,11 +107,12 @@ def available(device: torch.device) -> bool:
 
 
 def usable(*tensors: torch.Tensor) -> bool:
-    """Whether the kernels take these floating tensors: on, built, CPU, one float dtype, no gradients."""
+    """Whether the kernels take these floating tensors: ``available`` on the CPU, one float
+    dtype, no gradients."""
     dtype = tensors[0].dtype
-    return (_enabled and dtype in (torch.float32, torch.float64)
+    return (dtype in (torch.float32, torch.float64)
             and all(t.device.type == "cpu" and t.dtype == dtype and not t.requires_grad for t in tensors)
-            and library() is not None)
+            and available(tensors[0].device))
 
 
 def _arr(t: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
@@ -246,12 +247,11 @@ def solve_stages(F: torch.Tensor, theta: torch.Tensor, lower: torch.Tensor, uppe
     start = [0]
     for c in columns:
         start.append(start[-1] + len(c))
-    start = torch.tensor(start, dtype=torch.int64)
     args = [_arr(F), _arr(theta), _arr(lower), _arr(upper)]
     delta = torch.empty(B, D, dtype=theta.dtype)
     getattr(library(), f"solve_stages_{_suffix(theta.dtype)}")(
-        *(a.data_ptr() for a in args), B, D, len(columns), cols.data_ptr(), start.data_ptr(), float(stiffness),
-        float(damping), float(ridge), delta.data_ptr())
+        *(a.data_ptr() for a in args), B, D, len(columns), cols.data_ptr(), (ctypes.c_int64 * len(start))(*start),
+        float(stiffness), float(damping), float(ridge), delta.data_ptr())
     return delta
 
 
