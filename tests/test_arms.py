@@ -2,17 +2,19 @@
 left folded onto its upper arm while the real one is out stays folded under the plain fit
 and is found by the search, through ``pipeline.track_frame`` as tracking runs it; an arm
 lost with its forearm is found by the whole arm's grid; an arm that is not folded is not
-searched."""
+searched. The end stage's refit from several starts (``refit_ends``) moves only that stage's
+DOFs, recovers an arm that is off, keeps a pose it cannot better, and batches sequences as
+each alone."""
 import math
 
 import pytest
 import torch
 
-from torchtrack.arms import FOLDED, folded_arm_candidate, tracks_arms
+from torchtrack.arms import FOLDED, folded_arm_candidate, refit_ends, tracks_arms
 from torchtrack.body.kinematics import forward_kinematics
 from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, PART_NAMES, BodyModel
 from torchtrack.pipeline import TrackState, track_frame
-from torchtrack.render import render_silhouettes
+from torchtrack.render import render_silhouettes, silhouette_error_at
 from torchtrack.tracker import Tracker, TrackerConfig
 
 ARM = ("r_shoulder_flex", "r_shoulder_abd", "r_shoulder_rot", "r_elbow_flex")
@@ -119,3 +121,59 @@ def test_track_frame_runs_the_search_as_configured(scene, search):
 def test_only_sets_that_track_every_searched_arm_dof_search(scene, dof, searched):
     cams, truth, _ = scene
     assert tracks_arms(Tracker(BodyModel(dtype=torch.float32), cams, TrackerConfig(dof=dof), truth[0, :3])) is searched
+
+
+def _arm_off(truth, by=0.3):
+    """The truth with the right shoulder flexed ``by`` more and the left elbow ``by`` less."""
+    start = truth.clone()
+    start[0, DOF_INDEX["r_shoulder_flex"]] += by
+    start[0, DOF_INDEX["l_elbow_flex"]] -= by
+    return start
+
+
+def test_refit_ends_moves_only_the_last_stage_and_never_raises_es(scene):
+    cams, truth, masks = scene
+    tracker = _tracker(scene, end_hypotheses=4)
+    start = _arm_off(truth)
+    start[0, DOF_INDEX["l_knee_flex"]] += 0.1                          # a leg off too: not the stage's to fix
+    es = silhouette_error_at(tracker.model, start, tracker.cams, tracker.parts, masks)
+    pose, new_es = refit_ends(tracker, start, es, masks[None], [torch.Generator().manual_seed(0)])
+    ends = set(tracker.dofs[tracker.stage_columns[-1]].tolist())
+    others = [i for i in range(29) if i not in ends]
+    assert torch.equal(pose[0, others], start[0, others])
+    assert max(_degrees(pose, truth, ("r_shoulder_flex", "l_elbow_flex"))) < 3.0
+    assert float(new_es.mean()) < 0.8 * float(es.mean())
+    assert torch.allclose(new_es, silhouette_error_at(tracker.model, pose, tracker.cams, tracker.parts, masks))
+    # a pose the refit cannot better is kept as it is, with its E_S
+    es_truth = silhouette_error_at(tracker.model, truth, tracker.cams, tracker.parts, masks)
+    kept, kept_es = refit_ends(tracker, truth, es_truth, masks[None], [torch.Generator().manual_seed(0)])
+    assert float(kept_es.mean()) <= float(es_truth.mean())
+    assert max(_degrees(kept, truth, ARM)) < 1.0
+
+
+def test_refit_ends_of_sequences_in_lockstep_equals_each_alone(cameras, scene):
+    """Two sequences batched (B = S x K, sequence-major) refit as each does alone, each with
+    its own generator."""
+    other = _scene(cameras, r_shoulder_flex=1.2, r_elbow_flex=0.3)
+    tracker = _tracker(scene, end_hypotheses=3)
+    starts = torch.cat([_arm_off(scene[1]), _arm_off(other[1], -0.25)])
+    masks = torch.stack([scene[2], other[2]])
+    es = silhouette_error_at(tracker.model, starts, tracker.cams, tracker.parts, masks)
+    together, together_es = refit_ends(tracker, starts, es, masks, [torch.Generator().manual_seed(s) for s in (1, 2)])
+    for s in range(2):
+        alone, alone_es = refit_ends(tracker, starts[s:s + 1], es[s:s + 1], masks[s][None],
+                                     [torch.Generator().manual_seed(s + 1)])
+        assert torch.allclose(together[s], alone[0], atol=1e-5)
+        assert torch.allclose(together_es[s], alone_es[0])
+
+
+def test_track_frame_refits_the_ends_only_when_configured(scene, monkeypatch):
+    import torchtrack.pipeline as pipeline
+    cams, truth, masks = scene
+    calls = []
+    monkeypatch.setattr(pipeline, "refit_ends", lambda *a: calls.append(a) or (a[1], a[2]))
+    for dof, k, refits in (("body", 1, 0), ("body", 3, 1), ("gait", 3, 0)):
+        tracker = Tracker(BodyModel(dtype=torch.float32), cams, TrackerConfig(dof=dof, end_hypotheses=k), truth[0, :3])
+        track_frame(tracker, cams, truth, masks, [TrackState(torch.Generator().manual_seed(0))])
+        assert len(calls) == refits
+        calls.clear()

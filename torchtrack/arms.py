@@ -17,6 +17,13 @@ init, starts at frames 0 / 2 / 4, without -> the forearm grid alone -> with the 
 after it: wrists 130 / 111 / 139 -> 108 / 97 / 112 -> 95 / 93 / 114 mm, elbows 45 / 48 / 62
 -> 59 / 47 / 65 -> 48 / 47 / 54 mm, E_S 22.7 / 22.6 / 23.2 -> 22.7 / 22.4 / 23.0 -> 22.0 /
 22.2 / 22.5 %; the whole arm's grid alone: wrists 125 / 103 / 151 mm.
+
+Optionally (``TrackerConfig.end_hypotheses`` K > 1, ``--end-hypotheses``) the last stage of a
+staged set -- ``body``'s head, arms and feet -- is refitted after each frame's fit from K
+starts, the tracked pose and K - 1 random perturbations of that stage's DOFs, each fitted with
+that stage alone at the coarsest level (``Tracker.last_stage``), the best full-size E_S kept
+where it is lower (``refit_ends``): a local multi-hypothesis search for the small parts,
+which costs what K full-size E_S renders do (measured in the README, Accuracy).
 """
 from __future__ import annotations
 
@@ -27,6 +34,7 @@ import torch
 
 from .body.model import DOF_INDEX, PART_INDEX
 from .init import CoarseScorer
+from .render import silhouette_error_at
 from .tracker import Tracker
 
 log = logging.getLogger(__name__)
@@ -83,3 +91,36 @@ def folded_arm_candidate(tracker: Tracker, pose: torch.Tensor, masks: torch.Tens
         return None
     log.debug("folded arm search: coarse E_S %.1f -> %.1f %%", 100 * start, 100 * current)
     return base[None]
+
+
+def refit_ends(tracker: Tracker, pose: torch.Tensor, es: torch.Tensor, masks: torch.Tensor,
+               generators: list[torch.Generator]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The last stage (``body``: head, arms and feet) refitted from ``config.end_hypotheses``
+    starts per sequence after the frame's fit: the tracked pose and random perturbations of
+    the stage's DOFs (``Tracker.perturbation``: 0.15 rad; each sequence's own generator), each
+    fitted with that stage alone at the coarsest level (the trunk and legs stay where the
+    frame's fit put them), all sequences in one batch; a sequence's best start by full-size
+    E_S replaces its pose where it lowers E_S. An arm whose edgels the ambiguity test took
+    (in front of the torso) or that swung beyond the search window stays where the fit left
+    it; a start 0.15 rad away sees other edges.
+
+    pose: (S, 29) the frame's fits;  es: (S, V) their E_S;  masks: (S, V, H, W) full size
+    ->  pose (S, 29), es (S, V), each either kept or a better refit"""
+    K = tracker.config.end_hypotheses
+    S = pose.shape[0]
+    columns = tracker.stage_columns[-1]
+    dofs = tracker.dofs[columns]
+    noise = torch.stack([torch.randn(K - 1, len(dofs), generator=g, dtype=pose.dtype) for g in generators])
+    starts = pose[:, None].repeat(1, K, 1)                                          # (S, K, 29)
+    starts[:, 1:, dofs] += noise.to(pose.device) * tracker.perturbation[columns]
+    starts = tracker.model.clamp_to_limits(starts.flatten(0, 1))
+    fitted, _ = tracker.last_stage.fit(starts, masks)
+    fitted_es = silhouette_error_at(tracker.model, fitted, tracker.cams, tracker.parts, masks).reshape(S, K, -1)
+    best = fitted_es.mean(-1).argmin(1)                                             # (S,)
+    rows = torch.arange(S, device=pose.device)
+    better = fitted_es[rows, best].mean(-1) < es.mean(-1)                           # (S,)
+    pose = torch.where(better[:, None], fitted.reshape(S, K, -1)[rows, best], pose)
+    es = torch.where(better[:, None], fitted_es[rows, best], es)
+    if bool(better.any()):
+        log.debug("end-stage refit kept for %d of %d sequences", int(better.sum()), S)
+    return pose, es

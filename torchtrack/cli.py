@@ -51,6 +51,10 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                    help="switch off re-searching a folded arm (elbow flexed 2.2 rad or more) by E_S after each "
                         "frame's fit: the forearm over shoulder rotation x elbow flexion, else the whole arm "
                         "(torchtrack.arms)")
+    p.add_argument("--end-hypotheses", type=int, default=1,
+                   help="with a staged DOF set (body): refit the head, arms and feet after each frame's fit from "
+                        "this many starts, the tracked pose and random perturbations of it (0.15 rad), at the "
+                        "coarsest level, keeping the best E_S (torchtrack.arms); 1 (default): no refit")
     p.add_argument("--no-body-fit", action="store_true",
                    help="with --init auto: keep the anthropometric body of the best height instead of fitting "
                         "its dimensions to the first frames' silhouettes")
@@ -61,15 +65,15 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
 
 def _tracker_config(args):
     from .tracker import TrackerConfig
-    for name in ("scales", "iterations", "hypotheses"):
+    for name in ("scales", "iterations", "hypotheses", "end_hypotheses"):
         if getattr(args, name) < 1:
-            raise InputError(f"--{name}: must be at least 1, got {getattr(args, name)}")
+            raise InputError(f"--{name.replace('_', '-')}: must be at least 1, got {getattr(args, name)}")
     if args.finest not in (1.0, 0.5, 0.25, 0.125):
         raise InputError(f"--finest: must be 1, 0.5, 0.25 or 0.125 (the pyramid halves), got {args.finest}")
     return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=args.finest,
                          ambiguity=not args.no_ambiguity, dof=args.dof, residual=args.residual,
                          hypotheses=args.hypotheses, shadows=False if args.keep_soles else None,
-                         arm_search=not args.no_arm_search)
+                         arm_search=not args.no_arm_search, end_hypotheses=args.end_hypotheses)
 
 
 def _check_device(name: str) -> str:

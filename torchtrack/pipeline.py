@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-from .arms import folded_arm_candidate, tracks_arms
+from .arms import folded_arm_candidate, refit_ends, tracks_arms
 from .body.kinematics import forward_kinematics
 from .body.model import BodyModel
 from .camera import Cameras
@@ -115,6 +115,8 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     fitted, _ = tracker.fit(hyps, masks)
     new = fitted[tracker.best(fitted, masks)] if len(hyps) > len(pose) else fitted
     es = silhouette_error_at(tracker.model, new, cams, tracker.parts, masks)
+    if tracker.config.end_hypotheses > 1 and tracker.dofset.stages and tracks_arms(tracker):
+        new, es = refit_ends(tracker, new, es, per_seq, [st.generator for st in states])
     lost = []
     search_arms = tracker.config.arm_search and tracks_arms(tracker)
     for s, st in enumerate(states):

@@ -7,6 +7,8 @@ one damped Gauss-Newton step on the active DOFs with joint-limit penalties.
 """
 from __future__ import annotations
 
+import copy
+import functools
 import math
 from dataclasses import dataclass, field, replace
 
@@ -51,7 +53,9 @@ class TrackerConfig:
     what kept the legs apart (dev_walk1, vr03+vr13, ground-truth init: 3.19 px kept, 6.15 px
     and 13 failed frames dropped), and the body fit (``init.fit_body``) drops them anyway;
     arm_search: re-search folded forearms after each frame's fit (``torchtrack.arms``; with
-    DOF sets that track them).
+    DOF sets that track them);  end_hypotheses: starts from which a staged set's last stage
+    (``body``: head, arms, feet) is refitted after each frame's fit, the tracked pose and
+    random perturbations of it (``arms.refit_ends``); 1: not refitted.
     """
     scales: int = 2
     iterations: int = 3
@@ -67,6 +71,7 @@ class TrackerConfig:
     seed: int = 0
     shadows: bool | None = None
     arm_search: bool = True
+    end_hypotheses: int = 1
 
     def resolved(self, views: int) -> "TrackerConfig":
         """This config with ``dof`` "auto" replaced by the default set for ``views`` views, and
@@ -229,14 +234,18 @@ class Tracker:
         # the rigid motions world -> camera, to move the DOF twists into each camera's frame
         bottom = torch.eye(4, dtype=model.dtype, device=model.device)[3:].expand(len(cams), 1, 4)
         self.extrinsics = torch.cat([torch.cat([self.cams.R, self.cams.T[..., None]], -1), bottom], 1)   # (V, 4, 4)
-        self.levels = []
-        for f in config.levels():
-            samples = config.template(model, self.parts, self.pixels_per_metre, f).to(model.device, model.dtype)
-            both, inner = ContourTemplate.joined(samples, self.edges)
-            plan = SamplePlan.of(model, both if self.config.ambiguity else samples)
-            rows = stage_rows(self.blocks, samples.part, len(cams) * (2 if self.config.residual == "point" else 1))
-            self.levels.append(_Level(f, self.cams.scaled(f), samples, both, inner, sample_chunks(samples.part), plan,
-                                      rows, shadowed(samples.part)))
+        self.levels = [self._level(f, self.parts) for f in self.config.levels()]
+
+    def _level(self, factor: float, parts: list[int]) -> _Level:
+        """The pyramid level ``factor`` with contour samples on ``parts`` (the ambiguity test's
+        predicted edges are always every tracked part's)."""
+        model, cfg = self.model, self.config
+        samples = cfg.template(model, parts, self.pixels_per_metre, factor).to(model.device, model.dtype)
+        both, inner = ContourTemplate.joined(samples, self.edges)
+        plan = SamplePlan.of(model, both if cfg.ambiguity else samples)
+        rows = stage_rows(self.blocks, samples.part, len(self.cams) * (2 if cfg.residual == "point" else 1))
+        return _Level(factor, self.cams.scaled(factor), samples, both, inner, sample_chunks(samples.part), plan,
+                      rows, shadowed(samples.part))
 
     def _stages_from_blocks(self) -> None:
         """Each stage's columns (a list of (D_s,)) and parts (P, St) bool, from ``blocks``."""
@@ -250,6 +259,19 @@ class Tracker:
         for level in self.levels:
             level.stage_rows = [level.stage_rows[i] for i in keep]
         self._stages_from_blocks()
+        self.__dict__.pop("last_stage", None)
+
+    @functools.cached_property
+    def last_stage(self) -> "Tracker":
+        """A tracker that solves only this one's last stage (``body``: the head, arms and feet
+        given the trunk and legs) at this one's coarsest level, from that stage's parts'
+        samples only (its solve reads no others' rows), sharing everything else. Built once."""
+        last = copy.copy(self)
+        last.blocks = self.blocks[-1:]
+        last._stages_from_blocks()
+        parts = [p for p in self.parts if bool(last.members[p, 0])]
+        last.levels = [last._level(self.levels[0].factor, parts)]
+        return last
 
     def fit(self, pose: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, FitInfo]:
         """Coarse-to-fine fit. pose: (B, 29) prediction;  masks: (V, H, W) full-size silhouettes,
