@@ -14,11 +14,11 @@ import torch
 from torchtrack import fused
 from torchtrack.body.kinematics import forward_kinematics
 from torchtrack.body.model import DOF_INDEX, BodyModel, default_shape
-from torchtrack.contour import ContourTemplate, SamplePlan
+from torchtrack.contour import ContourTemplate, SamplePlan, outline_points
 from torchtrack.edges import ambiguity_weights, sample_chunks, search_edges
 from torchtrack.solver import damped_step
 from torchtrack.stages import solve_stages
-from torchtrack.render import render_silhouettes
+from torchtrack.render import render_silhouettes, silhouette_error_at
 from torchtrack.tracker import Tracker, TrackerConfig, cropped_pyramid
 
 
@@ -157,6 +157,30 @@ def test_projected_samples_equal_the_reference(make_cameras, dtype):
         assert torch.allclose(a[..., ok], b[..., ok], rtol=rtol, atol=atol), name
     lean = plan.projected(kin, cams, jacobian=False)                           # what the line residual asks
     assert lean.dj is None and all(torch.equal(getattr(lean, k), getattr(out, k)) for k in ("points", "uv", "jtn"))
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_outline_points_equal_the_reference(make_cameras, dtype):
+    """The outlines drawn for E_S: every part (the head's view-dependent contour among them) of a
+    non-default body, a subset of parts in another order, lens distortion, a skewed K, one camera
+    inside the subject (points behind it clamped as the reference does); and E_S from them."""
+    cams = make_cameras(azimuths_deg=(-90.0, 0.0, 150.0), distance=4.0, focal=900.0,
+                        dist=(-0.2, 0.05, 1e-3, -2e-3, 0.01), dtype=dtype)
+    cams.K[:, 0, 1] = 3.0
+    cams.T[2, 2] = 0.2
+    shape = default_shape(1.62)
+    shape["lower_arm_a"] *= 1.3
+    model = BodyModel(shape, dtype=dtype)
+    kin = forward_kinematics(model, _poses(model, 5, 4))
+    atol = 1e-9 if dtype == torch.float64 else 2e-3
+    for parts in (list(range(len(model.part_params))), [13, 1, 0, 6]):
+        out, ref = _both(outline_points, model, kin, cams, parts)
+        assert out.shape == ref.shape == (5, 3, len(parts), 48, 2)
+        assert torch.allclose(out, ref, rtol=atol, atol=atol)
+    assert float(ref[:, 2].abs().max()) > 1e4 > float(ref[:, :2].abs().max())   # clamped behind camera 3
+    if dtype == torch.float64:
+        masks = render_silhouettes(model, _poses(model, 1, 9), cams, parts)[0]
+        assert torch.equal(*_both(silhouette_error_at, model, _poses(model, 4, 4), cams, parts, masks))
 
 
 def _rendered(make_cameras, dtype, dof, B):

@@ -25,6 +25,7 @@ slow), and the projection's Jacobian stays factored (``camera.PixelJacobian``).
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass, field
 
 import torch
@@ -375,6 +376,41 @@ def occluding_contours(model: BodyModel, kin: Kinematics, cams: Cameras, tpl: Co
     return Contours(world, uv.movedim(0, -1), nrm.movedim(0, -1), dj.matrix(cams.R[:, None]), cs.valid)
 
 
+@dataclass(frozen=True)
+class _OutlineTemplate:
+    """The pose-independent part of ``outline_points`` for one model, parts and n: idx (P,)
+    the parts; local (P, 2n, 3) the frusta's end ellipses in their shape frames; axes (P, 3)
+    the ellipsoids' semi-axes (a, b, c), 0 for a frustum; cos, sin (2n,) of the ellipsoids'
+    contour angles."""
+    idx: torch.Tensor
+    local: torch.Tensor
+    axes: torch.Tensor
+    cos: torch.Tensor
+    sin: torch.Tensor
+
+
+#: per model (a model's shape never changes after it is built), its outline templates
+_OUTLINES: "weakref.WeakKeyDictionary[BodyModel, dict]" = weakref.WeakKeyDictionary()
+
+
+def _outline_template(model: BodyModel, parts: list[int], n: int) -> _OutlineTemplate:
+    """``_OutlineTemplate`` of ``parts``, built once per model (rendering a pose took ~20
+    PyTorch operations for these)."""
+    per_model = _OUTLINES.setdefault(model, {})
+    key = (tuple(parts), n)
+    if key not in per_model:
+        dev, dt = model.part_params.device, model.part_params.dtype
+        idx = torch.tensor(parts, device=dev, dtype=torch.long)
+        phi = torch.arange(n, device=dev, dtype=dt) * (2 * math.pi / n)
+        ends = torch.tensor([[0.0], [1.0]], device=dev, dtype=dt)
+        h, a, b, m = (x[:, None, None] for x in model.part_params[idx].unbind(-1))   # (P, 1, 1)
+        local = frustum_surface(h, a, b, m, ends, phi).reshape(len(parts), 2 * n, 3)   # both end ellipses
+        angle = torch.arange(2 * n, device=dev, dtype=dt) * (math.pi / n)
+        axes = torch.where(model.is_ellipsoid[idx][:, None], model.part_params[idx][:, [1, 2, 0]], 0)
+        per_model[key] = _OutlineTemplate(idx, local, axes, torch.cos(angle), torch.sin(angle))
+    return per_model[key]
+
+
 def outline_points(model: BodyModel, kin: Kinematics, cams: Cameras, parts: list[int], n: int = 24) -> torch.Tensor:
     """Points whose convex hull is each part's projected outline (for rendering).
 
@@ -383,11 +419,11 @@ def outline_points(model: BodyModel, kin: Kinematics, cams: Cameras, parts: list
     """
     dev, dt = kin.frames.device, kin.frames.dtype
     B, V, P = kin.frames.shape[0], len(cams), len(parts)
-    idx = torch.tensor(parts, device=dev, dtype=torch.long)
-    phi = torch.arange(n, device=dev, dtype=dt) * (2 * math.pi / n)
-    ends = torch.tensor([[0.0], [1.0]], device=dev, dtype=dt)
-    h, a, b, m = (x[:, None, None] for x in model.part_params[idx].unbind(-1))   # (P, 1, 1)
-    local = frustum_surface(h, a, b, m, ends, phi).reshape(P, 2 * n, 3)     # both end ellipses
+    template = _outline_template(model, parts, n)
+    idx, local = template.idx, template.local
+    if fused.usable(kin.frames, cams.K, local):
+        # one loop on the CPU (torchtrack.fused); what follows is the reference
+        return fused.outline_points(kin.frames, cams, idx, local, template.axes, template.cos, template.sin)
     F = kin.frames[:, idx]                                                 # (B, P, 4, 4)
     world = (F[:, :, None, :3, :3] @ local[None, :, :, :, None])[..., 0] + F[:, :, None, :3, 3]  # (B, P, 2n, 3)
     world = world[:, None].expand(B, V, P, 2 * n, 3)

@@ -252,6 +252,83 @@ void edgels(const T* points, const T* jtn, const T* uv, const T* normals, const 
         }
 }
 
+// [R | T] @ F for a shape frame F (4, 4) and a camera's Rv (3, 3), Tv (3): G (3 x 4) row-major, then
+// the camera centre in the shape frame (3) -> G (15).
+template <typename T>
+inline void camera_from_shape(const T* F, const T* Rv, const T* Tv, T* G) {
+    for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 4; ++c)
+            G[r * 4 + c] = Rv[r * 3] * F[c] + Rv[r * 3 + 1] * F[4 + c] + Rv[r * 3 + 2] * F[8 + c] + Tv[r] * F[12 + c];
+    for (int j = 0; j < 3; ++j) G[12 + j] = -(G[j] * G[3] + G[4 + j] * G[7] + G[8 + j] * G[11]);
+}
+
+// An ellipsoid's contour point and tangent in its shape frame (torchtrack/contour.py:
+// _ellipsoid_local): semi-axes a (3), cos and sin of the angle along the contour, the camera
+// centre (C0, C1, C2) in the shape frame -> L[0..5]; whether the camera is outside the ellipsoid.
+template <typename T>
+inline bool ellipsoid_local(const T* a, T co, T si, T C0, T C1, T C2, T* L) {
+    const T y[3] = {C0 / a[0], C1 / a[1], C2 / a[2]};
+    const T r2 = max_(y[0] * y[0] + y[1] * y[1] + y[2] * y[2], T(1e-12));
+    const T inv = 1 / r2, radius = std::sqrt(max_(1 - inv, T(0))), s = std::sqrt(inv);
+    const T d[3] = {y[0] * s, y[1] * s, y[2] * s};
+    const T zf = T(0.9) - std::fabs(d[2]) > 0 ? T(1) : T(0), xf = 1 - zf;   // helper axis z, else x
+    T e1[3] = {zf * d[1], xf * d[2] - zf * d[0], -xf * d[1]};
+    const T l1 = std::sqrt(e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2]);
+    for (T& c : e1) c /= l1;
+    const T e2[3] = {d[1] * e1[2] - d[2] * e1[1], d[2] * e1[0] - d[0] * e1[2], d[0] * e1[1] - d[1] * e1[0]};
+    for (int c = 0; c < 3; ++c) {
+        L[c] = a[c] * (y[c] * inv + radius * (e1[c] * co + e2[c] * si));
+        L[3 + c] = a[c] * radius * (e2[c] * co - e1[c] * si);
+    }
+    return r2 > T(1 + 1e-9);
+}
+
+// OpenCV's distortion of normalized (x, y) by dist (5) = k1, k2, p1, p2, k3 -> (xd, yd).
+template <typename T>
+inline void distorted(T x, T y, const T* dv, T& xd, T& yd) {
+    const T k1 = dv[0], k2 = dv[1], p1 = dv[2], p2 = dv[3], k3 = dv[4];
+    const T xx = x * x, yy = y * y, xy = x * y, r2 = xx + yy;
+    const T radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3));
+    xd = x * radial + 2 * p1 * xy + p2 * (r2 + 2 * xx);
+    yd = y * radial + 2 * p2 * xy + p1 * (r2 + 2 * yy);
+}
+
+// Outline points of parts for rendering (torchtrack/contour.py: outline_points): a frustum's both
+// end ellipses, given as shape-frame points, an ellipsoid's contour (n_pts angles, cos and sin) by
+// the polar-plane construction; projected with distortion, points behind a camera clamped to 1 mm
+// in front of it. frames (B, Pall, 4, 4); R (V, 3, 3), Tr (V, 3), K (V, 3, 3), dist (V, 5); parts
+// (P,) indices into frames; local (P, M, 3) (frusta's rows); ell_axes (P, 3) semi-axes, 0 for a
+// frustum; ecos, esin (M,). Out uv (B, V, P, M, 2).
+template <typename T>
+void outline_points(const T* frames, const T* R, const T* Tr, const T* K, const T* dist, const int64_t* parts,
+                    const T* local, const T* ell_axes, const T* ecos, const T* esin, int64_t B, int64_t Pall,
+                    int64_t P, int64_t V, int64_t M, T* uv) {
+    T G[15], L[6];
+    for (int64_t b = 0; b < B; ++b)
+        for (int64_t v = 0; v < V; ++v) {
+            const T *Kv = K + v * 9, *dv = dist + v * 5;
+            for (int64_t p = 0; p < P; ++p) {
+                camera_from_shape(frames + (b * Pall + parts[p]) * 16, R + v * 9, Tr + v * 3, G);
+                const T* a = ell_axes + p * 3;
+                T* o = uv + (((b * V + v) * P + p) * M) * 2;
+                for (int64_t m = 0; m < M; ++m) {
+                    const T* q = local + (p * M + m) * 3;
+                    if (a[0] != 0) {
+                        ellipsoid_local(a, ecos[m], esin[m], G[12], G[13], G[14], L);
+                        q = L;
+                    }
+                    T pt[3];
+                    for (int r = 0; r < 3; ++r) pt[r] = (G[r * 4] * q[0] + G[r * 4 + 1] * q[1] + G[r * 4 + 2] * q[2]) + G[r * 4 + 3];
+                    const T iz = 1 / max_(pt[2], T(1e-3));
+                    T xd, yd;
+                    distorted(pt[0] * iz, pt[1] * iz, dv, xd, yd);
+                    o[2 * m] = Kv[0] * xd + Kv[1] * yd + Kv[2];
+                    o[2 * m + 1] = Kv[3] * xd + Kv[4] * yd + Kv[5];
+                }
+            }
+        }
+}
+
 // Occluding contours, projection, image normals and J^T n of every sample of a SamplePlan
 // (torchtrack/contour.py: SamplePlan.camera_frame, _frustum, _ellipsoid_local, then
 // Cameras.project_camera_frame, image_normals and PixelJacobian.apply_transposed).
@@ -271,15 +348,7 @@ void project_samples(const T* frames, const T* R, const T* Tr, const T* K, const
     for (int64_t b = b0; b < b1; ++b)
         for (int64_t v = 0; v < V; ++v) {
             const T *Rv = R + v * 9, *Tv = Tr + v * 3, *Kv = K + v * 9, *dv = dist + v * 5;
-            for (int64_t p = 0; p < P; ++p) {                      // shape frame -> camera: [R | T] @ frame
-                const T* F = frames + (b * P + p) * 16;
-                T* G = Gp.data() + p * 15;
-                for (int r = 0; r < 3; ++r)
-                    for (int c = 0; c < 4; ++c)
-                        G[r * 4 + c] = Rv[r * 3] * F[c] + Rv[r * 3 + 1] * F[4 + c] + Rv[r * 3 + 2] * F[8 + c] + Tv[r] * F[12 + c];
-                for (int j = 0; j < 3; ++j)                        // the camera centre in the shape frame
-                    G[12 + j] = -(G[j] * G[3] + G[4 + j] * G[7] + G[8 + j] * G[11]);
-            }
+            for (int64_t p = 0; p < P; ++p) camera_from_shape(frames + (b * P + p) * 16, Rv, Tv, Gp.data() + p * 15);
             const T k1 = dv[0], k2 = dv[1], p1 = dv[2], p2 = dv[3], k3 = dv[4];
             // a contour generator's angle is its part's and side's, a rim's arc its part's and end's:
             // computed once per run of samples
@@ -337,21 +406,7 @@ void project_samples(const T* frames, const T* R, const T* Tr, const T* K, const
                 } else {                                           // ellipsoid: the polar-plane construction
                     const int64_t e = n - nf;
                     const T a[3] = {axes[e], axes[E + e], axes[2 * E + e]};
-                    const T co = ecos[e], si = esin[e];
-                    const T y[3] = {C0 / a[0], C1 / a[1], C2 / a[2]};
-                    const T r2 = max_(y[0] * y[0] + y[1] * y[1] + y[2] * y[2], T(1e-12));
-                    ok = r2 > T(1 + 1e-9);
-                    const T inv = 1 / r2, radius = std::sqrt(max_(1 - inv, T(0))), s = std::sqrt(inv);
-                    const T d[3] = {y[0] * s, y[1] * s, y[2] * s};
-                    const T zf = T(0.9) - std::fabs(d[2]) > 0 ? T(1) : T(0), xf = 1 - zf;   // helper axis z, else x
-                    T e1[3] = {zf * d[1], xf * d[2] - zf * d[0], -xf * d[1]};
-                    const T l1 = std::sqrt(e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2]);
-                    for (T& c : e1) c /= l1;
-                    const T e2[3] = {d[1] * e1[2] - d[2] * e1[1], d[2] * e1[0] - d[0] * e1[2], d[0] * e1[1] - d[1] * e1[0]};
-                    for (int c = 0; c < 3; ++c) {
-                        L[c] = a[c] * (y[c] * inv + radius * (e1[c] * co + e2[c] * si));
-                        L[3 + c] = a[c] * radius * (e2[c] * co - e1[c] * si);
-                    }
+                    ok = ellipsoid_local(a, ecos[e], esin[e], C0, C1, C2, L);
                     L[6] = 0;
                 }
                 T pt[3], tg[3], rd[3];                             // camera frame
@@ -367,8 +422,8 @@ void project_samples(const T* frames, const T* R, const T* Tr, const T* K, const
                 const T iz = 1 / max_(pt[2], T(1e-3)), x = pt[0] * iz, y = pt[1] * iz;
                 const T xx = x * x, yy = y * y, xy = x * y, r2 = xx + yy;
                 const T radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3));
-                const T xd = x * radial + 2 * p1 * xy + p2 * (r2 + 2 * xx);
-                const T yd = y * radial + 2 * p2 * xy + p1 * (r2 + 2 * yy);
+                T xd, yd;
+                distorted(x, y, dv, xd, yd);
                 const T dr = k1 + r2 * (2 * k2 + r2 * (3 * k3));
                 const T jxx = radial + 2 * xx * dr + 2 * p1 * y + 6 * p2 * x;
                 const T jxy = 2 * xy * dr + 2 * p1 * x + 2 * p2 * y;
@@ -707,6 +762,11 @@ void crop_pyramid(const uint8_t* masks, int64_t M, int64_t H, int64_t W, const i
         over_hypotheses(B, threads, [&](int64_t b0, int64_t b1) {                                                 \
             project_samples(fm, R, Tr, K, d, part, fr, g, ax, c, s, B, P, V, N, nf, ch, o, ok, b0, b1);           \
         });                                                                                                        \
+    }                                                                                                              \
+    void outline_points_##X(const T* fm, const T* R, const T* Tr, const T* K, const T* d, const int64_t* parts,    \
+                            const T* loc, const T* ax, const T* c, const T* s, int64_t B, int64_t Pall, int64_t P,\
+                            int64_t V, int64_t M, T* uv) {                                                        \
+        outline_points(fm, R, Tr, K, d, parts, loc, ax, c, s, B, Pall, P, V, M, uv);                              \
     }                                                                                                              \
     void forward_kinematics_##X(const T* pose, const T* terms, const int64_t* order, const int64_t* parent,       \
                                 const T* xi, const int64_t* part_dof, const T* rf, const int64_t* jp, const T* rj, \

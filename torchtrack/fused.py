@@ -2,11 +2,12 @@
 samples with their projection, image normals and J^T n, the edgels (edge search, the feet's
 shadows, ambiguity weights), the line residual's normal equations per stage and the damped,
 limit-penalized solve -- with them a step is a handful of calls instead of ~650 PyTorch
-operations.
+operations; and the outlines' points drawn for E_S (``contour.outline_points``).
 
 Each PyTorch reference (``body.kinematics.forward_kinematics``, ``contour.SamplePlan.projected``,
-``tracker.Tracker.edgels`` and ``normal_systems``, ``solver.damped_step``; ``edges.search_edges``
-and ``ambiguity_weights`` alone) is a few dozen operations. With one hypothesis their cost was
+``tracker.Tracker.edgels`` and ``normal_systems``, ``solver.damped_step``,
+``contour.outline_points``; ``edges.search_edges`` and ``ambiguity_weights`` alone) is a few
+dozen operations. With one hypothesis their cost was
 the operations' overhead (~5-7 us a call), with many the full-size intermediates (and a
 sample's search stops at the first edge here; the reference samples the whole window).
 ``fused.cpp`` computes the same in one loop each: plain C++ on contiguous arrays, no torch
@@ -80,6 +81,7 @@ def library() -> ctypes.CDLL | None:
         getattr(lib, f"search_edges_{dtype}").argtypes = [_P, _P, _P] + [_I] * 7 + [_P, _P]
         getattr(lib, f"ambiguity_weights_{dtype}").argtypes = ([_P] * 7 + [_I] * 4 + [_P, _I, _I, _D, _P, _P])
         getattr(lib, f"project_samples_{dtype}").argtypes = [_P] * 11 + [_I] * 6 + [_P, _P, _I]
+        getattr(lib, f"outline_points_{dtype}").argtypes = [_P] * 10 + [_I] * 5 + [_P]
         getattr(lib, f"forward_kinematics_{dtype}").argtypes = [_P] * 9 + [_I] * 4 + [_P] * 4
         getattr(lib, f"normal_systems_{dtype}").argtypes = ([_P, _P, _I, _I, _I, _P, _P, _P, _I, _P, _P, _P, _I, _P,
                                                              _P, _I, _P, _I, _I, _I, _P, _I])
@@ -187,6 +189,22 @@ def project_samples(plan, frames: torch.Tensor, cams, jacobian: bool) -> tuple[t
     getattr(library(), f"project_samples_{_suffix(dt)}")(*(a.data_ptr() for a in args), B, P, V, N, nf, C,
                                                          out.data_ptr(), valid.data_ptr(), _threads(B, B * V * N))
     return out, valid
+
+
+def outline_points(frames: torch.Tensor, cams, parts: torch.Tensor, local: torch.Tensor, ell_axes: torch.Tensor,
+                   cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """``torchtrack.contour.outline_points``'s pixels: frames (B, P_all, 4, 4) shape frames; parts
+    (P,) the parts drawn; local (P, M, 3) the frusta's end-ellipse points in their shape frames;
+    ell_axes (P, 3) an ellipsoid's semi-axes (0 for a frustum); cos, sin (M,) of its contour's
+    angles -> (B, V, P, M, 2)."""
+    B, Pall = frames.shape[:2]
+    (P, M), V, dt = local.shape[:2], len(cams), frames.dtype
+    args = [_arr(x, dt) for x in (frames, cams.R, cams.T, cams.K, cams.dist)] + [_arr(parts, torch.int64)]
+    args += [_arr(x, dt) for x in (local, ell_axes, cos, sin)]
+    uv = torch.empty(B, V, P, M, 2, dtype=dt)
+    getattr(library(), f"outline_points_{_suffix(dt)}")(*(a.data_ptr() for a in args), B, Pall, P, V, M,
+                                                        uv.data_ptr())
+    return uv
 
 
 def forward_kinematics(model, pose: torch.Tensor) -> tuple[torch.Tensor, ...]:
