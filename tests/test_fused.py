@@ -8,6 +8,7 @@ import logging
 import math
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 
@@ -18,7 +19,7 @@ from torchtrack.contour import ContourTemplate, SamplePlan, outline_points
 from torchtrack.edges import ambiguity_weights, sample_chunks, search_edges
 from torchtrack.solver import damped_step
 from torchtrack.stages import solve_stages
-from torchtrack.render import render_silhouettes, silhouette_error_at
+from torchtrack.render import _outline_pixels, render_silhouettes, silhouette_error_at
 from torchtrack.tracker import Tracker, TrackerConfig, cropped_pyramid
 
 
@@ -178,9 +179,8 @@ def test_outline_points_equal_the_reference(make_cameras, dtype):
         assert out.shape == ref.shape == (5, 3, len(parts), 48, 2)
         assert torch.allclose(out, ref, rtol=atol, atol=atol)
     assert float(ref[:, 2].abs().max()) > 1e4 > float(ref[:, :2].abs().max())   # clamped behind camera 3
-    if dtype == torch.float64:
-        masks = render_silhouettes(model, _poses(model, 1, 9), cams, parts)[0]
-        assert torch.equal(*_both(silhouette_error_at, model, _poses(model, 4, 4), cams, parts, masks))
+    if dtype == torch.float64:                                                 # the fixed-point vertices drawn
+        assert np.array_equal(*_both(_outline_pixels, model, _poses(model, 4, 4), cams, parts))
 
 
 def _rendered(make_cameras, dtype, dof, B):
@@ -391,3 +391,65 @@ def test_only_cpu_tensors_without_gradients_take_the_kernels():
     assert not fused.usable(torch.zeros(2, dtype=torch.float16))
     with fused.reference():
         assert not fused.usable(torch.zeros(2))
+
+
+def _centres_in_hulls(pts: np.ndarray, H: int, W: int, origin=(0, 0)) -> np.ndarray:
+    """Brute force: the pixels of an (H, W) canvas at ``origin`` whose centres lie in or on the
+    convex hull of any part's points (pts (P, M, 2), 1/16 px), by the hull's edge half-planes."""
+    import cv2
+    ys, xs = np.mgrid[0:H, 0:W]
+    X, Y = (xs + origin[0]) * 16, (ys + origin[1]) * 16
+    out = np.zeros((H, W), bool)
+    for q in pts.astype(np.int64):
+        u = np.unique(q, axis=0)
+        h = cv2.convexHull(u.astype(np.int32))[:, 0].astype(np.int64) if len(u) >= 3 else u
+        a_s, b_s = h, np.roll(h, -1, axis=0)
+        side = [(b[0] - a[0]) * (Y - a[1]) - (b[1] - a[1]) * (X - a[0]) for a, b in zip(a_s, b_s)]
+        if len(h) >= 3 and any(s.any() for s in side):
+            out |= np.all([s >= 0 for s in side], 0) | np.all([s <= 0 for s in side], 0)
+        else:                                                      # a point or a segment: centres on it
+            a, b = h[0], h[-1]
+            out |= ((b[0] - a[0]) * (Y - a[1]) == (b[1] - a[1]) * (X - a[0])) & (X >= min(a[0], b[0])) & \
+                (X <= max(a[0], b[0])) & (Y >= min(a[1], b[1])) & (Y <= max(a[1], b[1]))
+    return out
+
+
+def test_outline_fill_is_the_pixel_centre_rule_exactly():
+    """Random hulls (up to 4 parts of 1-12 points), vertices on pixel centres and edges along rows
+    among them, degenerate ones (a point, a segment), parts past the canvas' edges, a canvas away
+    from the image origin: the kernel's pixels are those whose centres lie in or on a hull."""
+    rng = np.random.default_rng(0)
+    H, W = 40, 50
+    for t in range(200):
+        P, M = int(rng.integers(1, 5)), int(rng.integers(1, 13))
+        origin = (7, -3) if t % 4 == 1 else (0, 0)
+        pts = (rng.normal(size=(P, M, 2)) * rng.uniform(1, 25) + [25 + origin[0], 20 + origin[1]]) * 16
+        if t % 3 == 0:
+            pts = np.round(pts / 16) * 16                           # vertices on pixel centres
+        if t % 5 == 0:
+            pts[..., 1] = np.round(pts[..., 1] / 16) * 16           # edges along rows
+        pts = np.round(pts).astype(np.int32)
+        out = np.zeros((1, H, W), np.uint8)
+        fused.fill_outlines(pts[None], out, origin)
+        assert np.array_equal(out[0].astype(bool), _centres_in_hulls(pts, H, W, origin)), t
+
+
+def test_xor_counts_equal_the_rendered_masks_xor_in_lockstep(make_cameras):
+    """E_S's counts (S = 2 sequences x K = 2 hypotheses) are |rendered mask XOR observed|, and
+    the cv2 four-fill fallback differs from the exact rule only along boundaries."""
+    cams = make_cameras(azimuths_deg=(-90.0, -30.0), distance=4.0, focal=800.0, dtype=torch.float64)
+    model = BodyModel(dtype=torch.float64)
+    parts = list(range(len(model.part_params)))
+    observed = render_silhouettes(model, _poses(model, 2, 11, 0.2), cams, parts)        # (S, V, H, W)
+    pose = _poses(model, 4, 12, 0.2)
+    masks = render_silhouettes(model, pose, cams, parts)                               # (B, V, H, W)
+    es = silhouette_error_at(model, pose, cams, parts, observed)
+    xor = (masks ^ observed.repeat_interleave(2, 0)).flatten(2).sum(-1).double()
+    assert torch.equal(es, xor / observed.flatten(2).sum(-1).repeat_interleave(2, 0).double())
+    with fused.reference():
+        approx = render_silhouettes(model, pose, cams, parts)
+        es_approx = silhouette_error_at(model, pose, cams, parts, observed)
+    edge = masks.double()
+    perimeter = (edge[..., 1:, :] != edge[..., :-1, :]).sum() + (edge[..., :, 1:] != edge[..., :, :-1]).sum()
+    assert 0 < int((approx ^ masks).sum()) < 0.15 * int(perimeter)                     # within 0.15 px on average
+    assert float((es - es_approx).abs().max()) < 0.01

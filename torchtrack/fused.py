@@ -38,6 +38,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import torch
 
 log = logging.getLogger(__name__)
@@ -77,6 +78,8 @@ def library() -> ctypes.CDLL | None:
         log.info("fused kernels not built (%s): the PyTorch reference runs", " ".join(detail) or e)
         return None
     lib.crop_pyramid_f32.argtypes = [_P] + [_I] * 3 + [_P] + [_I] * 3 + [_P]
+    lib.fill_outlines_u8.argtypes = [_P] + [_I] * 3 + [_P] + [_I] * 4
+    lib.xor_counts_u8.argtypes = [_P] + [_I] * 4 + [_P] + [_I] * 3 + [_P, _P]
     for dtype in ("f32", "f64"):
         getattr(lib, f"search_edges_{dtype}").argtypes = [_P, _P, _P] + [_I] * 7 + [_P, _P]
         getattr(lib, f"ambiguity_weights_{dtype}").argtypes = ([_P] * 7 + [_I] * 4 + [_P, _I, _I, _D, _P, _P])
@@ -320,3 +323,28 @@ def crop_pyramid(masks: torch.Tensor, origin: torch.Tensor, size: tuple[int, int
     library().crop_pyramid_f32(_arr(masks).data_ptr(), M, H, W, _arr(origin, torch.int64).data_ptr(), h, w, levels,
                                out.data_ptr())
     return list(out.split([a * b * c for a, b, c in shapes]))
+
+
+def fill_outlines(pts: np.ndarray, canvases: np.ndarray, origin: tuple[int, int] = (0, 0)) -> None:
+    """Fill ``canvases`` (N, h, w) uint8 (image pixel ``origin`` (x, y) at [0, 0]; set to 1, never
+    cleared) with the union of their parts' silhouettes: pts (N, P, M, 2) int32 outline points
+    in 1/16 px (``render._outline_pixels``), a pixel in where its centre is in a part's hull."""
+    N, P, M, _ = pts.shape
+    pts = np.ascontiguousarray(pts, np.int32)
+    if not (canvases.flags.c_contiguous and canvases.dtype == np.uint8):
+        raise ValueError("fill_outlines: canvases must be C-contiguous uint8")
+    library().fill_outlines_u8(pts.ctypes.data, N, P, M, canvases.ctypes.data, canvases.shape[-2], canvases.shape[-1],
+                               int(origin[0]), int(origin[1]))
+
+
+def xor_counts(pts: np.ndarray, observed: np.ndarray, area: np.ndarray) -> np.ndarray:
+    """``render._xor_counts`` with ``fill_outlines``' rule: pts (B, V, P, M, 2) int32; observed
+    (S, V, H, W) uint8 {0, 1} (B = S * K sequence-major); area (S, V) -> (B, V) int64."""
+    B, V, P, M, _ = pts.shape
+    S, _, H, W = observed.shape
+    pts, observed = np.ascontiguousarray(pts, np.int32), np.ascontiguousarray(observed, np.uint8)
+    area = np.ascontiguousarray(area, np.int64)
+    out = np.empty((B, V), np.int64)
+    library().xor_counts_u8(pts.ctypes.data, B, V, P, M, observed.ctypes.data, S, H, W, area.ctypes.data,
+                            out.ctypes.data)
+    return out

@@ -1,14 +1,18 @@
 """Model silhouettes and the silhouette error E_S (paper eq. 12), batched over poses.
 
 Each part's projected outline is convex (the convex hull of its projected end ellipses for a
-frustum, the projected contour for the ellipsoid), so it is filled with ``cv2.fillConvexPoly``
-at 1/16 pixel vertex precision; a pixel is foreground when its centre is inside. OpenCV fills
-the rounded span ``[round(x_left), round(x_right)]`` of the rows ``round(y_min) ..
-round(y_max)``, which also takes the pixels whose centres lie up to half a pixel outside (a
-silhouette 0.45 px too wide on every side, measured against exact rasterizations in
-tests/test_render_reference.py); the intersection of four fills with the outline moved half a
-pixel left, right, up and down cancels that (0.07 px mean boundary error). Lens distortion bends
-the outlines by far less than a pixel over one part.
+frustum, the projected contour for the ellipsoid), with its vertices at 1/16 pixel precision;
+a pixel is foreground when its centre (integer coordinates, OpenCV's convention) lies inside
+or on the hull of any part. On the CPU with the fused kernels (``torchtrack.fused``:
+``fill_outlines``, ``xor_counts``) that rule is decided exactly, in integer arithmetic, with
+one call for all poses and views. Without them (no compiler, ``TORCHTRACK_FUSED=0``) the hulls
+are filled with ``cv2.fillConvexPoly``, which fills the rounded span ``[round(x_left),
+round(x_right)]`` of the rows ``round(y_min) .. round(y_max)`` and so also takes pixels whose
+centres lie up to half a pixel outside (0.45 px too wide on every side against exact
+rasterizations, tests/test_render_reference.py); the intersection of four fills with the
+outline moved half a pixel left, right, up and down cancels most of that (0.07 px mean boundary
+error; E_S within 0.15 points of the exact rule on the development tracks). Lens distortion
+bends the outlines by far less than a pixel over one part.
 """
 from __future__ import annotations
 
@@ -16,6 +20,7 @@ import cv2
 import numpy as np
 import torch
 
+from . import fused
 from .body.kinematics import forward_kinematics
 from .body.model import BodyModel
 from .camera import Cameras
@@ -42,6 +47,21 @@ def _fill_layers(layers: np.ndarray, hulls: list, origin: tuple[int, int] = (0, 
             cv2.fillConvexPoly(layer, moved, 1, lineType=cv2.LINE_8, shift=_SHIFT)
 
 
+def _exact() -> bool:
+    """Whether the fused kernels draw (the exact rule), else cv2's four fills (module docstring)."""
+    return fused.available(torch.device("cpu"))
+
+
+def _draw(layers: np.ndarray, pts: np.ndarray, origin: tuple[int, int]) -> None:
+    """Draw the parts ``pts`` (P, M, 2) fixed point into ``layers``: one (1, h, w), the exact rule
+    (``fused.fill_outlines``), or cv2's four half-pixel-moved layers (4, h, w) to be AND-ed
+    (``_fill_layers``); ``layers[:, 0, 0]`` is image pixel ``origin``."""
+    if len(layers) == 1:
+        fused.fill_outlines(pts[None], layers, origin)
+    else:
+        _fill_layers(layers, [cv2.convexHull(q) for q in pts], origin)
+
+
 def _fill(canvas: np.ndarray, hulls: list, origin: tuple[int, int] = (0, 0)) -> None:
     """Set to 1 the pixels of ``canvas`` whose centres lie inside any of the convex ``hulls``
     (fixed point, image pixels; ``canvas[0, 0]`` is image pixel ``origin`` (x, y)): the
@@ -60,6 +80,9 @@ def render_silhouettes(model: BodyModel, pose: torch.Tensor, cams: Cameras, part
     H, W = size or tuple(int(x) for x in cams.sizes[0])
     B, V, P = pts.shape[:3]
     out = np.zeros((B, V, H, W), np.uint8)
+    if _exact():
+        fused.fill_outlines(pts.reshape(B * V, *pts.shape[2:]), out.reshape(B * V, H, W))
+        return torch.from_numpy(out).to(pose.device)
     for b in range(B):
         for v in range(V):
             _fill(out[b, v], [cv2.convexHull(pts[b, v, p]) for p in range(P)])
@@ -79,6 +102,8 @@ def _xor_counts(pts: np.ndarray, observed: np.ndarray, area: np.ndarray) -> np.n
 
     pts: (B, V, P, M, 2) from ``_outline_pixels``;  observed: (S, V, H, W) uint8 {0, 1},
     B = S * K sequence-major;  area: (S, V) ``_areas(observed)``  ->  (B, V) int64"""
+    if _exact():
+        return fused.xor_counts(pts, observed, area)
     B, V = pts.shape[:2]
     S, _, H, W = observed.shape
     K = B // S
@@ -187,13 +212,13 @@ def silhouette_error_product(model: BodyModel, base: torch.Tensor, groups: list[
         if not present or x1 <= x0 or y1 <= y0:
             out[v] = area[v]
             continue
-        box = (len(_HALF_PIXEL), y1 - y0, x1 - x0)
+        box = (1 if _exact() else len(_HALF_PIXEL), y1 - y0, x1 - x0)
         combined = np.zeros(box, np.uint8)
-        _fill_layers(combined, [cv2.convexHull(q) for q in rest[0, v]], (x0, y0))
+        _draw(combined, rest[0, v], (x0, y0))
         for g, r in enumerate(drawn):
             layers = np.zeros((len(r), *box), np.uint8)
             for k in range(len(r)):
-                _fill_layers(layers[k], [cv2.convexHull(q) for q in r[k, v]], (x0, y0))
+                _draw(layers[k], r[k, v], (x0, y0))
             shape = [1] * len(groups) + list(box)
             shape[g] = len(r)
             combined = combined | layers.reshape(shape)                   # (n_1 or 1, ..., 4, h, w)
