@@ -2,7 +2,9 @@
 samples with their projection, image normals and J^T n, the edgels (edge search, the feet's
 shadows, ambiguity weights), the line residual's normal equations per stage and the damped,
 limit-penalized solve -- with them a step is a handful of calls instead of ~650 PyTorch
-operations; and the outlines' points drawn for E_S (``contour.outline_points``).
+operations; and E_S's drawing: the outlines' points (``contour.outline_points``) and their
+exact fill with the XOR counts (``fill_outlines``, ``xor_counts``: the rule of
+``torchtrack.render``, for which cv2's four fills are the fallback).
 
 Each PyTorch reference (``body.kinematics.forward_kinematics``, ``contour.SamplePlan.projected``,
 ``tracker.Tracker.edgels`` and ``normal_systems``, ``solver.damped_step``,
