@@ -23,7 +23,8 @@ staged set -- ``body``'s head, arms and feet -- is refitted after each frame's f
 starts, the tracked pose and K - 1 random perturbations of that stage's DOFs, each fitted with
 that stage alone at the coarsest level (``Tracker.last_stage``), the best full-size E_S kept
 where it is lower (``refit_ends``): a local multi-hypothesis search for the small parts,
-which costs what K full-size E_S renders do (measured in the README, Accuracy).
+which costs a coarse fit of K starts of that stage and K full-size E_S (measured in the
+README, Accuracy).
 """
 from __future__ import annotations
 

@@ -221,7 +221,7 @@ def silhouette_error_product(model: BodyModel, base: torch.Tensor, groups: list[
                 _draw(layers[k], r[k, v], (x0, y0))
             shape = [1] * len(groups) + list(box)
             shape[g] = len(r)
-            combined = combined | layers.reshape(shape)                   # (n_1 or 1, ..., 4, h, w)
+            combined = combined | layers.reshape(shape)                   # (n_1 or 1, ..., layers, h, w)
         o = obs[v, y0:y1, x0:x1]
         xor = np.bitwise_and.reduce(combined, axis=-3) ^ o
         out[v] = area[v] - cv2.countNonZero(o) + xor.sum(axis=(-1, -2), dtype=np.int64)
