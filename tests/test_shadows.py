@@ -10,13 +10,13 @@ from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, PART_INDEX, BodyModel
 from torchtrack.contour import occluding_contours
 from torchtrack.data.synth import _floor_shadows
 from torchtrack.render import render_silhouettes
-from torchtrack.shadows import FLOOR_REACH, SHADOW_PARTS, floor_facing
+from torchtrack.shadows import FLOOR_REACH, SHADOW_PARTS, floor_facing, shadowed
 
 
 def _facing(c, parts, lift=0.0):
     """floor_facing of contours c (points raised by ``lift`` metres) -> (B, V, N)"""
     down = -(c.normals[..., None, :] @ c.jac)[..., 0, 2]
-    return floor_facing(c.points[..., 2] + lift, down, parts)
+    return floor_facing(c.points[..., 2] + lift, down, shadowed(parts))
 from torchtrack.tracker import Tracker, TrackerConfig
 
 

@@ -115,10 +115,11 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     fitted, _ = tracker.fit(hyps, masks)
     new = fitted[tracker.best(fitted, masks)] if len(hyps) > len(pose) else fitted
     es = silhouette_error_at(tracker.model, new, cams, tracker.parts, masks)
-    if tracker.config.end_hypotheses > 1 and tracker.dofset.stages and tracks_arms(tracker):
+    arms = tracks_arms(tracker)
+    if tracker.config.end_hypotheses > 1 and tracker.dofset.stages and arms:
         new, es = refit_ends(tracker, new, es, per_seq, [st.generator for st in states])
     lost = []
-    search_arms = tracker.config.arm_search and tracks_arms(tracker)
+    search_arms = tracker.config.arm_search and arms
     for s, st in enumerate(states):
         if is_blank(per_seq[s]):
             new[s], es[s] = pose[s], silhouette_error_at(tracker.model, pose[s:s + 1], cams, tracker.parts,

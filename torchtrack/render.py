@@ -53,13 +53,14 @@ def _exact() -> bool:
 
 
 def _draw(layers: np.ndarray, pts: np.ndarray, origin: tuple[int, int]) -> None:
-    """Draw the parts ``pts`` (P, M, 2) fixed point into ``layers``: one (1, h, w), the exact rule
-    (``fused.fill_outlines``), or cv2's four half-pixel-moved layers (4, h, w) to be AND-ed
-    (``_fill_layers``); ``layers[:, 0, 0]`` is image pixel ``origin``."""
-    if len(layers) == 1:
-        fused.fill_outlines(pts[None], layers, origin)
+    """Draw n poses' parts ``pts`` (n, P, M, 2) fixed point into ``layers`` (n, L, h, w): L = 1,
+    the exact rule (``fused.fill_outlines``, one call), or cv2's four half-pixel-moved layers
+    (L = 4) to be AND-ed (``_fill_layers``); ``layers[..., 0, 0]`` is image pixel ``origin``."""
+    if layers.shape[1] == 1:
+        fused.fill_outlines(pts, layers.reshape(len(layers), *layers.shape[2:]), origin)
     else:
-        _fill_layers(layers, [cv2.convexHull(q) for q in pts], origin)
+        for layer, parts in zip(layers, pts):
+            _fill_layers(layer, [cv2.convexHull(q) for q in parts], origin)
 
 
 def _fill(canvas: np.ndarray, hulls: list, origin: tuple[int, int] = (0, 0)) -> None:
@@ -191,6 +192,7 @@ def silhouette_error_product(model: BodyModel, base: torch.Tensor, groups: list[
     if any(sum(col) > 1 for col in zip(*moved)):
         raise ValueError("silhouette_error_product: a part is moved by two groups")
     V, (H, W) = obs.shape[0], obs.shape[-2:]
+    L = 1 if _exact() else len(_HALF_PIXEL)                              # layers per drawing (_draw)
 
     def pixels(poses, chosen):                                            # (n, V, len(chosen), M, 2)
         return _outline_pixels(model, poses, cams, chosen) if chosen else np.zeros((len(poses), V, 0, 1, 2), np.int32)
@@ -212,13 +214,13 @@ def silhouette_error_product(model: BodyModel, base: torch.Tensor, groups: list[
         if not present or x1 <= x0 or y1 <= y0:
             out[v] = area[v]
             continue
-        box = (1 if _exact() else len(_HALF_PIXEL), y1 - y0, x1 - x0)
-        combined = np.zeros(box, np.uint8)
-        _draw(combined, rest[0, v], (x0, y0))
+        box = (L, y1 - y0, x1 - x0)
+        combined = np.zeros((1, *box), np.uint8)
+        _draw(combined, rest[:, v], (x0, y0))
+        combined = combined[0]
         for g, r in enumerate(drawn):
             layers = np.zeros((len(r), *box), np.uint8)
-            for k in range(len(r)):
-                _draw(layers[k], r[k, v], (x0, y0))
+            _draw(layers, r[:, v], (x0, y0))
             shape = [1] * len(groups) + list(box)
             shape[g] = len(r)
             combined = combined | layers.reshape(shape)                   # (n_1 or 1, ..., layers, h, w)

@@ -34,15 +34,16 @@ SHADOW_PARTS = ("l_foot", "r_foot", "l_calf", "r_calf")
 FLOOR_REACH = 0.2
 
 
-def floor_facing(height: torch.Tensor, down: torch.Tensor, parts: torch.Tensor) -> torch.Tensor:
+def floor_facing(height: torch.Tensor, down: torch.Tensor, lower: torch.Tensor) -> torch.Tensor:
     """Which samples of the lower legs are near the floor and face its image: their outward
     normal has a component along the image motion of their point moved towards the floor
     (``down`` > 0, so it holds for any camera roll or lens distortion) -- the shadow spreads
     around the foot, past the toes and the heel too.
 
     height: (B, V, N) the samples' world z;  down: (B, V, N) n^T d(uv)/d(-z), the normal's
-    component along that motion;  parts: (N,) part index per sample -> (B, V, N) bool"""
-    return (down > 0) & (height < FLOOR_REACH) & shadowed(parts)
+    component along that motion;  lower: (N,) bool the samples of ``SHADOW_PARTS``
+    (``shadowed``, once per template) -> (B, V, N) bool"""
+    return (down > 0) & (height < FLOOR_REACH) & lower
 
 
 def shadowed(parts: torch.Tensor) -> torch.Tensor:

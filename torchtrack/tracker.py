@@ -320,7 +320,7 @@ class Tracker:
             up = level.cams.R[:, :, 2].T[:, None, :, None]                           # (3, 1, V, 1)
             height = ((cs.points - level.cams.T.T[:, None, :, None]) * up).sum(0)     # world z (B, V, N)
             down = -(cs.jtn * up).sum(0)                                             # n^T d(uv)/d(-z)
-            keep = keep & ~floor_facing(height[..., inner], down[..., inner], parts)
+            keep = keep & ~floor_facing(height[..., inner], down[..., inner], level.shadowed)
         w = keep.view(torch.uint8).to(pose.dtype)                     # (via uint8: 6x faster than bool -> float)
         if cfg.ambiguity:
             s0, s1 = level.both.segments.unbind(1)
