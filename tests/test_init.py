@@ -68,3 +68,19 @@ def test_automatic_init_finds_a_subject_that_faces_another_way(tmp_path_factory)
     truth = seq.groundtruth[0].double() @ Rz.double().T
     for name in ("l_knee", "r_knee", "l_ankle", "r_ankle"):
         assert float((joints[JOINT_INDEX[name]] - truth[JOINT_INDEX[name]]).norm()) < 0.08, name
+
+
+def test_the_refined_headings_are_the_best_axes_each_facing_both_ways():
+    """A coarse stage whose three best headings are two axes' twins (180 and 225 deg, 45 deg)
+    still refines the third axis, and every kept axis facing both ways: the truth (0 deg, the
+    twin of 180) is among the starts."""
+    from torchtrack.init import HEADINGS, KEEP, _kept_axes
+    es = {180: 0.30, 225: 0.31, 45: 0.32, 270: 0.33, 0: 0.34, 90: 0.35, 135: 0.36, 315: 0.37}
+    coarse = [(es[round(math.degrees(h)) % 360], 1.7, h) for h in HEADINGS]
+    kept = _kept_axes(coarse)
+    degrees = [round(math.degrees(h)) % 360 for _, h in kept]
+    assert degrees == [180, 0, 225, 45, 270, 90][:2 * KEEP]
+    assert all(h in HEADINGS for _, h in kept)                          # the grid's own values, not recomputed
+    # two heights: an axis is a (height, axis) pair, its two headings of that height
+    coarse2 = coarse + [(e + 0.001, 1.75, h) for e, _, h in coarse]
+    assert _kept_axes(coarse2)[:4] == [(1.7, HEADINGS[4]), (1.7, HEADINGS[0]), (1.75, HEADINGS[4]), (1.75, HEADINGS[0])]

@@ -5,8 +5,8 @@ hypothesized and tested"), batched.
 Automatic: the silhouette centroids of all views are triangulated to place the body; then,
 coarse stage, for each body height and heading (the direction the subject faces) of a grid a
 few leg poses are rendered at the coarsest tracking level and scored by E_S; for the best
-``KEEP`` (height, heading) pairs the full grid of leg poses (hip and knee flexion of both
-legs, so either leg may be in front) is scored, and its best hypotheses are refined by the
+``KEEP`` (height, walking axis) pairs, each facing both ways along the axis, the full grid of
+leg poses (hip and knee flexion of both legs, so either leg may be in front) is scored, and its best hypotheses are refined by the
 tracker itself, each at a few forward torso leans; the refined pose with the lowest E_S wins.
 The body's dimensions are then fitted to several frames (``fit_body``).
 """
@@ -205,7 +205,7 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
         es = [float(score.legs(model, centre, h, COARSE_HIP_FLEX, COARSE_KNEE_FLEX).min()) for h in HEADINGS]
         coarse += [(e, float(height), h) for e, h in zip(es, HEADINGS)]
     best = None
-    for _, height, heading in sorted(coarse)[:KEEP]:
+    for height, heading in _kept_axes(coarse):
         model = BodyModel(default_shape(height), dtype=dtype, device=device)
         found = standing_start(model, cams, masks, config, score, centre, heading, starts)
         log.debug("init: height %.2f m, heading %.0f deg: E_S %.1f%% after refining", height,
@@ -219,6 +219,18 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
     log.info("automatic initialization: height %.2f m, heading %.0f deg, E_S %.1f%%", best.model.shape["height"],
              np.degrees(float(best.pose[0, DOF_INDEX["rz"]])), 100 * best.es)
     return best
+
+
+def _kept_axes(coarse: list[tuple[float, float, float]]) -> list[tuple[float, float]]:
+    """The (height, heading) pairs refined: the ``KEEP`` best (height, walking axis) pairs of the
+    coarse stage, each facing both ways along its axis. coarse: (E_S, height, heading) triples.
+    Facing and its opposite outline alike (the coarse grid told them apart by noise), so the
+    best three pairs were often twins: a synthetic CMU walk started at frame 4 kept 180, 225
+    and 45 deg, never 0, the truth; 45 won, and the tracking never recovered."""
+    axis = lambda height, heading: (height, round(heading % np.pi, 3))
+    ranked = sorted(coarse)
+    kept = list(dict.fromkeys(axis(h, d) for _, h, d in ranked))[:KEEP]
+    return [(h, d) for a in kept for _, h, d in ranked if axis(h, d) == a]
 
 
 def facing(a: Initialization, b: Initialization, cams: Cameras, frame_masks, num_frames: int,
