@@ -144,6 +144,10 @@ def test_refit_ends_moves_only_the_last_stage_and_never_raises_es(scene):
     assert max(_degrees(pose, truth, ("r_shoulder_flex", "l_elbow_flex"))) < 3.0
     assert float(new_es.mean()) < 0.8 * float(es.mean())
     assert torch.allclose(new_es, silhouette_error_at(tracker.model, pose, tracker.cams, tracker.parts, masks))
+    # with the frame fit's crops handed on (what track_frame does): the same refit
+    again, again_es = refit_ends(tracker, start, es, masks[None], [torch.Generator().manual_seed(0)],
+                                 tracker.crops(masks[None])[:1])
+    assert torch.equal(again, pose) and torch.equal(again_es, new_es)
     # a pose the refit cannot better is kept as it is, with its E_S
     es_truth = silhouette_error_at(tracker.model, truth, tracker.cams, tracker.parts, masks)
     kept, kept_es = refit_ends(tracker, truth, es_truth, masks[None], [torch.Generator().manual_seed(0)])

@@ -145,17 +145,17 @@ def test_groundtruth_init_without_groundtruth_is_bad_input(seq_dir, tmp_path, ca
 
 
 def test_ctrl_c_keeps_the_frames_tracked(seq_dir, tmp_path, monkeypatch):
-    from torchtrack import tracker
+    from torchtrack import pipeline
     calls = {"n": 0}
-    real_fit = tracker.Tracker.fit
+    real_frame = pipeline.track_frame
 
-    def fit(self, pose, masks):
+    def track_frame(*args):
         calls["n"] += 1
         if calls["n"] == 4:
             raise KeyboardInterrupt
-        return real_fit(self, pose, masks)
+        return real_frame(*args)
 
-    monkeypatch.setattr(tracker.Tracker, "fit", fit)
+    monkeypatch.setattr(pipeline, "track_frame", track_frame)
     out = tmp_path / "t"
     assert main(["track", str(seq_dir), "--out", str(out), "--init", "groundtruth", "--quiet"]) == 130
     assert read_track(out).num_frames == 3
@@ -191,7 +191,7 @@ def test_track_options(seq_dir, tmp_path, extra):
 
 def test_a_track_interrupted_before_its_first_frame_reads_back(seq_dir, tmp_path, monkeypatch):
     from torchtrack import tracker
-    monkeypatch.setattr(tracker.Tracker, "fit", lambda self, pose, masks: (_ for _ in ()).throw(KeyboardInterrupt))
+    monkeypatch.setattr(tracker.Tracker, "fit", lambda self, *a: (_ for _ in ()).throw(KeyboardInterrupt))
     out = tmp_path / "t"
     assert main(["track", str(seq_dir), "--out", str(out), "--init", "groundtruth", "--quiet"]) == 130
     assert read_track(out).num_frames == 0

@@ -18,13 +18,13 @@ after it: wrists 130 / 111 / 139 -> 108 / 97 / 112 -> 95 / 93 / 114 mm, elbows 4
 -> 59 / 47 / 65 -> 48 / 47 / 54 mm, E_S 22.7 / 22.6 / 23.2 -> 22.7 / 22.4 / 23.0 -> 22.0 /
 22.2 / 22.5 %; the whole arm's grid alone: wrists 125 / 103 / 151 mm.
 
-Optionally (``TrackerConfig.end_hypotheses`` K > 1, ``--end-hypotheses``) the last stage of a
-staged set -- ``body``'s head, arms and feet -- is refitted after each frame's fit from K
-starts, the tracked pose and K - 1 random perturbations of that stage's DOFs, each fitted with
-that stage alone at the coarsest level (``Tracker.last_stage``), the best full-size E_S kept
-where it is lower (``refit_ends``): a local multi-hypothesis search for the small parts,
-which costs a coarse fit of K starts of that stage and K full-size E_S (measured in the
-README, Accuracy).
+With ``TrackerConfig.end_hypotheses`` K > 1 (``--end-hypotheses``; off by default) the last
+stage of a staged set -- ``body``'s head, arms and feet -- is searched after each frame's fit
+from K starts: the tracked pose and K - 1 random perturbations of that stage's DOFs, each
+perturbed start fitted with that stage alone at the coarsest level (``Tracker.last_stage``),
+the best full-size E_S kept where it is lower than the tracked pose's (``refit_ends``): a
+local multi-hypothesis search for the small parts, which costs a coarse fit of K - 1 starts
+of that stage and K - 1 full-size E_S (measured in the README, Accuracy).
 """
 from __future__ import annotations
 
@@ -95,32 +95,36 @@ def folded_arm_candidate(tracker: Tracker, pose: torch.Tensor, masks: torch.Tens
 
 
 def refit_ends(tracker: Tracker, pose: torch.Tensor, es: torch.Tensor, masks: torch.Tensor,
-               generators: list[torch.Generator]) -> tuple[torch.Tensor, torch.Tensor]:
-    """The last stage (``body``: head, arms and feet) refitted from ``config.end_hypotheses``
-    starts per sequence after the frame's fit: the tracked pose and random perturbations of
-    the stage's DOFs (``Tracker.perturbation``: 0.15 rad; each sequence's own generator), each
-    fitted with that stage alone at the coarsest level (the trunk and legs stay where the
-    frame's fit put them), all sequences in one batch; a sequence's best start by full-size
-    E_S replaces its pose where it lowers E_S. An arm whose edgels the ambiguity test took
-    (in front of the torso) or that swung beyond the search window stays where the fit left
-    it; a start 0.15 rad away sees other edges.
+               generators: list[torch.Generator],
+               crops: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The last stage (``body``: head, arms and feet) searched from ``config.end_hypotheses``
+    K starts per sequence after the frame's fit: the tracked pose, as the fit left it, and K - 1
+    random perturbations of the stage's DOFs (``Tracker.perturbation``: 0.15 rad; each
+    sequence's own generator), each fitted with that stage alone at the coarsest level (the
+    trunk and legs stay where the frame's fit put them), all sequences in one batch; a
+    sequence's best refit by full-size E_S replaces its pose where it lowers E_S. The tracked
+    pose is not refitted: it is the frame's fit at every level already (refitting it too, at
+    the coarsest level, cost as much as a perturbed start; measured in the README). An arm
+    whose edgels the ambiguity test took (in front of the torso) or that swung beyond the
+    search window stays where the fit left it; a start 0.15 rad away sees other edges.
 
     pose: (S, 29) the frame's fits;  es: (S, V) their E_S;  masks: (S, V, H, W) full size
-    ->  pose (S, 29), es (S, V), each either kept or a better refit"""
+    crops: the masks' crops at the coarsest level (``tracker.crops(masks)[:1]``) when the caller
+    has them  ->  pose (S, 29), es (S, V), each either kept or a better refit"""
     K = tracker.config.end_hypotheses
     S = pose.shape[0]
     columns = tracker.stage_columns[-1]
     dofs = tracker.dofs[columns]
     noise = torch.stack([torch.randn(K - 1, len(dofs), generator=g, dtype=pose.dtype) for g in generators])
-    starts = pose[:, None].repeat(1, K, 1)                                          # (S, K, 29)
-    starts[:, 1:, dofs] += noise.to(pose.device) * tracker.perturbation[columns]
+    starts = pose[:, None].repeat(1, K - 1, 1)                                      # (S, K - 1, 29)
+    starts[..., dofs] += noise.to(pose.device) * tracker.perturbation[columns]
     starts = tracker.model.clamp_to_limits(starts.flatten(0, 1))
-    fitted, _ = tracker.last_stage.fit(starts, masks)
-    fitted_es = silhouette_error_at(tracker.model, fitted, tracker.cams, tracker.parts, masks).reshape(S, K, -1)
+    fitted, _ = tracker.last_stage.fit(starts, masks, crops)
+    fitted_es = silhouette_error_at(tracker.model, fitted, tracker.cams, tracker.parts, masks).reshape(S, K - 1, -1)
     best = fitted_es.mean(-1).argmin(1)                                             # (S,)
     rows = torch.arange(S, device=pose.device)
     better = fitted_es[rows, best].mean(-1) < es.mean(-1)                           # (S,)
-    pose = torch.where(better[:, None], fitted.reshape(S, K, -1)[rows, best], pose)
+    pose = torch.where(better[:, None], fitted.reshape(S, K - 1, -1)[rows, best], pose)
     es = torch.where(better[:, None], fitted_es[rows, best], es)
     if bool(better.any()):
         log.debug("end-stage refit kept for %d of %d sequences", int(better.sum()), S)

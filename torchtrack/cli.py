@@ -51,10 +51,10 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                    help="switch off re-searching a folded arm (elbow flexed 2.2 rad or more) by E_S after each "
                         "frame's fit: the forearm over shoulder rotation x elbow flexion, else the whole arm "
                         "(torchtrack.arms)")
-    p.add_argument("--end-hypotheses", type=int, default=1,
-                   help="with a staged DOF set (body): refit the head, arms and feet after each frame's fit from "
-                        "this many starts, the tracked pose and random perturbations of it (0.15 rad), at the "
-                        "coarsest level, keeping the best E_S (torchtrack.arms); 1 (default): no refit")
+    p.add_argument("--end-hypotheses", type=int,
+                   help="with a staged DOF set (body): K starts for the head, arms and feet after each frame's "
+                        "fit, the tracked pose and K-1 random perturbations of it (0.15 rad) refitted at the "
+                        "coarsest level; the best E_S is kept (torchtrack.arms); 1 (default): no search")
     p.add_argument("--no-body-fit", action="store_true",
                    help="with --init auto: keep the anthropometric body of the best height instead of fitting "
                         "its dimensions to the first frames' silhouettes")
@@ -65,6 +65,8 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
 
 def _tracker_config(args):
     from .tracker import TrackerConfig
+    if args.end_hypotheses is None:
+        args.end_hypotheses = TrackerConfig.end_hypotheses
     for name in ("scales", "iterations", "hypotheses", "end_hypotheses"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name.replace('_', '-')}: must be at least 1, got {getattr(args, name)}")

@@ -112,12 +112,13 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     lost (S,) whether each frame was judged lost"""
     per_seq = masks if masks.dim() == 4 else masks[None]
     hyps = torch.cat([tracker.hypotheses(p[None], st.generator, st.previous) for p, st in zip(pose, states)])
-    fitted, _ = tracker.fit(hyps, masks)
+    crops = tracker.crops(masks)
+    fitted, _ = tracker.fit(hyps, masks, crops)
     new = fitted[tracker.best(fitted, masks)] if len(hyps) > len(pose) else fitted
     es = silhouette_error_at(tracker.model, new, cams, tracker.parts, masks)
     arms = tracks_arms(tracker)
     if tracker.config.end_hypotheses > 1 and tracker.dofset.stages and arms:
-        new, es = refit_ends(tracker, new, es, per_seq, [st.generator for st in states])
+        new, es = refit_ends(tracker, new, es, per_seq, [st.generator for st in states], crops[:1])
     lost = []
     search_arms = tracker.config.arm_search and arms
     for s, st in enumerate(states):

@@ -54,8 +54,10 @@ class TrackerConfig:
     and 13 failed frames dropped), and the body fit (``init.fit_body``) drops them anyway;
     arm_search: re-search folded forearms after each frame's fit (``torchtrack.arms``; with
     DOF sets that track them);  end_hypotheses: starts from which a staged set's last stage
-    (``body``: head, arms, feet) is refitted after each frame's fit, the tracked pose and
-    random perturbations of it (``arms.refit_ends``); 1: not refitted.
+    (``body``: head, arms, feet) is searched after each frame's fit, the tracked pose and
+    random perturbations of it (``arms.refit_ends``); 1 (the default): not searched. With 2,
+    dev_cmu131's elbows 48.6 -> 45.0 mm over seven starts, for 2.1x `gait`'s frame against 1.6x
+    (``bench``'s frame table): not the default while the issue's bound is 1.6x.
     """
     scales: int = 2
     iterations: int = 3
@@ -273,12 +275,20 @@ class Tracker:
         last.levels = [last._level(self.levels[0].factor, parts)]
         return last
 
-    def fit(self, pose: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, FitInfo]:
+    def crops(self, masks: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The masks' crops at this tracker's levels (``cropped_pyramid``), coarsest first: what
+        ``fit`` searches. masks: (V, H, W) or (S, V, H, W) -> per level (S V, h, w), (S V, 2)"""
+        return cropped_pyramid(masks.to(self.model.device).flatten(0, -3), [lv.factor for lv in self.levels])
+
+    def fit(self, pose: torch.Tensor, masks: torch.Tensor,
+            crops: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> tuple[torch.Tensor, FitInfo]:
         """Coarse-to-fine fit. pose: (B, 29) prediction;  masks: (V, H, W) full-size silhouettes,
         or (S, V, H, W) for S sequences of this rig and body fitted in lockstep (B = S * K,
-        sequence-major)  ->  fitted pose (B, 29) and FitInfo."""
+        sequence-major);  crops: ``crops(masks)`` when the caller has them (a tracker whose
+        levels are the first of another's, ``last_stage``, takes that one's first)
+        ->  fitted pose (B, 29) and FitInfo."""
         lead = masks.shape[:-2]
-        pyramid = cropped_pyramid(masks.to(self.model.device).flatten(0, -3), [lv.factor for lv in self.levels])
+        pyramid = self.crops(masks) if crops is None else crops
         info = FitInfo()
         pose = pose.clone()
         for level, (m, origin) in zip(self.levels, pyramid):
