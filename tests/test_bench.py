@@ -31,6 +31,21 @@ def test_lockstep_sequences_and_init_rows(bench):
     assert "| 4 | 2 | 1 |" in text and "| 3 |" in text
 
 
+def test_frame_row_times_the_tracking_default(bench, monkeypatch):
+    import torchtrack.pipeline as pipeline
+    from torchtrack.tracker import TrackerConfig
+    calls = []
+    real = pipeline.track_frame
+    monkeypatch.setattr(pipeline, "track_frame", lambda tr, *a: calls.append(tr.dofset.name) or real(tr, *a))
+    row = bench.frame_row("auto")
+    assert calls == ["body"] * 3                                         # every frame, the 4-view default set
+    assert row["dof"] == "body" and row["end_hypotheses"] == TrackerConfig().end_hypotheses
+    assert row["frames"] == 2 and row["ms_per_frame"] > 0
+    row["x_gait"] = 1.5
+    assert "| body | " in format_tables(dict(torch="x", threads=1, machine="m", device="cpu", frames=3, sequence="w",
+                                             fit=[], sequences=[], init=[], select=[], frame=[row]))
+
+
 def test_bench_needs_ground_truth_and_the_four_views(tmp_path):
     path = synthesize(tmp_path / "two", frames=2, views=["vr03", "vr13"])
     with pytest.raises(InputError, match="needs views"):

@@ -12,6 +12,9 @@ are checked equal to the loop's (the reference path) within ``TOLERANCE``.
 - init: E_S of 1..1024 poses at the coarsest level (what automatic initialization scores).
 - select: choosing the best of K fitted hypotheses by coarse ranking with only the best
   ``FEW`` at full size (``Tracker.best(few=FEW)``) against full-size E_S of all K.
+- frame: a whole tracking frame as ``torchtrack track`` runs it (``pipeline.track_frame``:
+  hypotheses, fit, E_S, frame health, the arm searches and the end-stage refit), 4 views, the
+  tracking defaults, for ``gait`` and the default DOF set (``auto``), each against ``gait``.
 
 DOF set: ``gait`` unless asked (``--dof``), the legs' model that earlier tables timed. The
 whole body's (``body``) batched and looped poses can differ by up to ~3e-2 rad: a random
@@ -160,6 +163,23 @@ class Bench:
                     es_gap_percent=round(100 * float(full[best] - full.min()), 4))
 
 
+    def frame_row(self, dof: str) -> dict:
+        """``pipeline.track_frame`` with the tracking defaults and DOF set ``dof``, 4 views, each
+        frame from the pose of the one before (as ``torchtrack track``), the first untimed."""
+        from .pipeline import TrackState, track_frame
+        cams = self.seq.cameras.select(list(VIEW_ORDER))
+        config = TrackerConfig(dof=dof).resolved(len(cams))
+        tracker = Tracker(self.model, cams, config, self.start[0, :3].cpu())
+        cams = cams.to(dtype=self.model.dtype, device=self.device)
+        states = [TrackState(torch.Generator().manual_seed(config.seed))]
+        pose, times = self.start, []
+        for f in range(self.frames):
+            (pose, *_), dt = _timed(lambda: track_frame(tracker, cams, pose, self.masks[f], states))
+            times.append(dt)
+        return dict(dof=config.dof, end_hypotheses=config.end_hypotheses, frames=self.frames - 1,
+                    ms_per_frame=round(1000 * statistics.median(times[1:]), 2))
+
+
 def run_bench(seq_path: str | Path | None = None, frames: int = 8, quick: bool = False, device: str = "cpu",
               full: bool = False, dof: str = "gait") -> dict:
     """All the rows (see the module docstring) as a JSON-ready dict, the fit of DOF set ``dof``
@@ -195,6 +215,10 @@ def run_bench(seq_path: str | Path | None = None, frames: int = 8, quick: bool =
         result["init"].append(bench.init_row(K))
         if K > 1:
             result["select"].append(bench.select_row(K))
+    result["frame"] = [bench.frame_row(d) for d in ("gait", "auto")]
+    for row in result["frame"]:
+        row["x_gait"] = round(row["ms_per_frame"] / result["frame"][0]["ms_per_frame"], 2)
+        log.info("frame: %s: %.1f ms, x%.2f gait's", row["dof"], row["ms_per_frame"], row["x_gait"])
     result["all_equal"] = all(r["equal"] for k in ("fit", "sequences", "init") for r in result[k])
     return result
 
@@ -219,4 +243,6 @@ def format_tables(r: dict) -> str:
             "|---|---|---|---|---|---|"]
     out += [f"| {x['hypotheses']} | {x['ms']:.1f} | {x['all_full_size_ms']:.1f} | {x['ratio']:.1f} | "
             f"{'yes' if x['same_choice'] else 'no'} | {x['es_gap_percent']:.3f} |" for x in r["select"]]
+    out += ["", "| frame (track_frame, 4 views, defaults) | end-stage starts | ms/frame | x gait |", "|---|---|---|---|"]
+    out += [f"| {x['dof']} | {x['end_hypotheses']} | {x['ms_per_frame']:.1f} | {x['x_gait']:.2f} |" for x in r.get("frame", [])]
     return "\n".join(out) + "\n"
