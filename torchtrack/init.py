@@ -6,8 +6,9 @@ Automatic: the silhouette centroids of all views are triangulated to place the b
 coarse stage, for each body height and heading (the direction the subject faces) of a grid a
 few leg poses are rendered at the coarsest tracking level and scored by E_S; for the best
 ``KEEP`` (height, walking axis) pairs, each facing both ways along the axis, the full grid of
-leg poses (hip and knee flexion of both legs, so either leg may be in front) is scored, and its best hypotheses are refined by the
-tracker itself, each at a few forward torso leans; the refined pose with the lowest E_S wins.
+leg poses (hip and knee flexion of both legs, so either leg may be in front) is scored, and
+its best hypotheses are refined by the tracker itself, each at a few forward torso leans; the
+refined pose with the lowest E_S wins.
 The body's dimensions are then fitted to several frames (``fit_body``).
 """
 from __future__ import annotations

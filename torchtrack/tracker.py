@@ -56,7 +56,7 @@ class TrackerConfig:
     DOF sets that track them);  end_hypotheses: starts from which a staged set's last stage
     (``body``: head, arms, feet) is searched after each frame's fit, the tracked pose and
     random perturbations of it (``arms.refit_ends``); 1 (the default): not searched. With 2,
-    dev_cmu131's elbows 48.6 -> 45.0 mm over seven starts, for 2.1x `gait`'s frame against 1.6x
+    dev_cmu131's elbows 48.6 -> 45.0 mm over seven starts, for 2.1x ``gait``'s frame against 1.6x
     (``bench``'s frame table): not the default while the issue's bound is 1.6x.
     """
     scales: int = 2
