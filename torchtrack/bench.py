@@ -37,6 +37,7 @@ from pathlib import Path
 
 import torch
 
+from . import pipeline
 from .checks import InputError
 from .data.sequence import Sequence
 from .init import from_groundtruth
@@ -166,15 +167,14 @@ class Bench:
     def frame_row(self, dof: str) -> dict:
         """``pipeline.track_frame`` with the tracking defaults and DOF set ``dof``, 4 views, each
         frame from the pose of the one before (as ``torchtrack track``), the first untimed."""
-        from .pipeline import TrackState, track_frame
         cams = self.seq.cameras.select(list(VIEW_ORDER))
         config = TrackerConfig(dof=dof).resolved(len(cams))
         tracker = Tracker(self.model, cams, config, self.start[0, :3].cpu())
         cams = cams.to(dtype=self.model.dtype, device=self.device)
-        states = [TrackState(torch.Generator().manual_seed(config.seed))]
+        states = [pipeline.TrackState(torch.Generator().manual_seed(config.seed))]
         pose, times = self.start, []
         for f in range(self.frames):
-            (pose, *_), dt = _timed(lambda: track_frame(tracker, cams, pose, self.masks[f], states))
+            (pose, *_), dt = _timed(lambda: pipeline.track_frame(tracker, cams, pose, self.masks[f], states))
             times.append(dt)
         return dict(dof=config.dof, end_hypotheses=config.end_hypotheses, frames=self.frames - 1,
                     ms_per_frame=round(1000 * statistics.median(times[1:]), 2))

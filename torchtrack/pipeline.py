@@ -134,7 +134,9 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
         elif search_arms:
             candidate = folded_arm_candidate(tracker, new[s:s + 1], per_seq[s])
             if candidate is not None:
-                candidate, _ = tracker.fit(candidate, per_seq[s])
+                V = len(cams)                                  # the frame fit's crops, this sequence's rows
+                mine = [(m[s * V:(s + 1) * V], o[s * V:(s + 1) * V]) for m, o in crops]
+                candidate, _ = tracker.fit(candidate, per_seq[s], mine)
         if candidate is not None:
             candidate_es = silhouette_error_at(tracker.model, candidate, cams, tracker.parts, per_seq[s])[0]
             if float(candidate_es.mean()) < float(es[s].mean()):
