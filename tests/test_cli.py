@@ -67,6 +67,8 @@ def test_evaluate_prints_and_writes_metrics(seq_dir, tracked, capsys):
     (["track", "{seq}", "--out", "{out}", "--frames", "::2"], "step"),
     (["track", "{seq}", "--out", "{out}", "--frames", "1:2:3:4"], "--frames"),
     (["track", "{seq}", "--out", "{out}", "--threads", "0"], "--threads"),
+    (["track", "{seq}", "--out", "{out}", "--end-spacing", "0"], "--end-spacing"),
+    (["track", "{seq}", "--out", "{out}", "--end-spacing", "nan"], "--end-spacing"),
     (["experiment", "track", "--data", "{seq}", "--out", "{out}", "--workers", "0"], "--workers"),
     (["experiment", "track", "--data", "{seq}", "--out", "{out}", "--workers", "two"], "--workers"),
 ])

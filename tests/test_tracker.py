@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from torchtrack.body.model import DOF_INDEX, BodyModel
+from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet
 from torchtrack.render import render_silhouettes
 from torchtrack.pyramid import mask_pyramid
 from torchtrack.tracker import Tracker, TrackerConfig, _boxes, cropped_pyramid
@@ -198,3 +198,21 @@ def test_boxes_off_the_cpu_path_equal_opencv(monkeypatch):
     monkeypatch.setattr(torch.Tensor, "device", property(lambda self: Elsewhere()), raising=False)
     assert m.device.type != "cpu"                                         # the other path runs
     assert (_boxes(m) == ref).all() and ref[3].tolist() == [0, 0, 0, 0] and ref[1].tolist() == [39, 29, 1, 1]
+
+
+def test_end_spacing_thins_only_the_last_stage_of_a_staged_set(scene):
+    """At the finest level ``body``'s last stage (head, arms, hands, feet) is sampled
+    ``end_spacing`` apart, its trunk and legs ``spacing`` apart; the coarser level and an
+    unstaged set keep ``spacing`` on every part."""
+    cams, truth, _ = scene
+    counts = lambda dof, level=-1, **kw: torch.bincount(
+        Tracker(BodyModel(dtype=torch.float32), cams, TrackerConfig(dof=dof, **kw), truth[0, :3]).levels[level]
+        .samples.part, minlength=14)
+    last = torch.zeros(14, dtype=torch.bool)
+    last[DofSet.named("body").stages[-1].part_indices] = True
+    dense, sparse = counts("body", end_spacing=2.0), counts("body", end_spacing=3.0)
+    assert torch.equal(dense[~last], sparse[~last]) and bool((dense[~last] > 0).any())
+    ratio = sparse[last].double() / dense[last]
+    assert bool(((ratio > 0.55) & (ratio < 0.8)).all()), ratio        # 2/3 the samples, rounded up per curve
+    assert torch.equal(counts("body", 0, end_spacing=3.0), counts("body", 0, end_spacing=2.0))
+    assert torch.equal(counts("gait", end_spacing=3.0), counts("gait", end_spacing=2.0))

@@ -55,6 +55,10 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                    help="with a staged DOF set (body): K starts for the head, arms and feet after each frame's "
                         "fit, the tracked pose and K-1 random perturbations of it (0.15 rad) refitted at the "
                         "coarsest level; the best E_S is kept (torchtrack.arms); 1 (default): no search")
+    p.add_argument("--end-spacing", type=float,
+                   help="pixels between the contour samples of a staged DOF set's last stage (body: head, arms, "
+                        "hands, feet) at the finest level; the others' and every coarser level's are 2 (default 2; "
+                        "3: ~7%% less time a frame, dev_cmu131 a little less accurate)")
     p.add_argument("--no-body-fit", action="store_true",
                    help="with --init auto: keep the anthropometric body of the best height instead of fitting "
                         "its dimensions to the first frames' silhouettes")
@@ -67,15 +71,20 @@ def _tracker_config(args):
     from .tracker import TrackerConfig
     if args.end_hypotheses is None:
         args.end_hypotheses = TrackerConfig.end_hypotheses
+    if args.end_spacing is None:
+        args.end_spacing = TrackerConfig.end_spacing
     for name in ("scales", "iterations", "hypotheses", "end_hypotheses"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name.replace('_', '-')}: must be at least 1, got {getattr(args, name)}")
+    if not args.end_spacing > 0:
+        raise InputError(f"--end-spacing: must be a positive number of pixels, got {args.end_spacing}")
     if args.finest not in (1.0, 0.5, 0.25, 0.125):
         raise InputError(f"--finest: must be 1, 0.5, 0.25 or 0.125 (the pyramid halves), got {args.finest}")
     return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=args.finest,
                          ambiguity=not args.no_ambiguity, dof=args.dof, residual=args.residual,
                          hypotheses=args.hypotheses, shadows=False if args.keep_soles else None,
-                         arm_search=not args.no_arm_search, end_hypotheses=args.end_hypotheses)
+                         arm_search=not args.no_arm_search, end_hypotheses=args.end_hypotheses,
+                         end_spacing=args.end_spacing)
 
 
 def _check_device(name: str) -> str:

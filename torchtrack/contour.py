@@ -73,10 +73,12 @@ class ContourTemplate:
 
     @staticmethod
     def build(model: BodyModel, parts: list[int], samples_per_metre: float, spacing: float = 1.0,
-              min_samples: int = 3) -> "ContourTemplate":
+              min_samples: int = 3, part_spacing: dict[int, float] | None = None) -> "ContourTemplate":
         """Samples about ``spacing`` pixels apart at an image scale of ``samples_per_metre``
-        (pixels per metre at the subject), at the middles of equal steps along each curve."""
-        count = lambda kind, length: max(min_samples, math.ceil(length * samples_per_metre / spacing))
+        (pixels per metre at the subject), at the middles of equal steps along each curve;
+        ``part_spacing``: another spacing for some parts (part index -> pixels)."""
+        gap = lambda p: (part_spacing or {}).get(p, spacing)
+        count = lambda p, kind, length: max(min_samples, math.ceil(length * samples_per_metre / gap(p)))
         return ContourTemplate._make(model, parts, count, polyline=False)
 
     @staticmethod
@@ -86,18 +88,18 @@ class ContourTemplate:
         (a hand's or a foot's visible half ellipse, a few cm across) ``rim_segments``: 4 keep
         within 0.08 of its radius, under 1 px at full size (with 12 the whole body's ambiguity
         test took 6.6 instead of 5.4 ms per frame)."""
-        count = lambda kind, length: 1 if kind in (GEN0, GEN1) else rim_segments if kind in (RIM0, RIM1) else arc_segments
+        count = lambda p, kind, length: 1 if kind in (GEN0, GEN1) else rim_segments if kind in (RIM0, RIM1) else arc_segments
         return ContourTemplate._make(model, parts, count, polyline=True)
 
     @staticmethod
     def _make(model: BodyModel, parts: list[int], count, polyline: bool) -> "ContourTemplate":
-        """count(kind, length in metres) -> steps along that curve; with ``polyline`` the curve
+        """count(part, kind, length in metres) -> steps along that curve; with ``polyline`` the curve
         ends are included and consecutive samples form segments."""
         names = list(PART_INDEX)
         part, kind, u, segs = [], [], [], []
 
         def add(p, k, length):
-            n = count(k, length)
+            n = count(p, k, length)
             t = torch.linspace(0, 1, n + 1, dtype=torch.float64) if polyline else (torch.arange(n) + 0.5) / n
             start = len(part)
             part.extend([p] * len(t))

@@ -58,6 +58,12 @@ class TrackerConfig:
     random perturbations of it (``arms.refit_ends``); 1 (the default): not searched. With 2,
     dev_cmu131's elbows 48.6 -> 45.0 mm over seven starts, for 2.1x ``gait``'s frame against 1.6x
     (``bench``'s frame table): not the default while the issue's bound is 1.6x.
+    end_spacing: ``spacing`` at the finest level of a staged set's last stage's parts (``body``:
+    head, arms, hands, feet; the coarser levels and an unstaged set keep ``spacing``). 3 px
+    against 2 (the default) takes ``body``'s frame from 1.55-1.60x to 1.45-1.47x ``gait``'s
+    (``bench``'s frame table), as much as 3 at every level does, for a slightly worse
+    dev_cmu131 (14 starts: E_S +0.06 points, higher from 9; ankles 2.40 -> 2.49 px; elbows the
+    same; at every level elbows +2.4 mm): an option, not the default (README, Performance).
     """
     scales: int = 2
     iterations: int = 3
@@ -74,6 +80,7 @@ class TrackerConfig:
     shadows: bool | None = None
     arm_search: bool = True
     end_hypotheses: int = 1
+    end_spacing: float = 2.0
 
     def resolved(self, views: int) -> "TrackerConfig":
         """This config with ``dof`` "auto" replaced by the default set for ``views`` views, and
@@ -85,8 +92,13 @@ class TrackerConfig:
 
     def template(self, model: BodyModel, parts: list[int], pixels_per_metre: float, factor: float) -> ContourTemplate:
         """The contour samples of the pyramid level ``factor``: ``spacing`` pixels apart at the
-        full-resolution image scale ``pixels_per_metre`` times ``factor`` (on the CPU, float64)."""
-        return ContourTemplate.build(model, parts, pixels_per_metre * factor, self.spacing)
+        full-resolution image scale ``pixels_per_metre`` times ``factor`` (on the CPU, float64);
+        at the finest level ``end_spacing`` on the parts of a staged set's last stage (an
+        unresolved "auto": none)."""
+        stages = () if self.dof == "auto" else DofSet.named(self.dof).stages
+        finest = stages and factor == self.finest
+        wide = {p: self.end_spacing for p in stages[-1].part_indices} if finest else None
+        return ContourTemplate.build(model, parts, pixels_per_metre * factor, self.spacing, part_spacing=wide)
 
     def levels(self) -> list[float]:
         """Pyramid factors, coarse to fine (``finest`` must be 1, 1/2, 1/4, ...)."""
