@@ -71,3 +71,18 @@ def test_pose_from_joints_with_unknown_joints():
     assert bool(torch.isfinite(fitted).all())
     err = (forward_kinematics(model, fitted).joints - joints).norm(dim=-1)
     assert float(err[:, LIMB].max()) < 5e-3
+
+
+def test_a_knee_raised_to_a_bent_trunk_is_within_the_limits():
+    """The torso is one rigid part, so the hip's flexion is the thigh's angle to the whole
+    trunk, lumbar flexion included: a knee raised to the chest with the trunk bent forwards
+    (hip flexion 2.3 rad) lies within the limits, and its joints are fitted exactly."""
+    model = BodyModel(dtype=torch.float64)
+    pose = model.rest_pose(1)
+    for name, value in (("ry", 0.5), ("r_hip_flex", 2.3), ("r_knee_flex", 2.2), ("l_hip_flex", 0.4),
+                        ("l_knee_flex", 0.9)):
+        pose[0, DOF_INDEX[name]] = value
+    assert torch.equal(model.clamp_to_limits(pose), pose)
+    joints = forward_kinematics(model, pose).joints
+    fitted = forward_kinematics(model, pose_from_joints(model, joints)).joints
+    assert float((fitted - joints).norm(dim=-1).max()) < 0.005

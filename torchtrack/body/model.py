@@ -91,8 +91,11 @@ def _build_joints() -> list[Joint]:
         ]
     for s in "lr":
         joints += [
+            # hip flexion up to 2.4 rad: the torso is rigid, so the angle between it and the thigh
+            # includes the lumbar spine's flexion (dev_cmu131's knee raises pinned 2.1 rad, the
+            # true poses too: 6.4 -> 3.5 frames judged lost over 14 starts, README Accuracy)
             Joint(f"{s}_hip", f"{s}_thigh", "root", f"{s}_hip", (
-                (f"{s}_hip_flex", ("revolute", _NY), -0.7, 2.1),
+                (f"{s}_hip_flex", ("revolute", _NY), -0.7, 2.4),
                 (f"{s}_hip_abd", ("revolute", _side(s, _X, _NX)), -0.5, 0.8),
                 (f"{s}_hip_rot", ("revolute", _side(s, _NZ, _Z)), -0.8, 0.8))),
             Joint(f"{s}_knee", f"{s}_calf", f"{s}_hip", f"{s}_knee", (
