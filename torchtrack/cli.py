@@ -50,11 +50,14 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-arm-search", action="store_true",
                    help="switch off re-searching a folded arm (elbow flexed 2.2 rad or more) by E_S after each "
                         "frame's fit: the forearm over shoulder rotation x elbow flexion, else the whole arm "
-                        "(torchtrack.arms)")
+                        "(torchtrack.limbs)")
+    p.add_argument("--no-leg-search", action="store_true",
+                   help="switch off re-searching a folded leg (knee flexed 2.3 rad or more) by E_S after each "
+                        "frame's fit: the calf over knee flexion, else hip x knee flexion (torchtrack.limbs)")
     p.add_argument("--end-hypotheses", type=int,
                    help="with a staged DOF set (body): K starts for the head, arms and feet after each frame's "
                         "fit, the tracked pose and K-1 random perturbations of it (0.15 rad) refitted at the "
-                        "coarsest level; the best E_S is kept (torchtrack.arms); 1 (default): no search")
+                        "coarsest level; the best E_S is kept (torchtrack.limbs); 1 (default): no search")
     p.add_argument("--end-spacing", type=float,
                    help="pixels between the contour samples of a staged DOF set's last stage (body: head, arms, "
                         "hands, feet) at the finest level; the others' and every coarser level's are 2 (default 2; "
@@ -83,7 +86,8 @@ def _tracker_config(args):
     return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=args.finest,
                          ambiguity=not args.no_ambiguity, dof=args.dof, residual=args.residual,
                          hypotheses=args.hypotheses, shadows=False if args.keep_soles else None,
-                         arm_search=not args.no_arm_search, end_hypotheses=args.end_hypotheses,
+                         arm_search=not args.no_arm_search, leg_search=not args.no_leg_search,
+                         end_hypotheses=args.end_hypotheses,
                          end_spacing=args.end_spacing)
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-from .arms import folded_arm_candidate, refit_ends, tracks_arms
+from .limbs import folded_candidate, refit_ends, tracks
 from .body.kinematics import forward_kinematics
 from .body.model import BodyModel
 from .camera import Cameras
@@ -105,7 +105,7 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     each sequence's hypotheses around its prediction (its own generator, so a sequence draws
     the same hypotheses alone or batched), one batched fit, the best of each by E_S; then each
     sequence's frame health, and recovery where it failed (``torchtrack.recovery``), else the
-    folded forearms' re-search (``torchtrack.arms``). A blank frame keeps the pose.
+    folded limbs' re-search (``torchtrack.limbs``). A blank frame keeps the pose.
 
     pose: (S, 29) predictions;  masks: (S, V, H, W), or (V, H, W) when S = 1;  cams: the
     tracking views at full size  ->  poses (S, 29), E_S (S, V) at full size, joints (S, 17, 3),
@@ -116,11 +116,11 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     fitted, _ = tracker.fit(hyps, masks, crops)
     new = fitted[tracker.best(fitted, masks)] if len(hyps) > len(pose) else fitted
     es = silhouette_error_at(tracker.model, new, cams, tracker.parts, masks)
-    arms = tracks_arms(tracker)
-    if tracker.config.end_hypotheses > 1 and tracker.dofset.stages and arms:
+    cfg = tracker.config
+    limbs = tuple(k for k, on in (("arm", cfg.arm_search), ("leg", cfg.leg_search)) if on and tracks(tracker, k))
+    if cfg.end_hypotheses > 1 and tracker.dofset.stages and tracks(tracker, "arm"):
         new, es = refit_ends(tracker, new, es, per_seq, [st.generator for st in states], crops[:1])
     lost = []
-    search_arms = tracker.config.arm_search and arms
     for s, st in enumerate(states):
         if is_blank(per_seq[s]):
             new[s], es[s] = pose[s], silhouette_error_at(tracker.model, pose[s:s + 1], cams, tracker.parts,
@@ -131,8 +131,8 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
         candidate, recovering = None, not health.healthy   # another pose for the frame, kept if E_S is lower
         if recovering:
             candidate, _ = recover(tracker, pose[s:s + 1], st.previous, per_seq[s])
-        elif search_arms:
-            candidate = folded_arm_candidate(tracker, new[s:s + 1], per_seq[s])
+        elif limbs:
+            candidate = folded_candidate(tracker, new[s:s + 1], per_seq[s], limbs)
             if candidate is not None:
                 V = len(cams)                                  # the frame fit's crops, this sequence's rows
                 mine = [(m[s * V:(s + 1) * V], o[s * V:(s + 1) * V]) for m, o in crops]

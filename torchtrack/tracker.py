@@ -52,10 +52,10 @@ class TrackerConfig:
     None (the default): with three views or more -- with two, the calves' lower ends were
     what kept the legs apart (dev_walk1, vr03+vr13, ground-truth init: 3.19 px kept, 6.15 px
     and 13 failed frames dropped), and the body fit (``init.fit_body``) drops them anyway;
-    arm_search: re-search folded forearms after each frame's fit (``torchtrack.arms``; with
-    DOF sets that track them);  end_hypotheses: starts from which a staged set's last stage
+    arm_search, leg_search: re-search folded forearms, calves after each frame's fit
+    (``torchtrack.limbs``; with DOF sets that track them);  end_hypotheses: starts from which a staged set's last stage
     (``body``: head, arms, feet) is searched after each frame's fit, the tracked pose and
-    random perturbations of it (``arms.refit_ends``); 1 (the default): not searched. With 2,
+    random perturbations of it (``limbs.refit_ends``); 1 (the default): not searched. With 2,
     dev_cmu131's elbows 48.6 -> 45.0 mm over seven starts, for 2.1x ``gait``'s frame against 1.6x
     (``bench``'s frame table): not the default while the issue's bound is 1.6x.
     end_spacing: ``spacing`` at the finest level of a staged set's last stage's parts (``body``:
@@ -79,6 +79,7 @@ class TrackerConfig:
     seed: int = 0
     shadows: bool | None = None
     arm_search: bool = True
+    leg_search: bool = True
     end_hypotheses: int = 1
     end_spacing: float = 2.0
 

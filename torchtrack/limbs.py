@@ -1,4 +1,5 @@
-"""Folded forearms re-searched (beyond the paper, whose model had no arms).
+"""Folded limbs re-searched (beyond the paper, whose model had no arms), and the end stage's
+hypotheses.
 
 A forearm that swings faster than the edge search's window reaches is left folded onto the
 upper arm: dev_cmu131's arm thrown up and out from a bent elbow straightens by 2 rad in
@@ -18,6 +19,15 @@ after it: wrists 130 / 111 / 139 -> 108 / 97 / 112 -> 95 / 93 / 114 mm, elbows 4
 -> 59 / 47 / 65 -> 48 / 47 / 54 mm, E_S 22.7 / 22.6 / 23.2 -> 22.7 / 22.4 / 23.0 -> 22.0 /
 22.2 / 22.5 %; the whole arm's grid alone: wrists 125 / 103 / 151 mm.
 
+A calf folds onto its thigh the same way when a knee bends faster than the window follows:
+dev_cmu131 at a third of its frame rate (every third frame) left a knee at its limit (2.6
+rad) for its last 16 frames, the ankle 0.4-0.6 m off, while the frames' E_S rose too slowly
+to be judged lost. So a knee flexed by ``FOLDED_KNEE`` or more is searched alike, over knee
+flexion about the fixed thigh (``CALF``), else over hip x knee flexion (``WHOLE_LEG``): that
+sequence from frames 0 / 2, 14.8 / 9.2 -> 3.5 / 5.6 px; the development sequences at their own
+rates and the synthetic ones are unchanged (no knee stays folded there; a true knee raise
+reaches 2.3 rad on dev_cmu131 and is left as it is where no grid pose explains more).
+
 With ``TrackerConfig.end_hypotheses`` K > 1 (``--end-hypotheses``; off by default) the last
 stage of a staged set -- ``body``'s head, arms and feet -- is searched after each frame's fit
 from K starts: the tracked pose and K - 1 random perturbations of that stage's DOFs, each
@@ -30,6 +40,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+from dataclasses import dataclass
 
 import torch
 
@@ -46,27 +57,48 @@ log = logging.getLogger(__name__)
 FOREARM = (("shoulder_rot", "elbow_flex"), list(itertools.product((-1.2, -0.6, 0.0, 0.6, 1.2), (0.0, 0.6, 1.2, 1.8, 2.5))))
 WHOLE_ARM = (("shoulder_flex", "shoulder_abd", "shoulder_rot", "elbow_flex"),
              list(itertools.product((-0.6, 0.2, 1.0, 1.8), (0.2, 1.0, 1.8), (-0.8, 0.0, 0.8), (0.2, 1.2, 2.2))))
+#: The calf about the tracked thigh (5); where that gains nothing, hip x knee flexion (5 x 4)
+CALF = (("knee_flex",), [(0.0,), (0.5,), (1.0,), (1.5,), (2.0,)])
+WHOLE_LEG = (("hip_flex", "knee_flex"), list(itertools.product((-0.4, 0.2, 0.8, 1.4, 2.0), (0.0, 0.6, 1.2, 1.8))))
 MARGIN = 0.005           # coarse E_S (fraction) a grid pose must gain over the tracked one
 FOLDED = 2.2             # elbow flexion (rad; the limit is 2.6) from which a forearm is re-searched
+FOLDED_KNEE = 2.3        # knee flexion (rad; the limit is 2.6) from which a calf is re-searched
 
 
-def tracks_arms(tracker: Tracker) -> bool:
-    """Whether the tracker's DOF set tracks every DOF the searches move (``FOREARM``,
-    ``WHOLE_ARM``) and the arms' parts: a search must not move what tracking keeps fixed."""
-    dofs = set(tracker.dofset.indices)
-    return all(DOF_INDEX[f"{s}_{d}"] in dofs for s in "lr" for d in WHOLE_ARM[0] + FOREARM[0]) \
-        and all(PART_INDEX[f"{s}_{p}"] in tracker.parts for s in "lr" for p in ("upper_arm", "lower_arm"))
+@dataclass(frozen=True)
+class Limb:
+    """A limb whose distal segment can fold onto the proximal one (names without the side):
+    the flexion that folds it and from where it counts as folded, the grid about the tracked
+    proximal segment and the grid of the whole limb ((DOF names, values)), and its parts."""
+    joint: str
+    folded: float
+    near: tuple
+    whole: tuple
+    parts: tuple
 
 
-def folded_arm_candidate(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor,
-                         whole_arm: bool = True) -> torch.Tensor | None:
-    """The tracked pose with each folded arm moved to its best grid pose (``FOREARM``, else
-    ``WHOLE_ARM`` when ``whole_arm``), when that explains the silhouettes better by more than
-    ``MARGIN`` at the coarsest level; else None.
+LIMBS = {"arm": Limb("elbow_flex", FOLDED, FOREARM, WHOLE_ARM, ("upper_arm", "lower_arm")),
+         "leg": Limb("knee_flex", FOLDED_KNEE, CALF, WHOLE_LEG, ("thigh", "calf"))}
+
+
+def tracks(tracker: Tracker, limb: str) -> bool:
+    """Whether the tracker's DOF set tracks every DOF the searches of ``limb`` (a key of
+    ``LIMBS``) move and the limb's parts: a search must not move what tracking keeps fixed."""
+    spec, dofs = LIMBS[limb], set(tracker.dofset.indices)
+    return all(DOF_INDEX[f"{s}_{d}"] in dofs for s in "lr" for d in spec.whole[0] + spec.near[0]) \
+        and all(PART_INDEX[f"{s}_{p}"] in tracker.parts for s in "lr" for p in spec.parts)
+
+
+def folded_candidate(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor, limbs: tuple = ("arm",),
+                     whole: bool = True) -> torch.Tensor | None:
+    """The tracked pose with each folded limb of the kinds ``limbs`` (keys of ``LIMBS``) moved
+    to its best grid pose (the near grid, else the whole limb's when ``whole``), when that
+    explains the silhouettes better by more than ``MARGIN`` at the coarsest level; else None.
 
     pose: (1, 29) the tracked pose;  masks: (V, H, W) full size  ->  (1, 29) or None"""
     model = tracker.model
-    folded = [s for s in "lr" if float(pose[0, DOF_INDEX[f"{s}_elbow_flex"]]) >= FOLDED]
+    folded = [(side, LIMBS[kind]) for kind in limbs for side in "lr"
+              if float(pose[0, DOF_INDEX[f"{side}_{LIMBS[kind].joint}"]]) >= LIMBS[kind].folded]
     if not folded:
         return None
     scorer = CoarseScorer(tracker.cams, masks, tracker.config, model.dtype, model.device)
@@ -85,12 +117,12 @@ def folded_arm_candidate(tracker: Tracker, pose: torch.Tensor, masks: torch.Tens
         base[dofs], current = values[i], float(es[i])
         return True
 
-    for side in folded:
-        if not search(side, *FOREARM) and whole_arm:
-            search(side, *WHOLE_ARM)
+    for side, limb in folded:
+        if not search(side, *limb.near) and whole:
+            search(side, *limb.whole)
     if current >= start - MARGIN:
         return None
-    log.debug("folded arm search: coarse E_S %.1f -> %.1f %%", 100 * start, 100 * current)
+    log.debug("folded limb search: coarse E_S %.1f -> %.1f %%", 100 * start, 100 * current)
     return base[None]
 
 

@@ -1,8 +1,8 @@
-"""The folded forearms' re-search (``torchtrack.arms``) on model-rendered masks: a forearm
-left folded onto its upper arm while the real one is out stays folded under the plain fit
-and is found by the search, through ``pipeline.track_frame`` as tracking runs it; an arm
-lost with its forearm is found by the whole arm's grid; an arm that is not folded is not
-searched. The end stage's refit from several starts (``refit_ends``) moves only that stage's
+"""The folded limbs' re-search (``torchtrack.limbs``) on model-rendered masks: a forearm
+(a calf) left folded onto its upper arm (thigh) while the real one is out stays folded under
+the plain fit and is found by the search, through ``pipeline.track_frame`` as tracking runs
+it; an arm lost with its forearm is found by the whole arm's grid; a limb that is not folded
+is not searched. The end stage's refit from several starts (``refit_ends``) moves only that stage's
 DOFs, recovers an arm that is off, keeps a pose it cannot better, and batches sequences as
 each alone."""
 import math
@@ -10,7 +10,7 @@ import math
 import pytest
 import torch
 
-from torchtrack.arms import FOLDED, folded_arm_candidate, refit_ends, tracks_arms
+from torchtrack.limbs import FOLDED, FOLDED_KNEE, folded_candidate, refit_ends, tracks
 from torchtrack.body.kinematics import forward_kinematics
 from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, PART_NAMES, BodyModel
 from torchtrack.pipeline import TrackState, track_frame
@@ -65,7 +65,7 @@ def test_a_folded_forearm_is_found_where_the_fit_leaves_it(scene):
     tracker = _tracker(scene)
     fitted, _ = tracker.fit(_folded(truth), masks)
     assert float(fitted[0, DOF_INDEX["r_elbow_flex"]]) > FOLDED         # the fit alone keeps it folded
-    candidate = folded_arm_candidate(tracker, fitted, masks)
+    candidate = folded_candidate(tracker, fitted, masks)
     assert candidate is not None
     refitted, _ = tracker.fit(candidate, masks)
     assert max(_degrees(refitted, truth)) < 3.0
@@ -83,8 +83,8 @@ def test_an_arm_lost_with_its_forearm_is_found_by_the_whole_arms_grid(cameras):
     start[0, DOF_INDEX["r_shoulder_flex"]], start[0, DOF_INDEX["r_shoulder_abd"]] = -0.3, 0.1
     fitted, _ = tracker.fit(start, masks)
     assert float(fitted[0, DOF_INDEX["r_elbow_flex"]]) > FOLDED
-    assert folded_arm_candidate(tracker, fitted, masks, whole_arm=False) is None
-    refitted, _ = tracker.fit(folded_arm_candidate(tracker, fitted, masks), masks)
+    assert folded_candidate(tracker, fitted, masks, whole=False) is None
+    refitted, _ = tracker.fit(folded_candidate(tracker, fitted, masks), masks)
     joints = lambda p: forward_kinematics(tracker.model, p).joints[0]
     err = lambda p, name: float((joints(p)[JOINT_INDEX[name]] - joints(truth)[JOINT_INDEX[name]]).norm())
     assert err(fitted, "r_elbow") > 0.3 and err(refitted, "r_elbow") < 0.05          # metres: the upper arm found
@@ -97,10 +97,10 @@ def test_an_arm_lost_with_its_forearm_is_found_by_the_whole_arms_grid(cameras):
 def test_an_arm_that_is_not_folded_is_not_searched(scene):
     _, truth, masks = scene
     tracker = _tracker(scene)
-    assert folded_arm_candidate(tracker, truth, masks) is None
+    assert folded_candidate(tracker, truth, masks) is None
     start = truth.clone()
     start[0, DOF_INDEX["r_elbow_flex"]] = FOLDED - 0.05                # bent, wrongly, but not folded
-    assert folded_arm_candidate(tracker, start, masks) is None
+    assert folded_candidate(tracker, start, masks) is None
 
 
 @pytest.mark.parametrize("search", [False, True])
@@ -116,11 +116,59 @@ def test_track_frame_runs_the_search_as_configured(scene, search):
         assert elbow > math.degrees(FOLDED - 0.7)
 
 
+def _folded_knee(truth):
+    start = truth.clone()
+    start[0, DOF_INDEX["r_knee_flex"]] = 2.6                           # at its limit, along the thigh
+    return start
+
+
+@pytest.mark.parametrize("dof", ["body", "gait"])
+def test_a_folded_calf_is_found_where_the_fit_leaves_it(scene, dof):
+    cams, truth, masks = scene
+    tracker = Tracker(BodyModel(dtype=torch.float32), cams, TrackerConfig(dof=dof), truth[0, :3])
+    fitted, _ = tracker.fit(_folded_knee(truth), masks)
+    assert float(fitted[0, DOF_INDEX["r_knee_flex"]]) > FOLDED_KNEE     # the fit alone keeps it folded
+    assert folded_candidate(tracker, fitted, masks) is None              # the arms' search leaves the legs
+    candidate = folded_candidate(tracker, fitted, masks, ("arm", "leg"))
+    assert candidate is not None
+    refitted, _ = tracker.fit(candidate, masks)
+    assert max(_degrees(refitted, truth, ("r_hip_flex", "r_knee_flex"))) < 3.0
+    es = tracker.score(torch.cat([fitted, refitted]), masks)
+    assert float(es[0] - es[1]) > 0.05                                  # (gait's E_S includes the arms it lacks)
+
+
+def test_a_leg_that_is_not_folded_is_not_searched(cameras):
+    """The truth's knee raised and bent 2.4 rad (past ``FOLDED_KNEE``, as a knee raise bends
+    it): searched, but no grid pose explains more; a knee bent wrongly but not folded: not searched."""
+    scene = _scene(cameras, r_hip_flex=1.6, r_knee_flex=2.4)
+    _, truth, masks = scene
+    tracker = _tracker(scene)
+    assert folded_candidate(tracker, truth, masks, ("leg",)) is None
+    _, truth, masks = _scene(cameras)
+    start = truth.clone()
+    start[0, DOF_INDEX["r_knee_flex"]] = FOLDED_KNEE - 0.05
+    assert folded_candidate(tracker, start, masks, ("leg",)) is None
+
+
+@pytest.mark.parametrize("search", [False, True])
+def test_track_frame_runs_the_leg_search_as_configured(scene, search):
+    cams, truth, masks = scene
+    tracker = _tracker(scene, leg_search=search)
+    state = TrackState(torch.Generator().manual_seed(0))
+    pose, *_ = track_frame(tracker, cams, _folded_knee(truth), masks, [state])
+    knee = _degrees(pose, truth, ("r_knee_flex",))[0]
+    if search:
+        assert knee < 3.0
+    else:
+        assert knee > math.degrees(FOLDED_KNEE - 0.6)
+
+
 @pytest.mark.parametrize("dof, searched", [("body", True), ("full", True), ("gait", False), ("gait_feet", False),
                                            ("legs", False)])
 def test_only_sets_that_track_every_searched_arm_dof_search(scene, dof, searched):
     cams, truth, _ = scene
-    assert tracks_arms(Tracker(BodyModel(dtype=torch.float32), cams, TrackerConfig(dof=dof), truth[0, :3])) is searched
+    tracker = Tracker(BodyModel(dtype=torch.float32), cams, TrackerConfig(dof=dof), truth[0, :3])
+    assert tracks(tracker, "arm") is searched and tracks(tracker, "leg")          # every set tracks the legs
 
 
 def _arm_off(truth, by=0.3):
