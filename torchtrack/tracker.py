@@ -53,9 +53,10 @@ class TrackerConfig:
     what kept the legs apart (dev_walk1, vr03+vr13, ground-truth init: 3.19 px kept, 6.15 px
     and 13 failed frames dropped), and the body fit (``init.fit_body``) drops them anyway;
     arm_search, leg_search: re-search folded forearms, calves after each frame's fit
-    (``torchtrack.limbs``; with DOF sets that track them);  end_hypotheses: starts from which a staged set's last stage
-    (``body``: head, arms, feet) is searched after each frame's fit, the tracked pose and
-    random perturbations of it (``limbs.refit_ends``); 1 (the default): not searched. With 2,
+    (``torchtrack.limbs``; with DOF sets that track them);  end_hypotheses: starts from which
+    a staged set's last stage (``body``: head, arms, feet) is searched after each frame's fit,
+    the tracked pose and random perturbations of it (``limbs.refit_ends``); 1 (the default): not
+    searched. With 2,
     dev_cmu131's elbows 48.6 -> 45.0 mm over seven starts, for 2.1x ``gait``'s frame against 1.6x
     (``bench``'s frame table): not the default while the issue's bound is 1.6x.
     end_spacing: ``spacing`` at the finest level of a staged set's last stage's parts (``body``:
@@ -97,8 +98,8 @@ class TrackerConfig:
         at the finest level ``end_spacing`` on the parts of a staged set's last stage (an
         unresolved "auto": none)."""
         stages = () if self.dof == "auto" else DofSet.named(self.dof).stages
-        finest = stages and factor == self.finest
-        wide = {p: self.end_spacing for p in stages[-1].part_indices} if finest else None
+        at_finest = bool(stages) and factor == self.finest
+        wide = {p: self.end_spacing for p in stages[-1].part_indices} if at_finest else None
         return ContourTemplate.build(model, parts, pixels_per_metre * factor, self.spacing, part_spacing=wide)
 
     def levels(self) -> list[float]:

@@ -14,7 +14,7 @@ ankles are circles, ground-truth ankles crosses, in a lighter tone of the same s
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import cv2
@@ -121,8 +121,6 @@ class TrackContours:
         model = track.model(torch.float64)
         cams = seq.cameras.select(views).to(dtype=torch.float64)
         config = TrackerConfig(**{f.name: cfg[f.name] for f in fields(TrackerConfig) if f.name in cfg})
-        if "end_spacing" not in cfg:                     # tracked before it existed: one spacing
-            config = replace(config, end_spacing=config.spacing)
         px_per_m = cfg.get("pixels_per_metre")
         if px_per_m is None:
             track_cams = seq.cameras.select(list(track.views) or views).to(dtype=torch.float64)
