@@ -1,7 +1,7 @@
 """torchtrack bench: rows against the per-hypothesis loop, poses checked equal."""
 import pytest
 
-from torchtrack.bench import Bench, format_tables
+from torchtrack.bench import Bench, format_tables, frame_rows
 from torchtrack.checks import InputError
 from torchtrack.data.sequence import Sequence
 from torchtrack.data.synth import synthesize
@@ -41,9 +41,22 @@ def test_frame_row_times_the_tracking_default(bench, monkeypatch):
     assert calls == ["body"] * 3                                         # every frame, the 4-view default set
     assert row["dof"] == "body" and row["end_hypotheses"] == TrackerConfig().end_hypotheses
     assert row["frames"] == 2 and row["ms_per_frame"] > 0
-    row["x_gait"] = 1.5
+    row["x_gait"], row["x_gait_range"] = 1.5, (1.4, 1.6)
     assert "| body | " in format_tables(dict(torch="x", threads=1, machine="m", device="cpu", frames=3, sequence="w",
                                              fit=[], sequences=[], init=[], select=[], frame=[row]))
+
+
+def test_frame_rows_alternate_and_take_medians(bench, monkeypatch):
+    """Rounds alternate gait and the default set; ms are medians over rounds, ratios are taken
+    within a round and their median reported with their range."""
+    times = iter([4.0, 6.0, 5.0, 8.0, 6.0, 7.0])                        # gait, body, gait, body, ...
+    calls = []
+    monkeypatch.setattr(bench, "frame_row", lambda dof: calls.append(dof) or dict(dof=dof, end_hypotheses=1,
+                                                                                    ms_per_frame=next(times)))
+    gait, body = frame_rows(bench, rounds=3)
+    assert calls == ["gait", "auto"] * 3
+    assert gait["ms_per_frame"] == 5.0 and body["ms_per_frame"] == 7.0 and gait["x_gait"] == 1.0
+    assert body["x_gait"] == 1.5 and body["x_gait_range"] == (1.17, 1.6)     # 6/4, 8/5, 7/6
 
 
 def test_bench_needs_ground_truth_and_the_four_views(tmp_path):

@@ -13,8 +13,9 @@ are checked equal to the loop's (the reference path) within ``TOLERANCE``.
 - select: choosing the best of K fitted hypotheses by coarse ranking with only the best
   ``FEW`` at full size (``Tracker.best(few=FEW)``) against full-size E_S of all K.
 - frame: a whole tracking frame as ``torchtrack track`` runs it (``pipeline.track_frame``:
-  hypotheses, fit, E_S, frame health, the arm searches and the end-stage refit), 4 views, the
-  tracking defaults, for ``gait`` and the default DOF set (``auto``), each against ``gait``.
+  hypotheses, fit, E_S, frame health, the folded-limb searches and the end-stage refit), 4
+  views, the tracking defaults, for ``gait`` and the default DOF set (``auto``), each against
+  ``gait``, in ``FRAME_ROUNDS`` alternated rounds (``frame_rows``).
 
 DOF set: ``gait`` unless asked (``--dof``), the legs' model that earlier tables timed. The
 whole body's (``body``) batched and looped poses can differ by up to ~3e-2 rad: a random
@@ -52,7 +53,8 @@ QUICK = dict(views=(4,), iterations=(3,), hypotheses=(1, 16, 64), sequences=(1, 
 LARGE = 256   # by default batches this large are timed at 4 views x 3 iterations only (full: everywhere)
 TOLERANCE = 1e-4
 FEW = 4
-CHECKED = 2                                      # hypotheses of each batch refitted alone
+CHECKED = 2
+FRAME_ROUNDS = 3                                 # the frame table's alternated rounds                                      # hypotheses of each batch refitted alone
 
 
 def _timed(fn):
@@ -180,6 +182,22 @@ class Bench:
                     ms_per_frame=round(1000 * statistics.median(times[1:]), 2))
 
 
+def frame_rows(bench: Bench, rounds: int = FRAME_ROUNDS) -> list[dict]:
+    """The frame table: ``Bench.frame_row`` of ``gait`` and the default set, alternated for
+    ``rounds`` rounds (on a shared machine one round's ratio moved by 0.1 between runs); each
+    row's ms/frame is the median of its rounds', ``x_gait`` the median of the rounds' ratios to
+    ``gait``'s of the same round, ``x_gait_range`` their (min, max)."""
+    runs = [[bench.frame_row(d) for d in ("gait", "auto")] for _ in range(rounds)]      # (rounds, 2)
+    rows = []
+    for i in range(2):
+        mine = [run[i] for run in runs]
+        ratios = [run[i]["ms_per_frame"] / run[0]["ms_per_frame"] for run in runs]
+        rows.append(dict(mine[0], rounds=rounds, ms_per_frame=round(statistics.median(r["ms_per_frame"] for r in mine), 2),
+                         x_gait=round(statistics.median(ratios), 2), x_gait_range=(round(min(ratios), 2),
+                                                                                   round(max(ratios), 2))))
+    return rows
+
+
 def run_bench(seq_path: str | Path | None = None, frames: int = 8, quick: bool = False, device: str = "cpu",
               full: bool = False, dof: str = "gait") -> dict:
     """All the rows (see the module docstring) as a JSON-ready dict, the fit of DOF set ``dof``
@@ -215,10 +233,10 @@ def run_bench(seq_path: str | Path | None = None, frames: int = 8, quick: bool =
         result["init"].append(bench.init_row(K))
         if K > 1:
             result["select"].append(bench.select_row(K))
-    result["frame"] = [bench.frame_row(d) for d in ("gait", "auto")]
+    result["frame"] = frame_rows(bench)
     for row in result["frame"]:
-        row["x_gait"] = round(row["ms_per_frame"] / result["frame"][0]["ms_per_frame"], 2)
-        log.info("frame: %s: %.1f ms, x%.2f gait's", row["dof"], row["ms_per_frame"], row["x_gait"])
+        log.info("frame: %s: %.1f ms, x%.2f gait's (rounds %.2f-%.2f)", row["dof"], row["ms_per_frame"],
+                 row["x_gait"], *row["x_gait_range"])
     result["all_equal"] = all(r["equal"] for k in ("fit", "sequences", "init") for r in result[k])
     return result
 
@@ -243,6 +261,8 @@ def format_tables(r: dict) -> str:
             "|---|---|---|---|---|---|"]
     out += [f"| {x['hypotheses']} | {x['ms']:.1f} | {x['all_full_size_ms']:.1f} | {x['ratio']:.1f} | "
             f"{'yes' if x['same_choice'] else 'no'} | {x['es_gap_percent']:.3f} |" for x in r["select"]]
-    out += ["", "| frame (track_frame, 4 views, defaults) | end-stage starts | ms/frame | x gait |", "|---|---|---|---|"]
-    out += [f"| {x['dof']} | {x['end_hypotheses']} | {x['ms_per_frame']:.1f} | {x['x_gait']:.2f} |" for x in r.get("frame", [])]
+    out += ["", "| frame (track_frame, 4 views, defaults; medians of alternated rounds) | end-stage starts | ms/frame | "
+            "x gait | x gait, rounds |", "|---|---|---|---|---|"]
+    out += [f"| {x['dof']} | {x['end_hypotheses']} | {x['ms_per_frame']:.1f} | {x['x_gait']:.2f} | "
+            f"{x['x_gait_range'][0]:.2f}-{x['x_gait_range'][1]:.2f} |" for x in r.get("frame", [])]
     return "\n".join(out) + "\n"
