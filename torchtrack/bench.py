@@ -53,8 +53,8 @@ QUICK = dict(views=(4,), iterations=(3,), hypotheses=(1, 16, 64), sequences=(1, 
 LARGE = 256   # by default batches this large are timed at 4 views x 3 iterations only (full: everywhere)
 TOLERANCE = 1e-4
 FEW = 4
-CHECKED = 2
-FRAME_ROUNDS = 3                                 # the frame table's alternated rounds                                      # hypotheses of each batch refitted alone
+CHECKED = 2                                      # hypotheses of each batch refitted alone
+FRAME_ROUNDS = 3                                 # the frame table's alternated rounds
 
 
 def _timed(fn):
@@ -164,7 +164,6 @@ class Bench:
         return dict(hypotheses=K, ms=round(1000 * dt, 2), all_full_size_ms=round(1000 * dt_full, 2),
                     ratio=round(dt_full / dt, 2), same_choice=best == int(full.argmin()),
                     es_gap_percent=round(100 * float(full[best] - full.min()), 4))
-
 
     def frame_row(self, dof: str) -> dict:
         """``pipeline.track_frame`` with the tracking defaults and DOF set ``dof``, 4 views, each

@@ -38,13 +38,14 @@ of that stage and K - 1 full-size E_S (measured in the README, Accuracy).
 """
 from __future__ import annotations
 
+import functools
 import itertools
 import logging
 from dataclasses import dataclass
 
 import torch
 
-from .body.model import DOF_INDEX, PART_INDEX
+from .body.model import DOF_INDEX, PART_INDEX, DofSet
 from .init import CoarseScorer
 from .render import silhouette_error_at
 from .tracker import Tracker
@@ -84,9 +85,15 @@ LIMBS = {"arm": Limb("elbow_flex", FOLDED, FOREARM, WHOLE_ARM, ("upper_arm", "lo
 def tracks(tracker: Tracker, limb: str) -> bool:
     """Whether the tracker's DOF set tracks every DOF the searches of ``limb`` (a key of
     ``LIMBS``) move and the limb's parts: a search must not move what tracking keeps fixed."""
-    spec, dofs = LIMBS[limb], set(tracker.dofset.indices)
+    return _tracks(tracker.dofset, limb)
+
+
+@functools.cache
+def _tracks(dofset: DofSet, limb: str) -> bool:
+    """``tracks`` of a DOF set (asked every frame; the answer never changes)."""
+    spec, dofs, parts = LIMBS[limb], set(dofset.indices), set(dofset.part_indices)
     return all(DOF_INDEX[f"{s}_{d}"] in dofs for s in "lr" for d in spec.whole[0] + spec.near[0]) \
-        and all(PART_INDEX[f"{s}_{p}"] in tracker.parts for s in "lr" for p in spec.parts)
+        and all(PART_INDEX[f"{s}_{p}"] in parts for s in "lr" for p in spec.parts)
 
 
 def folded_candidate(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor, limbs: tuple = ("arm",),
@@ -97,8 +104,8 @@ def folded_candidate(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor, 
 
     pose: (1, 29) the tracked pose;  masks: (V, H, W) full size  ->  (1, 29) or None"""
     model = tracker.model
-    folded = [(side, LIMBS[kind]) for kind in limbs for side in "lr"
-              if float(pose[0, DOF_INDEX[f"{side}_{LIMBS[kind].joint}"]]) >= LIMBS[kind].folded]
+    folded = [(side, limb) for limb in map(LIMBS.get, limbs) for side in "lr"
+              if float(pose[0, DOF_INDEX[f"{side}_{limb.joint}"]]) >= limb.folded]
     if not folded:
         return None
     scorer = CoarseScorer(tracker.cams, masks, tracker.config, model.dtype, model.device)

@@ -116,9 +116,10 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     fitted, _ = tracker.fit(hyps, masks, crops)
     new = fitted[tracker.best(fitted, masks)] if len(hyps) > len(pose) else fitted
     es = silhouette_error_at(tracker.model, new, cams, tracker.parts, masks)
-    cfg = tracker.config
-    limbs = tuple(k for k, on in (("arm", cfg.arm_search), ("leg", cfg.leg_search)) if on and tracks(tracker, k))
-    if cfg.end_hypotheses > 1 and tracker.dofset.stages and tracks(tracker, "arm"):
+    cfg, arms = tracker.config, tracks(tracker, "arm")
+    limbs = tuple(k for k, on in (("arm", cfg.arm_search and arms), ("leg", cfg.leg_search and tracks(tracker, "leg")))
+                  if on)
+    if cfg.end_hypotheses > 1 and tracker.dofset.stages and arms:
         new, es = refit_ends(tracker, new, es, per_seq, [st.generator for st in states], crops[:1])
     lost = []
     for s, st in enumerate(states):

@@ -56,9 +56,8 @@ class TrackerConfig:
     (``torchtrack.limbs``; with DOF sets that track them);  end_hypotheses: starts from which
     a staged set's last stage (``body``: head, arms, feet) is searched after each frame's fit,
     the tracked pose and random perturbations of it (``limbs.refit_ends``); 1 (the default): not
-    searched. With 2,
-    dev_cmu131's elbows 48.6 -> 45.0 mm over seven starts, for 2.1x ``gait``'s frame against 1.6x
-    (``bench``'s frame table): not the default while the issue's bound is 1.6x.
+    searched. With 2, dev_cmu131's elbows 48.6 -> 45.0 mm over seven starts, for 2.1x ``gait``'s
+    frame against 1.6x (``bench``'s frame table): not the default while the issue's bound is 1.6x.
     end_spacing: ``spacing`` at the finest level of a staged set's last stage's parts (``body``:
     head, arms, hands, feet; the coarser levels and an unstaged set keep ``spacing``). 3 px
     against 2 (the default) takes ``body``'s frame from 1.55-1.60x to 1.45-1.47x ``gait``'s
