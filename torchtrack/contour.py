@@ -77,8 +77,8 @@ class ContourTemplate:
         """Samples about ``spacing`` pixels apart at an image scale of ``samples_per_metre``
         (pixels per metre at the subject), at the middles of equal steps along each curve;
         ``part_spacing``: another spacing for some parts (part index -> pixels)."""
-        gap = lambda p: (part_spacing or {}).get(p, spacing)
-        count = lambda p, kind, length: max(min_samples, math.ceil(length * samples_per_metre / gap(p)))
+        gaps = part_spacing or {}
+        count = lambda p, kind, length: max(min_samples, math.ceil(length * samples_per_metre / gaps.get(p, spacing)))
         return ContourTemplate._make(model, parts, count, polyline=False)
 
     @staticmethod
