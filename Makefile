@@ -23,7 +23,7 @@ test: install
 	$(BIN)/python -m pytest
 
 # Mutation testing, not part of `make test` (hours on 2 shared cores: narrow it with
-# MUTANTS="torchtrack.solver* torchtrack.edges*"): mutmut over the tracking core ([tool.mutmut] in
+# MUTANTS="torchtrack.fit.solver* torchtrack.fit.edges*"): mutmut over the tracking core ([tool.mutmut] in
 # pyproject.toml), then the joint-table mutants that mutmut's forked workers cannot see
 # (scripts/mutation_import_time.py). Survivors: `.venv/bin/mutmut results`, `mutmut show NAME`.
 MUTANTS ?=

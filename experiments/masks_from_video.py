@@ -3,7 +3,7 @@
     .venv/bin/python experiments/masks_from_video.py [--frames 40] [--out /tmp/masks_from_video]
 
 A `torchtrack synth` sequence (noise 0: its masks are the truth) is rendered as colour videos
-(torchtrack.data.recording: textured background, textured clothing, foot shadows, lighting
+(torchtrack.synth.recording: textured background, textured clothing, foot shadows, lighting
 flicker, sensor noise, MJPG), `torchtrack masks` runs with each method, and every mask set is
 tracked (`--init groundtruth`, and `--init auto` for the default method) and evaluated. Writes
 experiments/masks_from_video.md.
@@ -16,12 +16,12 @@ import sys
 import time
 from pathlib import Path
 
-from torchtrack.cli import main
-from torchtrack.data.recording import write_recording
-from torchtrack.data.sequence import Sequence
-from torchtrack.data.synth import synthesize
-from torchtrack.export import read_track
+from torchtrack.commands.cli import main
+from torchtrack.io.sequence import Sequence
+from torchtrack.io.track import read_track
 from torchtrack.metrics import evaluate, mask_errors
+from torchtrack.synth.recording import write_recording
+from torchtrack.synth.synthesize import synthesize
 
 
 def run(argv):

@@ -5,7 +5,7 @@ background videos, one OpenCV XML per camera in millimetres with a z-down floor 
 
 The seated body (hips and knees at about 90 degrees, pelvis at chair height, one arm moving)
 is rendered with all 14 parts into true masks, turned into a colour recording
-(torchtrack.data.recording), and run through `torchtrack masks` (each method) and
+(torchtrack.synth.recording), and run through `torchtrack masks` (each method) and
 `torchtrack calib check`. Prints the masks' E_S against the true masks per view.
 """
 from __future__ import annotations
@@ -20,16 +20,22 @@ import cv2
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_INDEX, DOF_NAMES, JOINT_NAMES, BodyModel, default_shape
-from torchtrack.camera import Cameras
-from torchtrack.cli import main
-from torchtrack.data.recording import write_recording
-from torchtrack.data.sequence import Sequence
-from torchtrack.data.synth import mobo_rig
-from torchtrack.formats.opencv_xml import write_camera_files
-from torchtrack.formats.world import up_rotation
+from torchtrack.body.model import (
+    DOF_INDEX,
+    DOF_NAMES,
+    JOINT_NAMES,
+    BodyModel,
+    default_shape,
+)
+from torchtrack.commands.cli import main
+from torchtrack.fit.render import render_silhouettes
+from torchtrack.geometry.camera import Cameras
+from torchtrack.io.opencv_xml import write_camera_files
+from torchtrack.io.sequence import Sequence
+from torchtrack.io.world import up_rotation
 from torchtrack.metrics import mask_errors
-from torchtrack.render import render_silhouettes
+from torchtrack.synth.recording import write_recording
+from torchtrack.synth.synthesize import mobo_rig
 
 VIEWS = ["vr03", "vr05", "vr07", "vr13"]
 

@@ -19,10 +19,10 @@ from pathlib import Path
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.data.sequence import Sequence
-from torchtrack.init import from_groundtruth
-from torchtrack.render import render_silhouettes, silhouette_error
-from torchtrack.tracker import Tracker, TrackerConfig
+from torchtrack.fit.render import render_silhouettes, silhouette_error
+from torchtrack.fit.tracker import Tracker, TrackerConfig
+from torchtrack.io.sequence import Sequence
+from torchtrack.search.init import from_groundtruth
 
 ROOT = Path(__file__).resolve().parents[1]
 ROWS = [(("vr03", "vr13"), 3), (("vr03", "vr13", "vr05"), 3), (("vr03", "vr13", "vr05", "vr07"), 2),

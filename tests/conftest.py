@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchtrack.camera import Cameras
+from torchtrack.geometry.camera import Cameras
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
@@ -37,7 +37,7 @@ def shared() -> Path:
 @pytest.fixture(scope="session")
 def dev_seq(shared):
     """The dev_walk1 sequence of ../shared (skips when absent)."""
-    from torchtrack.data.sequence import Sequence
+    from torchtrack.io.sequence import Sequence
 
     path = shared / "sequences" / "dev_walk1"
     if not path.is_dir():

@@ -1,11 +1,11 @@
 """Metrics (torchtrack.metrics): E_S reused from tracking equals E_S drawn again."""
 import torch
 
-from torchtrack.data.sequence import Sequence
-from torchtrack.data.synth import synthesize
+from torchtrack.fit.tracker import TrackerConfig
+from torchtrack.io.sequence import Sequence
 from torchtrack.metrics import evaluate, silhouette_errors
 from torchtrack.pipeline import track_sequence
-from torchtrack.tracker import TrackerConfig
+from torchtrack.synth.synthesize import synthesize
 
 
 def test_tracked_es_equals_es_drawn_again(tmp_path):

@@ -1,5 +1,5 @@
 import sys
 
-from .cli import main
+from torchtrack.commands.cli import main
 
 sys.exit(main())

@@ -19,12 +19,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .camera import Cameras
-from .data.sequence import Sequence
-from .export import Autosave, write_json_atomic, write_track
-from .metrics import evaluate
-from .pipeline import Progress, TrackLog, TrackState, initialize, track_frame
-from .tracker import Tracker, TrackerConfig
+from torchtrack.fit.tracker import Tracker, TrackerConfig
+from torchtrack.geometry.camera import Cameras
+from torchtrack.io.sequence import Sequence
+from torchtrack.io.track import Autosave, write_json_atomic, write_track
+from torchtrack.metrics import evaluate
+from torchtrack.pipeline import Progress, TrackLog, TrackState, initialize, track_frame
 
 log = logging.getLogger(__name__)
 

@@ -14,10 +14,10 @@ import logging
 
 import torch
 
-from .body.model import JOINT_INDEX, LEG_JOINTS, LIMB_JOINTS
-from .data.sequence import Sequence
-from .export import Track
-from .render import silhouette_error, silhouette_error_at
+from torchtrack.body.model import JOINT_INDEX, LEG_JOINTS, LIMB_JOINTS
+from torchtrack.fit.render import silhouette_error, silhouette_error_at
+from torchtrack.io.sequence import Sequence
+from torchtrack.io.track import Track
 
 log = logging.getLogger(__name__)
 

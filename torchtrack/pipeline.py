@@ -1,5 +1,5 @@
 """Tracking a whole sequence: initialization (and the body's dimensions), the per-frame loop
-with multi-hypothesis selection, frame health and recovery (``torchtrack.recovery``),
+with multi-hypothesis selection, frame health and recovery (``torchtrack.search.recovery``),
 progress on stderr and progressive, atomic saving of ``track.json``."""
 from __future__ import annotations
 
@@ -11,17 +11,17 @@ from pathlib import Path
 
 import torch
 
-from .limbs import folded_candidate, refit_ends, tracks
-from .body.kinematics import forward_kinematics
-from .body.model import BodyModel
-from .camera import Cameras
-from .checks import InputError
-from .data.sequence import Sequence
-from .export import Autosave, Track, write_track
-from .init import Initialization, automatic, fit_body, from_groundtruth
-from .recovery import HealthMonitor, is_blank, recover
-from .render import silhouette_error_at
-from .tracker import Tracker, TrackerConfig
+from torchtrack.body.kinematics import forward_kinematics
+from torchtrack.body.model import BodyModel
+from torchtrack.checks import InputError
+from torchtrack.fit.render import silhouette_error_at
+from torchtrack.fit.tracker import Tracker, TrackerConfig
+from torchtrack.geometry.camera import Cameras
+from torchtrack.io.sequence import Sequence
+from torchtrack.io.track import Autosave, Track, write_track
+from torchtrack.search.init import Initialization, automatic, fit_body, from_groundtruth
+from torchtrack.search.limbs import folded_candidate, refit_ends, tracks
+from torchtrack.search.recovery import HealthMonitor, is_blank, recover
 
 log = logging.getLogger(__name__)
 
@@ -104,8 +104,8 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     """One frame of S sequences of one rig and body, in lockstep (S = 1: one sequence):
     each sequence's hypotheses around its prediction (its own generator, so a sequence draws
     the same hypotheses alone or batched), one batched fit, the best of each by E_S; then each
-    sequence's frame health, and recovery where it failed (``torchtrack.recovery``), else the
-    folded limbs' re-search (``torchtrack.limbs``). A blank frame keeps the pose.
+    sequence's frame health, and recovery where it failed (``torchtrack.search.recovery``), else the
+    folded limbs' re-search (``torchtrack.search.limbs``). A blank frame keeps the pose.
 
     pose: (S, 29) predictions;  masks: (S, V, H, W), or (V, H, W) when S = 1;  cams: the
     tracking views at full size  ->  poses (S, 29), E_S (S, V) at full size, joints (S, 17, 3),

@@ -11,16 +11,21 @@ Two independent checks of ``torchtrack.body.model.JOINTS``:
   poses. The URDF test of ``test_kinematics.py`` exports the model's own axes, so it checks
   the product of exponentials but would not notice a joint axis pointing the wrong way.
 """
-import math
 
 import pytest
 import pytorch_kinematics as pk
 import torch
+from test_kinematics import _odd_shape, random_poses
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_INDEX, DOF_NAMES, JOINT_INDEX, JOINT_NAMES, PART_INDEX, BodyModel
-
-from test_kinematics import _odd_shape, random_poses
+from torchtrack.body.model import (
+    DOF_INDEX,
+    DOF_NAMES,
+    JOINT_INDEX,
+    JOINT_NAMES,
+    PART_INDEX,
+    BodyModel,
+)
 
 X, Y, Z = 0, 1, 2
 

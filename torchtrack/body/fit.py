@@ -2,14 +2,20 @@
 the paper's protocol of §4.6: limb lengths and first pose fitted to the first frame)."""
 from __future__ import annotations
 
-
 import torch
 
-from .kinematics import forward_kinematics, point_jacobian
-from .model import (DOF_INDEX, JOINT_INDEX, NUM_DOFS, BodyModel, default_shape, height_from_legs,
-                    standing_pelvis_height)
-from ..checks import check_shape
-from ..solver import damped_step, normal_equations
+from torchtrack.body.kinematics import forward_kinematics, point_jacobian
+from torchtrack.body.model import (
+    DOF_INDEX,
+    JOINT_INDEX,
+    NUM_DOFS,
+    BodyModel,
+    default_shape,
+    height_from_legs,
+    standing_pelvis_height,
+)
+from torchtrack.checks import check_shape
+from torchtrack.fit.solver import damped_step, normal_equations
 
 
 def _dist(j: torch.Tensor, a: str, b: str) -> torch.Tensor:

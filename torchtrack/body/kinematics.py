@@ -12,10 +12,10 @@ from dataclasses import dataclass
 
 import torch
 
-from .. import fused
-from .model import NUM_DOFS, PART_INDEX, BodyModel
-from .twists import adjoint_apply, exp_from_terms
-from ..checks import check_shape
+from torchtrack import kernels
+from torchtrack.body.model import NUM_DOFS, PART_INDEX, BodyModel
+from torchtrack.body.twists import adjoint_apply, exp_from_terms
+from torchtrack.checks import check_shape
 
 
 @dataclass
@@ -36,8 +36,8 @@ class Kinematics:
 def forward_kinematics(model: BodyModel, pose: torch.Tensor) -> Kinematics:
     """pose: (B, 29) -> Kinematics. Level by level over the DOF tree, one batched matmul each."""
     check_shape(pose, ("B", NUM_DOFS), "pose")
-    if fused.usable(pose, model.exp_terms, model.twists, model.rest_frames, model.rest_joints):
-        return Kinematics(*fused.forward_kinematics(model, pose))         # one loop on the CPU (torchtrack.fused)
+    if kernels.usable(pose, model.exp_terms, model.twists, model.rest_frames, model.rest_joints):
+        return Kinematics(*kernels.forward_kinematics(model, pose))         # one loop on the CPU (torchtrack.kernels)
     B = pose.shape[0]
     xi = model.twists                                         # (29, 6) rest twists
     E = exp_from_terms(model.exp_terms, pose)                 # (B, 29, 4, 4)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .twists import exp_terms, prismatic_twist, revolute_twist
+from torchtrack.body.twists import exp_terms, prismatic_twist, revolute_twist
 
 PART_NAMES = [
     "torso", "head",
@@ -148,7 +148,7 @@ class DofSet:
     parts; the default with two views); ``legs`` adds the ankles with the feet to ``gait_rot``
     (13 DOFs, 8 parts);
     ``body`` tracks the whole visible body (26 DOFs, all 14 parts) in two ``stages`` solved one
-    after the other in each Gauss-Newton iteration (``torchtrack.stages``): the trunk and legs
+    after the other in each Gauss-Newton iteration (``torchtrack.fit.stages``): the trunk and legs
     (translation, torso orientation, hips, knees, from the torso, head, thighs and calves),
     then, given them, the head, arms and feet (neck flexion and tilt, shoulders, elbows,
     ankles, from the head, arms, hands and feet); the neck's rotation and the wrists stay as

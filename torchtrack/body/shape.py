@@ -18,7 +18,12 @@ from dataclasses import dataclass
 
 import torch
 
-from .model import GIRTH_KEYS, PART_INDEX, height_from_legs, standing_pelvis_height
+from torchtrack.body.model import (
+    GIRTH_KEYS,
+    PART_INDEX,
+    height_from_legs,
+    standing_pelvis_height,
+)
 
 
 @dataclass(frozen=True)

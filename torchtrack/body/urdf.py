@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from xml.sax.saxutils import quoteattr
 
-from .model import DOF_NAMES, JOINTS, BodyModel
+from torchtrack.body.model import DOF_NAMES, JOINTS, BodyModel
 
 ROOT_LINK = "world"
 _BIG = 1e6

@@ -1,0 +1,87 @@
+"""Initialization: the paper's ground-truth protocol and automatic hypothesis testing."""
+import math
+
+import pytest
+import torch
+
+from torchtrack.body.kinematics import forward_kinematics
+from torchtrack.body.model import DOF_INDEX, JOINT_INDEX
+from torchtrack.fit.tracker import TrackerConfig
+from torchtrack.geometry.camera import Cameras
+from torchtrack.geometry.triangulation import triangulate_centroid
+from torchtrack.io.sequence import Sequence
+from torchtrack.pipeline import track_sequence
+from torchtrack.search.init import automatic, from_groundtruth
+from torchtrack.synth.synthesize import synthesize
+
+VIEWS = ["vr03", "vr05", "vr07", "vr13"]
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory):
+    return Sequence.open(synthesize(tmp_path_factory.mktemp("walk"), frames=3, views=VIEWS, noise=1.0, seed=5))
+
+
+def test_triangulated_centroid_is_near_the_pelvis(seq):
+    c = triangulate_centroid(seq.cameras, seq.masks(0))
+    pelvis = seq.groundtruth[0, JOINT_INDEX["pelvis"]].double()
+    assert float((c[:2] - pelvis[:2]).norm()) < 0.1 and abs(float(c[2] - pelvis[2])) < 0.25
+
+
+def test_groundtruth_init_reproduces_the_joints(seq):
+    start = from_groundtruth(seq.groundtruth[0])
+    joints = forward_kinematics(start.model, start.pose).joints[0]
+    limb = [JOINT_INDEX[n] for n in ("l_hip", "r_hip", "l_knee", "r_knee", "l_ankle", "r_ankle")]
+    assert float((joints[limb] - seq.groundtruth[0, limb]).norm(dim=-1).max()) < 0.01
+
+
+def test_automatic_init_finds_the_legs_without_ground_truth(seq):
+    start = automatic(seq.cameras, seq.masks(0), TrackerConfig())
+    joints = forward_kinematics(start.model, start.pose).joints[0]
+    truth = seq.groundtruth[0]
+    for side in ("l", "r"):
+        for j in ("knee", "ankle"):
+            i = JOINT_INDEX[f"{side}_{j}"]
+            assert float((joints[i] - truth[i]).norm()) < 0.06, f"{side}_{j}"
+    assert 1.5 <= start.model.shape["height"] <= 1.95
+    assert start.es < 0.45
+
+
+def test_multi_hypothesis_tracking_runs_and_keeps_one_pose_per_frame(seq):
+    track = track_sequence(seq, VIEWS[:2], TrackerConfig(hypotheses=3), init="groundtruth")
+    assert track.poses.shape == (3, 29) and torch.isfinite(track.poses).all()
+    err = (track.joints[:, JOINT_INDEX["l_ankle"]] - seq.groundtruth[:, JOINT_INDEX["l_ankle"]].double()).norm(dim=-1)
+    assert float(err.max()) < 0.05
+
+
+def test_automatic_init_finds_a_subject_that_faces_another_way(tmp_path_factory):
+    """The same walk in a world turned by 100 deg about z: the subject faces that way."""
+    seq = Sequence.open(synthesize(tmp_path_factory.mktemp("turned"), frames=15, views=VIEWS, noise=1.0, seed=7))
+    angle = math.radians(100)
+    c, s = math.cos(angle), math.sin(angle)
+    Rz = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=seq.cameras.R.dtype)
+    cams = seq.cameras
+    turned = Cameras(cams.names, cams.K, cams.dist, cams.R @ Rz.T, cams.T, cams.sizes)   # X' = Rz X
+    start = automatic(turned, seq.masks(0), TrackerConfig(), frame_masks=seq.masks, num_frames=seq.num_frames)
+    heading = float(start.pose[0, DOF_INDEX["rz"]])
+    assert abs(math.remainder(heading - angle, 2 * math.pi)) < 0.4
+    joints = forward_kinematics(start.model, start.pose).joints[0].double()
+    truth = seq.groundtruth[0].double() @ Rz.double().T
+    for name in ("l_knee", "r_knee", "l_ankle", "r_ankle"):
+        assert float((joints[JOINT_INDEX[name]] - truth[JOINT_INDEX[name]]).norm()) < 0.08, name
+
+
+def test_the_refined_headings_are_the_best_axes_each_facing_both_ways():
+    """A coarse stage whose three best headings are two axes' twins (180 and 225 deg, 45 deg)
+    still refines the third axis, and every kept axis facing both ways: the truth (0 deg, the
+    twin of 180) is among the starts."""
+    from torchtrack.search.init import HEADINGS, KEEP, _kept_axes
+    es = {180: 0.30, 225: 0.31, 45: 0.32, 270: 0.33, 0: 0.34, 90: 0.35, 135: 0.36, 315: 0.37}
+    coarse = [(es[round(math.degrees(h)) % 360], 1.7, h) for h in HEADINGS]
+    kept = _kept_axes(coarse)
+    degrees = [round(math.degrees(h)) % 360 for _, h in kept]
+    assert degrees == [180, 0, 225, 45, 270, 90][:2 * KEEP]
+    assert all(h in HEADINGS for _, h in kept)                          # the grid's own values, not recomputed
+    # two heights: an axis is a (height, axis) pair, its two headings of that height
+    coarse2 = coarse + [(e + 0.001, 1.75, h) for e, _, h in coarse]
+    assert _kept_axes(coarse2)[:4] == [(1.7, HEADINGS[4]), (1.7, HEADINGS[0]), (1.75, HEADINGS[4]), (1.75, HEADINGS[0])]

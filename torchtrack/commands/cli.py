@@ -1,0 +1,499 @@
+"""Command line: ``torchtrack demo | synth | track | evaluate | view | experiment | masks | calib | export``
+(SPEC §4).
+
+Exit codes: 0 success, 2 bad input (one line on stderr naming the file or option),
+1 internal error, 130 interrupted (what was computed is saved first).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from torchtrack.body.model import DOF_SETS
+from torchtrack.checks import InputError, output_folder
+from torchtrack.io.sequence import DEFAULT_VIEWS
+from torchtrack.synth.gait import PRESETS as GAIT_PRESETS
+from torchtrack.synth.synthesize import BUILDS
+
+log = logging.getLogger("torchtrack")
+
+
+def _add_tracker_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--views", help=f"comma-separated views (default {','.join(DEFAULT_VIEWS)} when present, else all)")
+    p.add_argument("--init", default="auto", choices=["auto", "groundtruth"],
+                   help="auto: hypothesize and test poses; groundtruth: size and pose from frame A (paper's protocol)")
+    p.add_argument("--scales", type=int, default=2, help="pyramid levels, a factor 2 apart (default 2)")
+    p.add_argument("--iterations", type=int, default=3, help="Gauss-Newton iterations per level (default 3)")
+    p.add_argument("--finest", type=float, default=1.0,
+                   help="resolution of the finest level relative to the images (default 1: full size, then 1/2)")
+    p.add_argument("--no-ambiguity", action="store_true", help="switch off ambiguous-edge de-weighting (§4.4)")
+    p.add_argument("--keep-soles", action="store_true",
+                   help="also fit the lower legs' edges that face the floor (dropped by default: background "
+                        "subtraction keeps the feet's shadows there); for masks without shadows")
+    p.add_argument("--dof", default="auto", choices=("auto",) + DOF_SETS,
+                   help="walk: the paper's 7 DOFs; gait: walk + hip ab/adduction; gait_feet: gait + ankles and "
+                        "feet; gait_rot: gait + hip rotation; legs: gait_rot + ankles and feet; body: the whole body "
+                        "(torso orientation, head, shoulders, elbows, ankles besides the legs; trunk and legs solved "
+                        "first, then the rest given them); full: 29 DOFs, 14 parts; auto (default): body with 3 "
+                        "views or more, gait_feet with 2")
+    p.add_argument("--residual", default="line", choices=["line", "point"],
+                   help="line: distance along the normal (default); point: the paper's two rows per edgel")
+    p.add_argument("--hypotheses", type=int, default=1,
+                   help="poses fitted in parallel per frame, the best E_S kept: 1 (default) the previous pose; "
+                        "2 adds the constant-velocity prediction (from the second frame on; the legs swapped in "
+                        "the first); 3 adds the legs swapped; each more adds a random perturbation of it")
+    p.add_argument("--no-arm-search", action="store_true",
+                   help="switch off re-searching a folded arm (elbow flexed 2.2 rad or more) by E_S after each "
+                        "frame's fit: the forearm over shoulder rotation x elbow flexion, else the whole arm "
+                        "(torchtrack.search.limbs)")
+    p.add_argument("--no-leg-search", action="store_true",
+                   help="switch off re-searching a folded leg (knee flexed 2.3 rad or more) by E_S after each "
+                        "frame's fit: the calf over knee flexion, else hip x knee flexion (torchtrack.search.limbs)")
+    p.add_argument("--end-hypotheses", type=int,
+                   help="with a staged DOF set (body): K starts for the head, arms and feet after each frame's "
+                        "fit, the tracked pose and K-1 random perturbations of it (0.15 rad) refitted at the "
+                        "coarsest level; the best E_S is kept (torchtrack.search.limbs); 1 (default): no search")
+    p.add_argument("--end-spacing", type=float,
+                   help="pixels between the contour samples of a staged DOF set's last stage (body: head, arms, "
+                        "hands, feet) at the finest level; the others' and every coarser level's are 2 (default 2; "
+                        "3: ~7%% less time a frame, dev_cmu131 a little less accurate)")
+    p.add_argument("--no-body-fit", action="store_true",
+                   help="with --init auto: keep the anthropometric body of the best height instead of fitting "
+                        "its dimensions to the first frames' silhouettes")
+    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.add_argument("--frames", help="A:B, the frames to track, Python-style: A or B may be empty or negative "
+                                    "(-30: the last 30); one frame A alone (default all)")
+
+
+def _tracker_config(args):
+    from torchtrack.fit.tracker import TrackerConfig
+    if args.end_hypotheses is None:
+        args.end_hypotheses = TrackerConfig.end_hypotheses
+    if args.end_spacing is None:
+        args.end_spacing = TrackerConfig.end_spacing
+    for name in ("scales", "iterations", "hypotheses", "end_hypotheses"):
+        if getattr(args, name) < 1:
+            raise InputError(f"--{name.replace('_', '-')}: must be at least 1, got {getattr(args, name)}")
+    if not args.end_spacing > 0:
+        raise InputError(f"--end-spacing: must be a positive number of pixels, got {args.end_spacing}")
+    if args.finest not in (1.0, 0.5, 0.25, 0.125):
+        raise InputError(f"--finest: must be 1, 0.5, 0.25 or 0.125 (the pyramid halves), got {args.finest}")
+    return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=args.finest,
+                         ambiguity=not args.no_ambiguity, dof=args.dof, residual=args.residual,
+                         hypotheses=args.hypotheses, shadows=False if args.keep_soles else None,
+                         arm_search=not args.no_arm_search, leg_search=not args.no_leg_search,
+                         end_hypotheses=args.end_hypotheses,
+                         end_spacing=args.end_spacing)
+
+
+def _check_device(name: str) -> str:
+    import torch
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        raise InputError(f"--device {name!r}: expected cpu or cuda[:N]") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise InputError(f"--device {name!r}: expected cpu or cuda[:N]")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise InputError(f"--device {name}: CUDA is not available in this PyTorch build or machine")
+    if dev.type == "cuda" and (dev.index or 0) >= torch.cuda.device_count():
+        raise InputError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return name
+
+
+def cmd_track(args) -> int:
+    from torchtrack.io.sequence import Sequence
+    from torchtrack.pipeline import parse_frames, track_sequence
+    seq = Sequence.open(args.seq)
+    views = seq.parse_views(args.views)
+    config = _tracker_config(args)
+    frames = parse_frames(args.frames, seq.num_frames)
+    device = _check_device(args.device)
+    out = output_folder(args.out)  # only once every option is known to be good: no empty folder on bad input
+    log.info("tracking %s: frames %d-%d, views %s, %s DOFs", seq.path, frames[0], frames[-1], ",".join(views),
+             config.dof)
+    try:
+        track = track_sequence(seq, views, config, args.init, frames, device, out,
+                               fit_body_dimensions=not args.no_body_fit)
+    except KeyboardInterrupt:
+        log.warning("interrupted: the frames tracked so far are in %s", out / "track.json")
+        return 130
+    log.info("%d frames, %.1f ms/frame, E_S %.1f%% (tracking views); wrote %s and %s", track.num_frames,
+             1000 * track.seconds_per_frame, 100 * float(track.es.mean()), out / "track.json", out / "track.bvh")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from torchtrack.io.sequence import Sequence
+    from torchtrack.io.track import read_track, write_json_atomic
+    from torchtrack.metrics import evaluate
+    from torchtrack.pipeline import Progress
+    seq = Sequence.open(args.seq)
+    track = read_track(args.dir)
+    views = seq.parse_views(args.views) if args.views else seq.views
+    _check_track_of(track, seq, args.dir)
+    metrics = evaluate(seq, track, views, Progress("evaluating", track.num_frames))
+    out = Path(args.dir) / "metrics.json" if Path(args.dir).is_dir() else Path(args.dir).with_name("metrics.json")
+    write_json_atomic(out, metrics)
+    print(json.dumps(metrics, indent=2))
+    return 0
+
+
+def _check_track_of(track, seq, where) -> None:
+    """InputError unless the track was made from this sequence: its name, views and frame range."""
+    if track.sequence != seq.name:
+        raise InputError(f"{where}: the track is of sequence {track.sequence!r}, not of {seq.path} ({seq.name!r})")
+    missing = [v for v in track.views if v not in seq.views]
+    if missing:
+        raise InputError(f"{where}: the track's views {', '.join(missing)} are not in {seq.path}")
+    track.check_fits(seq.num_frames, seq.path)
+
+
+def cmd_synth(args) -> int:
+    from torchtrack.synth.synthesize import synthesize
+    if args.start < 0:
+        raise InputError(f"--start: must be >= 0, got {args.start}")
+    views = [v.strip() for v in args.views.split(",")] if args.views else None
+    path = synthesize(args.out, motion=args.motion, views=views, frames=args.frames, noise=args.noise,
+                      seed=args.seed, layout=args.layout, gait=args.gait, unit=args.unit, start=args.start,
+                      distortion=not args.no_distortion, build=args.build)
+    log.info("wrote %s", path)
+    print(path)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from torchtrack.commands.demo import format_files, format_summary, run_demo
+    views = [v.strip() for v in args.views.split(",") if v.strip()] if args.views else None
+    summary = run_demo(args.out, frames=args.frames, seed=args.seed, report=False,
+                       **({"views": views} if views else {}))
+    print(format_summary(summary))
+    print(format_files(summary))
+    return 0
+
+
+def cmd_view(args) -> int:
+    from torchtrack.commands import viz
+    from torchtrack.io.sequence import Sequence
+    from torchtrack.io.track import read_track
+    seq = Sequence.open(args.seq)
+    track = read_track(args.dir)
+    views = seq.parse_views(args.views) if args.views else list(track.views)
+    out = Path(args.dir) if Path(args.dir).is_dir() else Path(args.dir).parent
+    written = viz.write_overlays(seq, track, out, frame=args.frame, views=views)
+    if not args.no_video:
+        written.append(viz.write_video(seq, track, out / "track.mp4", views=views))
+    if seq.groundtruth is not None:
+        try:
+            written.append(viz.plot_feet_x(seq, track, out / "feet_x.png"))
+        except ImportError as e:
+            log.warning("%s; skipping feet_x.png", e)
+    else:
+        log.info("%s has no groundtruth.json: no feet plot", seq.path)
+    for path in written:
+        print(path)
+    return 0
+
+
+def parse_workers(text: str, ray: str | None) -> int:
+    """``--workers``: a count >= 1, or "auto" (``experiments.auto_workers``). InputError otherwise."""
+    if text == "auto":
+        from torchtrack.commands.experiments import auto_workers
+        return auto_workers(ray)
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise InputError(f"--workers: expected a count of at least 1 or 'auto', got {text!r}")
+    return n
+
+
+def cmd_experiment(args) -> int:
+    from torchtrack.commands.experiments import run_experiment
+    workers = parse_workers(args.workers, args.ray)
+    if args.batch < 1:
+        raise InputError(f"--batch: must be at least 1, got {args.batch}")
+    print(run_experiment(args.name, args.data, output_folder(args.out), workers, args.ray, args.batch), end="")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from torchtrack.commands.bench import format_tables, run_bench
+    if args.frames < 1:
+        raise InputError(f"--frames: must be at least 1, got {args.frames}")
+    result = run_bench(args.seq, args.frames, args.quick, _check_device(args.device), args.full, args.dof)
+    print(json.dumps(result, indent=2) if args.json else format_tables(result), end="" if not args.json else "\n")
+    if not result["all_equal"]:
+        log.error("bench: batched poses differ from the per-hypothesis loop by more than %g", result["tolerance"])
+        return 1
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress messages")
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="debug logging and tracebacks")
+    common.add_argument("--threads", type=int, default=argparse.SUPPRESS,
+                        help="PyTorch CPU threads (default 1: the per-frame tensors are small, and more threads "
+                             "slow it down many times over when other work shares the cores)")
+    parser = argparse.ArgumentParser(prog="torchtrack", parents=[common],
+                                     description="Multi-view body tracking from silhouettes (batched, PyTorch).")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add = lambda name, **kw: sub.add_parser(name, parents=[common], **kw)
+
+    p = add("track", help="track a sequence; writes DIR/track.json and DIR/track.bvh")
+    p.add_argument("seq", help="sequence folder (native layout or a MoBo condition folder)")
+    p.add_argument("--out", required=True, help="output folder")
+    _add_tracker_options(p)
+    p.set_defaults(func=cmd_track)
+
+    p = add("evaluate", help="metrics of a track against the sequence (SPEC §5)")
+    p.add_argument("seq", help="the sequence folder the track was made from")
+    p.add_argument("dir", help="folder with track.json")
+    p.add_argument("--views", help="views for E_S (default all views of the sequence)")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = add("synth", help="write a MoBo-like synthetic sequence with ground truth")
+    p.add_argument("--out", required=True)
+    p.add_argument("--motion", default="gait", help="gait (built-in) or a BVH file")
+    p.add_argument("--gait", default="slow", choices=list(GAIT_PRESETS),
+                   help="preset of the built-in gait (crouch: knees 30 deg more bent, trunk leaning forwards)")
+    p.add_argument("--build", default="average", choices=list(BUILDS),
+                   help="body proportions (girths, leg/torso lengths) after the random perturbation (default average)")
+    p.add_argument("--views", help="comma-separated, of vr03 vr05 vr07 vr13 vr16 vr17 (default all)")
+    p.add_argument("--frames", type=int, default=120)
+    p.add_argument("--start", type=int, default=0, help="first BVH frame used (after resampling to 30 fps)")
+    p.add_argument("--noise", type=float, default=1.0, help="background-subtraction artefact level (0 = clean)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--layout", default="native", choices=["native", "mobo"])
+    p.add_argument("--unit", choices=["m", "cm", "mm", "in", "cmu"], help="length unit of the BVH (default: detect)")
+    p.add_argument("--no-distortion", action="store_true")
+    p.set_defaults(func=cmd_synth)
+
+    p = add("demo", help="synthesize a walk, track it (automatic init), write track, overlays, plots, metrics")
+    p.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
+    p.add_argument("--frames", type=int, default=120, help="frames to synthesize and track (default 120)")
+    p.add_argument("--views", help=f"comma-separated views of the synthetic rig (default {','.join(DEFAULT_VIEWS)})")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_demo)
+
+    p = add("view", help="draw a track: overlays (Figure 3), a video and the feet plot (Figure 6) into DIR")
+    p.add_argument("seq", help="the sequence folder the track was made from")
+    p.add_argument("dir", help="folder with track.json (the pictures are written there)")
+    p.add_argument("--views", help="views to draw (default the tracking views)")
+    p.add_argument("--frame", type=int, help="sequence frame of the overlays (default the middle tracked frame)")
+    p.add_argument("--no-video", action="store_true", help="skip the video")
+    p.set_defaults(func=cmd_view)
+    p = add("bench", help="ms/frame and hypotheses/s of the fit: views x iterations x hypotheses x sequences "
+                          "in one batch, each against the per-hypothesis loop, poses checked equal")
+    p.add_argument("--seq", help="sequence with groundtruth.json and views vr03,vr05,vr07,vr13 "
+                                 "(default: a synthetic walk in a temporary folder)")
+    p.add_argument("--frames", type=int, default=8, help="frames timed per configuration (default 8; fewer "
+                                                         "for large batches)")
+    p.add_argument("--quick", action="store_true", help="4 views, 3 iterations, up to 64 hypotheses, 4 frames")
+    p.add_argument("--full", action="store_true", help="256 and 1024 hypotheses at every views x iterations cell "
+                                                      "too (default: at 4 views x 3 iterations; ~10 min on 2 cores)")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    p.add_argument("--dof", default="gait", choices=("auto",) + DOF_SETS,
+                   help="DOF set timed (default gait; auto: the tracking default for each view count)")
+    p.set_defaults(func=cmd_bench)
+    p = add("experiment", help="batched evaluation over every sequence under a folder (the paper's tables)")
+    p.add_argument("name", help="table1: views x ambiguity x scales (+ iterations, 7-DOF rows); track: every "
+                                "sequence with the default settings, one row each in DIR/summary.md and .csv")
+    p.add_argument("--data", required=True, help="folder holding sequences (native or MoBo layout)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--workers", default="auto", help="parallel processes, one PyTorch thread each (default auto: "
+                                                      "one per CPU; 1 with --ray); track: lockstep batches are split "
+                                                      "so each worker (or, with --ray, each of this many tasks) has one")
+    p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster at ADDRESS: auto (a running cluster), "
+                                                    "local (start one here), or host:port (needs torchtrack[ray])")
+    p.add_argument("--batch", type=int, default=16, help="track: most sequences of one rig tracked in lockstep "
+                                                         "(default 16; 1 = one after another)")
+    p.set_defaults(func=cmd_experiment)
+    _add_recording_commands(add, common)
+    return parser
+
+
+# ---- real recordings: silhouettes from video, other tools' calibrations, exports (SPEC §3.5, §4.2)
+
+def _add_world_options(p: argparse.ArgumentParser) -> None:
+    from torchtrack.io.world import AXES, UNITS
+    p.add_argument("--unit", choices=list(UNITS), help="length unit of the calibration (default: detected from "
+                                                       "the camera distances)")
+    p.add_argument("--up", choices=list(AXES), help="the calibration world's up axis (default: detected from the "
+                                                    "cameras' up vectors); rotated to +z")
+
+
+def cmd_masks(args) -> int:
+    from torchtrack.commands.masks import MaskOptions, write_sequence
+    from torchtrack.pipeline import Progress
+    options = MaskOptions(method=args.method, threshold=args.threshold, shadows=not args.no_shadows,
+                          open_px=args.open, close_px=args.close, keep=args.keep)
+    out = write_sequence(args.src, output_folder(args.out), options, args.unit, args.up, Progress("masks", 1))
+    print(out)
+    return 0
+
+
+def cmd_calib_convert(args) -> int:
+    import torch
+
+    from torchtrack.io.calibration import read_calibration
+    calib = read_calibration(args.file, unit=args.unit, up=args.up, dtype=torch.float64, detect=True)
+    out = output_folder(args.out)
+    calib.cameras.save(out / "intri.yml", out / "extri.yml")
+    log.info("%s (%s, %d cameras: %s) -> %s", calib.source, calib.kind, len(calib.cameras),
+             ", ".join(calib.cameras.names), out)
+    print(out / "intri.yml")
+    print(out / "extri.yml")
+    return 0
+
+
+def cmd_calib_check(args) -> int:
+    from torchtrack.geometry.hull import check_calibration
+    from torchtrack.io.sequence import Sequence
+    seq = Sequence.open(args.seq)
+    if args.frames < 1:
+        raise InputError(f"--frames: must be at least 1, got {args.frames}")
+    views = seq.parse_views(args.views) if args.views else seq.views
+    result = check_calibration(seq, views, args.frames)
+    print(result.table())
+    if result.culprit:
+        raise InputError(f"{seq.path}: camera {result.culprit} disagrees with the others (its silhouettes agree "
+                         f"{100 * result.agreement[views.index(result.culprit)]:.0f} % with their visual hull; "
+                         f"without it the others agree {100 * result.others.max():.0f} %): check its extrinsics")
+    if not result.passed:
+        raise InputError(f"{seq.path}: the views disagree broadly (median agreement "
+                         f"{100 * result.median_agreement:.0f} %): check the calibration's unit, axes "
+                         f"and the masks")
+    print(f"calibration consistent: every view agrees with the others' visual hull (frames {result.frames})")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from torchtrack.io.track import EXPORTS, export_track, read_track
+    track = read_track(args.dir)
+    folder = Path(args.dir) if Path(args.dir).is_dir() else Path(args.dir).parent
+    out = export_track(track, args.format, args.out or folder / EXPORTS[args.format])
+    log.info("%d frames of %s written as %s", track.num_frames, track.sequence, args.format)
+    print(out)
+    return 0
+
+
+def _add_recording_commands(add, common: argparse.ArgumentParser) -> None:
+    from torchtrack.commands.masks import METHODS
+    from torchtrack.io.track import EXPORTS
+    p = add("masks", help="silhouettes from videos by background subtraction; writes a native sequence")
+    p.add_argument("src", help="recording folder: videos/<view>.<ext> or images/<view>/, optional "
+                               "background/<view>.<ext>, and a calibration")
+    p.add_argument("--out", required=True, help="sequence folder to write (masks/, intri.yml, extri.yml)")
+    p.add_argument("--method", default="median", choices=METHODS,
+                   help="median (default): difference to the median background; mog2 / knn: OpenCV's models")
+    p.add_argument("--threshold", type=float, default=0.0, help="colour distance threshold of median (default: auto)")
+    p.add_argument("--no-shadows", action="store_true", help="keep shadows (no shadow suppression)")
+    p.add_argument("--open", type=int, default=3, help="opening diameter in pixels (default 3)")
+    p.add_argument("--close", type=int, default=7, help="closing diameter in pixels (default 7)")
+    p.add_argument("--keep", default="largest", choices=["largest", "all"],
+                   help="largest: the largest component and those near it (default); all: every component")
+    _add_world_options(p)
+    p.set_defaults(func=cmd_masks)
+
+    p = add("calib", help="calibrations: convert another tool's, check one against the silhouettes")
+    sub = p.add_subparsers(dest="calib_command", required=True,
+                           help="convert: another tool's calibration to intri/extri.yml; check: the cameras against "
+                                "the visual hull")
+    q = sub.add_parser("convert", parents=[common], help="Pose2Sim/anipose TOML, OpenCV XML/YAML per camera or "
+                                                           "EasyMocap yml -> intri.yml/extri.yml")
+    q.add_argument("file", help="a .toml, a camera's .xml/.yml, a calib/ folder of them, or a folder holding one")
+    q.add_argument("--out", required=True)
+    _add_world_options(q)
+    q.set_defaults(func=cmd_calib_convert)
+    q = sub.add_parser("check", parents=[common], help="carve the visual hull, reproject it, name a camera that "
+                                                         "disagrees (exit 2)")
+    q.add_argument("seq", help="sequence folder (masks and calibration) to check")
+    q.add_argument("--views", help="views to check (default all)")
+    q.add_argument("--frames", type=int, default=5, help="frames spread over the sequence (default 5)")
+    q.set_defaults(func=cmd_calib_check)
+
+    p = add("export", help="the track as BVH, OpenSim TRC, C3D or EasyMocap keypoints3d JSON")
+    p.add_argument("dir", help="folder with track.json (or the file)")
+    p.add_argument("--format", required=True, choices=list(EXPORTS))
+    p.add_argument("--out", help="output file (json: folder); default DIR/" + ", DIR/".join(EXPORTS.values()))
+    p.set_defaults(func=cmd_export)
+
+
+def _terminate(signum, frame):
+    raise KeyboardInterrupt
+
+
+#: Options whose value may start with '-' (``--frames -30:``), which argparse would take for an option.
+_DASH_VALUE_OPTIONS = ("--frames",)
+
+
+def _attach_dash_values(argv: list[str]) -> list[str]:
+    """``--frames -30:`` -> ``--frames=-30:``; everything else unchanged."""
+    out, i = [], 0
+    while i < len(argv):
+        if argv[i] in _DASH_VALUE_OPTIONS and i + 1 < len(argv) and argv[i + 1].startswith("-"):
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line. Called from Python, it leaves the process as it found it: PyTorch's
+    thread count, the SIGTERM handler and the ``torchtrack`` logger are restored on return."""
+    parser = build_parser()
+    args = parser.parse_args(_attach_dash_values(list(sys.argv[1:] if argv is None else argv)))
+    args.quiet, args.debug = getattr(args, "quiet", False), getattr(args, "debug", False)
+    import torch
+
+    from torchtrack.commands.heap import steady_heap
+    threads, sigterm = torch.get_num_threads(), signal.getsignal(signal.SIGTERM)
+    in_main_thread = threading.current_thread() is threading.main_thread()   # signal.signal works only there
+    steady_heap()  # long sequences: memory stays flat (see torchtrack.commands.heap; a process-wide malloc setting)
+    level = logging.DEBUG if args.debug else logging.WARNING if args.quiet else logging.INFO
+    handler = None
+    if not logging.getLogger().handlers:  # as logging.basicConfig would, but undone on return
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        log.addHandler(handler)
+    log_level = log.level
+    log.setLevel(level)
+    try:
+        n = getattr(args, "threads", 1)
+        if n < 1:
+            raise InputError(f"--threads: must be at least 1, got {n}")
+        torch.set_num_threads(n)
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, _terminate)  # so that a killed run saves its frames like Ctrl-C
+        return args.func(args)
+    except InputError as e:
+        print(f"torchtrack {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"torchtrack {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # an internal error: one line, the traceback with --debug
+        if args.debug:
+            raise
+        print(f"torchtrack {args.command}: internal error: {type(e).__name__}: {e} (rerun with --debug for the "
+              f"traceback)", file=sys.stderr)
+        return 1
+    finally:
+        torch.set_num_threads(threads)
+        if in_main_thread and sigterm is not None:  # None: a handler not set from Python, left alone
+            signal.signal(signal.SIGTERM, sigterm)
+        log.setLevel(log_level)
+        if handler is not None:
+            log.removeHandler(handler)

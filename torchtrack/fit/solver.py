@@ -1,0 +1,69 @@
+"""Batched damped Gauss-Newton step with joint-angle limit penalties (paper §4.3, §4.5).
+
+The linearized problem of each hypothesis is ``min_D  sum_i w_i (J_i D - d_i)^2`` (eq. 9-11,
+with d the displacement to the found edge) plus, for every angle outside its limits, the
+penalty ``mu (theta + D - limit)^2`` (paper §4.5: proportional to the square of the
+violation). Its normal equations ``(J^T W J + P + lambda diag + eps I) D = J^T W d - P v``
+are solved for all B hypotheses at once by Cholesky; a hypothesis whose factorization fails
+is retried with 100x the damping, and one with no data comes out with D = 0.
+"""
+from __future__ import annotations
+
+import torch
+
+from torchtrack import kernels
+
+
+def normal_equations(J: torch.Tensor, d: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """J: (B, M, D) rows;  d: (B, M) targets;  w: (B, M) weights -> H (B, D, D), g (B, D)."""
+    Jw = J * w[..., None]
+    return Jw.transpose(1, 2) @ J, (Jw * d[..., None]).sum(1)
+
+
+def limit_penalty(theta: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, H: torch.Tensor,
+                  stiffness: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Quadratic penalty on limit violations, scaled to the data term so it binds at any scale.
+
+    theta: (B, D) current values;  lower, upper: (D,);  H: (B, D, D) data term
+    -> diagonal added to H (B, D) and term added to g (B, D)
+    """
+    violation = torch.where(theta > upper, theta - upper, torch.where(theta < lower, theta - lower,
+                                                                      torch.zeros_like(theta)))
+    mu = stiffness * (torch.diagonal(H, dim1=1, dim2=2) + 1.0) * (violation != 0)
+    return mu, -mu * violation
+
+
+def compute_delta(H: torch.Tensor, g: torch.Tensor, damping: float = 1e-2, ridge: float = 1e-9) -> torch.Tensor:
+    """Solve ``(H + damping diag(H) + ridge (1 + mean diag) I) D = g``.
+
+    H: (B, D, D);  g: (B, D)  ->  D: (B, D). Never NaN: failed factorizations are retried with
+    stronger damping and give D = 0 if that fails too.
+    """
+    diag = torch.diagonal(H, dim1=1, dim2=2)
+    eye = torch.eye(H.shape[-1], dtype=H.dtype, device=H.device)
+    base = ridge * (1 + diag.mean(-1))[:, None, None] * eye
+    delta = torch.zeros_like(g)
+    todo = torch.ones(H.shape[0], dtype=torch.bool, device=H.device)
+    for lam in (damping, 100 * damping):
+        A = H + torch.diag_embed(lam * diag) + base
+        L, info = torch.linalg.cholesky_ex(A)
+        ok = (info == 0) & todo
+        sol = torch.cholesky_solve(g[..., None], torch.where(ok[:, None, None], L, eye))[..., 0]
+        delta = torch.where(ok[:, None], sol, delta)
+        todo = todo & ~ok
+        if not bool(todo.any()):
+            break
+    return torch.nan_to_num(delta, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def damped_step(H: torch.Tensor, g: torch.Tensor, theta: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
+                stiffness: float, damping: float = 1e-2, ridge: float = 1e-9) -> torch.Tensor:
+    """The step of one damped Gauss-Newton iteration with limit penalties: ``limit_penalty``
+    added to the system, then ``compute_delta`` (on the CPU one fused loop, ``torchtrack.kernels``).
+
+    H: (B, D, D), g: (B, D) the data term's normal equations;  theta: (B, D);  lower, upper: (D,)
+    -> D: (B, D)"""
+    if kernels.usable(H, g, theta, lower, upper):
+        return kernels.damped_step(H, g, theta, lower, upper, stiffness, damping, ridge)
+    mu, gp = limit_penalty(theta, lower, upper, H, stiffness)
+    return compute_delta(H + torch.diag_embed(mu), g + gp, damping, ridge)

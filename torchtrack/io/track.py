@@ -1,0 +1,182 @@
+"""The track file ``DIR/track.json`` (SPEC §4.1) and ``DIR/track.bvh``; exports to the formats
+of other tools (SPEC §4.2, ``export_track``).
+
+``track.json`` is always replaced atomically (written to a temporary file in the same folder,
+then renamed), so a crash or Ctrl-C leaves the last complete version. Poses are stored with
+all 29 DOFs in ``DOF_NAMES`` order (the ones a DOF set does not optimize keep their values).
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchtrack.body.model import (
+    DEFAULT_DOF_SET,
+    DOF_NAMES,
+    JOINT_NAMES,
+    BodyModel,
+    DofSet,
+    default_dof_set,
+    default_shape,
+)
+from torchtrack.checks import InputError
+
+FORMAT = "torchtrack-track/1"
+OPTIONAL_BODY_KEYS = {"ankle_height", "torso_top"}   # added later; older tracks' bodies derive them (body.model)
+
+
+@dataclass
+class Track:
+    """A tracked sequence. poses: (F, 29);  joints: (F, 17, 3);  es: (F, V) fractions;
+    first_frame: index in the sequence of the first tracked frame;  lost: sequence frames
+    judged lost (frame health failed and recovery did not restore it, or no silhouette)."""
+    sequence: str
+    views: list
+    fps: float
+    body: dict
+    poses: torch.Tensor
+    joints: torch.Tensor
+    es: torch.Tensor
+    first_frame: int = 0
+    seconds_per_frame: float = 0.0
+    config: dict = field(default_factory=dict)
+    lost: list = field(default_factory=list)
+
+    @property
+    def num_frames(self) -> int:
+        return self.poses.shape[0]
+
+    def model(self, dtype=torch.float64) -> BodyModel:
+        return BodyModel(self.body, dtype=dtype)
+
+    def check_fits(self, num_frames: int, where) -> None:
+        """InputError unless the tracked frames lie within a sequence of ``num_frames``."""
+        if self.first_frame + self.num_frames > num_frames:
+            raise InputError(f"the track of {self.sequence} has frames beyond the {num_frames} of {where}")
+
+    @property
+    def parts(self) -> list[int]:
+        """Indices of the parts the track's DOF set fitted (what E_S renders)."""
+        dof = self.config.get("dof", DEFAULT_DOF_SET)
+        return DofSet.named(default_dof_set(len(self.views)) if dof == "auto" else dof).part_indices
+
+    def to_json(self) -> dict:
+        # rounded by numpy: 3.5x faster than Python's round() per number (18 000 frames 2.6 -> 0.7 s)
+        r = lambda t, n: np.round(t.detach().cpu().double().numpy(), n).tolist()
+        return {
+            "format": FORMAT, "sequence": self.sequence, "views": list(self.views), "fps": self.fps,
+            "joint_names": JOINT_NAMES,
+            "joints3d": r(self.joints, 5),
+            "dof_names": DOF_NAMES, "poses": r(self.poses, 6),
+            "body": {k: round(float(v), 5) for k, v in self.body.items()},
+            "es": r(100 * self.es, 3),
+            "first_frame": self.first_frame,
+            "seconds_per_frame": round(self.seconds_per_frame, 5), "config": self.config,
+            "lost": [int(f) for f in self.lost],
+        }
+
+
+def write_json_atomic(path: str | Path, data: dict) -> None:
+    """Write JSON to ``path`` through a temporary file and a rename."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(json.dumps(data, separators=(",", ":")))   # one C-encoded string: 2.5x json.dump's chunks
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+class Autosave:
+    """When to rewrite a growing ``track.json`` while tracking: every ``every`` frames, but never
+    sooner after the last write than ``ratio`` times that write's own duration. A track of n
+    frames costs O(n) to write (18 000 frames, 13.5 MB: 1.7 s), so a fixed interval costs O(n^2)
+    over a long recording (a 10-minute one would spend longer saving than tracking); this way
+    saving stays within ~1/``ratio`` of the run and a crash loses at most that much more.
+    Ctrl-C and other exits still write everything (the callers' ``finally``)."""
+
+    def __init__(self, every: int = 25, ratio: float = 20.0):
+        self.every, self.ratio = every, ratio
+        self.frames = 0                        # frames since the last write
+        self.ready_at = 0.0                    # perf_counter time before which no write is due
+
+    def __call__(self, write) -> None:
+        """One more frame tracked; ``write()`` if a write is due."""
+        self.frames += 1
+        if self.frames >= self.every and time.perf_counter() >= self.ready_at:
+            start = time.perf_counter()
+            write()
+            now = time.perf_counter()
+            self.frames, self.ready_at = 0, now + self.ratio * (now - start)
+
+
+def write_track(out_dir: str | Path, track: Track, bvh: bool = True) -> None:
+    """Write ``track.json`` (and ``track.bvh``) into ``out_dir``."""
+    out_dir = Path(out_dir)
+    write_json_atomic(out_dir / "track.json", track.to_json())
+    if bvh and track.num_frames:
+        from torchtrack.io.bvh import (
+            write_bvh,  # writes through a temporary file and a rename too
+        )
+        write_bvh(out_dir / "track.bvh", track.model(), track.poses.double(), track.fps)
+
+
+def read_track(path: str | Path) -> Track:
+    """Read a track.json (or the track.json in a folder); InputError if it is not one."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "track.json"
+    if not path.is_file():
+        raise InputError(f"{path}: not found (expected a track.json or a folder holding one)")
+    try:
+        d = json.loads(path.read_text())
+        if not isinstance(d, dict) or d.get("format") != FORMAT:
+            raise InputError(f"{path}: not a {FORMAT} file")
+        missing = sorted(set(default_shape()) - set(d["body"]) - OPTIONAL_BODY_KEYS)
+        if missing:
+            raise InputError(f"{path}: its body lacks {', '.join(missing)}")
+        if d["dof_names"] != DOF_NAMES:
+            raise InputError(f"{path}: its dof_names differ from this version's model")
+        poses = torch.tensor(d["poses"], dtype=torch.float64).reshape(-1, len(DOF_NAMES))
+        return Track(d["sequence"], d["views"], float(d["fps"]), d["body"], poses,
+                     torch.tensor(d["joints3d"], dtype=torch.float64).reshape(-1, len(JOINT_NAMES), 3),
+                     torch.tensor(d["es"], dtype=torch.float64).reshape(poses.shape[0], len(d["views"])) / 100,
+                     int(d.get("first_frame", 0)), float(d.get("seconds_per_frame", 0.0)), d.get("config", {}),
+                     [int(f) for f in d.get("lost", [])])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
+        raise InputError(f"{path}: not a readable track file ({type(e).__name__}: {e})") from None
+
+
+#: Export formats (SPEC §4.2) and the default output name beside track.json.
+EXPORTS = {"bvh": "track.bvh", "trc": "track.trc", "c3d": "track.c3d", "json": "keypoints3d"}
+
+
+def export_track(track: Track, fmt: str, out: str | Path) -> Path:
+    """Write the track as ``fmt`` (bvh: y up, degrees; trc: OpenSim as Pose2Sim writes it; c3d:
+    points in metres; json: EasyMocap keypoints3d, a folder of per-frame files) to ``out``."""
+    out = Path(out)
+    if fmt == "bvh":
+        from torchtrack.io.bvh import write_bvh
+        return write_bvh(out, track.model(), track.poses.double(), track.fps)
+    if fmt == "trc":
+        from torchtrack.io.trc import write_trc
+        return write_trc(out, track.joints, JOINT_NAMES, track.fps, track.first_frame)
+    if fmt == "c3d":
+        from torchtrack.io.c3d import write_c3d
+        return write_c3d(out, track.joints, JOINT_NAMES, track.fps, track.first_frame)
+    if fmt == "json":
+        from torchtrack.io.easymocap import write_keypoints3d
+        return write_keypoints3d(out, track.joints, track.first_frame)
+    raise InputError(f"--format {fmt!r}: expected one of {', '.join(EXPORTS)}")

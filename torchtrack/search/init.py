@@ -1,0 +1,216 @@
+"""Initialization: the paper's protocol (§4.6, model sized and posed from ground truth) and
+automatic initialization by hypothesis testing ("multiple different poses can be
+hypothesized and tested"), batched.
+
+Automatic: the silhouette centroids of all views are triangulated to place the body; then,
+coarse stage, for each body height and heading (the direction the subject faces) of a grid a
+few leg poses are rendered at the coarsest tracking level and scored by E_S; for the best
+``KEEP`` (height, walking axis) pairs, each facing both ways along the axis, the full grid of
+leg poses (hip and knee flexion of both legs, so either leg may be in front) is scored, and
+its best hypotheses are refined by the tracker itself, each at a few forward torso leans; the
+refined pose with the lowest E_S wins.
+The body's dimensions are then fitted to several frames (``fit_body``).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+from torchtrack.body.fit import pose_from_joints, shape_from_joints
+from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet, default_shape
+from torchtrack.body.shape import parameters_for
+from torchtrack.checks import InputError
+from torchtrack.fit.tracker import Tracker, TrackerConfig
+from torchtrack.geometry.camera import Cameras
+from torchtrack.geometry.triangulation import silhouette_top, triangulate_centroid
+from torchtrack.search.scoring import CoarseScorer, leg_hypotheses
+from torchtrack.search.shapefit import fit_shape, select_frames
+
+log = logging.getLogger(__name__)
+
+HEIGHTS = tuple(np.round(np.arange(1.50, 2.01, 0.05), 2))
+HEADINGS = tuple(np.round(np.arange(8) * np.pi / 4, 4))   # the subject's heading (rz), searched
+COARSE_HIP_FLEX, COARSE_KNEE_FLEX = (-0.3, 0.0, 0.3), (0.3,)   # the first, coarse stage
+LEAN = (0.0, 0.08, 0.16)  # torso pitch forwards (rad) tried when refining
+FIT_DOF = "full"
+HEIGHT_SPREAD = 0.06      # heights searched around the one the silhouettes' top implies (m)
+FIT_WORSE = 0.05          # E_S fraction by which a body fit may explain frame 0 worse before it is rejected
+KEEP = 3                  # (height, heading) pairs of the coarse stage searched in full
+
+
+@dataclass
+class Initialization:
+    """A sized model and its first pose (1, 29), with the E_S (mean over views) it scored and,
+    when the body was fitted to the silhouettes, the factors applied ({name: factor})."""
+    model: BodyModel
+    pose: torch.Tensor
+    es: float
+    body_factors: dict | None = None
+
+
+def from_groundtruth(joints: torch.Tensor, dtype=torch.float32, device="cpu") -> Initialization:
+    """Size the model from frame-0 joints and fit its pose to them. joints: (17, 3)"""
+    if not torch.isfinite(joints).all(-1).sum() >= 10:
+        raise InputError("groundtruth.json: frame 0 has too few known joints to size the model")
+    try:
+        shape = shape_from_joints(joints)
+    except ValueError as e:
+        raise InputError(f"groundtruth.json: cannot size the model from frame 0 ({e})") from None
+    model = BodyModel(shape, dtype=dtype, device=device)
+    return Initialization(model, pose_from_joints(model, joints[None].to(dtype)), float("nan"))
+
+
+def _head_top(shape: dict[str, float]) -> float:
+    """Top of the head above the floor when standing upright."""
+    return shape["pelvis_height"] + shape["torso_length"] + shape["neck_to_head"] + shape["head_c"]
+
+
+HEAD_TOP = _head_top(default_shape(1.0))   # of the body height
+
+
+def standing_start(model: BodyModel, cams: Cameras, masks: torch.Tensor, config: TrackerConfig,
+                   score: CoarseScorer, centre: torch.Tensor, heading: float, starts: int = 8) -> Initialization:
+    """The best pose facing ``heading`` at ``centre``: the full leg grid scored at the coarse
+    level, its ``starts`` best fitted by the tracker, each also at the forward leans of ``LEAN``
+    (walkers lean forwards; the grid is upright), the lowest E_S at the finest level kept."""
+    poses = leg_hypotheses(model, centre, heading)
+    best = poses[torch.argsort(score.legs(model, centre, heading).to(poses.device))[:starts]]
+    n = len(best)
+    best = best.repeat(len(LEAN), 1)
+    best[:, DOF_INDEX["ry"]] = torch.tensor(LEAN, dtype=best.dtype, device=best.device).repeat_interleave(n)
+    tracker = Tracker(model, cams, config, centre.to(model.dtype))
+    fitted, _ = tracker.fit(best, masks)
+    es = tracker.score(fitted, masks)
+    i = int(torch.argmin(es))
+    return Initialization(model, fitted[i:i + 1], float(es[i]))
+
+
+def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=torch.float32, device="cpu",
+              starts: int = 8, frame_masks=None, num_frames: int = 1) -> Initialization:
+    """Hypothesize and test (see the module docstring). masks: (V, H, W) of the first frame.
+    With ``frame_masks(i)`` (masks of the i-th frame) the heading is checked against the
+    opposite one over the first frames (``facing``)."""
+    centre = triangulate_centroid(cams, masks)
+    score = CoarseScorer(cams, masks, config, dtype, device)
+    # the silhouettes' top gives the height; E_S alone confuses height with girth (a body whose
+    # silhouette is wider than the average's was taken for a taller one)
+    stature = silhouette_top(cams, masks, centre) / HEAD_TOP
+    heights = [h for h in HEIGHTS if abs(h - stature) <= HEIGHT_SPREAD] or [min(HEIGHTS, key=lambda h: abs(h - stature))]
+    log.debug("init: silhouette top implies %.2f m; heights searched %s", stature, heights)
+    coarse = []                                                   # (E_S, height, heading)
+    for height in heights:
+        model = BodyModel(default_shape(float(height)), dtype=dtype, device=device)
+        es = [float(score.legs(model, centre, h, COARSE_HIP_FLEX, COARSE_KNEE_FLEX).min()) for h in HEADINGS]
+        coarse += [(e, float(height), h) for e, h in zip(es, HEADINGS)]
+    best = None
+    for height, heading in _kept_axes(coarse):
+        model = BodyModel(default_shape(height), dtype=dtype, device=device)
+        found = standing_start(model, cams, masks, config, score, centre, heading, starts)
+        log.debug("init: height %.2f m, heading %.0f deg: E_S %.1f%% after refining", height,
+                  np.degrees(heading), 100 * found.es)
+        if best is None or found.es < best.es:
+            best = found
+    if frame_masks is not None and num_frames > 1:
+        heading = float(best.pose[0, DOF_INDEX["rz"]]) + np.pi
+        opposite = standing_start(best.model, cams, masks, config, score, centre, heading, starts)
+        best = facing(best, opposite, cams, frame_masks, num_frames, config)
+    log.info("automatic initialization: height %.2f m, heading %.0f deg, E_S %.1f%%", best.model.shape["height"],
+             np.degrees(float(best.pose[0, DOF_INDEX["rz"]])), 100 * best.es)
+    return best
+
+
+def _kept_axes(coarse: list[tuple[float, float, float]]) -> list[tuple[float, float]]:
+    """The (height, heading) pairs refined: the ``KEEP`` best (height, walking axis) pairs of the
+    coarse stage, each facing both ways along its axis. coarse: (E_S, height, heading) triples.
+    Facing and its opposite outline alike (the coarse grid told them apart by noise), so the
+    best three pairs were often twins: a synthetic CMU walk started at frame 4 kept 180, 225
+    and 45 deg, never 0, the truth; 45 won, and the tracking never recovered."""
+    axis = lambda height, heading: (height, round(heading % np.pi, 3))
+    ranked = sorted(coarse)
+    kept = list(dict.fromkeys(axis(h, d) for _, h, d in ranked))[:KEEP]
+    return [(h, d) for a in kept for _, h, d in ranked if axis(h, d) == a]
+
+
+def facing(a: Initialization, b: Initialization, cams: Cameras, frame_masks, num_frames: int,
+           config: TrackerConfig, frames: int = 15) -> Initialization:
+    """Of two initializations facing opposite ways, the one that tracks the first ``frames``
+    frames with the lower mean E_S. From one frame a body facing backwards with its legs
+    exchanged outlines much the same (a synthetic fast walk started at 195 deg and swapped
+    the legs in every frame); over a few frames the knees, which bend one way only, tell.
+    Both are tracked in one batch with ``a``'s body model, which ``b`` must share."""
+    if b.model is not a.model:
+        raise ValueError("facing: both initializations must share one body model")
+    count = min(frames, num_frames)
+    tracker = Tracker(a.model, cams, config, a.pose[0, :3].detach().cpu())
+    p, total = torch.cat([a.pose, b.pose]), 0.0                  # both tracked in one batch
+    for i in range(count):
+        m = frame_masks(i).to(a.model.device)
+        p, _ = tracker.fit(p, m)
+        total = total + tracker.score(p, m)
+    totals = (total / count).tolist()
+    log.debug("heading: mean E_S %.1f%% facing %.0f deg, %.1f%% facing %.0f deg", 100 * totals[0],
+              np.degrees(float(a.pose[0, DOF_INDEX["rz"]])), 100 * totals[1], np.degrees(float(b.pose[0, DOF_INDEX["rz"]])))
+    return a if totals[0] <= totals[1] else b
+
+
+def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int, config: TrackerConfig,
+             girths: bool = True, first: int = 30, frames: int = 6) -> Initialization:
+    """Fit the body's dimensions to several frames (``torchtrack.search.shapefit``), starting from an
+    initialization of the first frame: track the first ``first`` frames with the current body,
+    take ``frames`` of them (``select_frames``), fit shape and poses jointly (a second round,
+    re-tracking with the fitted body, changed the lengths by < 1 cm on dev_walk1 for twice the cost).
+    ``girths``: fit them too (else they follow the height the legs imply).
+
+    frame_masks(i) -> (V, H, W) masks of the i-th frame to track (0 = the start's frame)
+    -> Initialization with the fitted body and its pose of frame 0.
+
+    The fit frees every DOF of all 14 parts (``FIT_DOF``): without arms the torso's length
+    took the arms' outline (5.6 cm short on a synthetic walk), without feet the calves grew
+    to cover the shoes. The DOFs that ``config`` does not track stay frozen while tracking, so
+    the pose handed on holds their mean over the fitted frames (a posture, not one frame's:
+    frame 0's torso roll of 0.18 rad, frozen, cost dev_walk1 with two views 3.7 -> 23 px; the
+    initialization's upright values instead, 3.6 -> 5.6 px at frame 0), the tracked DOFs of
+    frame 0, and is refitted with the tracked ones. The fit refines the heading between the
+    45 deg steps of the search (a fast synthetic walk: 45 -> 0 deg, 5.1 -> 0.7 px) where three
+    views or more constrain it; with two it drifted by 29 deg (dev_cmu131: 15.8 -> 30.7 px), so
+    there the searched heading is kept. The lower legs' floor-facing edges are dropped here
+    whatever the views (``torchtrack.fit.shadows``) unless ``config.shadows`` is False: pass the
+    config as asked for, not ``resolved`` (which turns None into False for two views).
+    A fit whose result explains frame 0 worse than ``start`` by more than ``FIT_WORSE`` (E_S with
+    the tracking config) is rejected and ``start`` returned: with two views and the feet tracked
+    the fit once tipped the torso 131 deg forwards (frame 0 E_S 107 % against 30 %), and the tracking, which
+    keeps the torso's pitch with two views, never recovered."""
+    tracking = config
+    config = replace(config, dof=FIT_DOF, hypotheses=1, shadows=config.shadows is not False)
+    model, pose = start.model, start.pose
+    reference = pose[0, :3].detach().cpu()
+    indices = parameters_for(DofSet.named(config.dof).part_indices, girths)
+    count = min(first, num_frames)
+    tracker = Tracker(model, cams, config, reference)
+    poses, p = [], pose
+    for i in range(count):
+        p, _ = tracker.fit(p, frame_masks(i).to(model.device))
+        poses.append(p)
+    chosen = select_frames(count, frames)
+    fit = fit_shape(model.shape, cams, [frame_masks(i) for i in chosen], torch.cat(poses)[chosen], config, indices,
+                    reference, dtype=model.dtype, device=model.device)
+    model = BodyModel(fit.shape, dtype=model.dtype, device=model.device)
+    pose = fit.poses[:1]                                          # chosen[0] is frame 0
+    log.info("body fitted to frames %s: %s", chosen, ", ".join(f"{k} x{v:.3f}" for k, v in fit.factors.items()))
+    tracker = Tracker(model, cams, tracking, reference)
+    first_pose = fit.poses.mean(0, keepdim=True)
+    if len(cams) < 3:                     # two views: the fitted heading drifts, keep the searched one
+        first_pose[:, DOF_INDEX["rz"]] = start.pose[:, DOF_INDEX["rz"]]
+    first_pose[:, tracker.dofs] = pose[:, tracker.dofs]
+    masks0 = frame_masks(0).to(model.device)
+    first_pose, _ = tracker.fit(first_pose, masks0)
+    es = float(tracker.score(first_pose, masks0)[0])
+    log.debug("body fit: frame 0's E_S %.1f%% against %.1f%% before it", 100 * es, 100 * start.es)
+    if es > start.es + FIT_WORSE:        # NaN start.es (no score to compare with): the fit is kept
+        log.warning("body fit rejected: it explains frame 0 worse than the body it started from (E_S %.1f%% "
+                    "against %.1f%%); tracking with that one", 100 * es, 100 * start.es)
+        return start
+    return Initialization(model, first_pose, es, fit.factors)

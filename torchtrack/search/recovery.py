@@ -1,0 +1,130 @@
+"""Frame health and recovery after loss (beyond the paper, which tracked from the previous
+pose only).
+
+Health: a frame's E_S (mean over the tracking views, full size) is compared with the median of
+the last ``WINDOW`` healthy frames; a jump by more than ``JUMP`` (relative) and by more than
+``JUMP_POINTS`` (absolute) marks the frame unhealthy. E_S itself varies by a factor of 1.5 over
+a walk with the pose (dev_cmu131: 32 % standing, 52 % with a knee raised), but a loss shows as
+a jump of 1.3-1.6 within a few frames. A lost leg leaves about as many pixels unexplained
+whatever the rest of the body explains, so where the model explains more (``--dof body``: E_S
+~22 % on dev_walk1 against ~35 % without arms) the same loss is a larger ratio, and healthy
+frames of the whole body reach 1.37x their median (6-8 points): the points' threshold is the
+relative one at 35 %.
+A frame whose silhouettes are (nearly) empty in most views is blank: nothing is fitted and it
+is listed as lost.
+
+Recovery is another batch of hypotheses for the same ``Tracker.fit``: the legs swapped, the
+constant-velocity prediction, each leg alone over a grid of hip and knee flexion (a knee
+raised to hip height included), and, when the silhouettes' triangulated centroid has moved
+away from the pose, the standing leg grid of the initialization at the new place. All are
+scored by E_S at the coarsest level; the best ``REFINE`` are fitted and the lowest E_S at
+the finest level wins if it beats the tracked pose.
+"""
+from __future__ import annotations
+
+import itertools
+import logging
+import statistics
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from torchtrack.body.model import DOF_INDEX
+from torchtrack.checks import InputError
+from torchtrack.fit.tracker import Tracker
+from torchtrack.geometry.triangulation import triangulate_centroid
+from torchtrack.search.scoring import CoarseScorer, leg_hypotheses
+
+log = logging.getLogger(__name__)
+
+WINDOW = 15
+JUMP = 1.25
+JUMP_POINTS = 0.0875          # E_S fraction above the median: (JUMP - 1) x 35 %
+MIN_FOREGROUND = 50           # pixels; fewer in a view: that view sees no one
+RECOVERY_HIP = (-0.4, 0.0, 0.4, 0.8, 1.2, 1.6)
+RECOVERY_KNEE = (0.05, 0.5, 1.0, 1.5)
+MOVED = 0.3                   # metres between centroid and pelvis that call for a global search
+REFINE = 8
+
+
+@dataclass
+class FrameHealth:
+    """es: mean E_S over the tracking views (fraction);  ratio: es over the recent healthy
+    median;  healthy: ratio within ``JUMP`` or es within ``JUMP_POINTS`` above the median;  blank: no silhouette to fit;  recovered: a
+    recovery hypothesis replaced the tracked pose"""
+    es: float
+    ratio: float
+    healthy: bool
+    blank: bool = False
+    recovered: bool = False
+
+
+@dataclass
+class HealthMonitor:
+    """Keeps the recent healthy E_S values and judges each new frame."""
+    recent: list = field(default_factory=list)
+
+    def judge(self, es: float) -> FrameHealth:
+        ref = statistics.median(self.recent) if self.recent else es
+        ratio = es / max(ref, 1e-6)
+        return FrameHealth(es, ratio, ratio <= JUMP or es - ref <= JUMP_POINTS)
+
+    def accept(self, health: FrameHealth) -> None:
+        """Take a healthy frame's E_S into the reference window."""
+        if health.healthy and not health.blank:
+            self.recent = (self.recent + [health.es])[-WINDOW:]
+
+
+def is_blank(masks: torch.Tensor) -> bool:
+    """True when fewer than two views see a silhouette. masks: (V, H, W)"""
+    if masks.dtype == torch.uint8 and masks.device.type == "cpu":   # integers: > 0.5 is nonzero, and
+        counts = [cv2.countNonZero(np.ascontiguousarray(m)) for m in masks.numpy()]  # cv2 counts ~100x faster
+    else:
+        counts = (masks > 0.5).flatten(1).sum(-1).tolist()
+    return sum(c >= MIN_FOREGROUND for c in counts) < 2
+
+
+def recovery_hypotheses(tracker: Tracker, pose: torch.Tensor, previous: torch.Tensor | None,
+                        masks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Candidate poses for a frame where tracking from ``pose`` failed (module docstring),
+    within the joint limits, and their E_S at the coarsest level; each leg's grid is scored
+    as that leg drawn once per (hip, knee) pair (``CoarseScorer.product``, equal to scoring each pose).
+
+    pose, previous: (1, 29) last healthy pose and the one before it;  masks: (V, H, W)
+    -> (K, 29), (K,)"""
+    model = tracker.model
+    scorer = CoarseScorer(tracker.cams, masks, tracker.config, model.dtype, model.device)
+    first = model.clamp_to_limits(tracker.hypotheses(pose, None, previous, kinds=("swap", "velocity")))
+    hyps, scores = [first], [scorer(model, first)]
+    base = model.clamp_to_limits(pose)[0]
+    grid = torch.tensor(list(itertools.product(RECOVERY_HIP, RECOVERY_KNEE)), dtype=pose.dtype, device=pose.device)
+    for side in "lr":
+        dofs = [DOF_INDEX[f"{side}_hip_flex"], DOF_INDEX[f"{side}_knee_flex"]]
+        values = model.clamp_to_limits(grid, dofs)
+        p = base.repeat(len(grid), 1)
+        p[:, dofs] = values
+        hyps.append(p)
+        scores.append(scorer.product(model, base, [(dofs, values)]))
+    try:
+        centre = triangulate_centroid(tracker.cams, masks).to(pose)
+    except InputError:
+        centre = None
+    if centre is not None and float((centre[:2] - pose[0, :2]).norm()) > MOVED:
+        heading = float(pose[0, DOF_INDEX["rz"]])
+        hyps.append(leg_hypotheses(model, centre, heading))               # within the limits
+        scores.append(scorer.legs(model, centre, heading))
+    return torch.cat(hyps), torch.cat(scores).to(pose.device)
+
+
+def recover(tracker: Tracker, pose: torch.Tensor, previous: torch.Tensor | None,
+            masks: torch.Tensor) -> tuple[torch.Tensor, float]:
+    """The best recovery hypothesis after refinement and its E_S at the finest level.
+    pose, previous: (1, 29);  masks: (V, H, W) full size -> (1, 29), E_S"""
+    hyps, scores = recovery_hypotheses(tracker, pose, previous, masks)
+    order = torch.argsort(scores)[:REFINE]
+    fitted, _ = tracker.fit(hyps[order], masks)
+    es = tracker.score(fitted, masks)
+    i = int(torch.argmin(es))
+    return fitted[i:i + 1], float(es[i])
