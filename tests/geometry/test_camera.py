@@ -8,6 +8,7 @@ from kornia.geometry.calibration import distort_points
 
 from torchtrack.checks import InputError
 from torchtrack.geometry.camera import Cameras
+from torchtrack.io.easymocap import read_easymocap, write_easymocap
 
 DIST = [(-0.25, 0.08, 1e-3, -2e-3, 0.02), (0.1, -0.05, -1.5e-3, 1e-3, 0.0), (0.0, 0.0, 0.0, 0.0, 0.0)]
 
@@ -114,15 +115,15 @@ def test_select_and_centers(make_cameras):
 
 def test_save_load_round_trip(make_cameras, tmp_path):
     cams = _cameras(make_cameras)
-    cams.save(tmp_path / "intri.yml", tmp_path / "extri.yml")
-    back = Cameras.load(tmp_path / "intri.yml", tmp_path / "extri.yml", dtype=torch.float64)
+    write_easymocap(cams, tmp_path / "intri.yml", tmp_path / "extri.yml")
+    back = read_easymocap(tmp_path / "intri.yml", tmp_path / "extri.yml", dtype=torch.float64)
     assert back.names == cams.names
     for a, b in ((back.K, cams.K), (back.dist, cams.dist), (back.R, cams.R), (back.T, cams.T)):
         torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
     assert back.sizes.tolist() == cams.sizes.tolist()
     text = (tmp_path / "extri.yml").read_text()
     assert "R_c0" in text and "Rot_c0" in text
-    assert Cameras.load(tmp_path / "intri.yml", tmp_path / "extri.yml").K.dtype == torch.float32
+    assert read_easymocap(tmp_path / "intri.yml", tmp_path / "extri.yml").K.dtype == torch.float32
 
 
 def _write(path, names, mats):
@@ -150,7 +151,7 @@ def test_load_variants(make_cameras, tmp_path, rotation):
         extri[f"{rotation}{n}"] = R if rotation == "Rot_" else cv2.Rodrigues(R)[0]
     _write(tmp_path / "intri.yml", names, intri)
     _write(tmp_path / "extri.yml", names, extri)
-    back = Cameras.load(tmp_path / "intri.yml", tmp_path / "extri.yml", image_sizes={"c1": (100, 200)},
+    back = read_easymocap(tmp_path / "intri.yml", tmp_path / "extri.yml", image_sizes={"c1": (100, 200)},
                         dtype=torch.float64)
     torch.testing.assert_close(back.R, cams.R, atol=1e-12, rtol=0)
     torch.testing.assert_close(back.dist[:, :4], cams.dist[:, :4], atol=1e-15, rtol=0)
@@ -160,13 +161,13 @@ def test_load_variants(make_cameras, tmp_path, rotation):
 
 def test_load_errors_name_the_file(make_cameras, tmp_path):
     cams = _cameras(make_cameras)
-    cams.save(tmp_path / "intri.yml", tmp_path / "extri.yml")
+    write_easymocap(cams, tmp_path / "intri.yml", tmp_path / "extri.yml")
     missing = tmp_path / "nowhere" / "extri.yml"
     with pytest.raises(InputError, match="nowhere"):
-        Cameras.load(tmp_path / "intri.yml", missing)
+        read_easymocap(tmp_path / "intri.yml", missing)
     _write(tmp_path / "bad.yml", ["c0"], {"dist_c0": np.zeros((1, 5))})   # no K_c0
     with pytest.raises(InputError, match=r"bad\.yml.*K_c0"):
-        Cameras.load(tmp_path / "bad.yml", tmp_path / "extri.yml")
+        read_easymocap(tmp_path / "bad.yml", tmp_path / "extri.yml")
     (tmp_path / "garbage.yml").write_text("this is : not [ yaml")
     with pytest.raises(InputError, match="garbage"):
-        Cameras.load(tmp_path / "garbage.yml", tmp_path / "extri.yml")
+        read_easymocap(tmp_path / "garbage.yml", tmp_path / "extri.yml")

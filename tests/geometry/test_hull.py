@@ -12,6 +12,7 @@ import torch
 from torchtrack.commands.cli import main
 from torchtrack.geometry.camera import Cameras
 from torchtrack.geometry.hull import check_calibration
+from torchtrack.io.easymocap import write_easymocap
 from torchtrack.io.opencv_xml import write_camera_files
 from torchtrack.io.sequence import Sequence
 from torchtrack.io.world import up_rotation
@@ -56,7 +57,7 @@ def test_cli_exit_codes(seq_dir, tmp_path, capsys):
     bad = tmp_path / "bad"
     shutil.copytree(seq_dir / "masks", bad / "masks")
     seq = Sequence.open(seq_dir, dtype=torch.float64)
-    turned(seq.cameras, "vr05", 1).save(bad / "intri.yml", bad / "extri.yml")
+    write_easymocap(turned(seq.cameras, "vr05", 1), bad / "intri.yml", bad / "extri.yml")
     assert main(["calib", "check", str(bad), "--frames", "2"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "camera vr05 disagrees" in err[0]

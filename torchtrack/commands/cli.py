@@ -346,9 +346,10 @@ def cmd_calib_convert(args) -> int:
     import torch
 
     from torchtrack.io.calibration import read_calibration
+    from torchtrack.io.easymocap import write_easymocap
     calib = read_calibration(args.file, unit=args.unit, up=args.up, dtype=torch.float64, detect=True)
     out = output_folder(args.out)
-    calib.cameras.save(out / "intri.yml", out / "extri.yml")
+    write_easymocap(calib.cameras, out / "intri.yml", out / "extri.yml")
     log.info("%s (%s, %d cameras: %s) -> %s", calib.source, calib.kind, len(calib.cameras),
              ", ".join(calib.cameras.names), out)
     print(out / "intri.yml")

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from torchtrack.checks import InputError
+from torchtrack.io.easymocap import write_easymocap
 
 log = logging.getLogger(__name__)
 
@@ -284,7 +285,7 @@ def write_sequence(src: str | Path, out: str | Path, options: MaskOptions, unit:
     for v in views:
         cams.sizes[cams.names.index(v)] = torch.tensor(sizes[v])
     out.mkdir(parents=True, exist_ok=True)
-    cams.select(views).save(out / "intri.yml", out / "extri.yml")
+    write_easymocap(cams.select(views), out / "intri.yml", out / "extri.yml")
     dirs = {v: out / "masks" / v for v in views}
     for d in dirs.values():
         d.mkdir(parents=True, exist_ok=True)

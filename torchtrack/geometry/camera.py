@@ -9,7 +9,6 @@ of factor f (0.5, 0.25, ...) maps pixel centres as ``u' = (u + 0.5) f - 0.5``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 
@@ -189,17 +188,3 @@ class Cameras:
         -> (F, V, M, 2) pixels, NaN where the point is unknown."""
         uv = self.project(points[:, None].nan_to_num().to(self.K))
         return torch.where(torch.isfinite(points).all(-1)[:, None, :, None], uv, torch.nan)
-
-    # ---- I/O (the formats live in torchtrack.io.calibration) --------------------------------------
-
-    @staticmethod
-    def load(intri: str | Path, extri: str | Path, image_sizes: dict | None = None,
-             dtype=torch.float32) -> "Cameras":
-        """Read EasyMocap ``intri.yml``/``extri.yml`` (``torchtrack.io.easymocap``)."""
-        from torchtrack.io.easymocap import read_easymocap
-        return read_easymocap(intri, extri, image_sizes, dtype)
-
-    def save(self, intri: str | Path, extri: str | Path) -> None:
-        """Write EasyMocap ``intri.yml``/``extri.yml`` (``torchtrack.io.easymocap``)."""
-        from torchtrack.io.easymocap import write_easymocap
-        write_easymocap(self, intri, extri)

@@ -39,6 +39,7 @@ from torchtrack.checks import InputError
 from torchtrack.fit.render import render_silhouettes
 from torchtrack.geometry.camera import Cameras
 from torchtrack.io.bvh import motion_joints, read_bvh
+from torchtrack.io.easymocap import write_easymocap
 from torchtrack.synth.gait import PRESETS, foot_heights, gait_poses
 
 logger = logging.getLogger(__name__)
@@ -363,7 +364,7 @@ def synthesize(out_dir: str | Path, motion: str | Path = "gait", views: list[str
         d.mkdir(parents=True, exist_ok=True)
         for old in d.glob("*.png" if layout == "native" else "sil1*.pbm"):
             old.unlink()
-    cams.save(calib_dir / "intri.yml", calib_dir / "extri.yml")
+    write_easymocap(cams, calib_dir / "intri.yml", calib_dir / "extri.yml")
 
     shadows = _floor_shadows(body, poses, joints, cams, noise) if noise > 0 else None
     rail = _handrail(cams) if noise > 0 else [None] * len(cams)
