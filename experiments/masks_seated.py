@@ -30,6 +30,7 @@ from torchtrack.body.model import (
 from torchtrack.commands.cli import main
 from torchtrack.fit.render import render_silhouettes
 from torchtrack.geometry.camera import Cameras
+from torchtrack.io.easymocap import write_easymocap
 from torchtrack.io.opencv_xml import write_camera_files
 from torchtrack.io.sequence import Sequence
 from torchtrack.io.world import up_rotation
@@ -55,7 +56,7 @@ def seated_sequence(out: Path, frames: int = 6) -> Path:
         (out / "masks" / name).mkdir(parents=True)
         for f in range(frames):
             cv2.imwrite(str(out / "masks" / name / f"{f:06d}.png"), masks[f, v] * 255)
-    cams.save(out / "intri.yml", out / "extri.yml")
+    write_easymocap(cams, out / "intri.yml", out / "extri.yml")
     gt = {"fps": 30, "joint_names": JOINT_NAMES, "joints3d": forward_kinematics(body, pose).joints.tolist(),
           "dof_names": DOF_NAMES, "poses": pose.tolist(), "body": body.shape}
     (out / "groundtruth.json").write_text(json.dumps(gt))

@@ -10,6 +10,7 @@ from torchtrack.checks import InputError
 from torchtrack.commands.cli import main
 from torchtrack.geometry.camera import Cameras
 from torchtrack.io.calibration import find_calibration, read_calibration
+from torchtrack.io.easymocap import read_easymocap
 from torchtrack.io.opencv_xml import write_camera_files
 from torchtrack.io.pose2sim import read_toml, write_toml
 from torchtrack.io.sequence import Sequence
@@ -147,7 +148,7 @@ def test_calib_convert_cli(tmp_path, capsys):
     rig = mobo_rig(RIG)
     write_camera_files(in_other_world(rig, "-z"), tmp_path / "rec" / "calib", scale=1000.0, suffix=".yml")
     assert main(["calib", "convert", str(tmp_path / "rec" / "calib"), "--out", str(tmp_path / "seq")]) == 0
-    assert_same_cameras(Cameras.load(tmp_path / "seq" / "intri.yml", tmp_path / "seq" / "extri.yml",
+    assert_same_cameras(read_easymocap(tmp_path / "seq" / "intri.yml", tmp_path / "seq" / "extri.yml",
                                      dtype=torch.float64), rig)
     assert main(["calib", "convert", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")]) == 2
     assert "no calibration found" in capsys.readouterr().err

@@ -9,6 +9,7 @@ import torch
 from torchtrack.body.model import JOINT_NAMES
 from torchtrack.checks import InputError
 from torchtrack.geometry.camera import Cameras
+from torchtrack.io.easymocap import write_easymocap
 from torchtrack.io.sequence import Sequence
 
 H, W = 12, 16
@@ -33,7 +34,7 @@ def _native(tmp_path, make_cameras, views=("a", "b"), frames=3, suffix=".png"):
         (seq / "masks" / name).mkdir(parents=True)
         for f in range(frames):
             cv2.imwrite(str(seq / "masks" / name / f"{f:06d}{suffix}"), _mask(v, f))
-    _cams(views, make_cameras).save(seq / "intri.yml", seq / "extri.yml")
+    write_easymocap(_cams(views, make_cameras), seq / "intri.yml", seq / "extri.yml")
     return seq
 
 
@@ -86,7 +87,7 @@ def _mobo(tmp_path, make_cameras, inverted=("vr13",)):
             cv2.imwrite(str(d / f"sil1{f + 1:04d}.pbm"), 255 - m if name in inverted else m)
     # calibration two folders up from the condition folder, without image sizes
     cams = _cams(["vr03", "vr13", "vr05"], make_cameras)
-    cams.save(root / "moboBgSub" / "intri.yml", root / "moboBgSub" / "extri.yml")
+    write_easymocap(cams, root / "moboBgSub" / "intri.yml", root / "moboBgSub" / "extri.yml")
     for key in ("H_", "W_"):
         text = (root / "moboBgSub" / "intri.yml").read_text()
         (root / "moboBgSub" / "intri.yml").write_text(
@@ -120,7 +121,7 @@ def test_mobo_without_calibration(tmp_path):
 def test_missing_masks_folder(tmp_path, make_cameras):
     path = tmp_path / "empty_seq"
     path.mkdir()
-    _cams(["a"], make_cameras).save(path / "intri.yml", path / "extri.yml")
+    write_easymocap(_cams(["a"], make_cameras), path / "intri.yml", path / "extri.yml")
     with pytest.raises(InputError, match="empty_seq"):
         Sequence.open(path)
     with pytest.raises(InputError, match="nothing_here"):
@@ -137,11 +138,11 @@ def test_different_frame_counts(tmp_path, make_cameras):
 def test_mask_size_mismatch(tmp_path, make_cameras):
     path = _native(tmp_path, make_cameras)
     # calibration H_/W_ disagree with the masks: caught on open, naming intri.yml
-    _cams(["a", "b"], make_cameras, size=(H + 1, W)).save(path / "intri.yml", path / "extri.yml")
+    write_easymocap(_cams(["a", "b"], make_cameras, size=(H + 1, W)), path / "intri.yml", path / "extri.yml")
     with pytest.raises(InputError, match="intri.yml"):
         Sequence.open(path)
     # one frame of another size: caught when that frame is read, naming the file
-    _cams(["a", "b"], make_cameras).save(path / "intri.yml", path / "extri.yml")
+    write_easymocap(_cams(["a", "b"], make_cameras), path / "intri.yml", path / "extri.yml")
     cv2.imwrite(str(path / "masks" / "b" / "000001.png"), np.zeros((H, W + 2), np.uint8))
     seq = Sequence.open(path)
     seq.masks(0)
