@@ -20,6 +20,7 @@ $(BIN)/torchtrack: pyproject.toml
 install: $(BIN)/torchtrack
 
 test: install
+	$(BIN)/ruff check torchtrack tests scripts experiments
 	$(BIN)/python -m pytest
 
 # Mutation testing, not part of `make test` (hours on 2 shared cores: narrow it with

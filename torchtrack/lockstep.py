@@ -24,7 +24,7 @@ from torchtrack.geometry.camera import Cameras
 from torchtrack.io.sequence import Sequence
 from torchtrack.io.track import Autosave, write_json_atomic, write_track
 from torchtrack.metrics import evaluate
-from torchtrack.pipeline import Progress, TrackLog, TrackState, initialize, track_frame
+from torchtrack.pipeline import PipelineConfig, Progress, TrackLog, TrackState, initialize, track_frame
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +52,7 @@ def _same_body(a: dict, b: dict) -> bool:
 
 
 def track_together(paths: list[str], out_dirs: list[str], config: TrackerConfig | None = None, device: str = "cpu",
-                   save_every: int = 25) -> list[dict]:
+                   save_every: int = 25, settings: PipelineConfig = PipelineConfig()) -> list[dict]:
     """Track and evaluate sequences of one rig (the same default views) in lockstep.
 
     Sequences whose ``out_dir/metrics.json`` exists are finished and not redone. Each
@@ -77,7 +77,7 @@ def track_together(paths: list[str], out_dirs: list[str], config: TrackerConfig 
         for i in todo:
             inits[i] = "groundtruth" if seqs[i].groundtruth is not None else "auto"
             starts[i] = initialize(seqs[i], views, asked, inits[i], range(seqs[i].num_frames),
-                                   seqs[i].masks(0, views), dtype, device)
+                                   seqs[i].masks(0, views), dtype, device, settings.body_fit)
         groups: list[list[int]] = []
         for i in todo:
             g = next((g for g in groups if _same_body(starts[g[0]].model.shape, starts[i].model.shape)), None)
@@ -85,11 +85,11 @@ def track_together(paths: list[str], out_dirs: list[str], config: TrackerConfig 
         for members in groups:
             results.update(_lockstep([seqs[i] for i in members], [starts[i] for i in members],
                                      [inits[i] for i in members], [out_dirs[i] for i in members], views, config,
-                                     device, save_every, members))
+                                     settings, device, save_every, members))
     return [results[i] for i in range(len(paths))]
 
 
-def _lockstep(seqs, starts, inits, out_dirs, views, config, device, save_every, ids) -> dict[int, dict]:
+def _lockstep(seqs, starts, inits, out_dirs, views, config, settings, device, save_every, ids) -> dict[int, dict]:
     """One batch: sequences of one rig and one body, frame by frame until each ends."""
     model = starts[0].model
     cams = seqs[0].cameras.select(views)
@@ -97,10 +97,10 @@ def _lockstep(seqs, starts, inits, out_dirs, views, config, device, save_every, 
     cams_full = cams.to(dtype=model.dtype, device=device)
     S = len(seqs)
     pose = torch.cat([s.pose for s in starts])                              # (S, 29)
-    states = [TrackState(torch.Generator().manual_seed(config.seed)) for _ in seqs]
+    states = [TrackState(torch.Generator().manual_seed(settings.seed)) for _ in seqs]
     for o in out_dirs:
         Path(o).mkdir(parents=True, exist_ok=True)
-    logs = [TrackLog(seq, views, model, 0, dict(asdict(config), init=init, device=device, views=list(views),
+    logs = [TrackLog(seq, views, model, 0, dict(asdict(config), **asdict(settings), init=init, device=device, views=list(views),
                                                 lockstep=S, pixels_per_metre=tracker.pixels_per_metre))
             for seq, init in zip(seqs, inits)]
     streams = [seq.stream(range(seq.num_frames), views) for seq in seqs]
@@ -114,7 +114,8 @@ def _lockstep(seqs, starts, inits, out_dirs, views, config, device, save_every, 
         for n in range(length):
             t0 = time.perf_counter()
             masks = torch.stack([next(streams[s]) for s in active]).to(device)   # (S', V, H, W)
-            new, es, joints, lost = track_frame(tracker, cams_full, pose[active], masks, [states[s] for s in active])
+            new, es, joints, lost = track_frame(tracker, cams_full, pose[active], masks, [states[s] for s in active],
+                                                settings)
             pose[active] = new
             dt = (time.perf_counter() - t0) / len(active)                        # per sequence-frame
             for k, s in enumerate(active):

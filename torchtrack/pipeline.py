@@ -26,6 +26,25 @@ from torchtrack.search.recovery import HealthMonitor, is_blank, recover
 log = logging.getLogger(__name__)
 
 
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Settings of the sequence loop around each frame's fit (``TrackerConfig`` holds the fit's).
+
+    body_fit: with automatic initialization, fit the body's dimensions to the first frames'
+    silhouettes (``search.init.fit_body``) instead of keeping the anthropometric body;
+    arm_search, leg_search: after each frame's fit, re-search folded forearms and calves
+    (``search.limbs``), with DOF sets that track them;  end_hypotheses: starts from which a staged
+    set's last stage (``body``: head, arms, feet) is refitted after each frame's fit, the tracked
+    pose and random perturbations of it (``search.limbs.refit_ends``); 1: not searched;
+    seed: of each sequence's random generator (the fit's perturbed hypotheses, the end stage's starts).
+    """
+    body_fit: bool = True
+    arm_search: bool = True
+    leg_search: bool = True
+    end_hypotheses: int = 1
+    seed: int = 0
+
+
 class Progress:
     """Logs ``label i/n``, the rate and the time left, at most every ``every`` seconds."""
 
@@ -71,10 +90,10 @@ def parse_frames(text: str | None, num_frames: int) -> range:
 
 def initialize(seq: Sequence, views: list[str], config: TrackerConfig, init: str, frames: range,
                first_masks: torch.Tensor, dtype=torch.float32, device: str = "cpu",
-               fit_body_dimensions: bool = True) -> Initialization:
+               body_fit: bool = True) -> Initialization:
     """The sized model and first pose of a sequence tracked over ``frames``: ``init`` is
     "groundtruth" (the paper's protocol) or "auto", which also fits the body's segment lengths
-    to the first frames' silhouettes unless ``fit_body_dimensions`` is off (``init.fit_body``).
+    to the first frames' silhouettes unless ``body_fit`` is off (``search.init.fit_body``).
     first_masks: (V, H, W) of ``frames[0]``."""
     if init == "groundtruth":
         if seq.groundtruth is None:
@@ -85,7 +104,7 @@ def initialize(seq: Sequence, views: list[str], config: TrackerConfig, init: str
     cams = seq.cameras.select(views)
     frame_masks = lambda i: first_masks if i == 0 else seq.masks(frames[i], views)
     start = automatic(cams, first_masks, config, dtype, device, frame_masks=frame_masks, num_frames=len(frames))
-    if fit_body_dimensions:
+    if body_fit:
         start = fit_body(start, cams, frame_masks, len(frames), config)
     return start
 
@@ -100,7 +119,8 @@ class TrackState:
 
 
 def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torch.Tensor,
-                states: list[TrackState]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[bool]]:
+                states: list[TrackState], settings: PipelineConfig = PipelineConfig()
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[bool]]:
     """One frame of S sequences of one rig and body, in lockstep (S = 1: one sequence):
     each sequence's hypotheses around its prediction (its own generator, so a sequence draws
     the same hypotheses alone or batched), one batched fit, the best of each by E_S; then each
@@ -116,11 +136,12 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     fitted, _ = tracker.fit(hyps, masks, crops)
     new = fitted[tracker.best(fitted, masks)] if len(hyps) > len(pose) else fitted
     es = silhouette_error_at(tracker.model, new, cams, tracker.parts, masks)
-    cfg, arms = tracker.config, tracks(tracker, "arm")
-    limbs = tuple(k for k, on in (("arm", cfg.arm_search and arms), ("leg", cfg.leg_search and tracks(tracker, "leg")))
-                  if on)
-    if cfg.end_hypotheses > 1 and tracker.dofset.stages and arms:
-        new, es = refit_ends(tracker, new, es, per_seq, [st.generator for st in states], crops[:1])
+    arms = tracks(tracker, "arm")
+    searched = (("arm", settings.arm_search and arms), ("leg", settings.leg_search and tracks(tracker, "leg")))
+    limbs = tuple(k for k, on in searched if on)
+    if settings.end_hypotheses > 1 and tracker.dofset.stages and arms:
+        new, es = refit_ends(tracker, new, es, per_seq, [st.generator for st in states], settings.end_hypotheses,
+                             crops[:1])
     lost = []
     for s, st in enumerate(states):
         if is_blank(per_seq[s]):
@@ -181,23 +202,24 @@ class TrackLog:
 
 def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init: str = "auto",
                    frames: range | None = None, device: str = "cpu", out_dir: str | Path | None = None,
-                   save_every: int = 25, fit_body_dimensions: bool = True) -> Track:
+                   save_every: int = 25, settings: PipelineConfig = PipelineConfig()) -> Track:
     """Track ``frames`` of the sequence in ``views`` (``config.dof`` "auto": the set of
     ``default_dof_set`` for that many views); with ``out_dir``, ``track.json`` is rewritten
     every ``save_every`` frames (less often once writing it takes long: ``export.Autosave``)
     and on any exit (Ctrl-C included), ``track.bvh`` at the end.
-    ``fit_body_dimensions``: see ``initialize``."""
+    ``settings``: the loop's (``PipelineConfig``)."""
     frames = frames if frames is not None else range(seq.num_frames)
     asked, config = config, config.resolved(len(views))      # initialize resolves for itself
     dtype = torch.float32
     cams = seq.cameras.select(views)
     first = seq.masks(frames[0], views)
-    start = initialize(seq, views, asked, init, frames, first, dtype, device, fit_body_dimensions)
+    start = initialize(seq, views, asked, init, frames, first, dtype, device, settings.body_fit)
     model, pose = start.model, start.pose
     tracker = Tracker(model, cams, config, pose[0, :3].detach().cpu())
     cams_full = cams.to(dtype=dtype, device=device)
-    states = [TrackState(torch.Generator().manual_seed(config.seed))]
-    log_ = TrackLog(seq, views, model, frames[0], dict(asdict(config), init=init, device=device, views=list(views),
+    states = [TrackState(torch.Generator().manual_seed(settings.seed))]
+    log_ = TrackLog(seq, views, model, frames[0], dict(asdict(config), **asdict(settings), init=init, device=device,
+                                                       views=list(views),
                                                        body_factors=start.body_factors,
                                                        pixels_per_metre=tracker.pixels_per_metre))
     progress = Progress(f"tracking {seq.name}", len(frames))
@@ -207,7 +229,7 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
         for n, f in enumerate(frames):
             t0 = time.perf_counter()
             masks = (first if n == 0 else next(rest)).to(device)
-            pose, es, joints, lost = track_frame(tracker, cams_full, pose, masks, states)
+            pose, es, joints, lost = track_frame(tracker, cams_full, pose, masks, states, settings)
             log_.add(pose[0], es[0], joints[0], time.perf_counter() - t0, lost[0])
             progress(n + 1)
             if out_dir:

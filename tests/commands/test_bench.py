@@ -16,7 +16,11 @@ def bench(tmp_path_factory):
 def test_batched_fit_equals_the_loop(bench):
     row = bench.fit_row(2, 2, 8)
     assert row["equal"] and row["max_pose_diff"] <= 1e-4 and row["hypotheses"] == 8
-    assert row["ratio"] > 0 and row["ms_per_frame"] > 0
+    assert row["ms_per_frame"] > 0 and row["loop_ms_per_hypothesis"] > 0
+    # the speed-up is the loop's time for all K hypotheses over the batched fit's, as the table says
+    loop_ms = row["loop_ms_per_hypothesis"] * row["hypotheses"]
+    assert row["ratio"] == pytest.approx(loop_ms / row["ms_per_frame"], rel=0.02, abs=0.02)
+    assert row["hypotheses_per_s"] == pytest.approx(1000 * row["hypotheses"] / row["ms_per_frame"], rel=0.02)
 
 
 def test_lockstep_sequences_and_init_rows(bench):
@@ -33,13 +37,12 @@ def test_lockstep_sequences_and_init_rows(bench):
 
 def test_frame_row_times_the_tracking_default(bench, monkeypatch):
     import torchtrack.pipeline as pipeline
-    from torchtrack.fit.tracker import TrackerConfig
     calls = []
     real = pipeline.track_frame
     monkeypatch.setattr(pipeline, "track_frame", lambda tr, *a: calls.append(tr.dofset.name) or real(tr, *a))
     row = bench.frame_row("auto")
     assert calls == ["body"] * 3                                         # every frame, the 4-view default set
-    assert row["dof"] == "body" and row["end_hypotheses"] == TrackerConfig().end_hypotheses
+    assert row["dof"] == "body" and row["end_hypotheses"] == pipeline.PipelineConfig().end_hypotheses
     assert row["frames"] == 2 and row["ms_per_frame"] > 0
     row["x_gait"], row["x_gait_range"] = 1.5, (1.4, 1.6)
     assert "| body | " in format_tables(dict(torch="x", threads=1, machine="m", device="cpu", frames=3, sequence="w",

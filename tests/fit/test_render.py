@@ -42,6 +42,17 @@ def test_own_rendering_scores_zero(cams, dtype):
     es = silhouette_error(masks, masks[0])
     assert es.shape == (1, 4) and es.dtype == torch.float64
     assert float(es.abs().max()) == 0.0
+    # E_S counts the XOR over the observed area: 40 pixels of view 0 dropped from the observed
+    # silhouette and 60 added outside it in view 2 cost 40 / (area - 40) and 60 / (area + 60)
+    observed = masks[0].clone()
+    ys, xs = torch.nonzero(observed[0], as_tuple=True)
+    observed[0, ys[:40], xs[:40]] = 0
+    ys, xs = torch.nonzero(observed[2] == 0, as_tuple=True)
+    observed[2, ys[:60], xs[:60]] = 1
+    es = silhouette_error(masks, observed)[0]
+    assert float(es[0]) == pytest.approx(40 / (float(area[0, 0]) - 40))
+    assert float(es[2]) == pytest.approx(60 / (float(area[0, 2]) + 60))
+    assert float(es[1]) == 0.0 and float(es[3]) == 0.0
 
 
 def test_shifted_pose_scores_worse(cams, dtype):

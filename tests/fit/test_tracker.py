@@ -7,7 +7,7 @@ import torch
 
 from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet
 from torchtrack.fit.render import render_silhouettes
-from torchtrack.fit.tracker import Tracker, TrackerConfig, _boxes, cropped_pyramid
+from torchtrack.fit.tracker import Tracker, TrackerConfig, _boxes, _reduced_boxes, cropped_pyramid
 from torchtrack.geometry.pyramid import mask_pyramid
 
 # the legs' model (the default before ``body``, whose staged fit has its own tests in
@@ -184,20 +184,17 @@ def test_cropped_pyramid_crops_small_silhouettes():
     assert at_full.tolist() == [[200, 100], [500, 300]] and at_half.tolist() == [[100, 50], [250, 150]]
 
 
-def test_boxes_off_the_cpu_path_equal_opencv(monkeypatch):
-    """The reductions used on other devices give cv2.boundingRect's boxes (run here on the CPU
-    by pretending the masks live elsewhere)."""
+def test_boxes_off_the_cpu_path_equal_opencv():
+    """The reductions used on other devices (run here on the CPU) give cv2.boundingRect's boxes,
+    empty and one-pixel masks included."""
     g = torch.Generator().manual_seed(1)
     m = torch.zeros(4, 30, 40, dtype=torch.uint8)
     m[0, 3:9, 5:22] = (torch.rand(6, 17, generator=g) > 0.5).to(torch.uint8)
     m[1, 29, 39] = 1
     m[2] = 1
     ref = _boxes(m)
-    class Elsewhere:
-        type = "meta-but-computable"
-    monkeypatch.setattr(torch.Tensor, "device", property(lambda self: Elsewhere()), raising=False)
-    assert m.device.type != "cpu"                                         # the other path runs
-    assert (_boxes(m) == ref).all() and ref[3].tolist() == [0, 0, 0, 0] and ref[1].tolist() == [39, 29, 1, 1]
+    assert ref[3].tolist() == [0, 0, 0, 0] and ref[1].tolist() == [39, 29, 1, 1] and ref[2].tolist() == [0, 0, 40, 30]
+    assert (_reduced_boxes(m) == ref).all()
 
 
 def test_end_spacing_thins_only_the_last_stage_of_a_staged_set(scene):

@@ -14,7 +14,7 @@ from torchtrack.body.kinematics import forward_kinematics
 from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, PART_NAMES, BodyModel
 from torchtrack.fit.render import render_silhouettes, silhouette_error_at
 from torchtrack.fit.tracker import Tracker, TrackerConfig
-from torchtrack.pipeline import TrackState, track_frame
+from torchtrack.pipeline import PipelineConfig, TrackState, track_frame
 from torchtrack.search.limbs import (
     FOLDED,
     FOLDED_KNEE,
@@ -112,9 +112,9 @@ def test_an_arm_that_is_not_folded_is_not_searched(scene):
 @pytest.mark.parametrize("search", [False, True])
 def test_track_frame_runs_the_search_as_configured(scene, search):
     cams, truth, masks = scene
-    tracker = _tracker(scene, arm_search=search)
+    tracker = _tracker(scene)
     state = TrackState(torch.Generator().manual_seed(0))
-    pose, es, _, lost = track_frame(tracker, cams, _folded(truth), masks, [state])
+    pose, es, _, lost = track_frame(tracker, cams, _folded(truth), masks, [state], PipelineConfig(arm_search=search))
     elbow = _degrees(pose, truth, ("r_elbow_flex",))[0]
     if search:
         assert elbow < 3.0 and not lost[0]
@@ -159,9 +159,9 @@ def test_a_leg_that_is_not_folded_is_not_searched(cameras):
 @pytest.mark.parametrize("search", [False, True])
 def test_track_frame_runs_the_leg_search_as_configured(scene, search):
     cams, truth, masks = scene
-    tracker = _tracker(scene, leg_search=search)
+    tracker = _tracker(scene)
     state = TrackState(torch.Generator().manual_seed(0))
-    pose, *_ = track_frame(tracker, cams, _folded_knee(truth), masks, [state])
+    pose, *_ = track_frame(tracker, cams, _folded_knee(truth), masks, [state], PipelineConfig(leg_search=search))
     knee = _degrees(pose, truth, ("r_knee_flex",))[0]
     if search:
         assert knee < 3.0
@@ -187,11 +187,11 @@ def _arm_off(truth, by=0.3):
 
 def test_refit_ends_moves_only_the_last_stage_and_never_raises_es(scene):
     cams, truth, masks = scene
-    tracker = _tracker(scene, end_hypotheses=4)
+    tracker = _tracker(scene)
     start = _arm_off(truth)
     start[0, DOF_INDEX["l_knee_flex"]] += 0.1                          # a leg off too: not the stage's to fix
     es = silhouette_error_at(tracker.model, start, tracker.cams, tracker.parts, masks)
-    pose, new_es = refit_ends(tracker, start, es, masks[None], [torch.Generator().manual_seed(0)])
+    pose, new_es = refit_ends(tracker, start, es, masks[None], [torch.Generator().manual_seed(0)], 4)
     ends = set(tracker.dofs[tracker.stage_columns[-1]].tolist())
     others = [i for i in range(29) if i not in ends]
     assert torch.equal(pose[0, others], start[0, others])
@@ -199,12 +199,12 @@ def test_refit_ends_moves_only_the_last_stage_and_never_raises_es(scene):
     assert float(new_es.mean()) < 0.8 * float(es.mean())
     assert torch.allclose(new_es, silhouette_error_at(tracker.model, pose, tracker.cams, tracker.parts, masks))
     # with the frame fit's crops handed on (what track_frame does): the same refit
-    again, again_es = refit_ends(tracker, start, es, masks[None], [torch.Generator().manual_seed(0)],
+    again, again_es = refit_ends(tracker, start, es, masks[None], [torch.Generator().manual_seed(0)], 4,
                                  tracker.crops(masks[None])[:1])
     assert torch.equal(again, pose) and torch.equal(again_es, new_es)
     # a pose the refit cannot better is kept as it is, with its E_S
     es_truth = silhouette_error_at(tracker.model, truth, tracker.cams, tracker.parts, masks)
-    kept, kept_es = refit_ends(tracker, truth, es_truth, masks[None], [torch.Generator().manual_seed(0)])
+    kept, kept_es = refit_ends(tracker, truth, es_truth, masks[None], [torch.Generator().manual_seed(0)], 4)
     assert float(kept_es.mean()) <= float(es_truth.mean())
     assert max(_degrees(kept, truth, ARM)) < 1.0
 
@@ -213,14 +213,15 @@ def test_refit_ends_of_sequences_in_lockstep_equals_each_alone(cameras, scene):
     """Two sequences batched (B = S x K, sequence-major) refit as each does alone, each with
     its own generator."""
     other = _scene(cameras, r_shoulder_flex=1.2, r_elbow_flex=0.3)
-    tracker = _tracker(scene, end_hypotheses=3)
+    tracker = _tracker(scene)
     starts = torch.cat([_arm_off(scene[1]), _arm_off(other[1], -0.25)])
     masks = torch.stack([scene[2], other[2]])
     es = silhouette_error_at(tracker.model, starts, tracker.cams, tracker.parts, masks)
-    together, together_es = refit_ends(tracker, starts, es, masks, [torch.Generator().manual_seed(s) for s in (1, 2)])
+    together, together_es = refit_ends(tracker, starts, es, masks, [torch.Generator().manual_seed(s) for s in (1, 2)],
+                                       3)
     for s in range(2):
         alone, alone_es = refit_ends(tracker, starts[s:s + 1], es[s:s + 1], masks[s][None],
-                                     [torch.Generator().manual_seed(s + 1)])
+                                     [torch.Generator().manual_seed(s + 1)], 3)
         assert torch.allclose(together[s], alone[0], atol=1e-5)
         assert torch.allclose(together_es[s], alone_es[0])
 
@@ -231,7 +232,8 @@ def test_track_frame_refits_the_ends_only_when_configured(scene, monkeypatch):
     calls = []
     monkeypatch.setattr(pipeline, "refit_ends", lambda *a: calls.append(a) or (a[1], a[2]))
     for dof, k, refits in (("body", 1, 0), ("body", 3, 1), ("gait", 3, 0)):
-        tracker = Tracker(BodyModel(dtype=torch.float32), cams, TrackerConfig(dof=dof, end_hypotheses=k), truth[0, :3])
-        track_frame(tracker, cams, truth, masks, [TrackState(torch.Generator().manual_seed(0))])
+        tracker = Tracker(BodyModel(dtype=torch.float32), cams, TrackerConfig(dof=dof), truth[0, :3])
+        track_frame(tracker, cams, truth, masks, [TrackState(torch.Generator().manual_seed(0))],
+                    PipelineConfig(end_hypotheses=k))
         assert len(calls) == refits
         calls.clear()

@@ -172,12 +172,13 @@ class Bench:
         config = TrackerConfig(dof=dof).resolved(len(cams))
         tracker = Tracker(self.model, cams, config, self.start[0, :3].cpu())
         cams = cams.to(dtype=self.model.dtype, device=self.device)
-        states = [pipeline.TrackState(torch.Generator().manual_seed(config.seed))]
+        settings = pipeline.PipelineConfig()
+        states = [pipeline.TrackState(torch.Generator().manual_seed(settings.seed))]
         pose, times = self.start, []
         for f in range(self.frames):
             (pose, *_), dt = _timed(lambda: pipeline.track_frame(tracker, cams, pose, self.masks[f], states))
             times.append(dt)
-        return dict(dof=config.dof, end_hypotheses=config.end_hypotheses, frames=self.frames - 1,
+        return dict(dof=config.dof, end_hypotheses=settings.end_hypotheses, frames=self.frames - 1,
                     ms_per_frame=round(1000 * statistics.median(times[1:]), 2))
 
 

@@ -16,7 +16,9 @@ from pathlib import Path
 
 from torchtrack.body.model import DOF_SETS
 from torchtrack.checks import InputError, output_folder
+from torchtrack.fit.tracker import TrackerConfig
 from torchtrack.io.sequence import DEFAULT_VIEWS
+from torchtrack.pipeline import PipelineConfig
 from torchtrack.synth.gait import PRESETS as GAIT_PRESETS
 from torchtrack.synth.synthesize import BUILDS
 
@@ -24,44 +26,54 @@ log = logging.getLogger("torchtrack")
 
 
 def _add_tracker_options(p: argparse.ArgumentParser) -> None:
+    """The fit's (``TrackerConfig``) and the loop's (``PipelineConfig``) options; their defaults are
+    the dataclasses' (``_tracker_config`` and ``_pipeline_config`` build them back)."""
+    fit, loop = TrackerConfig, PipelineConfig
     p.add_argument("--views", help=f"comma-separated views (default {','.join(DEFAULT_VIEWS)} when present, else all)")
     p.add_argument("--init", default="auto", choices=["auto", "groundtruth"],
                    help="auto: hypothesize and test poses; groundtruth: size and pose from frame A (paper's protocol)")
-    p.add_argument("--scales", type=int, default=2, help="pyramid levels, a factor 2 apart (default 2)")
-    p.add_argument("--iterations", type=int, default=3, help="Gauss-Newton iterations per level (default 3)")
-    p.add_argument("--finest", type=float, default=1.0,
-                   help="resolution of the finest level relative to the images (default 1: full size, then 1/2)")
-    p.add_argument("--no-ambiguity", action="store_true", help="switch off ambiguous-edge de-weighting (§4.4)")
+    p.add_argument("--scales", type=int, default=fit.scales, help="pyramid levels, a factor 2 apart (default %(default)s)")
+    p.add_argument("--iterations", type=int, default=fit.iterations,
+                   help="Gauss-Newton iterations per level (default %(default)s)")
+    p.add_argument("--finest", type=float, default=fit.finest,
+                   help="resolution of the finest level relative to the images: 1, 0.5, 0.25 or 0.125 "
+                        "(default %(default)s)")
+    p.add_argument("--window", type=int, default=fit.window,
+                   help="half-length in pixels of the edge search along each normal (default %(default)s)")
+    p.add_argument("--no-ambiguity", action="store_true", help="switch off ambiguous-edge de-weighting")
     p.add_argument("--keep-soles", action="store_true",
                    help="also fit the lower legs' edges that face the floor (dropped by default: background "
                         "subtraction keeps the feet's shadows there); for masks without shadows")
-    p.add_argument("--dof", default="auto", choices=("auto",) + DOF_SETS,
+    p.add_argument("--dof", default=fit.dof, choices=("auto",) + DOF_SETS,
                    help="walk: the paper's 7 DOFs; gait: walk + hip ab/adduction; gait_feet: gait + ankles and "
                         "feet; gait_rot: gait + hip rotation; legs: gait_rot + ankles and feet; body: the whole body "
                         "(torso orientation, head, shoulders, elbows, ankles besides the legs; trunk and legs solved "
                         "first, then the rest given them); full: 29 DOFs, 14 parts; auto (default): body with 3 "
                         "views or more, gait_feet with 2")
-    p.add_argument("--residual", default="line", choices=["line", "point"],
+    p.add_argument("--residual", default=fit.residual, choices=["line", "point"],
                    help="line: distance along the normal (default); point: the paper's two rows per edgel")
-    p.add_argument("--hypotheses", type=int, default=1,
+    p.add_argument("--hypotheses", type=int, default=fit.hypotheses,
                    help="poses fitted in parallel per frame, the best E_S kept: 1 (default) the previous pose; "
                         "2 adds the constant-velocity prediction (from the second frame on; the legs swapped in "
                         "the first); 3 adds the legs swapped; each more adds a random perturbation of it")
+    p.add_argument("--spacing", type=float, default=fit.spacing,
+                   help="pixels between contour samples at every level (default %(default)s)")
+    p.add_argument("--end-spacing", type=float, default=fit.end_spacing,
+                   help="pixels between the contour samples of a staged DOF set's last stage (body: head, arms, "
+                        "hands, feet) at the finest level (default %(default)s; 3 is faster, a little less "
+                        "accurate)")
     p.add_argument("--no-arm-search", action="store_true",
                    help="switch off re-searching a folded arm (elbow flexed 2.2 rad or more) by E_S after each "
-                        "frame's fit: the forearm over shoulder rotation x elbow flexion, else the whole arm "
-                        "(torchtrack.search.limbs)")
+                        "frame's fit: the forearm over shoulder rotation x elbow flexion, else the whole arm")
     p.add_argument("--no-leg-search", action="store_true",
                    help="switch off re-searching a folded leg (knee flexed 2.3 rad or more) by E_S after each "
-                        "frame's fit: the calf over knee flexion, else hip x knee flexion (torchtrack.search.limbs)")
-    p.add_argument("--end-hypotheses", type=int,
+                        "frame's fit: the calf over knee flexion, else hip x knee flexion")
+    p.add_argument("--end-hypotheses", type=int, default=loop.end_hypotheses,
                    help="with a staged DOF set (body): K starts for the head, arms and feet after each frame's "
-                        "fit, the tracked pose and K-1 random perturbations of it (0.15 rad) refitted at the "
-                        "coarsest level; the best E_S is kept (torchtrack.search.limbs); 1 (default): no search")
-    p.add_argument("--end-spacing", type=float,
-                   help="pixels between the contour samples of a staged DOF set's last stage (body: head, arms, "
-                        "hands, feet) at the finest level; the others' and every coarser level's are 2 (default 2; "
-                        "3: ~7%% less time a frame, dev_cmu131 a little less accurate)")
+                        "fit, the tracked pose and K-1 random perturbations of it refitted at the coarsest level; "
+                        "the best E_S is kept; 1 (default): no search")
+    p.add_argument("--seed", type=int, default=loop.seed,
+                   help="seed of the random hypotheses and perturbations (default %(default)s)")
     p.add_argument("--no-body-fit", action="store_true",
                    help="with --init auto: keep the anthropometric body of the best height instead of fitting "
                         "its dimensions to the first frames' silhouettes")
@@ -70,25 +82,25 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                                     "(-30: the last 30); one frame A alone (default all)")
 
 
-def _tracker_config(args):
-    from torchtrack.fit.tracker import TrackerConfig
-    if args.end_hypotheses is None:
-        args.end_hypotheses = TrackerConfig.end_hypotheses
-    if args.end_spacing is None:
-        args.end_spacing = TrackerConfig.end_spacing
-    for name in ("scales", "iterations", "hypotheses", "end_hypotheses"):
+def _tracker_config(args) -> TrackerConfig:
+    for name in ("scales", "iterations", "hypotheses", "end_hypotheses", "window"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name.replace('_', '-')}: must be at least 1, got {getattr(args, name)}")
-    if not args.end_spacing > 0:
-        raise InputError(f"--end-spacing: must be a positive number of pixels, got {args.end_spacing}")
+    for name in ("spacing", "end_spacing"):
+        if not getattr(args, name) > 0:
+            raise InputError(f"--{name.replace('_', '-')}: must be a positive number of pixels, got "
+                             f"{getattr(args, name)}")
     if args.finest not in (1.0, 0.5, 0.25, 0.125):
         raise InputError(f"--finest: must be 1, 0.5, 0.25 or 0.125 (the pyramid halves), got {args.finest}")
-    return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=args.finest,
+    return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=args.finest, window=args.window,
                          ambiguity=not args.no_ambiguity, dof=args.dof, residual=args.residual,
-                         hypotheses=args.hypotheses, shadows=False if args.keep_soles else None,
-                         arm_search=not args.no_arm_search, leg_search=not args.no_leg_search,
-                         end_hypotheses=args.end_hypotheses,
-                         end_spacing=args.end_spacing)
+                         hypotheses=args.hypotheses, spacing=args.spacing, end_spacing=args.end_spacing,
+                         shadows=False if args.keep_soles else None)
+
+
+def _pipeline_config(args) -> PipelineConfig:
+    return PipelineConfig(body_fit=not args.no_body_fit, arm_search=not args.no_arm_search,
+                          leg_search=not args.no_leg_search, end_hypotheses=args.end_hypotheses, seed=args.seed)
 
 
 def _check_device(name: str) -> str:
@@ -119,7 +131,7 @@ def cmd_track(args) -> int:
              config.dof)
     try:
         track = track_sequence(seq, views, config, args.init, frames, device, out,
-                               fit_body_dimensions=not args.no_body_fit)
+                               settings=_pipeline_config(args))
     except KeyboardInterrupt:
         log.warning("interrupted: the frames tracked so far are in %s", out / "track.json")
         return 130

@@ -51,35 +51,26 @@ _RIGHT_LEG = [DOF_INDEX["r_" + DOF_NAMES[i][2:]] for i in _LEFT_LEG]
 
 @dataclass
 class TrackerConfig:
-    """Settings of the fit; defaults are the paper's (2 scales a factor 2 apart, 3 iterations
-    each, an 8-pixel search window at every scale, ambiguity de-weighting on).
+    """Settings of one frame's fit (``PipelineConfig`` in ``torchtrack.pipeline`` holds the
+    sequence loop's). The paper's defaults but for ``finest``: 2 scales a factor 2 apart, 3
+    iterations each, an 8-pixel search window at every scale, ambiguity de-weighting on.
 
-    finest: resolution of the finest level relative to the images. The paper tracked MoBo's
-    640x486 masks at half size, i.e. at 1/2 and 1/4; here the default is the full size and
-    1/2, because at 1/4 a calf is 2-3 pixels wide and with two views the legs were confused
-    where they cross (dev_walk1: 15 swapped frames against none). ``spacing``: pixels between
-    contour samples at each level (2 at full size costs what 1 at half size does);
+    scales, iterations: pyramid levels and Gauss-Newton iterations per level;  finest: resolution
+    of the finest level relative to the images (1, 1/2, 1/4, ...). The paper tracked at 1/2 and
+    1/4; the default is full size and 1/2, because at 1/4 a calf is 2-3 pixels wide and two views
+    confuse the legs where they cross (README, Method);  window: the edge search's half-length
+    in pixels;  ambiguity: de-weight edgels that other parts could explain (the paper's ambiguity test);
     residual: "line" (one row per sample, along the normal) or "point" (the paper's two rows
     per sample, eq. 9);  dof: a DOF set of ``body.model.DofSet`` or "auto" (``default_dof_set``
-    for the number of views);  hypotheses: poses fitted in parallel each frame, the best E_S kept:
-    1 the previous pose (the paper), 2 also the constant-velocity prediction, 3 also the legs
-    swapped, more add random perturbations (``Tracker.hypotheses``);  shadows: drop the lower
-    legs' samples that face the floor, where the feet's shadows are (``torchtrack.fit.shadows``);
-    None (the default): with three views or more -- with two, the calves' lower ends were
-    what kept the legs apart (dev_walk1, vr03+vr13, ground-truth init: 3.19 px kept, 6.15 px
-    and 13 failed frames dropped), and the body fit (``init.fit_body``) drops them anyway;
-    arm_search, leg_search: re-search folded forearms, calves after each frame's fit
-    (``torchtrack.search.limbs``; with DOF sets that track them);  end_hypotheses: starts from which
-    a staged set's last stage (``body``: head, arms, feet) is searched after each frame's fit,
-    the tracked pose and random perturbations of it (``limbs.refit_ends``); 1 (the default): not
-    searched. With 2, dev_cmu131's elbows 48.6 -> 45.0 mm over seven starts, for 2.1x ``gait``'s
-    frame against 1.6x (``bench``'s frame table): not the default while the issue's bound is 1.6x.
-    end_spacing: ``spacing`` at the finest level of a staged set's last stage's parts (``body``:
-    head, arms, hands, feet; the coarser levels and an unstaged set keep ``spacing``). 3 px
-    against 2 (the default) takes ``body``'s frame from 1.55-1.60x to 1.45-1.47x ``gait``'s
-    (``bench``'s frame table), as much as 3 at every level does, for a slightly worse
-    dev_cmu131 (14 starts: E_S +0.06 points, higher from 9; ankles 2.40 -> 2.49 px; elbows the
-    same; at every level elbows +2.4 mm): an option, not the default (README, Performance).
+    for the number of views);  hypotheses: poses fitted in parallel each frame, the best E_S
+    kept: 1 the previous pose (the paper), 2 also the constant-velocity prediction, 3 also the
+    legs swapped, more add random perturbations (``Tracker.hypotheses``);  spacing: pixels
+    between contour samples at every level;  damping, limit_stiffness: the Gauss-Newton step's
+    damping and the joint limits' penalty (``fit.solver``);  shadows: drop the lower legs'
+    samples that face the floor, where the feet's shadows are (``fit.shadows``); None: with three
+    views or more, or when the DOF set fits the feet (with two views and no feet the calves'
+    lower ends are what keeps the legs apart);  end_spacing: ``spacing`` at the finest level on
+    the parts of a staged set's last stage (``body``: head, arms, hands, feet).
     """
     scales: int = 2
     iterations: int = 3
@@ -92,11 +83,7 @@ class TrackerConfig:
     spacing: float = 2.0
     damping: float = 1e-2
     limit_stiffness: float = 10.0
-    seed: int = 0
     shadows: bool | None = None
-    arm_search: bool = True
-    leg_search: bool = True
-    end_hypotheses: int = 1
     end_spacing: float = 2.0
 
     def resolved(self, views: int) -> "TrackerConfig":
@@ -126,10 +113,15 @@ class TrackerConfig:
 
 def _boxes(masks: torch.Tensor) -> np.ndarray:
     """Bounding boxes of the nonzero pixels: masks (M, H, W) -> (M, 4) int64 as (x, y, w, h),
-    (0, 0, 0, 0) for an empty mask (cv2.boundingRect on the CPU, reductions elsewhere)."""
+    (0, 0, 0, 0) for an empty mask (cv2.boundingRect on the CPU, ``_reduced_boxes`` elsewhere)."""
     fg = masks if masks.dtype == torch.uint8 else (masks != 0).to(torch.uint8)
     if fg.device.type == "cpu":
         return np.array([cv2.boundingRect(np.ascontiguousarray(m)) for m in fg.numpy()], np.int64).reshape(-1, 4)
+    return _reduced_boxes(fg)
+
+
+def _reduced_boxes(fg: torch.Tensor) -> np.ndarray:
+    """``_boxes`` by tensor reductions, on any device: fg (M, H, W) uint8 -> (M, 4) int64."""
     out = []
     for along in (fg.amax(1), fg.amax(2)):                              # columns (M, W), rows (M, H)
         first = along.argmax(1)

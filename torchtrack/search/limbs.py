@@ -28,7 +28,7 @@ sequence from frames 0 / 2, 14.8 / 9.2 -> 3.5 / 5.6 px; the development sequence
 rates and the synthetic ones are unchanged (no knee stays folded there; a true knee raise
 reaches 2.3 rad on dev_cmu131 and is left as it is where no grid pose explains more).
 
-With ``TrackerConfig.end_hypotheses`` K > 1 (``--end-hypotheses``; off by default) the last
+With ``PipelineConfig.end_hypotheses`` K > 1 (``--end-hypotheses``; off by default) the last
 stage of a staged set -- ``body``'s head, arms and feet -- is searched after each frame's fit
 from K starts: the tracked pose and K - 1 random perturbations of that stage's DOFs, each
 perturbed start fitted with that stage alone at the coarsest level (``Tracker.last_stage``),
@@ -134,10 +134,9 @@ def folded_candidate(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor, 
 
 
 def refit_ends(tracker: Tracker, pose: torch.Tensor, es: torch.Tensor, masks: torch.Tensor,
-               generators: list[torch.Generator],
+               generators: list[torch.Generator], K: int,
                crops: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """The last stage (``body``: head, arms and feet) searched from ``config.end_hypotheses``
-    K starts per sequence after the frame's fit: the tracked pose, as the fit left it, and K - 1
+    """The last stage (``body``: head, arms and feet) searched from K >= 2 starts per sequence after the frame's fit: the tracked pose, as the fit left it, and K - 1
     random perturbations of the stage's DOFs (``Tracker.perturbation``: 0.15 rad; each
     sequence's own generator), each fitted with that stage alone at the coarsest level (the
     trunk and legs stay where the frame's fit put them), all sequences in one batch; a
@@ -150,7 +149,6 @@ def refit_ends(tracker: Tracker, pose: torch.Tensor, es: torch.Tensor, masks: to
     pose: (S, 29) the frame's fits;  es: (S, V) their E_S;  masks: (S, V, H, W) full size
     crops: the masks' crops at the coarsest level (``tracker.crops(masks)[:1]``) when the caller
     has them  ->  pose (S, 29), es (S, V), each either kept or a better refit"""
-    K = tracker.config.end_hypotheses
     S = pose.shape[0]
     columns = tracker.stage_columns[-1]
     dofs = tracker.dofs[columns]
