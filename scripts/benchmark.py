@@ -59,8 +59,10 @@ def main() -> None:
     args = ap.parse_args()
     seq = Sequence.open(args.seq)
     lines = ["# Table 2: time per frame", "",
-             f"`python scripts/benchmark.py --frames {args.frames}` on {seq.name}, {platform.processor() or platform.machine()},"
-             f" {torch.get_num_threads()} default threads, torch {torch.__version__}; medians over frames, one run.", "",
+             f"`python scripts/benchmark.py --frames {args.frames}` on {seq.name}, "
+             f"{platform.processor() or platform.machine()},"
+             f" {torch.get_num_threads()} default threads, torch {torch.__version__}; medians over frames, "
+             "one run.", "",
              "| views | iterations | fit, 1 thread (ms) | frame, 1 thread (ms) | fit, 2 threads (ms) | paper (ms) |",
              "|---|---|---|---|---|---|"]
     for views, its in ROWS:

@@ -1,7 +1,7 @@
 """Shared fixtures: dtype parametrization, the ../shared data folder, dev_walk1, synthetic cameras.
 
 ``../shared`` (beside the repository) holds the development data; tests that need it skip
-cleanly when it is absent (SPEC §7: it is never copied into the repository).
+cleanly when it is absent (it is never copied into the repository).
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from torchtrack.geometry.camera import Cameras
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
 # The tests use small tensors, where intra-op threads only add synchronisation (and, on a busy
-# 2-core machine, made some tests 20x slower). One thread keeps the suite fast and its timing stable.
+# machine, slow some tests down many times over). One thread keeps the suite fast and its timing stable.
 torch.set_num_threads(1)
 
 

@@ -3,10 +3,11 @@
 
 Sequences are batched when they share the rig (the same calibration of the same views) and,
 after initialization, the same body (segment dimensions within ``BODY_TOLERANCE``; the
-first one's model is used for all); others go to separate batches. The per-frame logic is ``pipeline.track_frame``. The contour sample
-spacing is set from the rig (pixels per metre at the point nearest to every optical axis),
-not from the first sequence's start, so a sequence's result does not depend on which others
-share its batch: tracked alone (``batch=1``) or with fifteen others it gives the same poses.
+first one's model is used for all); others go to separate batches. The per-frame logic is
+``pipeline.track_frame``. The contour sample spacing is set from the rig (pixels per metre at
+the point nearest to every optical axis), not from the first sequence's start, so a
+sequence's result does not depend on which others share its batch: tracked alone
+(``batch=1``) or with fifteen others it gives the same poses.
 """
 from __future__ import annotations
 
@@ -56,7 +57,7 @@ def track_together(paths: list[str], out_dirs: list[str], config: TrackerConfig 
     """Track and evaluate sequences of one rig (the same default views) in lockstep.
 
     Sequences whose ``out_dir/metrics.json`` exists are finished and not redone. Each
-    sequence's ``track.json`` is saved every ``save_every`` frames (``export.Autosave``) and,
+    sequence's ``track.json`` is saved every ``save_every`` frames (``io.track.Autosave``) and,
     with ``track.bvh`` and ``metrics.json``, when it ends. -> the metrics of every sequence, in order."""
     config = config or TrackerConfig()
     torch.set_num_threads(1)
@@ -100,8 +101,9 @@ def _lockstep(seqs, starts, inits, out_dirs, views, config, settings, device, sa
     states = [TrackState(torch.Generator().manual_seed(settings.seed)) for _ in seqs]
     for o in out_dirs:
         Path(o).mkdir(parents=True, exist_ok=True)
-    logs = [TrackLog(seq, views, model, 0, dict(asdict(config), **asdict(settings), init=init, device=device, views=list(views),
-                                                lockstep=S, pixels_per_metre=tracker.pixels_per_metre))
+    logs = [TrackLog(seq, views, model, 0, dict(asdict(config), **asdict(settings), init=init, device=device,
+                                                views=list(views), lockstep=S,
+                                                pixels_per_metre=tracker.pixels_per_metre))
             for seq, init in zip(seqs, inits)]
     streams = [seq.stream(range(seq.num_frames), views) for seq in seqs]
     saves = [Autosave(save_every) for _ in seqs]

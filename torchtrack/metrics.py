@@ -1,4 +1,4 @@
-"""Evaluation metrics of SPEC §5 (definitions from the paper §5).
+"""Evaluation metrics (the paper's §5 defines E_S and the ankle error).
 
 * E_S per view: |model XOR observed| / |observed|, the model rendered at the mask's
   resolution, in %, averaged over frames, for every view of the sequence.
@@ -44,8 +44,9 @@ def leg_swaps(joints: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     """(F,) True where the legs exchanged fit the ground truth better. joints, truth: (F, 17, 3)"""
     li = [JOINT_INDEX[a] for a, _ in _LEGS]
     ri = [JOINT_INDEX[b] for _, b in _LEGS]
-    same = (joints[:, li] - truth[:, li]).norm(dim=-1).nansum(-1) + (joints[:, ri] - truth[:, ri]).norm(dim=-1).nansum(-1)
-    swap = (joints[:, li] - truth[:, ri]).norm(dim=-1).nansum(-1) + (joints[:, ri] - truth[:, li]).norm(dim=-1).nansum(-1)
+    dist = lambda a, b: (joints[:, a] - truth[:, b]).norm(dim=-1).nansum(-1)
+    same = dist(li, li) + dist(ri, ri)
+    swap = dist(li, ri) + dist(ri, li)
     return swap < same
 
 
@@ -80,7 +81,7 @@ def silhouette_errors(seq: Sequence, track: Track, views: list[str], progress=No
 
 def evaluate(seq: Sequence, track: Track, views: list[str] | None = None, progress=None,
              tracked: bool = False) -> dict:
-    """All metrics of SPEC §5 as a JSON-ready dict. ``views``: views for E_S (default all of
+    """All metrics above as a JSON-ready dict. ``views``: views for E_S (default all of
     the sequence); the ankle error uses the track's views. ``tracked``: the track was just
     made in this process, its E_S of the tracking views is used (``silhouette_errors``).
     ``progress(i, n)`` is called per frame."""

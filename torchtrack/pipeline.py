@@ -11,6 +11,7 @@ from pathlib import Path
 
 import torch
 
+from torchtrack import kernels
 from torchtrack.body.kinematics import forward_kinematics
 from torchtrack.body.model import BodyModel
 from torchtrack.checks import InputError
@@ -177,6 +178,7 @@ class TrackLog:
 
     def __init__(self, seq: Sequence, views: list[str], model: BodyModel, first_frame: int, config: dict):
         self.seq, self.views, self.model, self.first_frame, self.config = seq, list(views), model, first_frame, config
+        self.kernels = kernels.backend() if str(config.get("device", "cpu")).startswith("cpu") else "torch"
         self.poses, self.joints, self.es, self.times, self.lost = [], [], [], [], []
 
     def add(self, pose: torch.Tensor, es: torch.Tensor, joints: torch.Tensor, seconds: float,
@@ -197,7 +199,7 @@ class TrackLog:
         stack = lambda xs, shape: torch.stack(xs).double() if xs else torch.zeros(0, *shape)
         return Track(self.seq.name, self.views, self.seq.fps, self.model.shape, stack(self.poses, (29,)),
                      stack(self.joints, (17, 3)), stack(self.es, (len(self.views),)), self.first_frame, sec,
-                     self.config, list(self.lost))
+                     self.config, list(self.lost), self.kernels)
 
 
 def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init: str = "auto",
@@ -205,7 +207,7 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
                    save_every: int = 25, settings: PipelineConfig = PipelineConfig()) -> Track:
     """Track ``frames`` of the sequence in ``views`` (``config.dof`` "auto": the set of
     ``default_dof_set`` for that many views); with ``out_dir``, ``track.json`` is rewritten
-    every ``save_every`` frames (less often once writing it takes long: ``export.Autosave``)
+    every ``save_every`` frames (less often once writing it takes long: ``io.track.Autosave``)
     and on any exit (Ctrl-C included), ``track.bvh`` at the end.
     ``settings``: the loop's (``PipelineConfig``)."""
     frames = frames if frames is not None else range(seq.num_frames)

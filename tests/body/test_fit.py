@@ -5,14 +5,7 @@ import torch
 
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import (
-    DOF_INDEX,
-    JOINT_INDEX,
-    LIMB_JOINTS,
-    NUM_DOFS,
-    BodyModel,
-    default_shape,
-)
+from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, LIMB_JOINTS, NUM_DOFS, BodyModel, default_shape
 
 LIMB = [JOINT_INDEX[n] for n in LIMB_JOINTS]
 LENGTHS = ["thigh_length", "calf_length", "upper_arm_length", "lower_arm_length", "ankle_to_toe",

@@ -1,5 +1,5 @@
-"""What every DOF means, checked from outside the model (SPEC §2: z up, the subject walks
-towards +x, its left is +y).
+"""What every DOF means, checked from outside the model (``torchtrack.body.model``'s world: z up,
+the subject walks towards +x, its left is +y).
 
 Two independent checks of ``torchtrack.body.model.JOINTS``:
 
@@ -18,14 +18,7 @@ import torch
 from test_kinematics import _odd_shape, random_poses
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import (
-    DOF_INDEX,
-    DOF_NAMES,
-    JOINT_INDEX,
-    JOINT_NAMES,
-    PART_INDEX,
-    BodyModel,
-)
+from torchtrack.body.model import DOF_INDEX, DOF_NAMES, JOINT_INDEX, JOINT_NAMES, PART_INDEX, BodyModel
 
 X, Y, Z = 0, 1, 2
 
@@ -132,7 +125,7 @@ def test_elbow_flexion_brings_the_wrist_towards_the_shoulder():
 
 # ---- an independent chain, written by hand -------------------------------------------------
 #
-# The anatomical axes (SPEC §2 world, rest pose upright, arms hanging, palms forward). A
+# The anatomical axes (the model's world, rest pose upright, arms hanging, palms forward). A
 # positive right-handed rotation about +y takes +z to +x; so "swing a hanging limb forward"
 # (hip and shoulder flexion, elbow and wrist flexion) is about -y, "swing it backward" (knee
 # flexion) about +y, "lift the toes, which point forward" (ankle flexion) about -y. Abduction

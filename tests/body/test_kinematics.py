@@ -7,18 +7,8 @@ import pytorch_kinematics as pk
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics, point_jacobian
-from torchtrack.body.model import (
-    DOF_INDEX,
-    DOF_NAMES,
-    JOINT_INDEX,
-    JOINTS,
-    NUM_DOFS,
-    PART_INDEX,
-    PART_NAMES,
-    BodyModel,
-    DofSet,
-    default_shape,
-)
+from torchtrack.body.model import (DOF_INDEX, DOF_NAMES, JOINT_INDEX, JOINTS, NUM_DOFS, PART_INDEX, PART_NAMES,
+                                   BodyModel, DofSet, default_shape)
 from torchtrack.body.urdf import to_urdf
 
 

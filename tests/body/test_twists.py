@@ -1,14 +1,7 @@
 """Twists: hat, the closed-form exponential against the matrix exponential, the adjoint."""
 import torch
 
-from torchtrack.body.twists import (
-    adjoint_apply,
-    hat,
-    prismatic_twist,
-    revolute_twist,
-    twist_exp,
-    twist_hat,
-)
+from torchtrack.body.twists import adjoint_apply, hat, prismatic_twist, revolute_twist, twist_exp, twist_hat
 
 
 def _tol(dtype):

@@ -1,5 +1,5 @@
-"""The command line: track / evaluate outputs (SPEC §4, §4.1), errors (exit 2, one line),
-Ctrl-C keeping what was tracked, and the metrics of SPEC §5."""
+"""The command line: track / evaluate outputs (track.json, metrics.json), errors (exit 2, one
+line), Ctrl-C keeping what was tracked, and the metrics (``torchtrack.metrics``)."""
 import json
 
 import pytest
@@ -177,8 +177,8 @@ def test_metrics_detect_swaps_and_zero_error_for_the_truth(seq_dir):
     assert leg_swaps(swapped, gt).all()
 
 
-@pytest.mark.parametrize("extra", [["--dof", "full", "--keep-soles"], ["--dof", "walk", "--no-ambiguity"], ["--residual", "point"],
-                                   ["--scales", "1", "--iterations", "2", "--finest", "0.5"]])
+@pytest.mark.parametrize("extra", [["--dof", "full", "--keep-soles"], ["--dof", "walk", "--no-ambiguity"],
+                                   ["--residual", "point"], ["--scales", "1", "--iterations", "2", "--finest", "0.5"]])
 def test_track_options(seq_dir, tmp_path, extra):
     out = tmp_path / "t"
     assert main(["track", str(seq_dir), "--out", str(out), "--init", "groundtruth", "--frames", ":2", "--quiet",

@@ -1,4 +1,4 @@
-"""Batched evaluation over sequences (SPEC §4 `experiment`): discovery, runs, resume, table."""
+"""Batched evaluation over sequences (``torchtrack experiment``): discovery, runs, resume, table."""
 import json
 
 import pytest

@@ -143,5 +143,6 @@ def test_drawn_samples_are_the_trackers_finest_level(tracked):
     assert track.config["pixels_per_metre"] == pytest.approx(tracker.pixels_per_metre)
     drawn = viz.TrackContours.of(seq, track, VIEWS).template
     used = tracker.levels[-1].samples
-    assert np.array_equal(drawn.part.numpy(), used.part.numpy()) and np.array_equal(drawn.kind.numpy(), used.kind.numpy())
+    assert (np.array_equal(drawn.part.numpy(), used.part.numpy())
+            and np.array_equal(drawn.kind.numpy(), used.kind.numpy()))
     assert np.allclose(drawn.u.numpy(), used.u.double().numpy(), atol=1e-6)

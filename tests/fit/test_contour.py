@@ -9,15 +9,7 @@ import torch
 
 from torchtrack.body.kinematics import forward_kinematics
 from torchtrack.body.model import NUM_DOFS, PART_NAMES, BodyModel
-from torchtrack.fit.contour import (
-    ELLIPSOID,
-    GEN0,
-    GEN1,
-    RIM0,
-    RIM1,
-    ContourTemplate,
-    occluding_contours,
-)
+from torchtrack.fit.contour import ELLIPSOID, GEN0, GEN1, RIM0, RIM1, ContourTemplate, occluding_contours
 from torchtrack.fit.render import render_silhouettes
 
 UPSAMPLE = 4        # the outlines are rendered at 4x to measure distances to 1/4 pixel

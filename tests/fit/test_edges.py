@@ -4,12 +4,7 @@ import pytest
 import torch
 
 from torchtrack import kernels
-from torchtrack.fit.edges import (
-    ambiguity_weights,
-    point_segment_distance2,
-    sample_chunks,
-    search_edges,
-)
+from torchtrack.fit.edges import ambiguity_weights, point_segment_distance2, sample_chunks, search_edges
 
 
 @pytest.fixture(autouse=True, params=["fused", "reference"])
@@ -97,7 +92,8 @@ def test_ambiguity_weight_is_the_papers_formula():
     w1 = ambiguity_weights(edgels, disp, torch.tensor([1, 1]), seg_a, seg_b, seg_part, valid, 8.0)
     assert abs(float(w1[0, 0, 0]) - 6.0 / (2 * (2.0 + 6.0))) < 1e-6
     # beyond reach: not ambiguous; invalid segments are ignored
-    assert float(ambiguity_weights(edgels, disp, torch.tensor([1, 1]), seg_a, seg_b, seg_part, valid, 5.0)[0, 0, 0]) == 1
+    assert float(ambiguity_weights(edgels, disp, torch.tensor([1, 1]), seg_a, seg_b, seg_part, valid,
+                                   5.0)[0, 0, 0]) == 1
     assert float(ambiguity_weights(edgels, disp, torch.tensor([0, 0]), seg_a, seg_b, seg_part,
                                    torch.tensor([[[False, True]]]), 8.0)[0, 0, 0]) == 1
 

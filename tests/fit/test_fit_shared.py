@@ -1,5 +1,5 @@
 """The fit on silhouettes that our renderer did not make: dev_walk1 of ../shared (another body
-shape, another renderer, segmentation artefacts; SPEC §7). A bug shared by our renderer and
+shape, another renderer, segmentation artefacts). A bug shared by our renderer and
 the tracker cancels on self-rendered masks; here it cannot. Skips when ../shared is absent."""
 import math
 

@@ -151,7 +151,7 @@ def test_step_equals_a_finite_difference_gauss_newton_step(problem, ambiguity):
         # the de-weighting matters here: dropping it changes the step by far more than the tolerance
         plain, _ = _reference_step(tracker, model, masks, start, ambiguity=False)
         assert ((w > 0) & (w < 1)).sum() > 100                            # measured 168 of 876 edgels
-        # measured 0.050 (0.104 before the shadow rule dropped the calves' lower ends)
+        # measured 0.050, well above the tolerance
         assert np.abs(plain - ref).max() / np.abs(ref).max() > 0.02
 
 

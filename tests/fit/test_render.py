@@ -4,13 +4,7 @@ import torch
 
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import (
-    DOF_INDEX,
-    JOINT_INDEX,
-    PART_NAMES,
-    BodyModel,
-    default_shape,
-)
+from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, PART_NAMES, BodyModel, default_shape
 from torchtrack.fit.render import render_silhouettes, silhouette_error
 
 ALL = list(range(len(PART_NAMES)))
@@ -172,7 +166,8 @@ def test_product_of_leg_alternatives_equals_scoring_every_pose(cams, dtype):
         assert torch.equal(got, ref)
         assert float(ref.std()) > 0.01                      # the alternatives do differ
     with pytest.raises(ValueError, match="two groups"):
-        silhouette_error_product(model, base, [(left, lv), ([DOF_INDEX["l_knee_flex"]], lv[:, :1])], cams, ALL, observed)
+        silhouette_error_product(model, base, [(left, lv), ([DOF_INDEX["l_knee_flex"]], lv[:, :1])], cams, ALL,
+                                 observed)
 
 
 def test_torso_reaches_above_the_neck_and_keeps_its_outline_below():
@@ -196,9 +191,7 @@ def test_torso_reaches_above_the_neck_and_keeps_its_outline_below():
 def test_shoulders_and_hands_explain_dev_walk1_better(dev_seq):
     """At the ground-truth poses (model sized from the joints) the independent renderer's
     silhouettes are explained better in every view by the torso reaching above the neck joint
-    (``torso_top``) and by hands of 0.063 H rather than 0.09 H (relaxed, fingers curled); over
-    frames 0, 15, ..., 330: E_S 22.9 -> 21.1 % with the torso's top, -> 20.4 % with the hands
-    too (dev_cmu131 24.9 -> 24.0 -> 23.6 %)."""
+    (``torso_top``) and by hands of 0.063 H rather than 0.09 H (relaxed, fingers curled)."""
     frames = [0, 60, 120]
     joints = dev_seq.groundtruth[frames].double()
     shape = shape_from_joints(dev_seq.groundtruth[0])

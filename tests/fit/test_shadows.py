@@ -1,5 +1,5 @@
 """The feet's shadows (torchtrack.fit.shadows): which samples face the floor, and that a shadow
-blob under the feet no longer pulls the legs down."""
+blob under the feet does not pull the legs down."""
 import cv2
 import numpy as np
 import pytest
@@ -10,6 +10,7 @@ from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, PART_INDEX, BodyModel
 from torchtrack.fit.contour import occluding_contours
 from torchtrack.fit.render import render_silhouettes
 from torchtrack.fit.shadows import FLOOR_REACH, SHADOW_PARTS, floor_facing, shadowed
+from torchtrack.fit.tracker import Tracker, TrackerConfig
 from torchtrack.synth.synthesize import _floor_shadows
 
 
@@ -17,7 +18,6 @@ def _facing(c, parts, lift=0.0):
     """floor_facing of contours c (points raised by ``lift`` metres) -> (B, V, N)"""
     down = -(c.normals[..., None, :] @ c.jac)[..., 0, 2]
     return floor_facing(c.points[..., 2] + lift, down, shadowed(parts))
-from torchtrack.fit.tracker import Tracker, TrackerConfig
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,8 @@ from torchtrack.fit.render import render_silhouettes
 from torchtrack.fit.tracker import Tracker, TrackerConfig, _boxes, _reduced_boxes, cropped_pyramid
 from torchtrack.geometry.pyramid import mask_pyramid
 
-# the legs' model (the default before ``body``, whose staged fit has its own tests in
-# test_stages.py): from these 5 cm / 3 cm translation offsets ``body`` ends 1.3 cm off in ty
+# the legs' model (``body``'s staged fit has its own tests in test_stages.py: from these
+# 5 cm / 3 cm translation offsets it does not end within this file's tolerances in ty)
 DOF = "gait_rot"
 
 
@@ -58,8 +58,7 @@ def test_one_scale_two_row_residual_and_no_ambiguity_also_converge(scene):
     start[0, DOF_INDEX["tz"]] += 0.03
     # the paper's two-row form also asks for no motion along the contour, so it slides the
     # (vertical) leg and torso contours up and down reluctantly: with 5 iterations per level
-    # it only has to halve the height error (3 iterations: 14.7 mm, 16.9 mm with the torso
-    # reaching above the neck, ``torso_top``)
+    # it only has to halve the height error (with 3 it does not)
     for kw, tz_tol in (({"scales": 1, "iterations": 6}, 0.01), ({"residual": "point", "iterations": 5}, 0.015),
                        ({"ambiguity": False}, 0.01)):
         fitted, _ = _tracker(scene, **kw).fit(start, masks)
@@ -154,14 +153,16 @@ def test_cpu_pyramid_equals_avg_pool():
     assert torch.allclose(quarter, F.avg_pool2d(ref, 2)[:, 0], atol=1e-6)
 
 
-@pytest.mark.parametrize("H, W, factors", [(486, 640, [0.5, 1.0]), (37, 51, [0.25, 0.5]), (37, 51, [0.125, 0.25, 0.5, 1.0])])
+@pytest.mark.parametrize("H, W, factors", [(486, 640, [0.5, 1.0]), (37, 51, [0.25, 0.5]),
+                                           (37, 51, [0.125, 0.25, 0.5, 1.0])])
 def test_cropped_pyramid_holds_every_nonzero_pixel_of_the_full_one(H, W, factors):
     """Crops of each level equal the full pyramid padded with zeros, at their origins, and
     the full pyramid is zero outside them: silhouettes inside, at the odd border (where the
     full pyramid drops a row and a column), filling the image, one pixel, none."""
     g = torch.Generator().manual_seed(0)
     m = torch.zeros(5, H, W, dtype=torch.uint8)
-    for i, (y0, x0, h, w) in enumerate([(3, 5, 10, 12), (H - 7, W - 9, 7, 9), (0, 0, H, W), (10, 20, 1, 1), (0, 0, 0, 0)]):
+    boxes = [(3, 5, 10, 12), (H - 7, W - 9, 7, 9), (0, 0, H, W), (10, 20, 1, 1), (0, 0, 0, 0)]
+    for i, (y0, x0, h, w) in enumerate(boxes):
         m[i, y0:y0 + h, x0:x0 + w] = (torch.rand(h, w, generator=g) > 0.3).to(torch.uint8)
     for full, (crops, origins) in zip(mask_pyramid(m, factors), cropped_pyramid(m, factors)):
         h, w = crops.shape[1:]

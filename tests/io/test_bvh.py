@@ -11,15 +11,7 @@ import torch
 from torchtrack.body.kinematics import forward_kinematics
 from torchtrack.body.model import JOINT_INDEX, NUM_DOFS, BodyModel
 from torchtrack.checks import InputError
-from torchtrack.io.bvh import (
-    _normalize,
-    map_joints,
-    motion_joints,
-    parse_bvh,
-    read_bvh,
-    world_positions,
-    write_bvh,
-)
+from torchtrack.io.bvh import _normalize, map_joints, motion_joints, parse_bvh, read_bvh, world_positions, write_bvh
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared"
 MOTIONS = SHARED / "motions"
@@ -44,16 +36,16 @@ def test_mocap_files_load(name, fps):
     j = motion_joints(motion)
     assert j.shape == (motion.num_frames, 17, 3)
     assert np.isfinite(j).all()
-    I = JOINT_INDEX
+    J = JOINT_INDEX
     for s in "lr":
-        thigh = np.linalg.norm(j[:, I[f"{s}_hip"]] - j[:, I[f"{s}_knee"]], axis=-1)
+        thigh = np.linalg.norm(j[:, J[f"{s}_hip"]] - j[:, J[f"{s}_knee"]], axis=-1)
         assert 0.35 < thigh.mean() < 0.5
         assert thigh.std() < 1e-6                      # rigid skeleton
     # z up: head above the pelvis above the ankles; the pelvis is the midpoint of the hips
-    assert (j[:, I["head"], 2] > j[:, I["pelvis"], 2]).all()
-    assert (j[:, I["pelvis"], 2] > j[:, I["l_ankle"], 2]).mean() > 0.99
-    np.testing.assert_allclose(j[:, I["pelvis"]], 0.5 * (j[:, I["l_hip"]] + j[:, I["r_hip"]]), atol=1e-9)
-    assert 0.6 < np.nanmedian(j[:, I["pelvis"], 2]) < 1.1
+    assert (j[:, J["head"], 2] > j[:, J["pelvis"], 2]).all()
+    assert (j[:, J["pelvis"], 2] > j[:, J["l_ankle"], 2]).mean() > 0.99
+    np.testing.assert_allclose(j[:, J["pelvis"]], 0.5 * (j[:, J["l_hip"]] + j[:, J["r_hip"]]), atol=1e-9)
+    assert 0.6 < np.nanmedian(j[:, J["pelvis"], 2]) < 1.1
     # resampling to 30 fps keeps the duration
     j30 = motion_joints(motion, fps=30)
     assert abs(j30.shape[0] - (motion.num_frames - 1) * 30 / motion.fps - 1) <= 1

@@ -1,4 +1,4 @@
-"""Calibrations of other tools (SPEC §3.5): Pose2Sim/anipose TOML, OpenCV XML per camera,
+"""Calibrations of other tools: Pose2Sim/anipose TOML, OpenCV XML per camera,
 EasyMocap yml; unit and up-axis detection; sequences holding them; their errors."""
 import shutil
 

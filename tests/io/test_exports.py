@@ -1,4 +1,4 @@
-"""Exports (SPEC §4.2): BVH, TRC as Pose2Sim writes it, C3D, EasyMocap keypoints3d JSON; each
+"""Exports: BVH, TRC as Pose2Sim writes it, C3D, EasyMocap keypoints3d JSON; each
 reads back to the same joints, TRC and C3D also through independent readers from the package
 index (trc-data-reader, ezc3d)."""
 import json

@@ -2,11 +2,15 @@
 ``torchtrack.fit.edges``, ``contour``, ``body.kinematics``, ``solver`` and ``tracker``), on inputs
 with every case the tracker meets (fractional mask pixels, lockstep layouts, samples off the
 image or behind a camera, NaN edgels, invalid and degenerate segments, rims and the head's
-ellipsoid, lens distortion, limit violations, failed factorizations), and the fallback where
-no compiler builds them."""
+ellipsoid, lens distortion, limit violations, failed factorizations); the fallback where no
+compiler builds them; and the contract (``torchtrack.kernels``): the signature table against the
+library, the wrappers' checks, the dispatch rule (gradients reach the cameras), the cache key."""
+import ctypes
 import logging
 import math
+import subprocess
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,14 +21,11 @@ from torchtrack.body.kinematics import forward_kinematics
 from torchtrack.body.model import DOF_INDEX, BodyModel, default_shape
 from torchtrack.fit.contour import ContourTemplate, SamplePlan, outline_points
 from torchtrack.fit.edges import ambiguity_weights, sample_chunks, search_edges
-from torchtrack.fit.render import (
-    _outline_pixels,
-    render_silhouettes,
-    silhouette_error_at,
-)
+from torchtrack.fit.render import _outline_pixels, render_silhouettes, silhouette_error_at
 from torchtrack.fit.solver import damped_step
 from torchtrack.fit.stages import solve_stages
 from torchtrack.fit.tracker import Tracker, TrackerConfig, cropped_pyramid
+from torchtrack.kernels import build, signatures
 
 
 @pytest.fixture(autouse=True)
@@ -376,7 +377,9 @@ def test_without_a_compiler_the_reference_runs(monkeypatch, tmp_path, caplog):
     try:
         with caplog.at_level(logging.INFO, logger="torchtrack.kernels"):
             assert kernels.library() is None
-        assert "reference runs" in caplog.text
+        assert [r.levelname for r in caplog.records] == ["WARNING"]
+        assert "no-such-compiler" in caplog.text and "reference runs" in caplog.text
+        assert kernels.backend() == "torch"
         uv = torch.tensor([[[[25.0, 20.0]]]])
         assert not kernels.usable(uv)
         masks = torch.zeros(1, 40, 60)
@@ -457,3 +460,158 @@ def test_xor_counts_equal_the_rendered_masks_xor_in_lockstep(make_cameras):
     perimeter = (edge[..., 1:, :] != edge[..., :-1, :]).sum() + (edge[..., :, 1:] != edge[..., :, :-1]).sum()
     assert 0 < int((approx ^ masks).sum()) < 0.15 * int(perimeter)                     # within 0.15 px on average
     assert float((es - es_approx).abs().max()) < 0.01
+
+
+def test_a_failed_build_or_the_switch_leaves_the_reference(monkeypatch, tmp_path, caplog):
+    """A compiler that fails is a WARNING with its message; TORCHTRACK_FUSED=0 a choice, at INFO.
+    The build is given every kernel family's source."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    seen = []
+
+    def failing(cmd, **kw):
+        if "--version" in cmd:
+            return subprocess.CompletedProcess(cmd, 0, "c++ (test) 1.0\n", "")
+        seen.append(cmd)
+        raise subprocess.CalledProcessError(1, cmd, "", "fused.cpp:1: error: something broke")
+
+    monkeypatch.setattr(build.subprocess, "run", failing)
+    kernels.library.cache_clear()
+    try:
+        with caplog.at_level(logging.INFO, logger="torchtrack.kernels"):
+            assert kernels.library() is None
+        assert caplog.records[-1].levelname == "WARNING" and "something broke" in caplog.text
+        names = {Path(a).name for a in seen[0]}
+        assert {"edges.cpp", "projection.cpp", "kinematics.cpp", "solve.cpp", "raster.cpp", "pyramid.cpp"} <= names
+        caplog.clear()
+        monkeypatch.setenv("TORCHTRACK_FUSED", "0")
+        kernels.library.cache_clear()
+        with caplog.at_level(logging.INFO, logger="torchtrack.kernels"):
+            assert kernels.backend() == "torch"
+        assert [r.levelname for r in caplog.records] == ["INFO"] and "TORCHTRACK_FUSED=0" in caplog.text
+    finally:
+        kernels.library.cache_clear()
+
+
+def test_the_cache_key_follows_platform_compiler_flags_and_sources(monkeypatch):
+    key = build.cache_key("/usr/bin/c++", "c++ 12.2")
+    assert key == build.cache_key("/usr/bin/c++", "c++ 12.2")
+    assert key != build.cache_key("/usr/bin/c++", "c++ 13.1") != build.cache_key("/opt/bin/c++", "c++ 12.2")
+    monkeypatch.setattr(build.platform, "machine", lambda: "aarch64")
+    assert build.cache_key("/usr/bin/c++", "c++ 12.2") != key
+    monkeypatch.undo()
+    monkeypatch.setattr(build.sys, "platform", "darwin")
+    assert build.cache_key("/usr/bin/c++", "c++ 12.2") != key
+    monkeypatch.undo()
+    monkeypatch.setattr(build, "FLAGS", build.FLAGS + ("-march=native",))
+    assert build.cache_key("/usr/bin/c++", "c++ 12.2") != key
+
+
+def test_the_library_matches_the_signature_table(monkeypatch):
+    """Every kernel of the table is exported with the declaration the table describes; a table that
+    disagrees with the library (an argument too few) is refused before any call."""
+    lib = kernels.library()
+    for kernel, suffix in signatures.symbols():
+        assert getattr(lib, kernel.symbol(suffix) + "_signature")().decode() == kernel.c_signature(suffix)
+        assert len(getattr(lib, kernel.symbol(suffix)).argtypes) == len(kernel.args)
+    assert signatures.KERNELS["search_edges"].c_signature("f64").startswith(
+        "search_edges_f64(const f64*, const f64*, const f64*, i64,")
+    edges = signatures.KERNELS["search_edges"]
+    wrong = {**signatures.KERNELS, "search_edges": replace(edges, args=edges.args[:-1])}
+    monkeypatch.setattr(build, "symbols", lambda: [(k, s) for k in wrong.values() for s in k.suffixes])
+    with pytest.raises(build.SignatureMismatch, match="search_edges_f32: the library has"):
+        build.check_signatures(ctypes.CDLL(lib._name))         # its own handle: the loaded one keeps its argtypes
+
+
+def test_the_wrappers_check_their_arguments():
+    """Shapes, dtypes, devices, contiguity, gradients and the sizes' conditions raise before C runs."""
+    masks = torch.zeros(2, 3, 20, 30, dtype=torch.float64)                    # S = 2 sequences, V = 3
+    uv = torch.rand(4, 3, 10, 2, dtype=torch.float64) * 20
+    normals = torch.nn.functional.normalize(torch.randn(4, 3, 10, 2, dtype=torch.float64), dim=-1)
+    kernels.search_edges(masks, uv, normals, 8)                                  # B = 4 = S K
+    with pytest.raises(ValueError, match=r"search_edges_f64: B % S == 0 does not hold \(sizes S=2, .*B=5\)"):
+        kernels.search_edges(masks, uv[:1].expand(5, -1, -1, -1), normals[:1].expand(5, -1, -1, -1), 8)
+    with pytest.raises(ValueError, match=r"normals has shape \(4, 3, 9, 2\), expected \(4, 3, 10, 2\)"):
+        kernels.search_edges(masks, uv, normals[:, :, :9], 8)
+    with pytest.raises(ValueError, match=r"masks has shape \(2, 2, 20, 30\)"):
+        kernels.search_edges(masks[:, :2], uv, normals, 8)
+    with pytest.raises(TypeError, match="masks is torch.float32, expected torch.float64"):
+        kernels.search_edges(masks.float(), uv, normals, 8)
+    with pytest.raises(TypeError, match="float32 or float64"):
+        kernels.search_edges(masks.half(), uv.half(), normals.half(), 8)
+    with pytest.raises(ValueError, match="is on meta"):
+        kernels.search_edges(masks, uv, normals.to("meta"), 8)
+    with pytest.raises(ValueError, match="must have 4 dimensions"):
+        kernels.search_edges(masks, uv[0], normals, 8)
+    with pytest.raises(ValueError, match="uv needs a gradient"):
+        kernels.search_edges(masks, uv.clone().requires_grad_(), normals, 8)
+    with torch.no_grad():                                                     # no graph: nothing to lose
+        kernels.search_edges(masks, uv.clone().requires_grad_(), normals, 8)
+    F = torch.eye(4, dtype=torch.float64).expand(2, 1, 4, 4).contiguous()
+    theta, lim = torch.zeros(2, 3, dtype=torch.float64), torch.ones(3, dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"F has shape"):
+        kernels.solve_stages(F[:, :, :3], theta, -lim, lim, [torch.arange(3)], 1.0, 1e-2)
+    call = kernels._kernel("damped_step", "f64")                             # the checked call itself
+    H, g = torch.eye(3, dtype=torch.float64).expand(2, 3, 3).contiguous(), torch.ones(2, 3, dtype=torch.float64)
+    args = dict(H=H, g=g, theta=theta, lower=-lim, upper=lim, B=2, D=3, stiffness=1.0, damping=1e-2, ridge=1e-9)
+    with pytest.raises(TypeError, match="damped_step_f64: lower must be a torch.Tensor, got ndarray"):
+        call(**{**args, "lower": -lim.numpy()}, delta=torch.empty(2, 3, dtype=torch.float64))
+    with pytest.raises(TypeError, match="size D must be an int"):
+        call(**{**args, "D": 3.0}, delta=torch.empty(2, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="delta has shape"):
+        call(**args, delta=torch.empty(3, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="H is not contiguous"):
+        call(**{**args, "H": H.transpose(1, 2)}, delta=torch.empty(2, 3, dtype=torch.float64))
+    with torch.no_grad():                                                      # a Parameter is a tensor too
+        call(**{**args, "upper": torch.nn.Parameter(lim.clone())}, delta=torch.empty(2, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="origins must not be negative"):
+        kernels.crop_pyramid(torch.zeros(1, 8, 8, dtype=torch.uint8), torch.tensor([[-2, 0]]), (4, 4), 2)
+    with pytest.raises(ValueError, match="canvases must be"):
+        kernels.fill_outlines(np.zeros((1, 1, 3, 2), np.int32), np.zeros((1, 4, 4), np.int64))
+    with pytest.raises(ValueError, match=r"xor_counts_u8: B % S == 0"):
+        kernels.xor_counts(np.zeros((3, 1, 1, 3, 2), np.int32), np.zeros((2, 1, 4, 4), np.uint8),
+                           np.zeros((2, 1), np.int64))
+
+
+def test_the_wrappers_keep_their_copies_alive():
+    """Arguments that need a copy (not contiguous, another integer dtype, bool flags, a broadcast
+    origin) give the same numbers as contiguous ones: each copy lives until the kernel returns."""
+    g = torch.Generator().manual_seed(3)
+    masks = (torch.rand(3, 400, 500, generator=g) * 255).to(torch.uint8)      # copies the allocator unmaps
+    origin = torch.tensor([[2, 4], [0, 0], [6, 2]])
+    want = kernels.crop_pyramid(masks, origin, (256, 256), 3)
+    got = kernels.crop_pyramid(masks.transpose(1, 2).contiguous().transpose(1, 2), origin.int(), (256, 256), 3)
+    assert all(torch.equal(a, b) for a, b in zip(got, want))
+
+
+def test_gradients_reach_the_cameras_through_the_reference(make_cameras):
+    """A camera tensor that needs a gradient sends the projection and the outlines to the reference
+    (the kernels would drop it) and gets its gradient; without one the kernels run."""
+    cams = make_cameras(azimuths_deg=(-90.0, 0.0), distance=4.0, focal=900.0, dist=(-0.1, 0.02, 0.0, 0.0, 0.0))
+    model = BodyModel(dtype=torch.float64)
+    parts = list(range(len(model.part_params)))
+    plan = SamplePlan.of(model, ContourTemplate.build(model, parts, 200.0))
+    kin = forward_kinematics(model, _poses(model, 2, 5))
+    for name in ("T", "R", "K", "dist"):
+        leaf = getattr(cams, name).clone().requires_grad_()
+        graded = replace(cams, **{name: leaf})
+        assert not kernels.usable(kin.frames, graded.R, graded.T, graded.K, graded.dist)
+        out = plan.projected(kin, graded)
+        (out.uv[:, out.valid].sum() + outline_points(model, kin, graded, parts).sum()).backward()
+        assert leaf.grad is not None and bool((leaf.grad != 0).any()), name
+        with pytest.raises(ValueError, match="needs a gradient"):
+            kernels.project_samples(plan, kin.frames, graded, True)
+        with torch.no_grad():
+            fast, ref = plan.projected(kin, graded), None
+        with kernels.reference():
+            ref = plan.projected(kin, cams)
+        assert torch.allclose(fast.uv[:, ref.valid], ref.uv[:, ref.valid], atol=1e-9)
+    pose = _poses(model, 2, 5).requires_grad_()
+    forward_kinematics(model, pose).joints.sum().backward()
+    assert pose.grad is not None and bool((pose.grad != 0).any())
+
+
+def test_backend_names_the_path():
+    assert kernels.backend() == "fused"
+    with kernels.reference():
+        assert kernels.backend() == "torch" and not kernels.usable(torch.zeros(2))
+    assert kernels.backend() == "fused"

@@ -15,13 +15,7 @@ from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, PART_NAMES, BodyModel
 from torchtrack.fit.render import render_silhouettes, silhouette_error_at
 from torchtrack.fit.tracker import Tracker, TrackerConfig
 from torchtrack.pipeline import PipelineConfig, TrackState, track_frame
-from torchtrack.search.limbs import (
-    FOLDED,
-    FOLDED_KNEE,
-    folded_candidate,
-    refit_ends,
-    tracks,
-)
+from torchtrack.search.limbs import FOLDED, FOLDED_KNEE, folded_candidate, refit_ends, tracks
 
 ARM = ("r_shoulder_flex", "r_shoulder_abd", "r_shoulder_rot", "r_elbow_flex")
 

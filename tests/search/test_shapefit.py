@@ -1,4 +1,5 @@
-"""Body dimensions from the silhouettes (torchtrack.body.shape, torchtrack.search.shapefit, init.fit_body)."""
+"""Body dimensions from the silhouettes (torchtrack.body.shape, torchtrack.search.shapefit,
+torchtrack.search.init.fit_body)."""
 import math
 
 import pytest

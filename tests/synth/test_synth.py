@@ -9,14 +9,7 @@ import pytest
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import (
-    DOF_NAMES,
-    JOINT_INDEX,
-    JOINT_NAMES,
-    PART_NAMES,
-    BodyModel,
-    default_shape,
-)
+from torchtrack.body.model import DOF_NAMES, JOINT_INDEX, JOINT_NAMES, PART_NAMES, BodyModel, default_shape
 from torchtrack.checks import InputError
 from torchtrack.fit.render import render_silhouettes
 from torchtrack.io.sequence import Sequence

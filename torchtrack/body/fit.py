@@ -5,15 +5,8 @@ from __future__ import annotations
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics, point_jacobian
-from torchtrack.body.model import (
-    DOF_INDEX,
-    JOINT_INDEX,
-    NUM_DOFS,
-    BodyModel,
-    default_shape,
-    height_from_legs,
-    standing_pelvis_height,
-)
+from torchtrack.body.model import (DOF_INDEX, JOINT_INDEX, NUM_DOFS, BodyModel, default_shape, height_from_legs,
+                                   standing_pelvis_height)
 from torchtrack.checks import check_shape
 from torchtrack.fit.solver import damped_step, normal_equations
 
@@ -32,7 +25,7 @@ def _mean(*values: torch.Tensor) -> float:
 
 def model_pelvis(joints: torch.Tensor) -> torch.Tensor:
     """The joints with ``pelvis`` moved to the midpoint of the hips where both are known: the
-    model's pelvis lies between its hips (SPEC §2), while some skeletons put their root joint
+    model's pelvis lies between its hips (``torchtrack.body.model``), while some skeletons put their root joint
     above them (CMU's by about 10 cm). joints: (..., 17, 3) -> (..., 17, 3)"""
     mid = 0.5 * (joints[..., JOINT_INDEX["l_hip"], :] + joints[..., JOINT_INDEX["r_hip"], :])
     out = joints.clone()

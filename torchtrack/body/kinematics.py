@@ -34,9 +34,13 @@ class Kinematics:
 
 
 def forward_kinematics(model: BodyModel, pose: torch.Tensor) -> Kinematics:
-    """pose: (B, 29) -> Kinematics. Level by level over the DOF tree, one batched matmul each."""
+    """pose: (B, 29) -> Kinematics. Level by level over the DOF tree, one batched matmul each.
+
+    This is the reference of the fused CPU kernel ``forward_kinematics`` (``torchtrack.kernels``),
+    which runs instead where ``kernels.usable`` says so of the pose and every model tensor it reads."""
     check_shape(pose, ("B", NUM_DOFS), "pose")
-    if kernels.usable(pose, model.exp_terms, model.twists, model.rest_frames, model.rest_joints):
+    if kernels.usable(pose, model.exp_terms, model.dof_order, model.parent_dof, model.twists, model.part_dof,
+                      model.rest_frames, model.joint_part, model.rest_joints):
         return Kinematics(*kernels.forward_kinematics(model, pose))         # one loop on the CPU (torchtrack.kernels)
     B = pose.shape[0]
     xi = model.twists                                         # (29, 6) rest twists
@@ -79,8 +83,7 @@ def directional_jacobian(kin: Kinematics, model: BodyModel, points: torch.Tensor
     """``directions^T @ point_jacobian`` without forming the (B, N, 3, D) tensor:
     a . (w x x + v) = (x x a) . w + a . v, one matmul of (a, x x a) (B, N, 6) with the twists
     (v, w). The six columns are built from the coordinates one by one, so coordinate-first
-    inputs (the tracker's (3, ...) arrays seen as (B, N, 3)) are read contiguously: on those,
-    4x faster than ``torch.cross`` and two K=3 matmuls at 64 x 1055 samples, 1.3x at 4 x 1055.
+    inputs (the tracker's (3, ...) arrays seen as (B, N, 3)) are read contiguously.
 
     points, directions: (B, N, 3), any strides;  parts: (N,);  dofs: D DOF indices  ->  (B, N, D)
     """

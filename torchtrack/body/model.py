@@ -92,8 +92,7 @@ def _build_joints() -> list[Joint]:
     for s in "lr":
         joints += [
             # hip flexion up to 2.4 rad: the torso is rigid, so the angle between it and the thigh
-            # includes the lumbar spine's flexion (dev_cmu131's knee raises pinned 2.1 rad, the
-            # true poses too: 6.4 -> 3.5 frames judged lost over 14 starts, README Accuracy)
+            # includes the lumbar spine's flexion (high knee raises reach past a tighter limit)
             Joint(f"{s}_hip", f"{s}_thigh", "root", f"{s}_hip", (
                 (f"{s}_hip_flex", ("revolute", _NY), -0.7, 2.4),
                 (f"{s}_hip_abd", ("revolute", _side(s, _X, _NX)), -0.5, 0.8),
@@ -127,12 +126,9 @@ DOF_SETS = ("walk", "gait", "gait_feet", "gait_rot", "legs", "body", "full")
 
 def default_dof_set(views: int) -> str:
     """The DOF set tracked by default with this many views: ``body`` from three views on (the
-    whole body, staged; against ``gait_rot``, which it extends, the ankles and E_S improved on
-    both dev sequences, see the README), ``gait_feet`` with two, where the hip rotation is
-    unconstrained and the legs swapped (dev_walk1, 2 views: 3.1 -> 16.1 px with ``gait_rot``,
-    44 swapped frames; 14.1 px, 67 frames with ``body``). Against ``gait`` with two views the
-    feet took dev_cmu131 from 11.4 to 6.0 px (its calves no longer reach into the shoes) and a
-    synthetic fast walk from 41.6 px and 50 swapped frames to 0.8 px and none (README)."""
+    whole body, staged), ``gait_feet`` with two: two views do not constrain the hip rotation
+    (with it, in ``gait_rot`` or ``body``, the legs swap where they cross), and the feet keep
+    the calves out of the shoes, which ``gait`` lets them reach into (README, Accuracy)."""
     return "body" if views >= 3 else "gait_feet"
 
 
@@ -187,7 +183,8 @@ class DofSet:
         if name == "body":
             trunk = DofSet("body:trunk", ("tx", "ty", "tz", "rz", "ry", "rx") + gait_rot.dofs[3:], six)
             ends = DofSet("body:ends", ("neck_flex", "neck_lat") + tuple(
-                f"{s}_{d}" for d in ("shoulder_flex", "shoulder_abd", "shoulder_rot", "elbow_flex", "ankle_flex") for s in "lr"),
+                f"{s}_{d}" for d in ("shoulder_flex", "shoulder_abd", "shoulder_rot", "elbow_flex", "ankle_flex")
+                for s in "lr"),
                 ("head", "l_upper_arm", "r_upper_arm", "l_lower_arm", "r_lower_arm", "l_hand", "r_hand",
                  "l_foot", "r_foot"))
             dofs = [d for d in DOF_NAMES if d in trunk.dofs + ends.dofs]
@@ -274,7 +271,7 @@ def _rest_joints(shape: dict[str, float]) -> dict[str, tuple[float, float, float
 
 def _frame(origin, z_axis, x_hint) -> list[list[float]]:
     """A rest shape frame (4 x 4, rows) with the given origin, z along ``z_axis``, x near
-    ``x_hint`` (in Python floats: 14 frames of small tensor ops took half a model's construction)."""
+    ``x_hint`` (in Python floats: as small tensor ops, the 14 frames dominated a model's construction)."""
     norm = lambda v: math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
     n = norm(z_axis)
     z = [c / n for c in z_axis]

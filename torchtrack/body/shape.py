@@ -4,12 +4,11 @@ A shape vector ``s`` (S,) holds the natural logarithms of scale factors that mul
 of entries of a base shape dictionary (``default_shape``): ``s = 0`` is the base body, ``s_i =
 log 1.1`` makes that group 10 % larger. Lengths and girths of the left and right sides share
 one factor; a factor may also divide a key (the thigh/calf split). The girths are fitted only
-with a model that has arms (``init.fit_body`` fits all 14 parts): without them the torso's
-silhouette includes the arms, and fitted girths came out 10-30 % too large on both
-development sequences. Girths that are not fitted follow the height the legs imply, as when
-the model is sized from joints. ``BOUND`` keeps every
-factor within -25 % .. +33 % of the base, and the fit pulls each towards 0 with a Gaussian
-prior of the parameter's own width.
+with a model that has arms (``search.init.fit_body`` fits all 14 parts): without them the
+torso's silhouette includes the arms, and the fitted girths come out too large. Girths that
+are not fitted follow the height the legs imply, as when the model is sized from joints.
+``BOUND`` keeps every factor within -25 % .. +33 % of the base, and the fit pulls each towards
+0 with a Gaussian prior of the parameter's own width.
 """
 from __future__ import annotations
 
@@ -18,12 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
-from torchtrack.body.model import (
-    GIRTH_KEYS,
-    PART_INDEX,
-    height_from_legs,
-    standing_pelvis_height,
-)
+from torchtrack.body.model import GIRTH_KEYS, PART_INDEX, height_from_legs, standing_pelvis_height
 
 
 @dataclass(frozen=True)
@@ -41,10 +35,9 @@ _LEGS = ("l_thigh", "r_thigh", "l_calf", "r_calf", "l_foot", "r_foot")
 _ARMS = ("l_upper_arm", "r_upper_arm", "l_lower_arm", "r_lower_arm", "l_hand", "r_hand")
 # The leg's length is well seen in silhouettes, where the knee sits along it much less (a
 # straight leg shows no knee): the split between thigh and calf has its own, narrow prior.
-# The arms' length against the legs' varies more between people than the prior of 0.08 that
-# the legs have allowed for (dev_cmu131's skeleton: arms 18 % shorter than the anthropometric
-# ones for its legs; fitted from its true poses the factor stopped at 0.95 with 0.08, 0.87
-# with 0.24), and arms hanging bent tell little of their length: a wide prior.
+# The arms' length against the legs' varies more between people than the legs' prior of 0.08
+# allows for (a narrow prior stops short of a skeleton's arms when fitted from its true poses),
+# and arms hanging bent tell little of their length: a wide prior.
 SHAPE_PARAMETERS = (
     ShapeParameter("leg_length", (("thigh_length", 1), ("calf_length", 1)), _LEGS, 0.08, True),
     ShapeParameter("thigh_calf_ratio", (("thigh_length", 1), ("calf_length", -1)), _LEGS, 0.02, True),
@@ -64,8 +57,7 @@ BOUND = math.log(1.33)
 #: Not fitted, these follow the height the legs imply: the girths, and the dimensions that
 #: silhouettes do not separate from a fitted one (the ankle's height above the sole from the
 #: calf, the head's distance above the torso from the torso's length: the neck is not modelled
-#: and a free torso grew into it by 5 cm on both development sequences; the torso's top above
-#: the neck, whose rim is not tracked: tracking it took dev_walk1's ankles 2.1 -> 2.2 px).
+#: and a free torso grows into it; the torso's top above the neck, whose rim is not tracked).
 FOLLOW_HEIGHT = GIRTH_KEYS | {"ankle_height", "neck_to_head", "hand_length", "shoulder_half_width", "torso_top"}
 
 

@@ -1,4 +1,4 @@
-"""``torchtrack bench``: the speed of the fit, in one process (SPEC §4).
+"""``torchtrack bench``: the speed of the fit, in one process.
 
 Every figure is a median over frames of one run, set against the plain per-hypothesis loop
 (each hypothesis fitted alone, B = 1) as a ratio of hypotheses per second; the batched poses
@@ -17,8 +17,8 @@ are checked equal to the loop's (the reference path) within ``TOLERANCE``.
   views, the tracking defaults, for ``gait`` and the default DOF set (``auto``), each against
   ``gait``, in ``FRAME_ROUNDS`` alternated rounds (``frame_rows``).
 
-DOF set: ``gait`` unless asked (``--dof``), the legs' model that earlier tables timed. The
-whole body's (``body``) batched and looped poses can differ by up to ~3e-2 rad: a random
+DOF set: ``gait`` unless asked (``--dof``), the legs' model. The whole body's (``body``)
+batched and looped poses can differ by more than ``TOLERANCE``: a random
 hypothesis clamped onto a joint limit (an ankle at 0.7 rad, a straight elbow) or along a
 direction the silhouettes barely see (shoulder rotation of a straight arm) takes another path
 on float32 rounding, so its check fails there although nothing is coupled across the batch.
@@ -184,7 +184,7 @@ class Bench:
 
 def frame_rows(bench: Bench, rounds: int = FRAME_ROUNDS) -> list[dict]:
     """The frame table: ``Bench.frame_row`` of ``gait`` and the default set, alternated for
-    ``rounds`` rounds (on a shared machine one round's ratio moved by 0.1 between runs); each
+    ``rounds`` rounds (on a shared machine one round's ratio varies between runs); each
     row's ms/frame is the median of its rounds', ``x_gait`` the median of the rounds' ratios to
     ``gait``'s of the same round, ``x_gait_range`` their (min, max)."""
     runs = [[bench.frame_row(d) for d in ("gait", "auto")] for _ in range(rounds)]      # (rounds, 2)
@@ -192,7 +192,8 @@ def frame_rows(bench: Bench, rounds: int = FRAME_ROUNDS) -> list[dict]:
     for i in range(2):
         mine = [run[i] for run in runs]
         ratios = [run[i]["ms_per_frame"] / run[0]["ms_per_frame"] for run in runs]
-        rows.append(dict(mine[0], rounds=rounds, ms_per_frame=round(statistics.median(r["ms_per_frame"] for r in mine), 2),
+        rows.append(dict(mine[0], rounds=rounds,
+                         ms_per_frame=round(statistics.median(r["ms_per_frame"] for r in mine), 2),
                          x_gait=round(statistics.median(ratios), 2), x_gait_range=(round(min(ratios), 2),
                                                                                    round(max(ratios), 2))))
     return rows
@@ -202,8 +203,8 @@ def run_bench(seq_path: str | Path | None = None, frames: int = 8, quick: bool =
               full: bool = False, dof: str = "gait") -> dict:
     """All the rows (see the module docstring) as a JSON-ready dict, the fit of DOF set ``dof``
     (``auto``: the tracking default of each view count). By default hypotheses
-    >= ``LARGE`` are timed at 4 views x 3 iterations only (one 1024-hypothesis fit takes
-    tens of seconds on a CPU core); ``full``: at every views x iterations cell."""
+    >= ``LARGE`` are timed at 4 views x 3 iterations only (a 1024-hypothesis fit is slow on
+    a CPU core); ``full``: at every views x iterations cell."""
     grid = dict(views=VIEWS, iterations=ITERATIONS, hypotheses=HYPOTHESES, sequences=SEQUENCES)
     if quick:
         grid, frames = QUICK, min(frames, 4)
@@ -243,7 +244,8 @@ def run_bench(seq_path: str | Path | None = None, frames: int = 8, quick: bool =
 
 def format_tables(r: dict) -> str:
     """The rows as Markdown tables."""
-    ok = lambda row: "yes" if row["equal"] else f"NO ({row['max_pose_diff' if 'max_pose_diff' in row else 'max_es_diff']:.1e})"
+    ok = lambda row: ("yes" if row["equal"]
+                      else f"NO ({row['max_pose_diff' if 'max_pose_diff' in row else 'max_es_diff']:.1e})")
     out = [f"torch {r['torch']}, {r['threads']} thread(s), {r['machine']}, device {r['device']}, "
            f"{r['frames']} frames of {Path(r['sequence']).name}; medians of one run", "",
            "| views | iterations | hypotheses | ms/frame | hypotheses/s | x loop | poses equal |",
@@ -257,12 +259,13 @@ def format_tables(r: dict) -> str:
     out += ["", "| init: poses scored (coarse E_S) | ms | hypotheses/s | x loop | E_S equal |", "|---|---|---|---|---|"]
     out += [f"| {x['hypotheses']} | {x['ms']:.1f} | {x['hypotheses_per_s']:.0f} | {x['ratio']:.1f} | {ok(x)} |"
             for x in r["init"]]
-    out += ["", "| select: best of K, coarse-ranked | ms | full-size E_S of all (ms) | x faster | same choice | E_S above the best (%) |",
+    out += ["", "| select: best of K, coarse-ranked | ms | full-size E_S of all (ms) | x faster | same choice | "
+            "E_S above the best (%) |",
             "|---|---|---|---|---|---|"]
     out += [f"| {x['hypotheses']} | {x['ms']:.1f} | {x['all_full_size_ms']:.1f} | {x['ratio']:.1f} | "
             f"{'yes' if x['same_choice'] else 'no'} | {x['es_gap_percent']:.3f} |" for x in r["select"]]
-    out += ["", "| frame (track_frame, 4 views, defaults; medians of alternated rounds) | end-stage starts | ms/frame | "
-            "x gait | x gait, rounds |", "|---|---|---|---|---|"]
+    out += ["", "| frame (track_frame, 4 views, defaults; medians of alternated rounds) | end-stage starts | "
+            "ms/frame | x gait | x gait, rounds |", "|---|---|---|---|---|"]
     out += [f"| {x['dof']} | {x['end_hypotheses']} | {x['ms_per_frame']:.1f} | {x['x_gait']:.2f} | "
             f"{x['x_gait_range'][0]:.2f}-{x['x_gait_range'][1]:.2f} |" for x in r.get("frame", [])]
     return "\n".join(out) + "\n"

@@ -1,5 +1,5 @@
-"""Command line: ``torchtrack demo | synth | track | evaluate | view | experiment | masks | calib | export``
-(SPEC §4).
+"""Command line: ``torchtrack demo | synth | track | evaluate | view | experiment | bench | masks | calib | export``
+(README, Commands).
 
 Exit codes: 0 success, 2 bad input (one line on stderr naming the file or option),
 1 internal error, 130 interrupted (what was computed is saved first).
@@ -19,6 +19,7 @@ from torchtrack.checks import InputError, output_folder
 from torchtrack.fit.tracker import TrackerConfig
 from torchtrack.io.sequence import DEFAULT_VIEWS
 from torchtrack.pipeline import PipelineConfig
+from torchtrack.search.limbs import LIMBS
 from torchtrack.synth.gait import PRESETS as GAIT_PRESETS
 from torchtrack.synth.synthesize import BUILDS
 
@@ -32,14 +33,16 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--views", help=f"comma-separated views (default {','.join(DEFAULT_VIEWS)} when present, else all)")
     p.add_argument("--init", default="auto", choices=["auto", "groundtruth"],
                    help="auto: hypothesize and test poses; groundtruth: size and pose from frame A (paper's protocol)")
-    p.add_argument("--scales", type=int, default=fit.scales, help="pyramid levels, a factor 2 apart (default %(default)s)")
-    p.add_argument("--iterations", type=int, default=fit.iterations,
-                   help="Gauss-Newton iterations per level (default %(default)s)")
+    for flag, kind, default, text in (
+            ("--scales", int, fit.scales, "pyramid levels, a factor 2 apart"),
+            ("--iterations", int, fit.iterations, "Gauss-Newton iterations per level"),
+            ("--window", int, fit.window, "half-length in pixels of the edge search along each normal"),
+            ("--spacing", float, fit.spacing, "pixels between contour samples at every level"),
+            ("--seed", int, loop.seed, "seed of the random hypotheses and perturbations")):
+        p.add_argument(flag, type=kind, default=default, help=f"{text} (default {default})")
     p.add_argument("--finest", type=float, default=fit.finest,
                    help="resolution of the finest level relative to the images: 1, 0.5, 0.25 or 0.125 "
                         "(default %(default)s)")
-    p.add_argument("--window", type=int, default=fit.window,
-                   help="half-length in pixels of the edge search along each normal (default %(default)s)")
     p.add_argument("--no-ambiguity", action="store_true", help="switch off ambiguous-edge de-weighting")
     p.add_argument("--keep-soles", action="store_true",
                    help="also fit the lower legs' edges that face the floor (dropped by default: background "
@@ -56,24 +59,20 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                    help="poses fitted in parallel per frame, the best E_S kept: 1 (default) the previous pose; "
                         "2 adds the constant-velocity prediction (from the second frame on; the legs swapped in "
                         "the first); 3 adds the legs swapped; each more adds a random perturbation of it")
-    p.add_argument("--spacing", type=float, default=fit.spacing,
-                   help="pixels between contour samples at every level (default %(default)s)")
     p.add_argument("--end-spacing", type=float, default=fit.end_spacing,
                    help="pixels between the contour samples of a staged DOF set's last stage (body: head, arms, "
                         "hands, feet) at the finest level (default %(default)s; 3 is faster, a little less "
                         "accurate)")
-    p.add_argument("--no-arm-search", action="store_true",
-                   help="switch off re-searching a folded arm (elbow flexed 2.2 rad or more) by E_S after each "
-                        "frame's fit: the forearm over shoulder rotation x elbow flexion, else the whole arm")
-    p.add_argument("--no-leg-search", action="store_true",
-                   help="switch off re-searching a folded leg (knee flexed 2.3 rad or more) by E_S after each "
-                        "frame's fit: the calf over knee flexion, else hip x knee flexion")
+    for limb, grid in (("arm", "the forearm over shoulder rotation x elbow flexion, else the whole arm"),
+                       ("leg", "the calf over knee flexion, else hip x knee flexion")):
+        joint = LIMBS[limb].joint.replace("_flex", "")
+        p.add_argument(f"--no-{limb}-search", action="store_true",
+                       help=f"switch off re-searching a folded {limb} ({joint} flexed {LIMBS[limb].folded} rad or "
+                            f"more) by E_S after each frame's fit: {grid}")
     p.add_argument("--end-hypotheses", type=int, default=loop.end_hypotheses,
                    help="with a staged DOF set (body): K starts for the head, arms and feet after each frame's "
                         "fit, the tracked pose and K-1 random perturbations of it refitted at the coarsest level; "
                         "the best E_S is kept; 1 (default): no search")
-    p.add_argument("--seed", type=int, default=loop.seed,
-                   help="seed of the random hypotheses and perturbations (default %(default)s)")
     p.add_argument("--no-body-fit", action="store_true",
                    help="with --init auto: keep the anthropometric body of the best height instead of fitting "
                         "its dimensions to the first frames' silhouettes")
@@ -266,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_tracker_options(p)
     p.set_defaults(func=cmd_track)
 
-    p = add("evaluate", help="metrics of a track against the sequence (SPEC §5)")
+    p = add("evaluate", help="metrics of a track against the sequence: E_S and, with ground truth, joint errors")
     p.add_argument("seq", help="the sequence folder the track was made from")
     p.add_argument("dir", help="folder with track.json")
     p.add_argument("--views", help="views for E_S (default all views of the sequence)")
@@ -311,7 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                          "for large batches)")
     p.add_argument("--quick", action="store_true", help="4 views, 3 iterations, up to 64 hypotheses, 4 frames")
     p.add_argument("--full", action="store_true", help="256 and 1024 hypotheses at every views x iterations cell "
-                                                      "too (default: at 4 views x 3 iterations; ~10 min on 2 cores)")
+                                                      "too, slow (default: at 4 views x 3 iterations only)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     p.add_argument("--dof", default="gait", choices=("auto",) + DOF_SETS,
@@ -324,7 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--workers", default="auto", help="parallel processes, one PyTorch thread each (default auto: "
                                                       "one per CPU; 1 with --ray); track: lockstep batches are split "
-                                                      "so each worker (or, with --ray, each of this many tasks) has one")
+                                                      "so each worker (or, with --ray, each of this many tasks) has "
+                                                      "one")
     p.add_argument("--ray", metavar="ADDRESS", help="run on a Ray cluster at ADDRESS: auto (a running cluster), "
                                                     "local (start one here), or host:port (needs torchtrack[ray])")
     p.add_argument("--batch", type=int, default=16, help="track: most sequences of one rig tracked in lockstep "
@@ -334,7 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-# ---- real recordings: silhouettes from video, other tools' calibrations, exports (SPEC §3.5, §4.2)
+# ---- real recordings: silhouettes from video, other tools' calibrations, exports
 
 def _add_world_options(p: argparse.ArgumentParser) -> None:
     from torchtrack.io.world import AXES, UNITS

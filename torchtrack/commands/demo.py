@@ -1,8 +1,8 @@
-"""``torchtrack demo``: the whole method end to end with nothing downloaded (SPEC §4).
+"""``torchtrack demo``: the whole method end to end with nothing downloaded.
 
 Synthesizes a short MoBo-like walking sequence from the built-in gait (four views,
 background-subtraction artefacts of level 1), tracks it with automatic initialization,
-evaluates it (SPEC §5) and draws the pictures of the paper: per-view overlays (Figure 3), a
+evaluates it (``torchtrack.metrics``) and draws the pictures of the paper: per-view overlays (Figure 3), a
 video of them and the feet plot (Figure 6). Files in ``out_dir``::
 
     sequence/            the synthetic sequence (masks, calibration, groundtruth.json)

@@ -116,13 +116,13 @@ def write_table(name: str, runs: list[Run], results: dict, path: Path) -> str:
     fmt = lambda v, n=1: "—" if v is None else f"{v:.{n}f}"
     for run in runs:
         rows = results.get(run.name, [])
-        c = run.config
+        c, seconds = run.config, _mean(rows, "seconds_per_frame")
         lines.append(f"| {run.name} | {'+'.join(run.views)} | {c.scales} | {c.iterations} | "
                      f"{'on' if c.ambiguity else 'off'} | {c.dof} | {fmt(_mean(rows, 'es_percent'))} | "
                      f"{fmt(_mean(rows, 'ankle_px_mean'))} | {fmt(_mean(rows, 'ankle_px_rms'))} | "
                      f"{fmt(_mean(rows, 'mpjpe_mm'), 0)} | {sum(r.get('leg_swaps', 0) for r in rows)} | "
                      f"{sum(r.get('failures', 0) for r in rows)} | "
-                     f"{fmt(None if _mean(rows, 'seconds_per_frame') is None else 1000 * _mean(rows, 'seconds_per_frame'))}"
+                     f"{fmt(None if seconds is None else 1000 * seconds)}"
                      f" | {len(rows)} |")
     text = "\n".join(lines) + "\n"
     path.write_text(text)
@@ -138,7 +138,7 @@ def _track_job(job: tuple) -> list[dict]:
     return track_together(*job)
 
 
-WORKER_BYTES = 600 * 2 ** 20   # what one worker process may peak at (0.35-0.5 GB measured)
+WORKER_BYTES = 600 * 2 ** 20   # what one worker process may peak at (with a margin)
 
 
 def _available_memory() -> int | None:

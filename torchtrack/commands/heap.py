@@ -3,14 +3,11 @@
 Tracking allocates and frees many short-lived arrays of a few hundred kB to a few MB per
 frame (masks, pyramid levels, rendered silhouettes, edge-search samples). glibc's malloc
 raises its mmap threshold each time such a block is freed, after which blocks of that size
-come from the heap instead and fragment it: ``track`` of a 4-view synthetic walk grew from
-356 MB at frame 100 to 765 MB at frame 600 with no live data growing. A fixed threshold
-stops that. It is fixed high (32 MB), not at glibc's 128 kB start: with 128 kB every block
-above it was mapped and unmapped, each time faulting in fresh zeroed pages, and a batch of
-24 hypotheses (initialization) fitted 2.3x slower (7.5 against 3.3 s for the four standing
-starts of dev_walk1, 7.1 against 0.8 s of system time). ``track`` of a 3000-frame 4-view
-synthetic walk (automatic init) peaked at 380 MB against 379 MB for its first 300 frames with
-32 MB; with 128 kB 358 MB for 300 frames of another, 12 % slower.
+come from the heap instead and fragment it: a long ``track`` run's memory grows with no live
+data growing. A fixed threshold stops that. It is fixed high (32 MB), not at glibc's 128 kB
+start: with 128 kB every block above it is mapped and unmapped, each time faulting in fresh
+zeroed pages, which slows a batch of hypotheses (the initialization's) down severalfold in
+system time. The measurements: README, Performance.
 """
 from __future__ import annotations
 
@@ -27,7 +24,8 @@ _done = False
 def steady_heap(threshold: int = 32 * 1024 * 1024) -> bool:
     """Serve blocks of ``threshold`` bytes and more by mmap, always, and keep up to twice that
     free at the heap's top instead of returning it at once (what glibc's own adjustment would
-    set; system time of the four standing starts 1.5 -> 0.5 s). glibc only, elsewhere a no-op.
+    set, which keeps the system time of the initialization's batches low). glibc only,
+    elsewhere a no-op.
     -> whether it was applied. Idempotent; call once per process before tracking."""
     global _done
     if _done:

@@ -1,4 +1,4 @@
-"""Silhouettes from video by background subtraction (``torchtrack masks``, SPEC §4).
+"""Silhouettes from video by background subtraction (``torchtrack masks``).
 
 Frames in, binary masks out, OpenCV doing the work. Per view, a background model is built from
 an empty-scene video or image when there is one, else from the recording itself (a temporal
@@ -245,7 +245,7 @@ def background_frames(src: Path, view: str) -> Frames | None:
 
 def write_sequence(src: str | Path, out: str | Path, options: MaskOptions, unit: str | None = None,
                    up: str | None = None, progress=None) -> Path:
-    """Silhouettes of every view of a recording folder, written as a native sequence (SPEC §3.1):
+    """Silhouettes of every view of a recording folder, written as a native sequence (``io.sequence``):
     ``out/masks/<view>/000000.png`` and the calibration converted to ``out/intri.yml``,
     ``extri.yml``. Frames of all views are taken in step; views with different frame counts are
     an InputError naming them. ``progress(i, n)`` is called per frame."""

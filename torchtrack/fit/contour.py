@@ -17,10 +17,13 @@ polar plane of the camera centre. Rims are sampled only for parts flagged in ``E
 Image normals point out of the part: perpendicular to the projected tangent, on the side of
 the projected radial direction (from the part's axis to the sample).
 
-Layout, for speed: a template bound to a model (``SamplePlan``) holds every pose-independent
-per-sample constant; the samples are computed in each camera's frame with the coordinate axis
-first ((3, B, V, N): contiguous arrays, where elementwise work on a trailing size-3 axis is
-slow), and the projection's Jacobian stays factored (``camera.PixelJacobian``).
+Layout: a template bound to a model (``SamplePlan``) holds every pose-independent per-sample
+constant; the samples are computed in each camera's frame with the coordinate axis first
+((3, B, V, N): each coordinate a contiguous array, rather than a trailing size-3 axis), and the
+projection's Jacobian stays factored (``camera.PixelJacobian``). ``SamplePlan.projected`` and
+``outline_points`` are the references of the fused CPU kernels ``project_samples`` and
+``outline_points`` (``torchtrack.kernels``), which run instead for CPU tensors that need no
+gradient; the masks and blends written with multiply-adds here are the kernels' arithmetic too.
 """
 from __future__ import annotations
 
@@ -82,13 +85,15 @@ class ContourTemplate:
         return ContourTemplate._make(model, parts, count, polyline=False)
 
     @staticmethod
-    def polylines(model: BodyModel, parts: list[int], arc_segments: int = 12, rim_segments: int = 4) -> "ContourTemplate":
+    def polylines(model: BodyModel, parts: list[int], arc_segments: int = 12,
+                  rim_segments: int = 4) -> "ContourTemplate":
         """The predicted edges as polylines (for distances to them): a contour generator is
         one segment (a straight line in 3D), the head's contour ``arc_segments``, an end's rim
         (a hand's or a foot's visible half ellipse, a few cm across) ``rim_segments``: 4 keep
-        within 0.08 of its radius, under 1 px at full size (with 12 the whole body's ambiguity
-        test took 6.6 instead of 5.4 ms per frame)."""
-        count = lambda p, kind, length: 1 if kind in (GEN0, GEN1) else rim_segments if kind in (RIM0, RIM1) else arc_segments
+        within 0.08 of its radius, under 1 px at full size, where more segments would only make
+        the ambiguity test slower."""
+        count = lambda p, kind, length: (1 if kind in (GEN0, GEN1) else rim_segments if kind in (RIM0, RIM1)
+                                         else arc_segments)
         return ContourTemplate._make(model, parts, count, polyline=True)
 
     @staticmethod
@@ -164,6 +169,12 @@ def frustum_surface(h, a, b, m, s, phi) -> torch.Tensor:
     return torch.stack(torch.broadcast_tensors(scale * a * torch.cos(phi), scale * b * torch.sin(phi), s * h), -1)
 
 
+def _positive(x: torch.Tensor) -> torch.Tensor:
+    """1.0 where x > 0, else 0.0: a float mask for blending by multiply-adds (``sign`` and ``relu``
+    cost a fraction of a comparison and a cast to float on large arrays)."""
+    return torch.sign(x).relu_()
+
+
 def _camera_in_shape_frames(kin: Kinematics, cams: Cameras) -> torch.Tensor:
     """Camera centres in every part's shape frame: (B, V, P, 3)."""
     R, o = kin.frames[..., :3, :3], kin.frames[..., :3, 3]               # (B, P, 3, 3), (B, P, 3)
@@ -187,7 +198,7 @@ def _ellipsoid_local(axes: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, C
     radius = torch.sqrt((1 - inv).clamp(min=0))
     d = y * torch.sqrt(inv)
     # e1 = d x helper: the z axis as helper unless d is within ~25 deg of it, then the x axis
-    z = torch.sign(0.9 - d[2].abs()).relu_()                             # 0/1 float (see torchtrack.fit.edges)
+    z = _positive(0.9 - d[2].abs())                                      # 1.0: the z axis as the helper
     x = 1 - z
     e1 = torch.stack([z * d[1], x * d[2] - z * d[0], -x * d[1]])
     e1 = e1 / torch.sqrt((e1 * e1).sum(0))
@@ -222,9 +233,8 @@ class SamplePlan:
     part: (N,) part index;  frustum: (len(FRUSTUM_ROWS), n) constants;  is_gen, is_rim: (n,)
     1.0 on contour generators / rims, else 0;
     ellipsoid: the ellipsoid samples' semi-axes (3, N - n) and cos, sin (N - n,) of their
-    angles (``_ellipsoid_terms``);  pick: (P, N) one-hot
-    of ``part`` (gathering per-part values as a matrix product: exact, and far faster than
-    indexing a last axis)
+    angles (``_ellipsoid_terms``);  pick: (P, N) one-hot of ``part``: per-part values gathered
+    per sample as a matrix product (exact, and far faster than indexing a last axis)
     """
     part: torch.Tensor
     frustum: torch.Tensor
@@ -263,10 +273,13 @@ class SamplePlan:
     def projected(self, kin: Kinematics, cams: Cameras, jacobian: bool = True) -> "ProjectedSamples":
         """The samples in each camera's frame, projected, with their image normals and the
         rows' directions J^T n (what a Gauss-Newton step needs of them); ``jacobian``: also
-        d(uv)/d(points) (``ProjectedSamples.dj``; else None where the fused loop runs). On the
-        CPU one fused loop (``torchtrack.kernels``); the reference is ``camera_frame``, then
-        ``Cameras.project_camera_frame``, ``image_normals`` and ``PixelJacobian.apply_transposed``."""
-        if kernels.usable(kin.frames, cams.K, self.frustum):
+        d(uv)/d(points) (``ProjectedSamples.dj``; else None where the fused kernel runs). The
+        reference is ``camera_frame``, then ``Cameras.project_camera_frame``, ``image_normals``
+        and ``PixelJacobian.apply_transposed``; the kernel ``project_samples`` runs instead where
+        ``kernels.usable`` says so of every tensor it reads (frames, cameras, the plan's
+        constants). kin: B poses' ``Kinematics``;  cams: V views  ->  (3 or 2, B, V, N) arrays."""
+        if kernels.usable(kin.frames, cams.R, cams.T, cams.K, cams.dist, self.part, self.frustum, self.is_gen,
+                          *self.ellipsoid):
             out, valid = kernels.project_samples(self, kin.frames, cams, jacobian)
             points, uv, normals, jtn = out[:3], out[3:5], out[5:7], out[7:10]
             dj = PixelJacobian(out[10:14].unflatten(0, (2, 2)), out[14:16], out[16]) if jacobian else None
@@ -283,7 +296,7 @@ class SamplePlan:
         C = -(G[..., :3].transpose(-1, -2) @ G[..., 3:])[..., 0]             # camera in shape frames (B, V, P, 3)
         B, V, P = C.shape[:3]
         per_part = torch.cat([G.flatten(-2), C], -1).permute(3, 0, 1, 2)      # (15, B, V, P)
-        per_sample = (per_part.reshape(-1, P) @ self.pick).reshape(15, B, V, -1)
+        per_sample = (per_part.reshape(-1, P) @ self.pick).reshape(15, B, V, -1)   # per_part[..., part]
         Gs = per_sample[:12].unflatten(0, (3, 4))                            # (3, 4, B, V, N)
         n, pieces, valids = self.num_frusta, [], []
         if n:
@@ -309,18 +322,17 @@ class SamplePlan:
         (hb, ha, abh, abk, cap_z, cap_sign, gen_sign, rim_u, sa, sb, sh,
          tx_cos, tx_sin, ty_cos, ty_sin, tz) = self.frustum
         A, Bq = hb * C[0], ha * C[1]
-        ratio = torch.addcmul(abh, abk, C[2]) / torch.sqrt(A * A + Bq * Bq).clamp(min=1e-12)   # (hypot: 8x slower)
+        ratio = torch.addcmul(abh, abk, C[2]) / torch.sqrt(A * A + Bq * Bq).clamp(min=1e-12)
         alpha = torch.acos(ratio.clamp(-1.0, 1.0))
-        # 0/1 masks as floats from sign/relu and blends by multiply-add: on large batches
-        # comparisons and torch.where cost 5-25x a multiplication (torchtrack.fit.edges)
-        front = torch.sign((C[2] - cap_z) * cap_sign).relu_()             # the cap faces the camera
+        # 0/1 masks as floats, blended by multiply-adds (the same arithmetic as the fused kernel)
+        front = _positive((C[2] - cap_z) * cap_sign)                       # the cap faces the camera
         # generators at phi0 -+ alpha; rims: the back-facing arc of a front-facing cap, else the front-facing arc
         two_alpha = 2 * alpha
         arc = torch.addcmul(two_alpha, front, 2 * math.pi - 2 * two_alpha)
         sign = torch.addcmul(gen_sign, self.is_rim, 2 * front - 1)
         phi = torch.addcmul(torch.addcmul(torch.atan2(Bq, A), sign, alpha), rim_u, arc)
-        gen_ok = torch.sign((1 - 1e-6) - ratio.abs()).relu_()
-        rim_ok = torch.sign(arc - 1e-6).relu_()
+        gen_ok = _positive((1 - 1e-6) - ratio.abs())
+        rim_ok = _positive(arc - 1e-6)
         valid = torch.addcmul(rim_ok, self.is_gen, gen_ok - rim_ok).bool()
         cos, sin = torch.cos(phi), torch.sin(phi)
         x, y = sa * cos, sb * sin
@@ -359,7 +371,7 @@ def image_normals(dj: PixelJacobian, tangent: torch.Tensor, radial: torch.Tensor
     projected radial direction. tangent, radial: (3, B, V, N) camera frame -> (2, B, V, N)."""
     t, r = dj.apply(tangent), dj.apply(radial)
     n = torch.stack([-t[1], t[0]]) / torch.sqrt(t[0] * t[0] + t[1] * t[1]).clamp(min=1e-12)
-    flip = torch.sign(-(r * n).sum(0)).relu_()                          # 1 where n points to the axis
+    flip = _positive(-(r * n).sum(0))                                    # 1 where n points to the axis
     return n * (1 - 2 * flip)
 
 
@@ -396,8 +408,8 @@ _OUTLINES: "weakref.WeakKeyDictionary[BodyModel, dict]" = weakref.WeakKeyDiction
 
 
 def _outline_template(model: BodyModel, parts: list[int], n: int) -> _OutlineTemplate:
-    """``_OutlineTemplate`` of ``parts``, built once per model (rendering a pose took ~20
-    PyTorch operations for these)."""
+    """``_OutlineTemplate`` of ``parts``, built once per model: the pose-independent work of every
+    rendering."""
     per_model = _OUTLINES.setdefault(model, {})
     key = (tuple(parts), n)
     if key not in per_model:
@@ -423,7 +435,8 @@ def outline_points(model: BodyModel, kin: Kinematics, cams: Cameras, parts: list
     B, V, P = kin.frames.shape[0], len(cams), len(parts)
     template = _outline_template(model, parts, n)
     idx, local = template.idx, template.local
-    if kernels.usable(kin.frames, cams.K, local):
+    if kernels.usable(kin.frames, cams.R, cams.T, cams.K, cams.dist, idx, local, template.axes, template.cos,
+                      template.sin):
         # one loop on the CPU (torchtrack.kernels); what follows is the reference
         return kernels.outline_points(kin.frames, cams, idx, local, template.axes, template.cos, template.sin)
     F = kin.frames[:, idx]                                                 # (B, P, 4, 4)

@@ -8,11 +8,12 @@ or on the hull of any part. On the CPU with the fused kernels (``torchtrack.kern
 one call for all poses and views. Without them (no compiler, ``TORCHTRACK_FUSED=0``) the hulls
 are filled with ``cv2.fillConvexPoly``, which fills the rounded span ``[round(x_left),
 round(x_right)]`` of the rows ``round(y_min) .. round(y_max)`` and so also takes pixels whose
-centres lie up to half a pixel outside (0.45 px too wide on every side against exact
-rasterizations, tests/test_render_reference.py); the intersection of four fills with the
-outline moved half a pixel left, right, up and down cancels most of that (0.07 px mean boundary
-error; E_S within 0.15 points of the exact rule on the development tracks). Lens distortion
-bends the outlines by far less than a pixel over one part.
+centres lie up to half a pixel outside (tests/fit/test_render_reference.py compares it with
+exact rasterizations); the intersection of four fills with the outline moved half a pixel left,
+right, up and down cancels most of that, so E_S differs from the exact rule only along the
+boundaries. Lens distortion bends the outlines by far less than a pixel over one part. Which of
+the two rules draws follows the kernels' dispatch (``kernels.usable``): the exact one wherever
+the kernels run.
 """
 from __future__ import annotations
 
@@ -49,7 +50,7 @@ def _fill_layers(layers: np.ndarray, hulls: list, origin: tuple[int, int] = (0, 
 
 def _exact() -> bool:
     """Whether the fused kernels draw (the exact rule), else cv2's four fills (module docstring)."""
-    return kernels.available(torch.device("cpu"))
+    return kernels.usable()
 
 
 def _draw(layers: np.ndarray, pts: np.ndarray, origin: tuple[int, int]) -> None:
@@ -91,8 +92,8 @@ def render_silhouettes(model: BodyModel, pose: torch.Tensor, cams: Cameras, part
 
 
 def _areas(observed: np.ndarray) -> np.ndarray:
-    """Foreground pixels of each (S, V, H, W) uint8 {0, 1} mask (cv2 counts ~50x faster than a
-    numpy sum) -> (S, V) int64"""
+    """Foreground pixels of each (S, V, H, W) uint8 {0, 1} mask (cv2's count: one pass over bytes,
+    without numpy's widening) -> (S, V) int64"""
     return np.array([[cv2.countNonZero(m) for m in views] for views in observed], np.int64).reshape(observed.shape[:2])
 
 

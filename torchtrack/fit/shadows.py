@@ -1,24 +1,14 @@
 """The feet's shadows: background subtraction keeps the shadow a foot casts on the floor as
-foreground (SPEC §7: dev_walk1 and dev_cmu131 both have them), a blob under and around each
-foot. Edges found below a foot are then the shadow's, and fitting them pulls the feet down
-into it: the calves grow (body fit) or the legs stretch (tracking). The samples of the lower
-legs near the floor whose outward image normal points towards the floor's image are
-therefore not used: the feet's other sides still place them, and a raised foot or a calf seen
-from below (a knee raise, a swinging shank) keeps them all.
-
-Measured on whole sequences, 4 views, with the body fit's 10 iterations per level (before ->
-after; `torchtrack track SEQ [--init groundtruth]` + `torchtrack evaluate`): dev_cmu131
-automatic init 10.6 -> 3.98 px (calf fitted 3.9 -> 0.9 cm too long), ground-truth init 3.82
--> 3.96 px; dev_walk1 automatic 2.35 -> 2.80 px, ground-truth 1.91 -> 2.14 px (its renderer's
-feet stand on the floor, so their undersides were right there); dev_cmu131 with two views
-(vr03, vr13), automatic: 15.8 px and 14 swapped frames -> 7.79 px and none.
+foreground, a blob under and around each foot. Edges found below a foot are then the
+shadow's, and fitting them pulls the feet down into it: the calves grow (body fit) or the
+legs stretch (tracking). The samples of the lower legs near the floor whose outward image
+normal points towards the floor's image are therefore not used: the feet's other sides still
+place them, and a raised foot or a calf seen from below (a knee raise, a swinging shank)
+keeps them all.
 
 With two views the calves' lower ends are what keeps the legs apart where they cross, so
 tracking drops them only from three views on (``TrackerConfig.shadows`` None); the body fit
-always does. Two views (vr03+vr13), dropped while tracking vs kept: dev_walk1 ground-truth
-init 6.15 px and 13 failed frames vs 3.19 px; automatic init on four synthetic sequences
-(``torchtrack synth``: slow heavy, fast long-legged, walk1 slim, CMU short-legged) 2.42 /
-31.3 (37 swapped frames) / 2.45 / 6.32 px vs 4.96 / 9.21 / 2.21 / 7.78 px, no swaps.
+always does. The measurements behind both choices: README, Accuracy.
 """
 from __future__ import annotations
 

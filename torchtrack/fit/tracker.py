@@ -17,27 +17,10 @@ import numpy as np
 import torch
 
 from torchtrack import kernels
-from torchtrack.body.kinematics import (
-    Kinematics,
-    directional_jacobian,
-    forward_kinematics,
-)
-from torchtrack.body.model import (
-    DOF_INDEX,
-    DOF_NAMES,
-    LEG_JOINTS,
-    PART_INDEX,
-    BodyModel,
-    DofSet,
-    default_dof_set,
-)
+from torchtrack.body.kinematics import Kinematics, directional_jacobian, forward_kinematics
+from torchtrack.body.model import DOF_INDEX, DOF_NAMES, LEG_JOINTS, PART_INDEX, BodyModel, DofSet, default_dof_set
 from torchtrack.body.twists import adjoint_apply
-from torchtrack.fit.contour import (
-    Contours,
-    ContourTemplate,
-    ProjectedSamples,
-    SamplePlan,
-)
+from torchtrack.fit.contour import Contours, ContourTemplate, ProjectedSamples, SamplePlan
 from torchtrack.fit.edges import ambiguity_weights, sample_chunks, search_edges
 from torchtrack.fit.render import silhouette_error_at
 from torchtrack.fit.shadows import FLOOR_REACH, floor_facing, shadowed
@@ -147,7 +130,7 @@ def cropped_pyramid(masks: torch.Tensor, factors: list[float]) -> list[tuple[tor
     boxes = _boxes(masks)
     origin = boxes[:, :2] // a * a                                       # (M, 2) x, y
     size = np.maximum(-(-(boxes[:, :2] + boxes[:, 2:] - origin).max(0) // a) * a, a)   # common (w, h)
-    if masks.dtype == torch.uint8 and kernels.available(masks.device):          # one loop (torchtrack.kernels)
+    if masks.dtype == torch.uint8 and kernels.usable(masks):                    # one loop (torchtrack.kernels)
         levels = kernels.crop_pyramid(masks, torch.from_numpy(origin), (int(size[0]), int(size[1])),
                                     round(math.log2(a)) + 1)
         return [(levels[round(math.log2(1 / f))].view(M, int(size[1] * f), int(size[0] * f)),
@@ -335,11 +318,12 @@ class Tracker:
         aos = lambda x: x[..., inner].movedim(0, -1)                      # -> (B, V, N, k)
         c = Contours(None, aos(cs.uv), aos(cs.normals), None, cs.valid[..., inner])
         parts = level.samples.part
-        if kernels.usable(cs.points, cs.jtn, cs.uv, cs.normals, masks):
+        shadows = (level.cams.R, level.cams.T, level.shadowed, FLOOR_REACH) if cfg.shadows else None
+        ambiguity = ((level.both.segments, self.edge_part, parts, level.chunks, float(cfg.window))
+                     if cfg.ambiguity else None)
+        if kernels.usable(cs.points, cs.jtn, cs.uv, cs.normals, cs.valid, masks, origin,
+                          *(shadows[:3] if shadows else ()), *(ambiguity[:4] if ambiguity else ())):
             # one loop on the CPU (torchtrack.kernels); what follows is the reference
-            shadows = (level.cams.R, level.cams.T, level.shadowed, FLOOR_REACH) if cfg.shadows else None
-            ambiguity = ((level.both.segments, self.edge_part, parts, level.chunks, float(cfg.window))
-                         if cfg.ambiguity else None)
             disp, w, used = kernels.edgels(cs.points, cs.jtn, cs.uv, cs.normals, cs.valid, inner, masks, origin,
                                          cfg.window, shadows, ambiguity)
             return Edgels(kin, cs, inner, c, disp, w, used)
@@ -352,7 +336,7 @@ class Tracker:
             height = ((cs.points - level.cams.T.T[:, None, :, None]) * up).sum(0)     # world z (B, V, N)
             down = -(cs.jtn * up).sum(0)                                             # n^T d(uv)/d(-z)
             keep = keep & ~floor_facing(height[..., inner], down[..., inner], level.shadowed)
-        w = keep.view(torch.uint8).to(pose.dtype)                     # (via uint8: 6x faster than bool -> float)
+        w = keep.view(torch.uint8).to(pose.dtype)                     # via uint8: faster than bool -> float
         if cfg.ambiguity:
             s0, s1 = level.both.segments.unbind(1)
             ends = cs.uv.movedim(0, -1)
@@ -399,7 +383,9 @@ class Tracker:
         sums them without forming the rows; the reference is ``linearize``'s rows multiplied."""
         e = self.edgels(pose, masks, level, origin)
         cs = e.samples
-        if self.config.residual == "line" and kernels.usable(cs.points, cs.jtn, e.disp, e.weight, e.kin.twists):
+        if self.config.residual == "line" and kernels.usable(cs.points, cs.jtn, e.disp, e.weight, e.kin.twists,
+                                                             self.cams.R, self.cams.T, self.dofs, self.moves,
+                                                             level.samples.part, self.members):
             return kernels.normal_systems(cs.points, cs.jtn, e.inner, e.disp, e.weight, e.kin.twists, self.cams.R,
                                         self.cams.T, self.dofs, self.moves, level.samples.part, self.members), e.used
         lin = self._rows(e, level)

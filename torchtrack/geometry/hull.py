@@ -1,9 +1,10 @@
-"""Checking a calibration with the visual hull (``torchtrack calib check``, SPEC §4).
+"""Checking a calibration with the visual hull (``torchtrack calib check``).
 
 For a few frames, a voxel grid around the person (the box of the voxels inside the silhouettes
 of all views but at most one, found on a coarse grid around the triangulated silhouette
-centroids) is carved by every view's silhouette, dilated by ``DILATE_PX`` pixels so that the hull contains the person despite pixel rounding (a voxel
-projecting outside a view's image is not carved by it). For each view v the hull carved by the
+centroids) is carved by every view's silhouette, dilated by ``DILATE_PX`` pixels so that the
+hull contains the person despite pixel rounding (a voxel projecting outside a view's image is
+not carved by it). For each view v the hull carved by the
 *other* views is tested against v: the **agreement** of v is the fraction of v's silhouette
 pixels whose viewing ray passes through that hull (1 for a consistent rig, since the person
 lies inside every visual hull). A wrong camera lowers its own agreement, and, because it carves
@@ -58,7 +59,8 @@ class HullCheck:
 
     def table(self) -> str:
         rows = ["| view | agreement with the others' hull | agreement of the others without it |", "|---|---|---|"]
-        rows += [f"| {v} | {100 * a:.1f} % | {100 * o:.1f} % |" for v, a, o in zip(self.views, self.agreement, self.others)]
+        rows += [f"| {v} | {100 * a:.1f} % | {100 * o:.1f} % |"
+                 for v, a, o in zip(self.views, self.agreement, self.others)]
         return "\n".join(rows)
 
 

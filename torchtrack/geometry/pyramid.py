@@ -12,7 +12,7 @@ import torch.nn.functional as F
 
 def _halve(m: torch.Tensor) -> torch.Tensor:
     """2x2 area average (odd sizes drop the last row/column). m: (V, H, W) float -> (V, H//2, W//2)"""
-    if m.device.type == "cpu":  # cv2's INTER_AREA is ~10x faster than avg_pool2d on the CPU
+    if m.device.type == "cpu":  # cv2's INTER_AREA is much faster than avg_pool2d on the CPU
         h, w = m.shape[-2] // 2, m.shape[-1] // 2
         return torch.from_numpy(np.stack([cv2.resize(x[:2 * h, :2 * w], (w, h), interpolation=cv2.INTER_AREA)
                                           for x in m.numpy()]))

@@ -2,7 +2,7 @@
 file's skeleton, mapping common skeletons to the 17 joints of ``JOINT_NAMES``, resampling,
 and writing torchtrack poses as BVH.
 
-Conventions (SPEC §2 and ``torchtrack.body.model``):
+Conventions (the world frame is ``torchtrack.body.model``'s):
 
 * A joint's local transform is ``T(offset + position channels) @ R``, with ``R`` the product
   of its rotation channels in the order they are listed (``CHANNELS 3 Zrotation Xrotation

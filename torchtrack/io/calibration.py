@@ -1,5 +1,5 @@
-"""File formats of other tools around ``Cameras`` and ``Track`` (SPEC §3.5, §4.2); none knows
-about the tracker.
+"""File formats of other tools around ``Cameras`` and ``Track``; none knows about the
+tracker.
 
 Calibration: ``easymocap`` (``intri.yml``/``extri.yml``, the native format), ``pose2sim``
 (Pose2Sim/anipose ``calib.toml``), ``opencv_xml`` (``calib/<view>.xml`` per camera), brought to
@@ -66,7 +66,8 @@ def read_calibration(path: str | Path, unit: str | None = None, up: str | None =
     """The calibration of a folder or file (``find_calibration``) in torchtrack's world.
 
     unit, up: the file's length unit and up axis (None: detected when ``detect``, else metres and
-    +z; ``detect`` None: for the other tools' formats, not for the native intri/extri.yml); image_sizes: view -> (H, W) for cameras whose file gives no size; strict: as for
+    +z; ``detect`` None: for the other tools' formats, not for the native intri/extri.yml);
+    image_sizes: view -> (H, W) for cameras whose file gives no size;  strict: as for
     ``find_calibration``."""
     found = find_calibration(path, strict)
     if found is None:

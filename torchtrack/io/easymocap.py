@@ -1,5 +1,5 @@
-"""EasyMocap's formats: the calibration ``intri.yml``/``extri.yml`` (SPEC §3.1, the native one)
-and per-frame ``keypoints3d`` JSON (SPEC §4.2).
+"""EasyMocap's formats: the calibration ``intri.yml``/``extri.yml`` (the native one) and
+per-frame ``keypoints3d`` JSON (an export).
 
 Calibration (OpenCV FileStorage YAML): ``names`` lists the views; ``intri.yml`` holds ``K_<v>``
 (3x3), ``dist_<v>`` or ``D_<v>`` (1x5, k1 k2 p1 p2 k3), optional ``H_<v>``/``W_<v>``;

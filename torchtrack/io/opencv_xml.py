@@ -1,4 +1,4 @@
-"""One OpenCV FileStorage file (XML or YAML) per camera (SPEC §3.5): ``calib/<view>.xml``, the
+"""One OpenCV FileStorage file (XML or YAML) per camera: ``calib/<view>.xml``, the
 file name being the view's name.
 
 Keys: ``CameraMatrix`` 3x3, ``DistortionCoeffs`` (4, 5 or more values, OpenCV's order),

@@ -1,4 +1,4 @@
-"""Pose2Sim / anipose calibration TOML (SPEC §3.5), read with ``tomllib``.
+"""Pose2Sim / anipose calibration TOML, read with ``tomllib``.
 
 One table per camera: ``name``, ``size`` [w, h], ``matrix`` 3x3, ``distortions`` [k1, k2, p1,
 p2] (a fifth, k3, is accepted), ``rotation`` (Rodrigues, world to camera), ``translation``,
@@ -80,7 +80,8 @@ def write_toml(cams: Cameras, path: str | Path, scale: float = 1.0) -> Path:
         T = cams.T[i].double().cpu().numpy() * scale
         h, w = (int(s) for s in cams.sizes[i])
         lines += [f"[{name}]", f'name = "{name}"', f"size = [ {w}.0, {h}.0]",
-                  f"matrix = [ [ {f(K[0, 0])}, 0.0, {f(K[0, 2])}], [ 0.0, {f(K[1, 1])}, {f(K[1, 2])}], [ 0.0, 0.0, 1.0]]",
+                  f"matrix = [ [ {f(K[0, 0])}, 0.0, {f(K[0, 2])}], "
+                  f"[ 0.0, {f(K[1, 1])}, {f(K[1, 2])}], [ 0.0, 0.0, 1.0]]",
                   "distortions = [ " + ", ".join(f(x) for x in d) + "]",
                   "rotation = [ " + ", ".join(f(x) for x in r) + "]",
                   "translation = [ " + ", ".join(f(x) for x in T) + "]", "fisheye = false", ""]

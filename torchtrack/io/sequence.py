@@ -1,12 +1,12 @@
 """A multi-view silhouette sequence on disk: native (EasyMocap-style) or CMU MoBo layout.
 
-Native (SPEC §3.1)::
+Native (README, Data layouts)::
 
     SEQ/intri.yml  SEQ/extri.yml  SEQ/masks/<view>/<frame>.png|jpg|pbm  [SEQ/groundtruth.json]
 
-(or, instead of intri/extri.yml, another tool's calibration: calib.toml, calib/<view>.xml; SPEC §3.5)
+(or, instead of intri/extri.yml, another tool's calibration: calib.toml, calib/<view>.xml; ``io.calibration``)
 
-MoBo (SPEC §3.2)::
+MoBo::
 
     ROOT/moboBgSub/<subject>/<condition>/<view>_7/sil1NNNN.pbm
 
@@ -65,7 +65,7 @@ class Sequence:
         return len(next(iter(self.frames.values())))
 
     def default_views(self) -> list[str]:
-        """vr03, vr05, vr07, vr13 when present, else all views (SPEC §4)."""
+        """vr03, vr05, vr07, vr13 (the paper's four views) when present, else all views."""
         return list(DEFAULT_VIEWS) if all(v in self.views for v in DEFAULT_VIEWS) else self.views
 
     def parse_views(self, text: str | list[str] | None) -> list[str]:
@@ -75,7 +75,8 @@ class Sequence:
         views = [v.strip() for v in (text.split(",") if isinstance(text, str) else text) if v.strip()]
         bad = [v for v in views if v not in self.views]
         if bad or not views:
-            raise InputError(f"{self.path}: no view named {', '.join(bad) or repr(text)} (views: {', '.join(self.views)})")
+            raise InputError(f"{self.path}: no view named {', '.join(bad) or repr(text)} "
+                             f"(views: {', '.join(self.views)})")
         return views
 
     def masks(self, frame: int, views: list[str] | None = None) -> torch.Tensor:
@@ -104,8 +105,8 @@ class Sequence:
     def mask(self, frame: int, view: str) -> np.ndarray:
         """One silhouette (H, W) uint8 in {0, 1}."""
         path = self.frames[view][frame]
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)          # an 8-bit grey PNG as is: 1.4 ms
-        if img is not None and (img.ndim != 2 or img.dtype != np.uint8):   # against 2.3 ms through
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)          # an 8-bit grey PNG as is: faster
+        if img is not None and (img.ndim != 2 or img.dtype != np.uint8):   # than through
             img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)               # IMREAD_GRAYSCALE
         if img is None:
             raise InputError(f"{path}: cannot read this mask image")
@@ -143,7 +144,7 @@ class Sequence:
             if img is None:
                 raise InputError(f"{files[0]}: cannot read this mask image")
             sizes[v] = img.shape
-        calib = read_calibration(calib_dir, image_sizes=sizes, dtype=dtype,    # or another tool's (SPEC §3.5)
+        calib = read_calibration(calib_dir, image_sizes=sizes, dtype=dtype,    # or another tool's
                                  strict=calib_dir != path)
         cams = calib.cameras
         views = [v for v in cams.names if v in frames]
@@ -190,7 +191,8 @@ def _find_calibration(path: Path) -> Path:
 
 
 def _read_groundtruth(path: Path, num_frames: int, dtype) -> tuple[float, torch.Tensor]:
-    """groundtruth.json (SPEC §3.3) -> fps and (F, 17, 3) in JOINT_NAMES order, NaN where null."""
+    """groundtruth.json (README, Data layouts) -> fps and (F, 17, 3) in JOINT_NAMES order, NaN
+    where null."""
     try:
         data = json.loads(path.read_text())
         names = data["joint_names"]

@@ -1,5 +1,5 @@
-"""The track file ``DIR/track.json`` (SPEC §4.1) and ``DIR/track.bvh``; exports to the formats
-of other tools (SPEC §4.2, ``export_track``).
+"""The track file ``DIR/track.json`` (README, Data layouts) and ``DIR/track.bvh``; exports to
+the formats of other tools (``export_track``; README, Export).
 
 ``track.json`` is always replaced atomically (written to a temporary file in the same folder,
 then renamed), so a crash or Ctrl-C leaves the last complete version. Poses are stored with
@@ -17,15 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchtrack.body.model import (
-    DEFAULT_DOF_SET,
-    DOF_NAMES,
-    JOINT_NAMES,
-    BodyModel,
-    DofSet,
-    default_dof_set,
-    default_shape,
-)
+from torchtrack.body.model import (DEFAULT_DOF_SET, DOF_NAMES, JOINT_NAMES, BodyModel, DofSet, default_dof_set,
+                                   default_shape)
 from torchtrack.checks import InputError
 
 FORMAT = "torchtrack-track/1"
@@ -36,7 +29,9 @@ OPTIONAL_BODY_KEYS = {"ankle_height", "torso_top"}   # added later; older tracks
 class Track:
     """A tracked sequence. poses: (F, 29);  joints: (F, 17, 3);  es: (F, V) fractions;
     first_frame: index in the sequence of the first tracked frame;  lost: sequence frames
-    judged lost (frame health failed and recovery did not restore it, or no silhouette)."""
+    judged lost (frame health failed and recovery did not restore it, or no silhouette);
+    kernels: which code computed it, "fused" (the CPU kernels) or "torch" (the PyTorch
+    reference), whose results agree to float rounding ("" when unknown)."""
     sequence: str
     views: list
     fps: float
@@ -48,6 +43,7 @@ class Track:
     seconds_per_frame: float = 0.0
     config: dict = field(default_factory=dict)
     lost: list = field(default_factory=list)
+    kernels: str = ""
 
     @property
     def num_frames(self) -> int:
@@ -68,7 +64,7 @@ class Track:
         return DofSet.named(default_dof_set(len(self.views)) if dof == "auto" else dof).part_indices
 
     def to_json(self) -> dict:
-        # rounded by numpy: 3.5x faster than Python's round() per number (18 000 frames 2.6 -> 0.7 s)
+        # rounded by numpy: much faster than Python's round() per number on long tracks
         r = lambda t, n: np.round(t.detach().cpu().double().numpy(), n).tolist()
         return {
             "format": FORMAT, "sequence": self.sequence, "views": list(self.views), "fps": self.fps,
@@ -79,7 +75,7 @@ class Track:
             "es": r(100 * self.es, 3),
             "first_frame": self.first_frame,
             "seconds_per_frame": round(self.seconds_per_frame, 5), "config": self.config,
-            "lost": [int(f) for f in self.lost],
+            "lost": [int(f) for f in self.lost], "kernels": self.kernels,
         }
 
 
@@ -89,7 +85,7 @@ def write_json_atomic(path: str | Path, data: dict) -> None:
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "w") as f:
-            f.write(json.dumps(data, separators=(",", ":")))   # one C-encoded string: 2.5x json.dump's chunks
+            f.write(json.dumps(data, separators=(",", ":")))   # one C-encoded string: faster than json.dump's chunks
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)
@@ -102,8 +98,8 @@ def write_json_atomic(path: str | Path, data: dict) -> None:
 class Autosave:
     """When to rewrite a growing ``track.json`` while tracking: every ``every`` frames, but never
     sooner after the last write than ``ratio`` times that write's own duration. A track of n
-    frames costs O(n) to write (18 000 frames, 13.5 MB: 1.7 s), so a fixed interval costs O(n^2)
-    over a long recording (a 10-minute one would spend longer saving than tracking); this way
+    frames costs O(n) to write, so a fixed interval costs O(n^2) over a long recording (a long
+    one would spend longer saving than tracking); this way
     saving stays within ~1/``ratio`` of the run and a crash loses at most that much more.
     Ctrl-C and other exits still write everything (the callers' ``finally``)."""
 
@@ -127,9 +123,7 @@ def write_track(out_dir: str | Path, track: Track, bvh: bool = True) -> None:
     out_dir = Path(out_dir)
     write_json_atomic(out_dir / "track.json", track.to_json())
     if bvh and track.num_frames:
-        from torchtrack.io.bvh import (
-            write_bvh,  # writes through a temporary file and a rename too
-        )
+        from torchtrack.io.bvh import write_bvh  # through a temporary file and a rename too
         write_bvh(out_dir / "track.bvh", track.model(), track.poses.double(), track.fps)
 
 
@@ -154,12 +148,12 @@ def read_track(path: str | Path) -> Track:
                      torch.tensor(d["joints3d"], dtype=torch.float64).reshape(-1, len(JOINT_NAMES), 3),
                      torch.tensor(d["es"], dtype=torch.float64).reshape(poses.shape[0], len(d["views"])) / 100,
                      int(d.get("first_frame", 0)), float(d.get("seconds_per_frame", 0.0)), d.get("config", {}),
-                     [int(f) for f in d.get("lost", [])])
+                     [int(f) for f in d.get("lost", [])], str(d.get("kernels", "")))
     except (json.JSONDecodeError, KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
         raise InputError(f"{path}: not a readable track file ({type(e).__name__}: {e})") from None
 
 
-#: Export formats (SPEC §4.2) and the default output name beside track.json.
+#: Export formats and the default output name beside track.json.
 EXPORTS = {"bvh": "track.bvh", "trc": "track.trc", "c3d": "track.c3d", "json": "keypoints3d"}
 
 

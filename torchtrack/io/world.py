@@ -1,4 +1,4 @@
-"""Bringing another tool's world frame to torchtrack's (SPEC §2): metres, z up.
+"""Bringing another tool's world frame to torchtrack's (``torchtrack.body.model``): metres, z up.
 
 ``unit``: the calibration's length unit, detected from the size of the rig (the median distance
 of the camera centres from their centroid, or from the origin for one camera: more than 50 file

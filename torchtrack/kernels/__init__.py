@@ -1,100 +1,70 @@
-"""Fused CPU kernels for a Gauss-Newton step (``fused.cpp``): forward kinematics, the contour
-samples with their projection, image normals and J^T n, the edgels (edge search, the feet's
-shadows, ambiguity weights), the line residual's normal equations per stage and the damped,
-limit-penalized solve -- with them a step is a handful of calls instead of ~650 PyTorch
-operations; and E_S's drawing: the outlines' points (``contour.outline_points``) and their
-exact fill with the XOR counts (``fill_outlines``, ``xor_counts``: the rule of
-``torchtrack.fit.render``, for which cv2's four fills are the fallback).
+"""Fused CPU kernels for a Gauss-Newton step and for E_S, each the same computation as a PyTorch
+reference function, written as one C++ loop over contiguous arrays.
 
-Each PyTorch reference (``body.kinematics.forward_kinematics``, ``contour.SamplePlan.projected``,
-``tracker.Tracker.edgels`` and ``normal_systems``, ``solver.damped_step``,
-``contour.outline_points``; ``edges.search_edges`` and ``ambiguity_weights`` alone) is a few
-dozen operations. With one hypothesis their cost was
-the operations' overhead (~5-7 us a call), with many the full-size intermediates (and a
-sample's search stops at the first edge here; the reference samples the whole window).
-``fused.cpp`` computes the same in one loop each: plain C++ on contiguous arrays, no torch
-headers, built with the system's C++ compiler the first time it is needed (about a second)
-into ``$XDG_CACHE_HOME/torchtrack`` (default ``~/.cache/torchtrack``), keyed by the source's
-hash, and called through ``ctypes``. ``torch.utils.cpp_extension`` was the alternative: it
-needs ninja and compiles the torch headers (about a minute per build).
+The references (the specification, and what runs on CUDA, for tensors that need gradients,
+without a compiler or with ``TORCHTRACK_FUSED=0``) and their kernels:
 
-The kernels over many samples (projection, edgels, normal equations) split large batches of
-hypotheses over PyTorch's thread count (``--threads``; 1 by default), each thread a contiguous
-range of hypotheses: the same numbers on any count.
+- ``body.kinematics.forward_kinematics``: ``forward_kinematics``
+- ``fit.contour.SamplePlan.projected``, ``fit.contour.outline_points``: ``project_samples``, ``outline_points``
+- ``fit.edges.search_edges``, ``fit.edges.ambiguity_weights``: ``search_edges``, ``ambiguity_weights``
+- ``fit.tracker.Tracker.edgels`` (search, the feet's shadows, ambiguity): ``edgels``
+- ``fit.tracker.Tracker.normal_systems`` (line residual): ``normal_systems``
+- ``fit.solver.damped_step``, ``fit.stages.solve_stages``: ``damped_step``, ``solve_stages``
+- ``fit.tracker.cropped_pyramid``: ``crop_pyramid``
+- ``fit.render``'s pixel-centre rule: ``fill_outlines``, ``xor_counts``
 
-The PyTorch functions stay the reference and the code that runs wherever this does not: on
-CUDA, for tensors that need gradients, without a compiler (one log line says why), or with
-``TORCHTRACK_FUSED=0`` in the environment (``TORCHTRACK_FUSED=0 torchtrack bench`` times the
-reference); ``reference()`` switches it off within a block (the tests compare both paths). The
-two agree to float rounding (``tests/test_fused.py``).
+A reference is a few dozen tensor operations: at small batches their per-call overhead is the
+cost, at large ones their full-size intermediates; a kernel does the same work in one pass. The
+two agree to float rounding (``tests/kernels/test_fused.py`` compares them in float64 to 1e-9).
+
+The contract, in three parts:
+
+* **Dispatch** (``usable``): a reference function runs its kernel only when the kernels are on and
+  built (``backend() == "fused"``) and every tensor the operation reads is on the CPU, the
+  floating ones all of one dtype (float32 or float64), and none needs a gradient
+  (``torch.is_grad_enabled() and t.requires_grad``); otherwise the reference runs. Each call site
+  passes all the tensors its operation reads (cameras and model included).
+* **Signatures** (``signatures.py``): one table gives every kernel's C arguments; the ctypes
+  argument types are made from it, and at load the library's own description of each declaration
+  must match it (``build.py``).
+* **Calls** (``calls.py``): each wrapper below prepares its arrays (contiguous copies, int64
+  indices, outputs) and passes them by name to the kernel's checked call (``_kernel``), which
+  checks the device, dtype, contiguity, shape and gradient of every array and the sizes'
+  conditions against the table, raising ValueError / TypeError before any C code runs. The arrays
+  are that call's arguments, so each stays referenced until the kernel returns.
+
+``backend()`` names what this process runs (``"fused"`` or ``"torch"``); ``reference()`` switches
+the kernels off within a block (the tests compare both paths). The kernels over many samples
+(projection, edgels, normal equations) split large batches of hypotheses over PyTorch's thread
+count (``--threads``), each thread a contiguous range of hypotheses: the same numbers on any count.
 """
 from __future__ import annotations
 
 import contextlib
 import ctypes
 import functools
-import hashlib
-import logging
-import os
-import subprocess
-import tempfile
-from pathlib import Path
+import itertools
 
 import numpy as np
 import torch
 
-log = logging.getLogger(__name__)
+from torchtrack.kernels import build, calls
+from torchtrack.kernels.signatures import FLOAT_SUFFIX, KERNELS
 
-SOURCE = Path(__file__).with_name("fused.cpp")
-FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-fno-math-errno", "-ffp-contract=off")
-_enabled = os.environ.get("TORCHTRACK_FUSED", "1") != "0"
-_P, _I, _D = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
-
-
-def cache_dir() -> Path:
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "torchtrack"
+_enabled = True        # reference() sets it False within a block; TORCHTRACK_FUSED=0 is build.load's
 
 
 @functools.cache
 def library() -> ctypes.CDLL | None:
-    """The built kernels, or None (logged once) where no compiler builds them."""
-    compiler = os.environ.get("CXX", "c++")
-    source = SOURCE.read_bytes()
-    key = hashlib.sha256(source + " ".join((compiler,) + FLAGS).encode()).hexdigest()[:16]
-    path = cache_dir() / f"fused-{key}.so"
-    try:
-        if not path.exists():
-            path.parent.mkdir(parents=True, exist_ok=True)
-            # built beside its final name and renamed: processes building at once never load half a file
-            fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
-            os.close(fd)
-            try:
-                subprocess.run([compiler, *FLAGS, str(SOURCE), "-o", tmp], check=True, capture_output=True, text=True)
-                os.replace(tmp, path)
-            finally:
-                if os.path.exists(tmp):
-                    os.unlink(tmp)
-        lib = ctypes.CDLL(str(path))
-    except (OSError, subprocess.CalledProcessError) as e:
-        detail = e.stderr.strip().splitlines()[-1:] if isinstance(e, subprocess.CalledProcessError) else [str(e)]
-        log.info("fused kernels not built (%s): the PyTorch reference runs", " ".join(detail) or e)
-        return None
-    lib.crop_pyramid_f32.argtypes = [_P] + [_I] * 3 + [_P] + [_I] * 3 + [_P]
-    lib.fill_outlines_u8.argtypes = [_P] + [_I] * 3 + [_P] + [_I] * 4
-    lib.xor_counts_u8.argtypes = [_P] + [_I] * 4 + [_P] + [_I] * 3 + [_P, _P]
-    for dtype in ("f32", "f64"):
-        getattr(lib, f"search_edges_{dtype}").argtypes = [_P, _P, _P] + [_I] * 7 + [_P, _P]
-        getattr(lib, f"ambiguity_weights_{dtype}").argtypes = ([_P] * 7 + [_I] * 4 + [_P, _I, _I, _D, _P, _P])
-        getattr(lib, f"project_samples_{dtype}").argtypes = [_P] * 11 + [_I] * 6 + [_P, _P, _I]
-        getattr(lib, f"outline_points_{dtype}").argtypes = [_P] * 10 + [_I] * 5 + [_P]
-        getattr(lib, f"forward_kinematics_{dtype}").argtypes = [_P] * 9 + [_I] * 4 + [_P] * 4
-        getattr(lib, f"normal_systems_{dtype}").argtypes = ([_P, _P, _I, _I, _I, _P, _P, _P, _I, _P, _P, _P, _I, _P,
-                                                             _P, _I, _P, _I, _I, _I, _P, _I])
-        getattr(lib, f"damped_step_{dtype}").argtypes = [_P] * 5 + [_I] * 2 + [_D] * 3 + [_P]
-        getattr(lib, f"solve_stages_{dtype}").argtypes = [_P] * 4 + [_I] * 3 + [_P] * 2 + [_D] * 3 + [_P]
-        getattr(lib, f"edgels_{dtype}").argtypes = ([_P] * 5 + [_I] * 5 + [_P, _I, _I, _I, _P, _I, _P, _P, _P, _D]
-                                                    + [_P, _I] + [_P] * 3 + [_I, _I, _D, _P, _P, _P, _I])
-    return lib
+    """The loaded kernels (``build.load``), or None where they are off or cannot be built (logged once)."""
+    return build.load()
+
+
+def backend() -> str:
+    """``"fused"`` where the kernels are on and built on this machine (what runs for CPU tensors
+    that need no gradient), else ``"torch"`` (the PyTorch reference everywhere). Builds the
+    library on its first call if it is not cached; after that a flag test."""
+    return "fused" if _enabled and library() is not None else "torch"
 
 
 @contextlib.contextmanager
@@ -108,30 +78,92 @@ def reference():
         _enabled = before
 
 
-def available(device: torch.device) -> bool:
-    """Whether the kernels run for tensors on ``device``: on, built and the CPU."""
-    return _enabled and device.type == "cpu" and library() is not None
+def usable(*tensors: torch.Tensor | None) -> bool:
+    """The dispatch rule: whether an operation reading ``tensors`` (all of them; None entries are
+    absent optional ones) runs its kernel. True only when ``backend()`` is ``"fused"``, every
+    tensor is on the CPU, the floating ones share one dtype, float32 or float64 (integer and
+    bool tensors are indices and masks), and none needs a gradient."""
+    if not _enabled or library() is None:
+        return False
+    grad = torch.is_grad_enabled()
+    dtype = None
+    for t in tensors:
+        if t is None:
+            continue
+        if not t.is_cpu or (grad and t.requires_grad):
+            return False
+        d = t.dtype
+        if d.is_floating_point:
+            if dtype is None:
+                dtype = d
+            elif d is not dtype:
+                return False
+    return dtype is None or dtype in FLOAT_SUFFIX
 
 
-def usable(*tensors: torch.Tensor) -> bool:
-    """Whether the kernels take these floating tensors: ``available`` on the CPU, one float
-    dtype, no gradients."""
-    dtype = tensors[0].dtype
-    return (dtype in (torch.float32, torch.float64)
-            and all(t.device.type == "cpu" and t.dtype == dtype and not t.requires_grad for t in tensors)
-            and available(tensors[0].device))
+def available(device: torch.device = torch.device("cpu")) -> bool:
+    """Whether the kernels run for tensors on ``device``: ``usable`` of no tensors, on the CPU."""
+    return device.type == "cpu" and usable()
 
 
-def _arr(t: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
-    """``t`` as a contiguous array of ``dtype`` (bool passes as uint8), without a call into
-    PyTorch where it is one already (a ``.to``/``.contiguous`` call costs microseconds, and a
-    step passes dozens of arrays)."""
-    if (dtype is None or t.dtype == dtype or (dtype == torch.uint8 and t.dtype == torch.bool)) and t.is_contiguous():
-        return t
-    return t.to(dtype or t.dtype).contiguous()
+# ---- calls -----------------------------------------------------------------------------------
+
+_CALLS: dict = {}       # (name, suffix) -> the checked call (calls.checked) of the loaded library's symbol
 
 
-#: Batches with fewer samples than this run on one thread (starting threads costs ~50 us).
+def _kernel(name: str, suffix: str):
+    """The checked call of kernel ``name`` for ``suffix`` (``calls.checked``): it takes the kernel's
+    arguments by name, as ``signatures.KERNELS`` lists them."""
+    lib = library()
+    if lib is None or not _enabled:
+        raise RuntimeError(f"{name}_{suffix}: the fused kernels are off or not built here (backend() is 'torch')")
+    call = _CALLS.get((name, suffix))
+    if call is None or call.library is not lib:
+        kernel = KERNELS[name]
+        call = calls.checked(kernel, suffix, getattr(lib, kernel.symbol(suffix)))
+        call.library = lib
+        _CALLS[name, suffix] = call
+    return call
+
+
+def _contiguous(t: torch.Tensor) -> torch.Tensor:
+    """``t`` itself where it is contiguous (no call into PyTorch), else a contiguous copy (which the
+    caller keeps until the kernel returns)."""
+    return t if t.is_contiguous() else t.contiguous()
+
+
+def _index(t: torch.Tensor) -> torch.Tensor:
+    """An index tensor as contiguous int64 (a copy only where it is not)."""
+    return t if t.dtype == torch.int64 and t.is_contiguous() else t.to(torch.int64).contiguous()
+
+
+def _flag(t: torch.Tensor) -> torch.Tensor:
+    """A mask as contiguous bool or uint8 (one byte 0/1: what ``u8`` arrays take)."""
+    return t if t.dtype in (torch.bool, torch.uint8) and t.is_contiguous() else t.to(torch.uint8).contiguous()
+
+
+def _sizes(symbol: str, name: str, t: torch.Tensor, dims: int) -> torch.Size:
+    """``t``'s shape, which must have ``dims`` dimensions (ValueError naming the argument)."""
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{symbol}: {name} must be a torch.Tensor, got {type(t).__name__}")
+    if t.dim() != dims:
+        raise ValueError(f"{symbol}: {name} must have {dims} dimensions, got shape {tuple(t.shape)}")
+    return t.shape
+
+
+def _image(masks: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """Masks as a contiguous array of the kernel's float type: uint8 / bool masks converted (as the
+    reference converts them), float ones as they are (another float dtype is the caller's error)."""
+    return _contiguous(masks if masks.is_floating_point() else masks.to(dtype))
+
+
+def _suffix(symbol: str, dtype: torch.dtype) -> str:
+    if dtype not in FLOAT_SUFFIX:
+        raise TypeError(f"{symbol}: the kernels take float32 or float64, got {dtype}")
+    return FLOAT_SUFFIX[dtype]
+
+
+#: Batches with fewer samples than this run on one thread (starting threads has a cost).
 PARALLEL_SAMPLES = 16384
 
 
@@ -141,38 +173,39 @@ def _threads(B: int, samples: int) -> int:
     return torch.get_num_threads() if B > 1 and samples >= PARALLEL_SAMPLES else 1
 
 
-def _suffix(dtype: torch.dtype) -> str:
-    return "f32" if dtype == torch.float32 else "f64"
-
+# ---- the kernels -----------------------------------------------------------------------------
 
 def search_edges(masks: torch.Tensor, uv: torch.Tensor, normals: torch.Tensor, window: int
                  ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``torchtrack.fit.edges.search_edges`` (same arguments and results)."""
-    B, V, N, _ = uv.shape
-    H, W = masks.shape[-2:]
-    S = masks.shape[0] if masks.dim() == 4 else 1
-    m, uv, normals = _arr(masks), _arr(uv), _arr(normals)
+    """``torchtrack.fit.edges.search_edges``: masks (V, H, W) or (S, V, H, W) of uv's dtype (or uint8 / bool); uv,
+    normals (B, V, N, 2), B = S K  ->  disp (B, V, N), found (B, V, N) bool."""
+    B, V, N, _ = _sizes("search_edges", "uv", uv, 4)
+    masks = masks[None] if masks.dim() == 3 else masks
+    S, _, H, W = _sizes("search_edges", "masks", masks, 4)
     disp = torch.empty(B, V, N, dtype=uv.dtype)
     found = torch.empty(B, V, N, dtype=torch.bool)
-    getattr(library(), f"search_edges_{_suffix(uv.dtype)}")(
-        m.data_ptr(), uv.data_ptr(), normals.data_ptr(), S, B // S, V, N, H, W, window, disp.data_ptr(),
-        found.data_ptr())
+    _kernel("search_edges", _suffix("search_edges", uv.dtype))(
+        masks=_image(masks, uv.dtype), uv=_contiguous(uv), normals=_contiguous(normals), S=S, K=B // max(S, 1), V=V,
+        N=N, H=H, W=W, window=int(window), disp=disp, found=found, B=B)
     return disp, found
 
 
 def ambiguity_weights(edgels: torch.Tensor, disp: torch.Tensor, sample_part: torch.Tensor, seg_a: torch.Tensor,
                       seg_b: torch.Tensor, seg_part: torch.Tensor, seg_valid: torch.Tensor, reach: float,
                       chunks: torch.Tensor) -> torch.Tensor:
-    """``torchtrack.fit.edges.ambiguity_weights`` (same arguments and result; ``chunks`` given)."""
-    B, V, N, _ = edgels.shape
-    Sg = seg_a.shape[2]
-    args = [_arr(edgels), _arr(disp), _arr(sample_part, torch.int64), _arr(seg_a), _arr(seg_b),
-            _arr(seg_part, torch.int64), _arr(seg_valid.expand(B, V, Sg), torch.uint8), _arr(chunks, torch.int64)]
+    """``torchtrack.fit.edges.ambiguity_weights`` (``chunks`` given): edgels (B, V, N, 2); disp (B, V, N);
+    sample_part (N,); seg_a, seg_b (B, V, Sg, 2); seg_part (Sg,); seg_valid broadcastable to
+    (B, V, Sg); chunks (C, L)  ->  (B, V, N)."""
+    B, V, N, _ = _sizes("ambiguity_weights", "edgels", edgels, 4)
+    Sg = _sizes("ambiguity_weights", "seg_a", seg_a, 4)[2]
+    C, L = _sizes("ambiguity_weights", "chunks", chunks, 2)
     nearest = torch.empty(B, V, N, dtype=edgels.dtype)
     weight = torch.empty(B, V, N, dtype=edgels.dtype)
-    getattr(library(), f"ambiguity_weights_{_suffix(edgels.dtype)}")(
-        *(a.data_ptr() for a in args[:7]), B, V, N, Sg, args[7].data_ptr(), *chunks.shape, float(reach),
-        nearest.data_ptr(), weight.data_ptr())
+    _kernel("ambiguity_weights", _suffix("ambiguity_weights", edgels.dtype))(
+        edgels=_contiguous(edgels), disp=_contiguous(disp), sample_part=_index(sample_part),
+        seg_a=_contiguous(seg_a), seg_b=_contiguous(seg_b), seg_part=_index(seg_part),
+        seg_valid=_flag(seg_valid.expand(B, V, Sg)), B=B, V=V, N=N, Sg=Sg, chunks=_index(chunks), C=C, L=L,
+        reach=reach, nearest=nearest, weight=weight)
     return weight
 
 
@@ -181,18 +214,17 @@ def project_samples(plan, frames: torch.Tensor, cams, jacobian: bool) -> tuple[t
     the parts' shape frames; cams the ``Cameras`` -> out (C, B, V, N): camera-frame points (3),
     pixels (2), normals (2), J^T n (3) and with ``jacobian`` (C = 17) M row-major (4), xy (2), 1/z (1);
     valid (B, V, N) bool."""
-    B, P = frames.shape[:2]
-    V, N, nf = len(cams), len(plan.part), plan.num_frusta
-    dt = frames.dtype
+    B, P, _, _ = _sizes("project_samples", "frames", frames, 4)
+    V, N, nf = len(cams), plan.part.shape[0], plan.num_frusta
     axes, cos, sin = plan.ellipsoid
-    args = [_arr(x, dt) for x in (frames, cams.R, cams.T, cams.K, cams.dist)]
-    args += [_arr(plan.part, torch.int64)]
-    args += [_arr(x, dt) for x in (plan.frustum, plan.is_gen, axes, cos, sin)]
     C = 17 if jacobian else 10
-    out = torch.empty(C, B, V, N, dtype=dt)
+    out = torch.empty(C, B, V, N, dtype=frames.dtype)
     valid = torch.empty(B, V, N, dtype=torch.bool)
-    getattr(library(), f"project_samples_{_suffix(dt)}")(*(a.data_ptr() for a in args), B, P, V, N, nf, C,
-                                                         out.data_ptr(), valid.data_ptr(), _threads(B, B * V * N))
+    _kernel("project_samples", _suffix("project_samples", frames.dtype))(
+        frames=_contiguous(frames), R=_contiguous(cams.R), Tr=_contiguous(cams.T), K=_contiguous(cams.K),
+        dist=_contiguous(cams.dist), part=_index(plan.part), frustum=_contiguous(plan.frustum),
+        is_gen=_contiguous(plan.is_gen), axes=_contiguous(axes), cos=_contiguous(cos), sin=_contiguous(sin),
+        B=B, P=P, V=V, N=N, nf=nf, C=C, out=out, valid=valid, threads=_threads(B, B * V * N))
     return out, valid
 
 
@@ -202,31 +234,31 @@ def outline_points(frames: torch.Tensor, cams, parts: torch.Tensor, local: torch
     (P,) the parts drawn; local (P, M, 3) the frusta's end-ellipse points in their shape frames;
     ell_axes (P, 3) an ellipsoid's semi-axes (0 for a frustum); cos, sin (M,) of its contour's
     angles -> (B, V, P, M, 2)."""
-    B, Pall = frames.shape[:2]
-    (P, M), V, dt = local.shape[:2], len(cams), frames.dtype
-    args = [_arr(x, dt) for x in (frames, cams.R, cams.T, cams.K, cams.dist)] + [_arr(parts, torch.int64)]
-    args += [_arr(x, dt) for x in (local, ell_axes, cos, sin)]
-    uv = torch.empty(B, V, P, M, 2, dtype=dt)
-    getattr(library(), f"outline_points_{_suffix(dt)}")(*(a.data_ptr() for a in args), B, Pall, P, V, M,
-                                                        uv.data_ptr())
+    B, Pall, _, _ = _sizes("outline_points", "frames", frames, 4)
+    P, M, _ = _sizes("outline_points", "local", local, 3)
+    V = len(cams)
+    uv = torch.empty(B, V, P, M, 2, dtype=frames.dtype)
+    _kernel("outline_points", _suffix("outline_points", frames.dtype))(
+        frames=_contiguous(frames), R=_contiguous(cams.R), Tr=_contiguous(cams.T), K=_contiguous(cams.K),
+        dist=_contiguous(cams.dist), parts=_index(parts), local=_contiguous(local),
+        ell_axes=_contiguous(ell_axes), cos=_contiguous(cos), sin=_contiguous(sin), B=B, Pall=Pall, P=P, V=V,
+        M=M, uv=uv)
     return uv
 
 
 def forward_kinematics(model, pose: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """``torchtrack.body.kinematics.forward_kinematics``'s numbers: pose (B, D) -> motions,
     frames (B, P, 4, 4), joints (B, J, 3), twists (B, D, 6)."""
-    B, D = pose.shape
-    P, J = len(model.part_dof), len(model.joint_part)
-    dt = pose.dtype
-    args = [_arr(pose), _arr(model.exp_terms, dt), _arr(model.dof_order, torch.int64),
-            _arr(model.parent_dof, torch.int64),
-            _arr(model.twists, dt), _arr(model.part_dof, torch.int64), _arr(model.rest_frames, dt),
-            _arr(model.joint_part, torch.int64), _arr(model.rest_joints, dt)]
+    B, D = _sizes("forward_kinematics", "pose", pose, 2)
+    P, J, dt = model.part_dof.shape[0], model.joint_part.shape[0], pose.dtype
     motions, frames = torch.empty(B, P, 4, 4, dtype=dt), torch.empty(B, P, 4, 4, dtype=dt)
     joints, twists = torch.empty(B, J, 3, dtype=dt), torch.empty(B, D, 6, dtype=dt)
-    getattr(library(), f"forward_kinematics_{_suffix(dt)}")(*(a.data_ptr() for a in args), B, D, P, J,
-                                                            motions.data_ptr(), frames.data_ptr(), joints.data_ptr(),
-                                                            twists.data_ptr())
+    _kernel("forward_kinematics", _suffix("forward_kinematics", dt))(
+        pose=_contiguous(pose), terms=_contiguous(model.exp_terms), order=_index(model.dof_order),
+        parent=_index(model.parent_dof), xi=_contiguous(model.twists), part_dof=_index(model.part_dof),
+        rest_frames=_contiguous(model.rest_frames), joint_part=_index(model.joint_part),
+        rest_joints=_contiguous(model.rest_joints), B=B, D=D, P=P, J=J, motions=motions, frames=frames,
+        joints=joints, twists=twists)
     return motions, frames, joints, twists
 
 
@@ -237,44 +269,42 @@ def normal_systems(points: torch.Tensor, jtn: torch.Tensor, inner: slice, disp: 
     points, jtn (3, B, V, N) camera frame, of which ``inner`` are the residual's Ni samples;
     disp, weight (B, V, Ni);  twists (B, 29, 6) world;  R (V, 3, 3), T (V, 3) the views;  dofs (D,);
     moves (P, D) bool;  part (Ni,);  member (P, St) bool  ->  (B, St, D + 1, D + 1)."""
-    _, B, V, N = points.shape
+    _, B, V, N = _sizes("normal_systems", "points", points, 4)
     n0, n1, _ = inner.indices(N)
-    D, (P, St) = len(dofs), member.shape
-    dt = points.dtype
-    args = [_arr(points), _arr(jtn), N, n0, n1 - n0, _arr(disp), _arr(weight), _arr(twists), twists.shape[1],
-            _arr(R, dt), _arr(T, dt), _arr(dofs, torch.int64), D, _arr(moves, torch.uint8), _arr(part, torch.int64), P,
-            _arr(member, torch.uint8), St,
-            B, V]
-    out = torch.empty(B, St, D + 1, D + 1, dtype=dt)
-    getattr(library(), f"normal_systems_{_suffix(dt)}")(
-        *(a.data_ptr() if isinstance(a, torch.Tensor) else a for a in args), out.data_ptr(), _threads(B, B * V * N))
+    D = dofs.shape[0]
+    P, St = _sizes("normal_systems", "member", member, 2)
+    out = torch.empty(B, St, D + 1, D + 1, dtype=points.dtype)
+    _kernel("normal_systems", _suffix("normal_systems", points.dtype))(
+        points=_contiguous(points), jtn=_contiguous(jtn), N=N, n0=n0, Ni=n1 - n0, disp=_contiguous(disp),
+        weight=_contiguous(weight), twists=_contiguous(twists), ND=twists.shape[1], R=_contiguous(R),
+        Tr=_contiguous(T), dofs=_index(dofs), D=D, moves=_flag(moves), part=_index(part), P=P,
+        member=_flag(member), St=St, B=B, V=V, out=out, threads=_threads(B, B * V * N))
     return out
 
 
 def damped_step(H: torch.Tensor, g: torch.Tensor, theta: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
                 stiffness: float, damping: float, ridge: float) -> torch.Tensor:
-    """``torchtrack.fit.solver.damped_step`` (same arguments and result)."""
-    B, D = g.shape
-    args = [_arr(x) for x in (H, g, theta, lower, upper)]
+    """``torchtrack.fit.solver.damped_step``: H (B, D, D); g, theta (B, D); lower, upper (D,) -> (B, D)."""
+    B, D = _sizes("damped_step", "g", g, 2)
     delta = torch.empty(B, D, dtype=g.dtype)
-    getattr(library(), f"damped_step_{_suffix(g.dtype)}")(*(a.data_ptr() for a in args), B, D, float(stiffness),
-                                                          float(damping), float(ridge), delta.data_ptr())
+    _kernel("damped_step", _suffix("damped_step", g.dtype))(
+        H=_contiguous(H), g=_contiguous(g), theta=_contiguous(theta), lower=_contiguous(lower),
+        upper=_contiguous(upper), B=B, D=D, stiffness=stiffness, damping=damping, ridge=ridge, delta=delta)
     return delta
 
 
 def solve_stages(F: torch.Tensor, theta: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, columns: list,
                  stiffness: float, damping: float, ridge: float = 1e-9) -> torch.Tensor:
-    """``torchtrack.fit.stages.solve_stages`` (same arguments and result)."""
-    B, D = theta.shape
-    cols = _arr(torch.cat(columns) if len(columns) > 1 else columns[0], torch.int64)
-    start = [0]
-    for c in columns:
-        start.append(start[-1] + len(c))
-    args = [_arr(F), _arr(theta), _arr(lower), _arr(upper)]
+    """``torchtrack.fit.stages.solve_stages``: F (B, St, D + 1, D + 1); theta (B, D); lower, upper (D,);
+    columns St index tensors (D_s,) -> (B, D)."""
+    B, D = _sizes("solve_stages", "theta", theta, 2)
+    cols = _index(columns[0] if len(columns) == 1 else torch.cat(list(columns)))
+    start = torch.tensor(list(itertools.accumulate((c.shape[0] for c in columns), initial=0)), dtype=torch.int64)
     delta = torch.empty(B, D, dtype=theta.dtype)
-    getattr(library(), f"solve_stages_{_suffix(theta.dtype)}")(
-        *(a.data_ptr() for a in args), B, D, len(columns), cols.data_ptr(), (ctypes.c_int64 * len(start))(*start),
-        float(stiffness), float(damping), float(ridge), delta.data_ptr())
+    _kernel("solve_stages", _suffix("solve_stages", theta.dtype))(
+        F=_contiguous(F), theta=_contiguous(theta), lower=_contiguous(lower), upper=_contiguous(upper), B=B,
+        D=D, St=len(columns), cols=cols, start=start, stiffness=stiffness, damping=damping, ridge=ridge,
+        delta=delta, Nc=cols.shape[0])
     return delta
 
 
@@ -285,68 +315,75 @@ def edgels(points: torch.Tensor, jtn: torch.Tensor, uv: torch.Tensor, normals: t
 
     points, jtn (3, B, V, N), uv, normals (2, B, V, N), valid (B, V, N): the projected samples
     (``contour.ProjectedSamples``), of which ``inner`` are the residual's Ni;  masks (V, h, w) or
-    (S, V, h, w) whose pixel [0, 0] is level pixel ``origin`` (B, V, 1, 2) (None: 0);
+    (S, V, h, w) whose pixel [0, 0] is level pixel ``origin`` (B or 1, V, 1, 2) (None: 0);
     shadows: None or (R (V, 3, 3), T (V, 3), lower (Ni,) bool, floor reach in metres);
     ambiguity: None or (segments (Sg, 2), segment part (Sg,), sample part (Ni,), chunks (C, L), reach)
     -> disp, weight (B, V, Ni), used (B, V) int64"""
-    _, B, V, N = points.shape
+    _, B, V, N = _sizes("edgels", "points", points, 4)
     n0, n1, _ = inner.indices(N)
     Ni, dt = n1 - n0, points.dtype
-    H, W = masks.shape[-2:]
-    S = masks.shape[0] if masks.dim() == 4 else 1
-    keep = [_arr(points), _arr(jtn), _arr(uv), _arr(normals), _arr(valid, torch.uint8), _arr(masks, dt)]
-    o = None if origin is None else _arr(origin.expand(B, V, 1, 2), dt)
+    masks = masks[None] if masks.dim() == 3 else masks
+    S, _, H, W = _sizes("edgels", "masks", masks, 4)
     R, T, lower, floor = shadows if shadows else (None, None, None, 0.0)
-    if shadows:
-        R, T, lower = _arr(R, dt), _arr(T, dt), _arr(lower, torch.uint8)
     segments, seg_part, sample_part, chunks, reach = ambiguity if ambiguity else (None, None, None, None, 0.0)
-    if ambiguity:
-        segments, seg_part, sample_part, chunks = (_arr(x, torch.int64) for x in (segments, seg_part, sample_part,
-                                                                                   chunks))
-    ptr = lambda x: None if x is None else x.data_ptr()
+    C, L = chunks.shape if ambiguity else (0, 0)
     disp, weight = torch.empty(B, V, Ni, dtype=dt), torch.empty(B, V, Ni, dtype=dt)
     used = torch.empty(B, V, dtype=torch.int64)
-    getattr(library(), f"edgels_{_suffix(dt)}")(
-        *(x.data_ptr() for x in keep[:5]), B, V, N, n0, Ni, keep[5].data_ptr(), S, H, W, ptr(o), window, ptr(R),
-        ptr(T), ptr(lower), float(floor), ptr(segments), 0 if segments is None else len(segments), ptr(seg_part),
-        ptr(sample_part), ptr(chunks), *(chunks.shape if ambiguity else (0, 0)), float(reach), disp.data_ptr(),
-        weight.data_ptr(), used.data_ptr(), _threads(B, B * V * Ni))
+    opt = lambda f, x: None if x is None else f(x)
+    _kernel("edgels", _suffix("edgels", dt))(
+        points=_contiguous(points), jtn=_contiguous(jtn), uv=_contiguous(uv), normals=_contiguous(normals),
+        valid=_flag(valid), B=B, V=V, N=N, n0=n0, Ni=Ni, masks=_image(masks, dt), S=S, H=H, W=W,
+        origin=None if origin is None else origin.expand(B, V, 1, 2).reshape(B, V, 2).contiguous(),
+        window=int(window), R=opt(_contiguous, R), Tr=opt(_contiguous, T), lower=opt(_flag, lower),
+        floor_reach=floor, segments=opt(_index, segments), Sg=0 if segments is None else segments.shape[0],
+        seg_part=opt(_index, seg_part), sample_part=opt(_index, sample_part), chunks=opt(_index, chunks), C=C,
+        L=L, reach=reach, disp=disp, weight=weight, used=used, threads=_threads(B, B * V * Ni))
     return disp, weight, used
 
 
 def crop_pyramid(masks: torch.Tensor, origin: torch.Tensor, size: tuple[int, int], levels: int) -> list[torch.Tensor]:
     """``torchtrack.fit.tracker.cropped_pyramid``'s crops of uint8 masks (M, H, W): each mask's
-    ``size`` (w, h) pixels at ``origin`` (M, 2) (x, y) and ``levels - 1`` halvings of them
-    -> per level l (factor 2^-l) float32 crops (M, h >> l, w >> l), zero past the full pyramid's images."""
-    M, H, W = masks.shape
-    w, h = size
-    shapes = [(M, h >> l, w >> l) for l in range(levels)]
-    out = torch.empty(sum(a * b * c for a, b, c in shapes), dtype=torch.float32)
-    library().crop_pyramid_f32(_arr(masks).data_ptr(), M, H, W, _arr(origin, torch.int64).data_ptr(), h, w, levels,
-                               out.data_ptr())
-    return list(out.split([a * b * c for a, b, c in shapes]))
+    ``size`` (w, h) pixels at ``origin`` (M, 2) (x, y), inside the image, and ``levels - 1``
+    halvings of them -> per level l (factor 2^-l) float32 crops (M, h >> l, w >> l), zero past the
+    full pyramid's images."""
+    M, H, W = _sizes("crop_pyramid", "masks", masks, 3)
+    w, h = (int(s) for s in size)
+    origin = _index(origin)
+    if origin.numel() and bool((origin < 0).any()):
+        raise ValueError("crop_pyramid_f32: origins must not be negative")
+    counts = [M * (h >> lv) * (w >> lv) for lv in range(levels)]
+    out = torch.empty(sum(counts), dtype=torch.float32)
+    _kernel("crop_pyramid", "f32")(masks=_contiguous(masks), M=M, H=H, W=W, origin=origin, h=h, w=w, L=int(levels),
+                                     out=out, total=sum(counts))
+    return list(out.split(counts))
 
 
 def fill_outlines(pts: np.ndarray, canvases: np.ndarray, origin: tuple[int, int] = (0, 0)) -> None:
     """Fill ``canvases`` (N, h, w) uint8 (image pixel ``origin`` (x, y) at [0, 0]; set to 1, never
     cleared) with the union of their parts' silhouettes: pts (N, P, M, 2) int32 outline points
     in 1/16 px (``render._outline_pixels``), a pixel in where its centre is in a part's hull."""
-    N, P, M, _ = pts.shape
+    if not (isinstance(canvases, np.ndarray) and canvases.flags.c_contiguous and canvases.dtype == np.uint8
+            and canvases.flags.writeable and canvases.ndim == 3):
+        raise ValueError("fill_outlines: canvases must be a writeable C-contiguous uint8 array (N, h, w)")
     pts = np.ascontiguousarray(pts, np.int32)
-    if not (canvases.flags.c_contiguous and canvases.dtype == np.uint8):
-        raise ValueError("fill_outlines: canvases must be C-contiguous uint8")
-    library().fill_outlines_u8(pts.ctypes.data, N, P, M, canvases.ctypes.data, canvases.shape[-2], canvases.shape[-1],
-                               int(origin[0]), int(origin[1]))
+    if pts.ndim != 4:
+        raise ValueError(f"fill_outlines: pts must be (N, P, M, 2), got shape {pts.shape}")
+    N, P, M, _ = pts.shape
+    _kernel("fill_outlines", "u8")(pts=torch.from_numpy(pts), N=N, P=P, M=M, canvases=torch.from_numpy(canvases),
+                                     h=canvases.shape[1], w=canvases.shape[2], ox=int(origin[0]), oy=int(origin[1]))
 
 
 def xor_counts(pts: np.ndarray, observed: np.ndarray, area: np.ndarray) -> np.ndarray:
     """``render._xor_counts`` with ``fill_outlines``' rule: pts (B, V, P, M, 2) int32; observed
     (S, V, H, W) uint8 {0, 1} (B = S * K sequence-major); area (S, V) -> (B, V) int64."""
-    B, V, P, M, _ = pts.shape
-    S, _, H, W = observed.shape
     pts, observed = np.ascontiguousarray(pts, np.int32), np.ascontiguousarray(observed, np.uint8)
     area = np.ascontiguousarray(area, np.int64)
+    if pts.ndim != 5 or observed.ndim != 4:
+        raise ValueError(f"xor_counts: pts must be (B, V, P, M, 2) and observed (S, V, H, W), got {pts.shape} and "
+                         f"{observed.shape}")
+    B, V, P, M, _ = pts.shape
+    S, _, H, W = observed.shape
     out = np.empty((B, V), np.int64)
-    library().xor_counts_u8(pts.ctypes.data, B, V, P, M, observed.ctypes.data, S, H, W, area.ctypes.data,
-                            out.ctypes.data)
+    _kernel("xor_counts", "u8")(pts=torch.from_numpy(pts), B=B, V=V, P=P, M=M, observed=torch.from_numpy(observed),
+                                  S=S, H=H, W=W, area=torch.from_numpy(area), out=torch.from_numpy(out))
     return out

@@ -98,7 +98,8 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
     # the silhouettes' top gives the height; E_S alone confuses height with girth (a body whose
     # silhouette is wider than the average's was taken for a taller one)
     stature = silhouette_top(cams, masks, centre) / HEAD_TOP
-    heights = [h for h in HEIGHTS if abs(h - stature) <= HEIGHT_SPREAD] or [min(HEIGHTS, key=lambda h: abs(h - stature))]
+    heights = ([h for h in HEIGHTS if abs(h - stature) <= HEIGHT_SPREAD]
+               or [min(HEIGHTS, key=lambda h: abs(h - stature))])
     log.debug("init: silhouette top implies %.2f m; heights searched %s", stature, heights)
     coarse = []                                                   # (E_S, height, heading)
     for height in heights:
@@ -125,9 +126,8 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
 def _kept_axes(coarse: list[tuple[float, float, float]]) -> list[tuple[float, float]]:
     """The (height, heading) pairs refined: the ``KEEP`` best (height, walking axis) pairs of the
     coarse stage, each facing both ways along its axis. coarse: (E_S, height, heading) triples.
-    Facing and its opposite outline alike (the coarse grid told them apart by noise), so the
-    best three pairs were often twins: a synthetic CMU walk started at frame 4 kept 180, 225
-    and 45 deg, never 0, the truth; 45 won, and the tracking never recovered."""
+    Facing and its opposite outline alike (the coarse grid tells them apart by noise), so the
+    best pairs of headings alone are often twins, which can leave out the true heading's axis."""
     axis = lambda height, heading: (height, round(heading % np.pi, 3))
     ranked = sorted(coarse)
     kept = list(dict.fromkeys(axis(h, d) for _, h, d in ranked))[:KEEP]
@@ -138,8 +138,7 @@ def facing(a: Initialization, b: Initialization, cams: Cameras, frame_masks, num
            config: TrackerConfig, frames: int = 15) -> Initialization:
     """Of two initializations facing opposite ways, the one that tracks the first ``frames``
     frames with the lower mean E_S. From one frame a body facing backwards with its legs
-    exchanged outlines much the same (a synthetic fast walk started at 195 deg and swapped
-    the legs in every frame); over a few frames the knees, which bend one way only, tell.
+    exchanged outlines much the same; over a few frames the knees, which bend one way only, tell.
     Both are tracked in one batch with ``a``'s body model, which ``b`` must share."""
     if b.model is not a.model:
         raise ValueError("facing: both initializations must share one body model")
@@ -152,37 +151,37 @@ def facing(a: Initialization, b: Initialization, cams: Cameras, frame_masks, num
         total = total + tracker.score(p, m)
     totals = (total / count).tolist()
     log.debug("heading: mean E_S %.1f%% facing %.0f deg, %.1f%% facing %.0f deg", 100 * totals[0],
-              np.degrees(float(a.pose[0, DOF_INDEX["rz"]])), 100 * totals[1], np.degrees(float(b.pose[0, DOF_INDEX["rz"]])))
+              np.degrees(float(a.pose[0, DOF_INDEX["rz"]])), 100 * totals[1],
+              np.degrees(float(b.pose[0, DOF_INDEX["rz"]])))
     return a if totals[0] <= totals[1] else b
 
 
 def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int, config: TrackerConfig,
              girths: bool = True, first: int = 30, frames: int = 6) -> Initialization:
-    """Fit the body's dimensions to several frames (``torchtrack.search.shapefit``), starting from an
-    initialization of the first frame: track the first ``first`` frames with the current body,
-    take ``frames`` of them (``select_frames``), fit shape and poses jointly (a second round,
-    re-tracking with the fitted body, changed the lengths by < 1 cm on dev_walk1 for twice the cost).
-    ``girths``: fit them too (else they follow the height the legs imply).
+    """Fit the body's dimensions to the first frames; return the fitted body, or ``start`` when
+    the fit explains frame 0 worse.
 
-    frame_masks(i) -> (V, H, W) masks of the i-th frame to track (0 = the start's frame)
-    -> Initialization with the fitted body and its pose of frame 0.
+    start: an initialization of frame 0 (``automatic`` or ``from_groundtruth``);  frame_masks(i)
+    -> (V, H, W) masks of the i-th frame to track (0 = the start's frame);  num_frames: frames
+    available;  config: the tracking config as asked for, not ``resolved`` (which may turn a
+    None ``shadows`` into False with two views);  girths: fit them too (else they follow the
+    height the legs imply);  first, frames: the first ``first`` frames are tracked with the
+    current body and shape and poses fitted jointly to ``frames`` of them (``select_frames``,
+    ``torchtrack.search.shapefit``; one round: a second barely changes the lengths).
+    -> Initialization with the fitted body, its pose of frame 0, that pose's E_S and the factors
+    applied. Rejected: ``start`` itself, when frame 0's E_S with the fitted body (``config``'s
+    tracking) exceeds ``start.es`` by more than ``FIT_WORSE`` (a NaN ``start.es`` never rejects).
 
     The fit frees every DOF of all 14 parts (``FIT_DOF``): without arms the torso's length
-    took the arms' outline (5.6 cm short on a synthetic walk), without feet the calves grew
-    to cover the shoes. The DOFs that ``config`` does not track stay frozen while tracking, so
-    the pose handed on holds their mean over the fitted frames (a posture, not one frame's:
-    frame 0's torso roll of 0.18 rad, frozen, cost dev_walk1 with two views 3.7 -> 23 px; the
-    initialization's upright values instead, 3.6 -> 5.6 px at frame 0), the tracked DOFs of
-    frame 0, and is refitted with the tracked ones. The fit refines the heading between the
-    45 deg steps of the search (a fast synthetic walk: 45 -> 0 deg, 5.1 -> 0.7 px) where three
-    views or more constrain it; with two it drifted by 29 deg (dev_cmu131: 15.8 -> 30.7 px), so
-    there the searched heading is kept. The lower legs' floor-facing edges are dropped here
-    whatever the views (``torchtrack.fit.shadows``) unless ``config.shadows`` is False: pass the
-    config as asked for, not ``resolved`` (which turns None into False for two views).
-    A fit whose result explains frame 0 worse than ``start`` by more than ``FIT_WORSE`` (E_S with
-    the tracking config) is rejected and ``start`` returned: with two views and the feet tracked
-    the fit once tipped the torso 131 deg forwards (frame 0 E_S 107 % against 30 %), and the tracking, which
-    keeps the torso's pitch with two views, never recovered."""
+    takes the arms' outline, without feet the calves grow to cover the shoes. The DOFs that
+    ``config`` does not track stay frozen while tracking, so the pose handed on holds their mean
+    over the fitted frames (a posture: neither one frame's values nor the initialization's
+    upright ones), the tracked DOFs of frame 0, and is refitted with the tracked ones. The fit
+    refines the heading between the 45 deg steps of the search where three views or more
+    constrain it; with two it drifts, so there the searched heading is kept. The lower legs'
+    floor-facing edges are dropped here whatever the views (``torchtrack.fit.shadows``) unless
+    ``config.shadows`` is False. The rejection catches a fit that tips the torso over with two
+    views, which the tracking, keeping the torso's pitch there, would not recover from."""
     tracking = config
     config = replace(config, dof=FIT_DOF, hypotheses=1, shadows=config.shadows is not False)
     model, pose = start.model, start.pose

@@ -2,31 +2,24 @@
 hypotheses.
 
 A forearm that swings faster than the edge search's window reaches is left folded onto the
-upper arm: dev_cmu131's arm thrown up and out from a bent elbow straightens by 2 rad in
-six frames while the tracked elbow stays at its limit (2.6 rad) for the next 40. Folded, the
-forearm's contour lies within the upper arm's, its edgels are ambiguous (§4.4) and the real
-forearm, beyond the window, attracts nothing. So a forearm whose elbow is flexed by
-``FOLDED`` or more is scored, after the frame's fit, over a grid of shoulder rotation x
-elbow flexion -- the two DOFs that place the forearm about a fixed upper arm -- and, where
-none of those gains, over a coarse grid of the whole arm (``WHOLE_ARM``), at the coarsest level
-(``CoarseScorer.product``: the arm drawn once per grid pose, the rest of the body once);
-when a grid pose explains clearly more of the silhouettes (by ``MARGIN`` of E_S), the
-changed pose is refitted and kept if its full-size E_S is lower. Unfolded arms are not
-searched: searched every frame, E_S's preference among arms in front of the torso flung the
-other arm into the air (dev_cmu131, 4 views: elbows 45 -> 87 mm). dev_cmu131, automatic
-init, starts at frames 0 / 2 / 4, without -> the forearm grid alone -> with the whole arm's
-after it: wrists 130 / 111 / 139 -> 108 / 97 / 112 -> 95 / 93 / 114 mm, elbows 45 / 48 / 62
--> 59 / 47 / 65 -> 48 / 47 / 54 mm, E_S 22.7 / 22.6 / 23.2 -> 22.7 / 22.4 / 23.0 -> 22.0 /
-22.2 / 22.5 %; the whole arm's grid alone: wrists 125 / 103 / 151 mm.
+upper arm: an arm thrown up and out from a bent elbow straightens within a few frames while
+the tracked elbow stays at its limit. Folded, the forearm's contour lies within the upper
+arm's, its edgels are ambiguous (§4.4) and the real forearm, beyond the window, attracts
+nothing. So a forearm whose elbow is flexed by ``FOLDED`` or more is scored, after the
+frame's fit, over a grid of shoulder rotation x elbow flexion -- the two DOFs that place the
+forearm about a fixed upper arm -- and, where none of those gains, over a coarse grid of the
+whole arm (``WHOLE_ARM``), at the coarsest level (``CoarseScorer.product``: the arm drawn once
+per grid pose, the rest of the body once); when a grid pose explains clearly more of the
+silhouettes (by ``MARGIN`` of E_S), the changed pose is refitted and kept if its full-size
+E_S is lower. Unfolded arms are not searched: searched every frame, E_S's preference among
+arms in front of the torso flings the other arm into the air.
 
-A calf folds onto its thigh the same way when a knee bends faster than the window follows:
-dev_cmu131 at a third of its frame rate (every third frame) left a knee at its limit (2.6
-rad) for its last 16 frames, the ankle 0.4-0.6 m off, while the frames' E_S rose too slowly
-to be judged lost. So a knee flexed by ``FOLDED_KNEE`` or more is searched alike, over knee
-flexion about the fixed thigh (``CALF``), else over hip x knee flexion (``WHOLE_LEG``): that
-sequence from frames 0 / 2, 14.8 / 9.2 -> 3.5 / 5.6 px; the development sequences at their own
-rates and the synthetic ones are unchanged (no knee stays folded there; a true knee raise
-reaches 2.3 rad on dev_cmu131 and is left as it is where no grid pose explains more).
+A calf folds onto its thigh the same way when a knee bends faster than the window follows
+(a knee raise at a low frame rate), the ankle then far off while the frames' E_S rises too
+slowly to be judged lost. So a knee flexed by ``FOLDED_KNEE`` or more is searched alike,
+over knee flexion about the fixed thigh (``CALF``), else over hip x knee flexion
+(``WHOLE_LEG``); a true knee raise that reaches ``FOLDED_KNEE`` is left as it is where no
+grid pose explains more. The measurements behind both searches: README, Accuracy.
 
 With ``PipelineConfig.end_hypotheses`` K > 1 (``--end-hypotheses``; off by default) the last
 stage of a staged set -- ``body``'s head, arms and feet -- is searched after each frame's fit
@@ -34,7 +27,7 @@ from K starts: the tracked pose and K - 1 random perturbations of that stage's D
 perturbed start fitted with that stage alone at the coarsest level (``Tracker.last_stage``),
 the best full-size E_S kept where it is lower than the tracked pose's (``refit_ends``): a
 local multi-hypothesis search for the small parts, which costs a coarse fit of K - 1 starts
-of that stage and K - 1 full-size E_S (measured in the README, Accuracy).
+of that stage and K - 1 full-size E_S (its effect: README, Accuracy).
 """
 from __future__ import annotations
 
@@ -55,7 +48,8 @@ log = logging.getLogger(__name__)
 #: The forearm about the tracked upper arm (5 x 5); where that gains nothing, the whole arm
 #: (4 x 3 x 3 x 3: too coarse to beat a nearly right arm, it moves one whose upper arm was lost
 #: with the forearm; the tracking of the frames after refines its forearm)
-FOREARM = (("shoulder_rot", "elbow_flex"), list(itertools.product((-1.2, -0.6, 0.0, 0.6, 1.2), (0.0, 0.6, 1.2, 1.8, 2.5))))
+FOREARM = (("shoulder_rot", "elbow_flex"),
+           list(itertools.product((-1.2, -0.6, 0.0, 0.6, 1.2), (0.0, 0.6, 1.2, 1.8, 2.5))))
 WHOLE_ARM = (("shoulder_flex", "shoulder_abd", "shoulder_rot", "elbow_flex"),
              list(itertools.product((-0.6, 0.2, 1.0, 1.8), (0.2, 1.0, 1.8), (-0.8, 0.0, 0.8), (0.2, 1.2, 2.2))))
 #: The calf about the tracked thigh (5); where that gains nothing, hip x knee flexion (5 x 4)
@@ -136,13 +130,14 @@ def folded_candidate(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor, 
 def refit_ends(tracker: Tracker, pose: torch.Tensor, es: torch.Tensor, masks: torch.Tensor,
                generators: list[torch.Generator], K: int,
                crops: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """The last stage (``body``: head, arms and feet) searched from K >= 2 starts per sequence after the frame's fit: the tracked pose, as the fit left it, and K - 1
-    random perturbations of the stage's DOFs (``Tracker.perturbation``: 0.15 rad; each
+    """The last stage (``body``: head, arms and feet) searched from K >= 2 starts per sequence
+    after the frame's fit: the tracked pose, as the fit left it, and K - 1 random perturbations
+    of the stage's DOFs (``Tracker.perturbation``: 0.15 rad; each
     sequence's own generator), each fitted with that stage alone at the coarsest level (the
     trunk and legs stay where the frame's fit put them), all sequences in one batch; a
     sequence's best refit by full-size E_S replaces its pose where it lowers E_S. The tracked
     pose is not refitted: it is the frame's fit at every level already (refitting it too, at
-    the coarsest level, cost as much as a perturbed start; measured in the README). An arm
+    the coarsest level, would cost as much as a perturbed start). An arm
     whose edgels the ambiguity test took (in front of the torso) or that swung beyond the
     search window stays where the fit left it; a start 0.15 rad away sees other edges.
 

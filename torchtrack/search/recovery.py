@@ -3,13 +3,12 @@ pose only).
 
 Health: a frame's E_S (mean over the tracking views, full size) is compared with the median of
 the last ``WINDOW`` healthy frames; a jump by more than ``JUMP`` (relative) and by more than
-``JUMP_POINTS`` (absolute) marks the frame unhealthy. E_S itself varies by a factor of 1.5 over
-a walk with the pose (dev_cmu131: 32 % standing, 52 % with a knee raised), but a loss shows as
-a jump of 1.3-1.6 within a few frames. A lost leg leaves about as many pixels unexplained
-whatever the rest of the body explains, so where the model explains more (``--dof body``: E_S
-~22 % on dev_walk1 against ~35 % without arms) the same loss is a larger ratio, and healthy
-frames of the whole body reach 1.37x their median (6-8 points): the points' threshold is the
-relative one at 35 %.
+``JUMP_POINTS`` (absolute) marks the frame unhealthy. E_S itself varies slowly over a walk
+with the pose (a raised knee leaves more unexplained than standing), while a loss shows as a jump within
+a few frames. A lost leg leaves about as many pixels unexplained whatever the rest of the body
+explains, so where the model explains more (``--dof body``, with arms) the same loss is a larger
+ratio, and healthy frames of the whole body vary by larger ratios too: the absolute threshold
+is the relative one at an E_S of 35 %, that of a model without arms.
 A frame whose silhouettes are (nearly) empty in most views is blank: nothing is fitted and it
 is listed as lost.
 
@@ -52,8 +51,8 @@ REFINE = 8
 @dataclass
 class FrameHealth:
     """es: mean E_S over the tracking views (fraction);  ratio: es over the recent healthy
-    median;  healthy: ratio within ``JUMP`` or es within ``JUMP_POINTS`` above the median;  blank: no silhouette to fit;  recovered: a
-    recovery hypothesis replaced the tracked pose"""
+    median;  healthy: ratio within ``JUMP`` or es within ``JUMP_POINTS`` above the median;
+    blank: no silhouette to fit;  recovered: a recovery hypothesis replaced the tracked pose"""
     es: float
     ratio: float
     healthy: bool
@@ -80,7 +79,7 @@ class HealthMonitor:
 def is_blank(masks: torch.Tensor) -> bool:
     """True when fewer than two views see a silhouette. masks: (V, H, W)"""
     if masks.dtype == torch.uint8 and masks.device.type == "cpu":   # integers: > 0.5 is nonzero, and
-        counts = [cv2.countNonZero(np.ascontiguousarray(m)) for m in masks.numpy()]  # cv2 counts ~100x faster
+        counts = [cv2.countNonZero(np.ascontiguousarray(m)) for m in masks.numpy()]  # cv2 counts much faster
     else:
         counts = (masks > 0.5).flatten(1).sum(-1).tolist()
     return sum(c >= MIN_FOREGROUND for c in counts) < 2

@@ -47,14 +47,16 @@ class CoarseScorer:
         """poses: (B, 29) -> (B,)"""
         return silhouette_error_at(model, poses, self.cams, self.parts, self.masks, self.factor).mean(-1)
 
-    def product(self, model: BodyModel, base: torch.Tensor, groups: list[tuple[list[int], torch.Tensor]]) -> torch.Tensor:
+    def product(self, model: BodyModel, base: torch.Tensor,
+                groups: list[tuple[list[int], torch.Tensor]]) -> torch.Tensor:
         """Scores of every combination of the groups' alternatives (``silhouette_error_product``):
         base (29,) -> (n_1, ..., n_G)"""
         return silhouette_error_product(model, base, groups, self.cams, self.parts, self.masks, self.factor).mean(-1)
 
-    def legs(self, model: BodyModel, centre: torch.Tensor, heading: float, hips=HIP_FLEX, knees=KNEE_FLEX) -> torch.Tensor:
+    def legs(self, model: BodyModel, centre: torch.Tensor, heading: float, hips=HIP_FLEX,
+             knees=KNEE_FLEX) -> torch.Tensor:
         """The scores of ``leg_hypotheses(model, centre, heading, hips, knees)``, in its order,
-        each leg drawn once per (hip, knee) pair (``product``; 10x faster for the full grid).
+        each leg drawn once per (hip, knee) pair (``product``; much faster for the full grid).
         -> (len(hips)^2 * len(knees)^2,)"""
         base = leg_hypotheses(model, centre, heading, hips[:1], knees[:1])[0]
         one_leg = torch.tensor(list(itertools.product(hips, knees)), dtype=model.dtype, device=model.device)

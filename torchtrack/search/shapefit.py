@@ -11,12 +11,10 @@ moves along its normal. The normal equations are block-arrow shaped (frames only
 through ``s``); they are assembled densely ((S + K D) unknowns, D the active DOFs) and
 solved with the tracker's solver, joint limits and a Gaussian prior on ``s`` included, and
 the floor: no sole below z = 0. Edgels are weighted robustly (Tukey, ``ROBUST_PX``): blobs
-of background subtraction otherwise stretch the legs (on a synthetic walk with artefacts, calf
-+3.6 cm without, +0.6 cm with); the rows come without the feet's undersides, where the
-shadows are (``torchtrack.fit.shadows``). Ten iterations per level: with four the fit stopped
-where the first frames' tracking had left it (dev_cmu131: calf 2.6 cm too long, 1.1 cm with
-ten, with the shadow rule at 60 deg).
-Levels run coarse to fine, as in the tracker.
+of background subtraction otherwise stretch the legs; the rows come without the feet's
+undersides, where the shadows are (``torchtrack.fit.shadows``). ``iterations`` per level
+(default 10, more than the tracker's: with few the fit stops near where the first frames'
+tracking left the body). Levels run coarse to fine, as in the tracker.
 
 One frame does not identify proportions (a longer thigh and a more bent knee outline the same
 leg), so several frames of different poses are used (``select_frames``).
@@ -28,12 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
-from torchtrack.body.kinematics import (
-    SOLE_PARTS,
-    forward_kinematics,
-    point_jacobian,
-    sole_points,
-)
+from torchtrack.body.kinematics import SOLE_PARTS, forward_kinematics, point_jacobian, sole_points
 from torchtrack.body.model import PART_INDEX, BodyModel
 from torchtrack.body.shape import BOUND, SHAPE_NAMES, apply_shape, prior_sigma
 from torchtrack.fit.contour import occluding_contours
@@ -62,9 +55,9 @@ class ShapeFit:
 
 def select_frames(num_frames: int, k: int) -> list[int]:
     """``k`` frames spread evenly over the first ``num_frames`` (the first included): over a
-    gait cycle they hold both legs forwards and back, straight and bent. Choosing them by pose
-    instead (the farthest apart) was tried and picks the frames where tracking with the
-    initial body went wrong (dev_cmu131's knee raise: legs fitted 4 cm too long)."""
+    gait cycle they hold both legs forwards and back, straight and bent. Frames chosen by pose
+    instead (the farthest apart) would be those where tracking with the initial body went
+    wrong, such as a fast knee raise, and fit the legs too long."""
     return sorted({round(i * (num_frames - 1) / max(k - 1, 1)) for i in range(k)})
 
 

@@ -5,7 +5,7 @@ colour video: a textured background (smooth colour noise and a floor-tile patter
 view), the person in textured clothing with anti-aliased edges, soft foot shadows on the floor
 (the outlines ``synthesize`` uses for its shadow artefacts), a global lighting flicker per
 frame and Gaussian sensor noise, MJPG-compressed. An empty-scene video per view and the
-calibration as Pose2Sim TOML (``calib.toml``) complete the recording folder (SPEC §4 ``masks``).
+calibration as Pose2Sim TOML (``calib.toml``) complete the recording folder that ``torchtrack masks`` reads.
 """
 from __future__ import annotations
 

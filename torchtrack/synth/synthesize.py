@@ -1,6 +1,6 @@
-"""Synthetic MoBo-like sequences with ground truth (``torchtrack synth``, SPEC §4).
+"""Synthetic MoBo-like sequences with ground truth (``torchtrack synth``).
 
-A subject walks on a treadmill at the world origin facing +x (SPEC §2) and is seen by a rig
+A subject walks on a treadmill at the world origin facing +x (``torchtrack.body.model``) and is seen by a rig
 shaped like CMU MoBo's: six 640x486 cameras about 5 m from the treadmill centre, with lens
 distortion. The motion is the built-in gait (``torchtrack.synth.gait``) or a BVH file, whose
 17 joints are put on the treadmill (forward progression and heading removed) and fitted by
@@ -25,16 +25,8 @@ import torch
 
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import (
-    DOF_INDEX,
-    DOF_NAMES,
-    JOINT_INDEX,
-    JOINT_NAMES,
-    PART_NAMES,
-    BodyModel,
-    default_shape,
-    standing_pelvis_height,
-)
+from torchtrack.body.model import (DOF_INDEX, DOF_NAMES, JOINT_INDEX, JOINT_NAMES, PART_NAMES, BodyModel, default_shape,
+                                   standing_pelvis_height)
 from torchtrack.checks import InputError
 from torchtrack.fit.render import render_silhouettes
 from torchtrack.geometry.camera import Cameras
@@ -185,16 +177,16 @@ def treadmill(joints: np.ndarray, fps: float, window_s: float = 1.0) -> np.ndarr
 def _fill_missing(joints: np.ndarray, source: str) -> np.ndarray:
     """Stand-ins for joints a BVH lacks entirely (toe tips, neck, head) so the body can be sized."""
     j = joints.copy()
-    I = JOINT_INDEX
+    J = JOINT_INDEX
     for s in "lr":
-        if np.isnan(j[:, I[f"{s}_toe"]]).all():
-            j[:, I[f"{s}_toe"]] = j[:, I[f"{s}_ankle"]] + (0.14, 0.0, -0.04)
+        if np.isnan(j[:, J[f"{s}_toe"]]).all():
+            j[:, J[f"{s}_toe"]] = j[:, J[f"{s}_ankle"]] + (0.14, 0.0, -0.04)
             logger.warning("%s: no %s_toe in the motion; placing it 14 cm in front of the ankle", source, s)
-    if np.isnan(j[:, I["neck"]]).all():
-        j[:, I["neck"]] = 0.5 * (j[:, I["l_shoulder"]] + j[:, I["r_shoulder"]])
+    if np.isnan(j[:, J["neck"]]).all():
+        j[:, J["neck"]] = 0.5 * (j[:, J["l_shoulder"]] + j[:, J["r_shoulder"]])
         logger.warning("%s: no neck in the motion; using the mid-shoulder point", source)
-    if np.isnan(j[:, I["head"]]).all():
-        j[:, I["head"]] = j[:, I["neck"]] + (0.0, 0.0, 0.17)
+    if np.isnan(j[:, J["head"]]).all():
+        j[:, J["head"]] = j[:, J["neck"]] + (0.0, 0.0, 0.17)
         logger.warning("%s: no head in the motion; placing it 17 cm above the neck", source)
     return j
 
@@ -266,9 +258,9 @@ def add_noise(mask: np.ndarray, level: float, rng: np.random.Generator, shadows=
     """Background-subtraction artefacts of strength ``level`` on a (H, W) {0, 1} mask.
 
     shadows: pixel polygons (M, 2) filled as foreground first; then the boundary is jittered
-    (smooth random displacement of std 0.7 ``level`` px, within ~2 px at level 1), ~2 ``level`` holes and ~2 ``level`` blobs
-    (2-6 px ellipses) are punched in and scattered around, and the handrail polygon (1/16 px
-    fixed point) is cleared. Level 0 returns the mask unchanged."""
+    (smooth random displacement of std 0.7 ``level`` px, within ~2 px at level 1), ~2 ``level``
+    holes and ~2 ``level`` blobs (2-6 px ellipses) are punched in and scattered around, and the
+    handrail polygon (1/16 px fixed point) is cleared. Level 0 returns the mask unchanged."""
     if level <= 0:
         return mask.copy()
     m = mask.copy()
@@ -319,9 +311,9 @@ def synthesize(out_dir: str | Path, motion: str | Path = "gait", views: list[str
     motion: 'gait' (the built-in gait of preset ``gait``: 'slow', 'normal' or 'fast') or a BVH
     file (``start``: first frame after resampling to ``fps``; ``unit``: its length unit, None
     to detect); views: names of ``VIEWS`` (None: all six); noise: artefact level (0 clean,
-    1 realistic); build: a key of ``BUILDS``; layout: 'native' (SPEC §3.1: OUT/masks/<view>/000000.png) or 'mobo'
-    (SPEC §3.2: OUT/moboBgSub/synth01/<slowWalk|fastWalk>/<view>_7/sil1NNNN.pbm, calibration
-    in OUT). Deterministic given the arguments."""
+    1 realistic); build: a key of ``BUILDS``; layout: 'native' (OUT/masks/<view>/000000.png) or
+    'mobo' (OUT/moboBgSub/synth01/<slowWalk|fastWalk>/<view>_7/sil1NNNN.pbm, calibration in
+    OUT); both as ``io.sequence`` reads them. Deterministic given the arguments."""
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
     if build not in BUILDS:
