@@ -73,21 +73,35 @@ def _fill(canvas: np.ndarray, hulls: list, origin: tuple[int, int] = (0, 0)) -> 
     np.bitwise_and.reduce(layers, axis=0, out=canvas)
 
 
+def own_sizes(cams: Cameras, canvas: tuple[int, int]) -> np.ndarray:
+    """Each view's own image size within a canvas of masks (``io.sequence.Sequence.masks`` pads
+    smaller images right and bottom): (V, 2) int (h, w), the cameras' sizes, the canvas's where
+    a size is unknown (0) or larger."""
+    H, W = canvas
+    own = cams.sizes.cpu().numpy().astype(np.int64).reshape(-1, 2)
+    return np.stack([np.where((own[:, 0] > 0) & (own[:, 0] < H), own[:, 0], H),
+                     np.where((own[:, 1] > 0) & (own[:, 1] < W), own[:, 1], W)], 1)
+
+
 def render_silhouettes(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int],
                        size: tuple[int, int] | None = None) -> torch.Tensor:
     """Binary model silhouettes. pose: (B, 29) -> (B, V, H, W) uint8 in {0, 1}.
 
-    ``size`` (H, W) defaults to the cameras' image size (all views must share it)."""
+    ``size`` (H, W) defaults to the largest image of the views (the canvas of
+    ``Sequence.masks``); pixels past a view's own image are 0."""
     pts = _outline_pixels(model, pose, cams, parts)
-    H, W = size or tuple(int(x) for x in cams.sizes[0])
+    H, W = size or (int(cams.sizes[:, 0].max()), int(cams.sizes[:, 1].max()))
     B, V, P = pts.shape[:3]
     out = np.zeros((B, V, H, W), np.uint8)
     if _exact():
         kernels.fill_outlines(pts.reshape(B * V, *pts.shape[2:]), out.reshape(B * V, H, W))
-        return torch.from_numpy(out).to(pose.device)
-    for b in range(B):
-        for v in range(V):
-            _fill(out[b, v], [cv2.convexHull(pts[b, v, p]) for p in range(P)])
+    else:
+        for b in range(B):
+            for v in range(V):
+                _fill(out[b, v], [cv2.convexHull(pts[b, v, p]) for p in range(P)])
+    for v, (h, w) in enumerate(own_sizes(cams, (H, W))):
+        out[:, v, h:] = 0
+        out[:, v, :, w:] = 0
     return torch.from_numpy(out).to(pose.device)
 
 
@@ -165,11 +179,22 @@ def silhouette_error_at(model: BodyModel, pose: torch.Tensor, cams: Cameras, par
     among hypotheses, initialization, metrics; ``silhouette_error_product`` is the same for a
     grid of poses). The observed masks are area-averaged to ``factor`` (1, 1/2, 1/4, ...) and
     thresholded at 0.5; the model is rendered with the cameras of that level at the same size.
+    On a canvas of views of different sizes (``Sequence.masks``) each view counts the pixels of
+    its own image only, as it would alone.
 
     pose: (B, 29);  cams: full-resolution;  observed: (V, H, W) or (S, V, H, W) full-size
     silhouettes (sequence-major, B = S * K)  ->  (B, V) fractions"""
     cams, obs, area = _observed_at(cams, observed, factor)
-    xor = _xor_counts(_outline_pixels(model, pose, cams, parts), obs, area)
+    pts = _outline_pixels(model, pose, cams, parts)
+    own = own_sizes(cams, obs.shape[-2:])
+    if (own == obs.shape[-2:]).all():
+        xor = _xor_counts(pts, obs, area)
+    else:   # views of a smaller image on a padded canvas: each size's views on their own images only
+        xor = np.empty((pts.shape[0], len(cams)), np.int64)
+        for hw in np.unique(own, axis=0):
+            v = np.flatnonzero((own == hw).all(1))
+            xor[:, v] = _xor_counts(np.ascontiguousarray(pts[:, v]),
+                                    np.ascontiguousarray(obs[:, v, :hw[0], :hw[1]]), area[:, v])
     area = area.clip(min=1)
     K = pose.shape[0] // obs.shape[0]
     return torch.from_numpy(xor / np.repeat(area, K, axis=0)).to(pose.device)
@@ -192,7 +217,8 @@ def silhouette_error_product(model: BodyModel, base: torch.Tensor, groups: list[
     moved = [model.ancestors[parts][:, dofs].any(1).tolist() for dofs, _ in groups]    # per group: (len(parts),)
     if any(sum(col) > 1 for col in zip(*moved)):
         raise ValueError("silhouette_error_product: a part is moved by two groups")
-    V, (H, W) = obs.shape[0], obs.shape[-2:]
+    V = obs.shape[0]
+    own = own_sizes(cams, obs.shape[-2:])                                # drawn within each view's own image
     L = 1 if _exact() else len(_HALF_PIXEL)                              # layers per drawing (_draw)
 
     def pixels(poses, chosen):                                            # (n, V, len(chosen), M, 2)
@@ -211,7 +237,7 @@ def silhouette_error_product(model: BodyModel, base: torch.Tensor, groups: list[
         if present:                                                       # the box around every outline
             lo = np.floor(np.min([r[:, v].min(axis=(0, 1, 2)) for r in present], 0) / (1 << _SHIFT)).astype(int) - 2
             hi = np.ceil(np.max([r[:, v].max(axis=(0, 1, 2)) for r in present], 0) / (1 << _SHIFT)).astype(int) + 3
-            x0, y0, x1, y1 = max(lo[0], 0), max(lo[1], 0), min(hi[0], W), min(hi[1], H)
+            x0, y0, x1, y1 = max(lo[0], 0), max(lo[1], 0), min(hi[0], own[v, 1]), min(hi[1], own[v, 0])
         if not present or x1 <= x0 or y1 <= y0:
             out[v] = area[v]
             continue

@@ -22,7 +22,7 @@ from torchtrack.body.model import DOF_INDEX, DOF_NAMES, LEG_JOINTS, PART_INDEX, 
 from torchtrack.body.twists import adjoint_apply
 from torchtrack.fit.contour import Contours, ContourTemplate, ProjectedSamples, SamplePlan
 from torchtrack.fit.edges import ambiguity_weights, sample_chunks, search_edges
-from torchtrack.fit.render import silhouette_error_at
+from torchtrack.fit.render import own_sizes, silhouette_error_at
 from torchtrack.fit.shadows import FLOOR_REACH, floor_facing, shadowed
 from torchtrack.fit.stages import solve_stages, stage_blocks, stage_rows
 from torchtrack.geometry.camera import Cameras
@@ -114,27 +114,37 @@ def _reduced_boxes(fg: torch.Tensor) -> np.ndarray:
     return torch.stack([x, y, w, h], 1).cpu().numpy().astype(np.int64)
 
 
-def cropped_pyramid(masks: torch.Tensor, factors: list[float]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+def cropped_pyramid(masks: torch.Tensor, factors: list[float], sizes: np.ndarray | None = None
+                    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """``mask_pyramid`` of the part of each mask that holds its silhouette: the same pixels
     where any foreground is (outside its box a mask is 0, which is also what the edge search's
     zero padding reads), without converting and halving whole images.
 
     Each mask's box of nonzero pixels is widened to a common size and its origin aligned to
     the coarsest level's pixels, so halving a crop gives exactly the full pyramid's pixels;
-    pixels past a level's image (the full pyramid drops odd last rows and columns) are zeroed.
+    pixels past a level's image (the full pyramid drops odd last rows and columns) are zeroed,
+    the image being each mask's own where ``sizes`` says it is smaller than the masks (a view
+    padded onto a larger canvas, ``Sequence.masks``): its level holds what it would alone.
 
-    masks: (M, H, W)  ->  per factor: crops (M, h, w) float32 and their origins (M, 2) as
-    (x, y) pixels of that level (``crops[m, 0, 0]`` is level pixel ``origins[m]``)"""
+    masks: (M, H, W);  sizes: (M, 2) int (h, w) or None  ->  per factor: crops (M, h, w) float32
+    and their origins (M, 2) as (x, y) pixels of that level (``crops[m, 0, 0]`` is level pixel
+    ``origins[m]``)"""
     M, H, W = masks.shape
     a = round(1 / min(factors))                                          # origins on the coarsest grid
     boxes = _boxes(masks)
     origin = boxes[:, :2] // a * a                                       # (M, 2) x, y
     size = np.maximum(-(-(boxes[:, :2] + boxes[:, 2:] - origin).max(0) // a) * a, a)   # common (w, h)
+    own = np.array([[W, H]] * M) if sizes is None else np.asarray(sizes, np.int64).reshape(M, 2)[:, ::-1]
+    smaller = (own < [W, H]).any(1)                                      # (M,) on a padded canvas
     if masks.dtype == torch.uint8 and kernels.usable(masks):                    # one loop (torchtrack.kernels)
         levels = kernels.crop_pyramid(masks, torch.from_numpy(origin), (int(size[0]), int(size[1])),
                                     round(math.log2(a)) + 1)
-        return [(levels[round(math.log2(1 / f))].view(M, int(size[1] * f), int(size[0] * f)),
-                 torch.from_numpy((origin * f).round().astype(np.int64))) for f in factors]
+        out = [(levels[round(math.log2(1 / f))].view(M, int(size[1] * f), int(size[0] * f)),
+                torch.from_numpy((origin * f).round().astype(np.int64))) for f in factors]
+        if smaller.any():
+            for f, (level, o) in zip(factors, out):
+                _zero_past(level, o.numpy(), own >> round(math.log2(1 / f)), np.flatnonzero(smaller))
+        return out
     crops = torch.zeros(M, int(size[1]), int(size[0]), dtype=masks.dtype, device=masks.device)
     for m, (x, y) in enumerate(origin.tolist()):
         part = masks[m, y:y + int(size[1]), x:x + int(size[0])]
@@ -142,13 +152,19 @@ def cropped_pyramid(masks: torch.Tensor, factors: list[float]) -> list[tuple[tor
     out = []
     for f, level in zip(factors, mask_pyramid(crops, factors)):
         o = (origin * f).round().astype(np.int64)
-        full = np.array([W, H]) >> round(math.log2(1 / f))               # the full pyramid's size (floor halvings)
-        for m in np.flatnonzero((o + np.array(level.shape[:0:-1]) > full).any(1)):
-            x, y = (full - o[m]).clip(min=0).tolist()
-            level[m, y:] = 0
-            level[m, :, x:] = 0
+        full = own >> round(math.log2(1 / f))                            # the full pyramid's size (floor halvings)
+        _zero_past(level, o, full, np.flatnonzero((o + np.array(level.shape[:0:-1]) > full).any(1)))
         out.append((level, torch.from_numpy(o).to(masks.device)))
     return out
+
+
+def _zero_past(level: torch.Tensor, origin: np.ndarray, full: np.ndarray, which) -> None:
+    """Zero the pixels of crops ``level`` (M, h, w) at or past ``full`` (M, 2) (x, y), the
+    level's image size of each mask, for the masks ``which``; origin: (M, 2) (x, y)."""
+    for m in which:
+        x, y = (full[m] - origin[m]).clip(min=0).tolist()
+        level[m, y:] = 0
+        level[m, :, x:] = 0
 
 
 @dataclass
@@ -282,7 +298,9 @@ class Tracker:
     def crops(self, masks: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """The masks' crops at this tracker's levels (``cropped_pyramid``), coarsest first: what
         ``fit`` searches. masks: (V, H, W) or (S, V, H, W) -> per level (S V, h, w), (S V, 2)"""
-        return cropped_pyramid(masks.to(self.model.device).flatten(0, -3), [lv.factor for lv in self.levels])
+        flat = masks.to(self.model.device).flatten(0, -3)
+        sizes = own_sizes(self.cams, masks.shape[-2:])                  # each view's image on the canvas
+        return cropped_pyramid(flat, [lv.factor for lv in self.levels], np.tile(sizes, (len(flat) // len(sizes), 1)))
 
     def fit(self, pose: torch.Tensor, masks: torch.Tensor,
             crops: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> tuple[torch.Tensor, FitInfo]:

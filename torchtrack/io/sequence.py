@@ -11,7 +11,8 @@ MoBo::
     ROOT/moboBgSub/<subject>/<condition>/<view>_7/sil1NNNN.pbm
 
 with SEQ the condition folder and the calibration in SEQ or any parent folder.
-Masks are read lazily, one frame at a time; foreground is > 127.
+Masks are read lazily, one frame at a time; foreground is > 127. Views of different image sizes
+are served on one canvas, padded right and bottom (``Sequence.masks``).
 """
 from __future__ import annotations
 
@@ -79,14 +80,27 @@ class Sequence:
                              f"(views: {', '.join(self.views)})")
         return views
 
+    def canvas(self, views: list[str] | None = None) -> tuple[int, int]:
+        """(H, W) of the masks ``masks`` gives for these views: the largest height and width among
+        their images."""
+        sizes = self.cameras.select(views or self.views).sizes
+        return int(sizes[:, 0].max()), int(sizes[:, 1].max())
+
     def masks(self, frame: int, views: list[str] | None = None) -> torch.Tensor:
-        """Binary silhouettes of one frame: (V, H, W) uint8 in {0, 1} (views must share a size)."""
+        """Binary silhouettes of one frame: (V, H, W) uint8 in {0, 1}, on one canvas (``canvas``).
+
+        Views of different image sizes (e.g. cameras of two models) are padded with zeros on the
+        right and bottom, so every view's pixel (u, v) stays where its calibration puts it
+        (intrinsics unchanged) and the stack stays one tensor. Pixels past a view's own image
+        (``cameras.sizes``) are background to the edge search, as off-image pixels are, and are
+        left out of E_S (``fit.render``) and of the pyramid's levels (``fit.tracker.cropped_pyramid``)."""
         views = views or self.views
-        sizes = {tuple(self.cameras.sizes[self.cameras.names.index(v)].tolist()) for v in views}
-        if len(sizes) > 1:
-            raise InputError(f"{self.path}: views {', '.join(views)} have different image sizes; track them "
-                             f"in groups of one size")
-        return torch.from_numpy(np.stack([self.mask(frame, v) for v in views]))
+        H, W = self.canvas(views)
+        out = np.zeros((len(views), H, W), np.uint8)
+        for i, v in enumerate(views):
+            m = self.mask(frame, v)
+            out[i, :m.shape[0], :m.shape[1]] = m
+        return torch.from_numpy(out)
 
     def stream(self, frames, views: list[str] | None = None, ahead: int = 3):
         """The masks of ``frames`` in order, as ``masks`` gives them, read ``ahead`` frames in
