@@ -7,6 +7,8 @@
 * MPJPE (mm) over the 12 limb joints; elbow and wrist errors (3D, mm, both sides: what the
   arms' DOFs are judged by); leg swaps (frames where exchanging the legs fits the
   ground truth better); failures (frames whose mean ankle error exceeds 40 px).
+* Against another tool's keypoints (``reference_errors``, a TRC read by ``io.trc.read_reference``):
+  3D distances (mm) per joint the file gives, mean and median, and over all of them.
 """
 from __future__ import annotations
 
@@ -16,8 +18,11 @@ import torch
 
 from torchtrack.body.model import JOINT_INDEX, LEG_JOINTS, LIMB_JOINTS
 from torchtrack.fit.render import silhouette_error, silhouette_error_at
+from torchtrack.body.model import JOINT_NAMES
+from torchtrack.checks import InputError
 from torchtrack.io.sequence import Sequence
 from torchtrack.io.track import Track
+from torchtrack.io.trc import Reference
 
 log = logging.getLogger(__name__)
 
@@ -116,6 +121,49 @@ def evaluate(seq: Sequence, track: Track, views: list[str] | None = None, progre
         "failure_threshold_px": FAILURE_PX,
     })
     return result
+
+
+def reference_errors(track: Track, reference: Reference) -> dict:
+    """3D errors of the track against another tool's keypoints, JSON-ready: per joint the file
+    gives, the mean and median distance (mm) over the frames where both are known, the same over
+    all of them (``overall``), and what was compared (the file, its markers per joint, the joints
+    it lacks, its up axis and units). Track frame i is reference row ``first_frame + i - start``.
+    InputError, naming the file, when no frame is in both."""
+    rows = torch.arange(track.num_frames) + track.first_frame - reference.start
+    inside = (rows >= 0) & (rows < len(reference.joints))
+    if not inside.any():
+        raise InputError(f"{reference.path}: its {len(reference.joints)} rows (sequence frames {reference.start}-"
+                         f"{reference.start + len(reference.joints) - 1}) hold none of the track's frames "
+                         f"{track.first_frame}-{track.first_frame + track.num_frames - 1}")
+    err = (track.joints.double()[inside] - reference.joints.double()[rows[inside]]).norm(dim=-1) * 1000  # (F, 17)
+    stats = lambda e: {"mean_mm": round(float(e.mean()), 1), "median_mm": round(float(e.median()), 1),
+                       "count": int(e.numel())}
+    per_joint = {}
+    for j, name in enumerate(JOINT_NAMES):
+        e = err[:, j][torch.isfinite(err[:, j])]
+        if name in reference.markers and e.numel():
+            per_joint[name] = stats(e)
+    known = err[torch.isfinite(err)]
+    return {
+        "file": str(reference.path), "frames": int(inside.sum()), "units": reference.units,
+        "up": reference.up, "up_detected": reference.up_detected, "markers": dict(reference.markers),
+        "unmapped": list(reference.unmapped), "unused_markers": list(reference.unused),
+        "per_joint": per_joint, "overall": stats(known) if known.numel() else None,
+    }
+
+
+def format_reference(errors: dict) -> str:
+    """``reference_errors`` as a table: joint, mean and median (mm), the markers it came from."""
+    lines = [f"against {errors['file']} ({errors['frames']} frames, up {errors['up']}"
+             f"{' detected' if errors['up_detected'] else ''}, {errors['units']}):",
+             f"{'joint':<11} {'mean mm':>8} {'median mm':>9}  marker"]
+    for name, e in errors["per_joint"].items():
+        lines.append(f"{name:<11} {e['mean_mm']:>8.1f} {e['median_mm']:>9.1f}  {errors['markers'][name]}")
+    if errors["overall"]:
+        lines.append(f"{'overall':<11} {errors['overall']['mean_mm']:>8.1f} {errors['overall']['median_mm']:>9.1f}")
+    if errors["unmapped"]:
+        lines.append(f"not in the file (skipped): {', '.join(errors['unmapped'])}")
+    return "\n".join(lines)
 
 
 def mask_errors(reference: Sequence, found: Sequence) -> torch.Tensor:

@@ -148,11 +148,28 @@ def cmd_evaluate(args) -> int:
     track = read_track(args.dir)
     views = seq.parse_views(args.views) if args.views else seq.views
     _check_track_of(track, seq, args.dir)
+    reference = _read_reference(args)
     metrics = evaluate(seq, track, views, Progress("evaluating", track.num_frames))
+    if reference is not None:
+        from torchtrack.metrics import format_reference, reference_errors
+        metrics["reference"] = reference_errors(track, reference)
+        log.info("%s", format_reference(metrics["reference"]))
     out = Path(args.dir) / "metrics.json" if Path(args.dir).is_dir() else Path(args.dir).with_name("metrics.json")
     write_json_atomic(out, metrics)
     print(json.dumps(metrics, indent=2))
     return 0
+
+
+def _read_reference(args):
+    """``evaluate --reference FILE.trc [--up AXIS]``: the file read (``io.trc.read_reference``), or None."""
+    if args.up and not args.reference:
+        raise InputError("--up: the up axis of a --reference FILE.trc; name one")
+    if not args.reference:
+        return None
+    from torchtrack.io.trc import read_reference
+    if not Path(args.reference).is_file():
+        raise InputError(f"{args.reference}: reference file not found")
+    return read_reference(args.reference, args.up)
 
 
 def _check_track_of(track, seq, where) -> None:
@@ -269,6 +286,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("seq", help="the sequence folder the track was made from")
     p.add_argument("dir", help="folder with track.json")
     p.add_argument("--views", help="views for E_S (default all views of the sequence)")
+    p.add_argument("--reference", metavar="FILE.trc", help="another tool's 3D keypoints (Pose2Sim, OpenCap, mocap "
+                                                          "markers) to compare with: per-joint errors (mm) under "
+                                                          "'reference'; row k is sequence frame k")
+    p.add_argument("--up", choices=["+x", "-x", "+y", "-y", "+z", "-z"],
+                   help="the --reference file's up axis (default: detected from its head and ankles)")
     p.set_defaults(func=cmd_evaluate)
 
     p = add("synth", help="write a MoBo-like synthetic sequence with ground truth")
