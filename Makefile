@@ -14,7 +14,7 @@ $(BIN)/torchtrack: pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	# torch first, pinned to the tested release, so the project install adds nothing to it
 	$(BIN)/pip install -q "torch==2.13.0" $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
-	$(BIN)/pip install -q -e ".[test,plot,c3d,ray]"
+	$(BIN)/pip install -q -e ".[test,plot,c3d,ray,rerun]"
 	touch $(BIN)/torchtrack
 
 install: $(BIN)/torchtrack

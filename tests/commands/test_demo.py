@@ -1,6 +1,7 @@
 """``torchtrack demo`` end to end on a short sequence (a few seconds)."""
 from __future__ import annotations
 
+import importlib.util
 import json
 import re
 
@@ -21,6 +22,8 @@ def test_run_demo_writes_everything(tmp_path):
     cap = cv2.VideoCapture(s["files"]["video"])
     assert cap.read()[0]
     cap.release()
+    if importlib.util.find_spec("rerun") is not None:      # the optional extra torchtrack[rerun]
+        assert s["files"]["rerun"] == str(out / "track.rrd") and (out / "track.rrd").stat().st_size > 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["frames"] == 8 and metrics["ankle_px_mean"] == s["ankle_px_mean"]
     # automatic initialization on the synthetic walk keeps the feet (loose bounds: a smoke test)

@@ -209,11 +209,20 @@ def cmd_view(args) -> int:
     from torchtrack.commands import viz
     from torchtrack.io.sequence import Sequence
     from torchtrack.io.track import read_track
+    if args.spawn and not args.rerun:
+        raise InputError("--spawn: opens the --rerun FILE.rrd recording; name one")
+    if args.rerun:
+        from torchtrack.commands import viz_3d
+        viz_3d.require_rerun()                     # before any drawing: the missing extra is one line
     seq = Sequence.open(args.seq)
     track = read_track(args.dir)
     views = seq.parse_views(args.views) if args.views else list(track.views)
     out = Path(args.dir) if Path(args.dir).is_dir() else Path(args.dir).parent
     written = viz.write_overlays(seq, track, out, frame=args.frame, views=views)
+    if args.rerun:
+        written.append(viz_3d.write_recording(seq, track, args.rerun, views=views))
+        if args.spawn:
+            viz_3d.open_viewer(args.rerun)
     if not args.no_video:
         written.append(viz.write_video(seq, track, out / "track.mp4", views=views))
     if seq.groundtruth is not None:
@@ -323,6 +332,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--views", help="views to draw (default the tracking views)")
     p.add_argument("--frame", type=int, help="sequence frame of the overlays (default the middle tracked frame)")
     p.add_argument("--no-video", action="store_true", help="skip the video")
+    p.add_argument("--rerun", metavar="FILE.rrd", help="also write a Rerun recording: cameras, silhouettes, the "
+                                                       "body in 3D and the plots (pip install 'torchtrack[rerun]')")
+    p.add_argument("--spawn", action="store_true", help="open the --rerun recording in the Rerun viewer")
     p.set_defaults(func=cmd_view)
     p = add("bench", help="ms/frame and hypotheses/s of the fit: views x iterations x hypotheses x sequences "
                           "in one batch, each against the per-hypothesis loop, poses checked equal")

@@ -8,6 +8,7 @@ video of them and the feet plot (Figure 6). Files in ``out_dir``::
     sequence/            the synthetic sequence (masks, calibration, groundtruth.json)
     track.json track.bvh metrics.json
     overlay_<view>.png   track.mp4 (or track.avi)   feet_x.png
+    track.rrd            the track in 3D, a Rerun recording (with the extra torchtrack[rerun])
 """
 from __future__ import annotations
 
@@ -63,7 +64,7 @@ def run_demo(out_dir: str | Path = "demo_out", frames: int = 120, views=DEFAULT_
     ms_per_frame, seconds (the whole run), stage_seconds, metrics (all of ``metrics.json``)
     and files (name -> path, or list of paths). With ``report`` the table and the file
     locations are logged (INFO). PyTorch's thread count is the caller's (the CLI sets 1)."""
-    from torchtrack.commands import viz
+    from torchtrack.commands import viz, viz_3d
     from torchtrack.fit.tracker import TrackerConfig
     from torchtrack.io.sequence import Sequence
     from torchtrack.io.track import write_json_atomic
@@ -101,6 +102,12 @@ def run_demo(out_dir: str | Path = "demo_out", frames: int = 120, views=DEFAULT_
         files["plot"] = viz.plot_feet_x(seq, track, out / "feet_x.png")
     except ImportError as e:
         log.warning("%s; skipping feet_x.png", e)
+    try:
+        viz_3d.require_rerun()                 # an optional extra (torchtrack[rerun])
+    except InputError as e:
+        log.warning("%s; skipping track.rrd", e)
+    else:
+        files["rerun"] = viz_3d.write_recording(seq, track, out / "track.rrd", views=views)
     stages["draw"] = time.perf_counter() - t
 
     summary = {

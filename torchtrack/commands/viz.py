@@ -150,10 +150,11 @@ def _check(seq: Sequence, track: Track, views: list[str] | None) -> list[str]:
 
 
 def _frame_images(seq: Sequence, track: Track, tc: TrackContours, indices: list[int],
-                  size: tuple[int, int] | None = None) -> list[list[np.ndarray]]:
+                  scale: tuple[float, float] | None = None) -> list[list[np.ndarray]]:
     """Overlays of track frames ``indices`` (positions in the track): [frame][view] BGR images.
-    ``size`` (w, h): draw at that size (the mask resized, the pixels scaled as
-    ``Cameras.scaled`` does), so that lines stay one crisp pixel wide in downscaled tiles."""
+    ``scale`` (sx, sy): draw each view at its own size times these factors (the mask resized, the
+    pixels scaled as ``Cameras.scaled`` does), so that lines stay one crisp pixel wide in
+    downscaled tiles and views of different sizes keep their proportions."""
     views = tc.cams.names
     idx = torch.tensor(indices, dtype=torch.long)
     uv, valid = tc.contours(track.poses[idx])
@@ -172,8 +173,10 @@ def _frame_images(seq: Sequence, track: Track, tc: TrackContours, indices: list[
                 label += f"  E_S {100 * float(track.es[i, list(track.views).index(view)]):.1f}%"
             mask = seq.mask(f, view)
             pts = [uv[n, v], None if truth is None else truth[n, v], tracked[n, v]]
-            if size is not None and size != (mask.shape[1], mask.shape[0]):
-                sx, sy = size[0] / mask.shape[1], size[1] / mask.shape[0]
+            h, w = mask.shape
+            size = (w, h) if scale is None else (max(1, round(w * scale[0])), max(1, round(h * scale[1])))
+            if size != (w, h):
+                sx, sy = size[0] / w, size[1] / h
                 mask = (cv2.resize(mask * np.uint8(255), size, interpolation=cv2.INTER_AREA) > 127).astype(np.uint8)
                 s = np.array([sx, sy])
                 pts = [None if p is None else (p + 0.5) * s - 0.5 for p in pts]
@@ -209,6 +212,17 @@ def write_overlays(seq: Sequence, track: Track, out_dir: str | Path, frame: int 
 
 def _even(x: float) -> int:
     return max(2, int(round(x / 2)) * 2)
+
+
+def _tile(img: np.ndarray, w: int, h: int) -> np.ndarray:
+    """img (at most h x w) at the top left of a black (h, w, 3) video tile: a view smaller than the
+    largest keeps its size relative to the others (its own pixels, not stretched)."""
+    if img.shape[:2] == (h, w):
+        return img
+    tile = np.zeros((h, w, 3), np.uint8)
+    hh, ww = min(h, img.shape[0]), min(w, img.shape[1])
+    tile[:hh, :ww] = img[:hh, :ww]
+    return tile
 
 
 def _open_writer(path: Path, fourcc: str, fps: float, size: tuple[int, int]):
@@ -254,8 +268,8 @@ def write_video(seq: Sequence, track: Track, path: str | Path, views: list[str] 
             continue
         try:
             for c0 in range(0, n, chunk):
-                for row in _frame_images(seq, track, tc, list(range(c0, min(n, c0 + chunk))), (tw, th)):
-                    tiles = [img if img.shape[:2] == (th, tw) else cv2.resize(img, (tw, th)) for img in row]
+                for row in _frame_images(seq, track, tc, list(range(c0, min(n, c0 + chunk))), (tw / W, th / H)):
+                    tiles = [_tile(img, tw, th) for img in row]
                     writer.write(np.concatenate(tiles, axis=1))
         finally:
             writer.release()
