@@ -23,6 +23,7 @@ from torchtrack.checks import InputError
 from torchtrack.io.sequence import Sequence
 from torchtrack.io.track import Track
 from torchtrack.io.trc import Reference
+from torchtrack.search.recovery import bounds, lost_report
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +102,9 @@ def evaluate(seq: Sequence, track: Track, views: list[str] | None = None, progre
         "seconds_per_frame": track.seconds_per_frame,
         "lost_frames": len(track.lost),
     }
+    report = lost_report(track.es, track.lost, track.views, track.first_frame, bounds(track.parts))
+    if report:
+        result["lost_report"] = report
     if seq.groundtruth is None:
         log.info("%s has no groundtruth.json: joint metrics skipped", seq.path)
         return result

@@ -22,7 +22,7 @@ from torchtrack.io.sequence import Sequence
 from torchtrack.io.track import Autosave, Track, write_track
 from torchtrack.search.init import Initialization, automatic, fit_body, from_groundtruth
 from torchtrack.search.limbs import folded_candidate, refit_ends, tracks
-from torchtrack.search.recovery import HealthMonitor, is_blank, recover
+from torchtrack.search.recovery import HealthMonitor, bounds, recover, seen, unexplained
 
 log = logging.getLogger(__name__)
 
@@ -126,7 +126,9 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     each sequence's hypotheses around its prediction (its own generator, so a sequence draws
     the same hypotheses alone or batched), one batched fit, the best of each by E_S; then each
     sequence's frame health, and recovery where it failed (``torchtrack.search.recovery``), else the
-    folded limbs' re-search (``torchtrack.search.limbs``). A blank frame keeps the pose.
+    folded limbs' re-search (``torchtrack.search.limbs``). A blank frame keeps the pose. A frame is
+    lost when blank or when the body does not explain it (``recovery.unexplained``, the absolute
+    judgement; the relative one only starts recovery).
 
     pose: (S, 29) predictions;  masks: (S, V, H, W), or (V, H, W) when S = 1;  cams: the
     tracking views at full size  ->  poses (S, 29), E_S (S, V) at full size, joints (S, 17, 3),
@@ -143,9 +145,10 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     if settings.end_hypotheses > 1 and tracker.dofset.stages and arms:
         new, es = refit_ends(tracker, new, es, per_seq, [st.generator for st in states], settings.end_hypotheses,
                              crops[:1])
-    lost = []
+    lost, limits = [], bounds(tracker.parts)
     for s, st in enumerate(states):
-        if is_blank(per_seq[s]):
+        views_seen = seen(per_seq[s])
+        if sum(views_seen) < 2:                                          # blank: no one to fit
             new[s], es[s] = pose[s], silhouette_error_at(tracker.model, pose[s:s + 1], cams, tracker.parts,
                                                          per_seq[s])[0]
             lost.append(True)
@@ -169,7 +172,7 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
             log.debug("E_S jumped x%.2f; recovery %s", health.ratio, "held" if health.healthy else "failed")
         st.monitor.accept(health)
         st.previous = pose[s:s + 1].clone()
-        lost.append(not health.healthy)
+        lost.append(unexplained(es[s], views_seen, limits))
     return new, es, forward_kinematics(tracker.model, new).joints, lost
 
 

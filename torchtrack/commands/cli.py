@@ -136,6 +136,10 @@ def cmd_track(args) -> int:
         return 130
     log.info("%d frames, %.1f ms/frame, E_S %.1f%% (tracking views); wrote %s and %s", track.num_frames,
              1000 * track.seconds_per_frame, 100 * float(track.es.mean()), out / "track.json", out / "track.bvh")
+    from torchtrack.search.recovery import bounds, lost_report
+    report = lost_report(track.es, track.lost, track.views, track.first_frame, bounds(track.parts))
+    if report:
+        log.warning("%s", report)                       # the closing line: lost frames and the likely cause
     return 0
 
 

@@ -29,7 +29,8 @@ OPTIONAL_BODY_KEYS = {"ankle_height", "torso_top"}   # added later; older tracks
 class Track:
     """A tracked sequence. poses: (F, 29);  joints: (F, 17, 3);  es: (F, V) fractions;
     first_frame: index in the sequence of the first tracked frame;  lost: sequence frames
-    judged lost (frame health failed and recovery did not restore it, or no silhouette);
+    judged lost (the body does not explain the silhouettes, ``search.recovery.unexplained``, or
+    there is no silhouette);
     kernels: which code computed it, "fused" (the CPU kernels) or "torch" (the PyTorch
     reference), whose results agree to float rounding ("" when unknown)."""
     sequence: str

@@ -12,6 +12,15 @@ is the relative one at an E_S of 35 %, that of a model without arms.
 A frame whose silhouettes are (nearly) empty in most views is blank: nothing is fitted and it
 is listed as lost.
 
+The relative judgement cannot see a track that is wrong from its first frame (a calibration that
+does not belong to its images, exchanged cameras, a start pose the initialization missed): its
+median is as wrong as the frame. Besides it, each frame is judged absolutely (``unexplained``):
+lost when its E_S lies far above what a correct body scores on background-subtraction masks
+(``BOUND``, the mean over the tracking views; ``VIEW_BOUND`` for one view alone, a camera
+the others disagree with), the bounds raised by ``ARMLESS`` for DOF sets that leave the arms'
+silhouette unexplained (``bounds``). The relative judgement starts recovery; the absolute one
+lists the frames lost, and ``lost_report`` says what is likely wrong.
+
 Recovery is another batch of hypotheses for the same ``Tracker.fit``: the legs swapped, the
 constant-velocity prediction, each leg alone over a grid of hip and knee flexion (a knee
 raised to hip height included), and, when the silhouettes' triangulated centroid has moved
@@ -30,7 +39,7 @@ import cv2
 import numpy as np
 import torch
 
-from torchtrack.body.model import DOF_INDEX
+from torchtrack.body.model import DOF_INDEX, PART_INDEX
 from torchtrack.checks import InputError
 from torchtrack.fit.tracker import Tracker
 from torchtrack.geometry.triangulation import triangulate_centroid
@@ -46,6 +55,9 @@ RECOVERY_HIP = (-0.4, 0.0, 0.4, 0.8, 1.2, 1.6)
 RECOVERY_KNEE = (0.05, 0.5, 1.0, 1.5)
 MOVED = 0.3                   # metres between centroid and pelvis that call for a global search
 REFINE = 8
+BOUND = 0.42                  # mean E_S over the tracking views of a frame the body cannot explain
+VIEW_BOUND = 0.60             # E_S of one view the body cannot explain, though the others may be
+ARMLESS = 0.15                # both bounds higher when the DOF set leaves the arms out (not drawn)
 
 
 @dataclass
@@ -76,13 +88,78 @@ class HealthMonitor:
             self.recent = (self.recent + [health.es])[-WINDOW:]
 
 
-def is_blank(masks: torch.Tensor) -> bool:
-    """True when fewer than two views see a silhouette. masks: (V, H, W)"""
+def seen(masks: torch.Tensor) -> list[bool]:
+    """Per view whether it sees a silhouette (``MIN_FOREGROUND`` pixels or more). masks: (V, H, W)"""
     if masks.dtype == torch.uint8 and masks.device.type == "cpu":   # integers: > 0.5 is nonzero, and
         counts = [cv2.countNonZero(np.ascontiguousarray(m)) for m in masks.numpy()]  # cv2 counts much faster
     else:
         counts = (masks > 0.5).flatten(1).sum(-1).tolist()
-    return sum(c >= MIN_FOREGROUND for c in counts) < 2
+    return [c >= MIN_FOREGROUND for c in counts]
+
+
+def is_blank(masks: torch.Tensor) -> bool:
+    """True when fewer than two views see a silhouette. masks: (V, H, W)"""
+    return sum(seen(masks)) < 2
+
+
+def bounds(parts: list[int]) -> tuple[float, float]:
+    """The absolute judgement's (mean, one-view) E_S bounds for a model drawn with ``parts``:
+    ``BOUND`` and ``VIEW_BOUND``, each ``ARMLESS`` higher where no upper arm is drawn (the DOF
+    sets without arms: their silhouette is left unexplained by a correct body too)."""
+    armless = not {PART_INDEX["l_upper_arm"], PART_INDEX["r_upper_arm"]} & set(parts)
+    return BOUND + ARMLESS * armless, VIEW_BOUND + ARMLESS * armless
+
+
+def unexplained(es: torch.Tensor, views_seen: list[bool] | None, limits: tuple[float, float]) -> bool:
+    """The absolute judgement of one frame: True when the body does not explain the silhouettes,
+    its mean E_S over the views that see someone above ``limits[0]`` or one such view's above
+    ``limits[1]`` (``bounds``), whatever the frames before. Views without a silhouette say nothing
+    of the pose and are left out. es: (V,) fractions;  views_seen: (V,) or None (all)"""
+    es = es.detach().double().cpu()
+    if views_seen is not None:
+        es = es[torch.tensor(views_seen, dtype=torch.bool)]
+    if not len(es):
+        return True
+    return bool(es.mean() > limits[0] or es.max() > limits[1])
+
+
+def _ranges(frames: list[int], most: int = 4) -> str:
+    """[3, 4, 5, 9] -> "3-5, 9" (the first ``most`` runs, then "...")."""
+    runs = []
+    for f in frames:
+        if runs and f == runs[-1][1] + 1:
+            runs[-1][1] = f
+        else:
+            runs.append([f, f])
+    text = [f"{a}-{b}" if b > a else f"{a}" for a, b in runs[:most]]
+    return ", ".join(text + (["..."] if len(runs) > most else []))
+
+
+def lost_report(es: torch.Tensor, lost: list[int], views: list[str], first_frame: int,
+                limits: tuple[float, float]) -> str | None:
+    """One line on the frames judged lost and what is likely wrong, or None when none is: one view
+    far worse than the others (with three views or more) -> that camera's calibration or masks;
+    every view from the first frame on -> the calibration, the masks or the start pose; else a
+    pose or motion lost after being tracked. es: (F, V) fractions of the tracked frames (E_S per
+    tracking view);  lost: sequence frame numbers;  limits: ``bounds``."""
+    if not lost:
+        return None
+    F, V = es.shape
+    rows = torch.tensor([f - first_frame for f in lost])
+    per_view = es[rows].double().median(0).values                        # (V,) over the lost frames
+    worst = int(per_view.argmax())
+    others = float(per_view[[v for v in range(V) if v != worst]].median()) if V > 1 else float("nan")
+    head = f"{len(lost)} of {F} frames judged lost ({_ranges(lost)}): "
+    if V >= 3 and per_view[worst] > limits[1] and per_view[worst] > 2 * others and others <= limits[0]:
+        return head + (f"view {views[worst]} is explained far worse than the others (median E_S "
+                       f"{100 * float(per_view[worst]):.0f} % against {100 * others:.0f} %): its calibration "
+                       f"may not belong to its images, or its masks are wrong (torchtrack calib check)")
+    if lost[0] == first_frame and len(lost) >= F / 2:
+        return head + ("every view is explained poorly from the first frame on: check the calibration (cameras "
+                       "exchanged, a camera that does not belong to its images, unit, axes) and the masks; or the "
+                       "initialization did not find the pose (torchtrack view)")
+    return head + ("the body was lost after being tracked: a pose or motion the tracker did not follow, or bad "
+                   "masks there (torchtrack view)")
 
 
 def recovery_hypotheses(tracker: Tracker, pose: torch.Tensor, previous: torch.Tensor | None,
