@@ -4,9 +4,9 @@
 
 A `torchtrack synth` sequence (noise 0: its masks are the truth) is rendered as colour videos
 (torchtrack.synth.recording: textured background, textured clothing, foot shadows, lighting
-flicker, sensor noise, MJPG), `torchtrack masks` runs with each method, and every mask set is
-tracked (`--init groundtruth`, and `--init auto` for the default method) and evaluated. Writes
-experiments/masks_from_video.md.
+flicker, sensor noise, MJPG), `torchtrack masks` runs with each selection (`--keep subject`, the
+default, and `largest`), and every mask set is tracked (`--init groundtruth`, and `--init auto` for
+the default) and evaluated. Writes experiments/masks_from_video.md.
 """
 from __future__ import annotations
 
@@ -45,17 +45,17 @@ def run(argv):
 
     base = {init: track(true_dir, init) for init in ("groundtruth", "auto")}
     rows.append(("true masks", "-", "-", *base["groundtruth"], *base["auto"]))
-    for method in ("median", "mog2", "knn"):
-        seq_dir = out / method
+    for keep in ("subject", "largest"):
+        seq_dir = out / keep
         t0 = time.perf_counter()
-        assert main(["masks", str(rec), "--out", str(seq_dir), "--method", method, "--quiet"]) == 0
+        assert main(["masks", str(rec), "--out", str(seq_dir), "--keep", keep, "--quiet"]) == 0
         ms = 1000 * (time.perf_counter() - t0) / (args.frames * len(views))
         shutil.copy(true_dir / "groundtruth.json", seq_dir)
         found = Sequence.open(seq_dir)
         es = float(mask_errors(truth, found).mean())
         gt = track(seq_dir, "groundtruth")
-        auto = track(seq_dir, "auto") if method == "median" else ("", "")
-        rows.append((method, f"{100 * es:.2f}", f"{ms:.0f}", *gt, *auto))
+        auto = track(seq_dir, "auto") if keep == "subject" else ("", "")
+        rows.append((f"--keep {keep}", f"{100 * es:.2f}", f"{ms:.0f}", *gt, *auto))
     lines = [f"# Masks from synthetic colour video ({args.frames} frames, views {','.join(views)})", "",
              "`.venv/bin/python experiments/masks_from_video.py --frames " + str(args.frames) + "`", "",
              "| masks | E_S vs true masks % | ms per view-frame | ankle px (init gt) | E_S % (init gt) "

@@ -5,8 +5,9 @@ background videos, one OpenCV XML per camera in millimetres with a z-down floor 
 
 The seated body (hips and knees at about 90 degrees, pelvis at chair height, one arm moving)
 is rendered with all 14 parts into true masks, turned into a colour recording
-(torchtrack.synth.recording), and run through `torchtrack masks` (each method) and
-`torchtrack calib check`. Prints the masks' E_S against the true masks per view.
+(torchtrack.synth.recording), and run through `torchtrack masks` (the hull's selection, the
+plates kept as they are, each view alone) and `torchtrack calib check`. Prints the masks' E_S
+against the true masks per view.
 """
 from __future__ import annotations
 
@@ -76,12 +77,12 @@ def run(argv):
     for f in write_camera_files(zdown, rec / "calib", scale=1000.0):      # as such files come: no image size
         f.write_text("\n".join(line for line in f.read_text().splitlines() if "image_" not in line))
     truth = Sequence.open(seq)
-    for method in ("median", "mog2", "knn"):
-        assert main(["masks", str(rec), "--out", str(out / method), "--method", method, "--quiet"]) == 0
-        es = 100 * mask_errors(truth, Sequence.open(out / method)).mean(0)
-        print(f"{method}: E_S {float(es.mean()):.2f} % (" + ", ".join(f"{v} {float(e):.2f}" for v, e in
-                                                                     zip(VIEWS, es)) + ")")
-    print("calib check exit code", main(["calib", "check", str(out / "median"), "--quiet"]))
+    for name, flags in (("subject", []), ("keep-plates", ["--keep-plates"]), ("largest", ["--keep", "largest"])):
+        assert main(["masks", str(rec), "--out", str(out / name), "--quiet", *flags]) == 0
+        es = 100 * mask_errors(truth, Sequence.open(out / name)).mean(0)
+        print(f"{name}: E_S {float(es.mean()):.2f} % (" + ", ".join(f"{v} {float(e):.2f}" for v, e in
+                                                                   zip(VIEWS, es)) + ")")
+    print("calib check exit code", main(["calib", "check", str(out / "subject"), "--quiet"]))
 
 
 if __name__ == "__main__":

@@ -79,3 +79,25 @@ def test_opencv_xml_in_mm_with_a_z_down_floor_frame(seq_dir, tmp_path):
     torch.testing.assert_close(back.cameras.T, seq.cameras.T, atol=1e-9, rtol=0)
     assert back.cameras.sizes.tolist() == seq.cameras.sizes.tolist()          # from the masks
     assert check_calibration(back, frames=2).passed
+
+
+def test_views_of_two_image_sizes(seq_dir, tmp_path):
+    """One view's masks padded right and bottom (a camera with a larger sensor), its size in
+    intri.yml: the check passes as before, and a turned camera is still named."""
+    padded = tmp_path / "padded"
+    seq = Sequence.open(seq_dir, dtype=torch.float64)
+    for v in VIEWS:
+        (padded / "masks" / v).mkdir(parents=True)
+        for f in range(seq.num_frames):
+            m = seq.mask(f, v) * np.uint8(255)
+            if v == "vr05":
+                m = np.pad(m, ((0, 48), (0, 32)))
+            cv2.imwrite(str(padded / "masks" / v / f"{f:06d}.png"), m)
+    cams = seq.cameras
+    cams.sizes[VIEWS.index("vr05")] += torch.tensor([48, 32])
+    write_easymocap(cams, padded / "intri.yml", padded / "extri.yml")
+    result = check_calibration(Sequence.open(padded), frames=2)
+    assert result.passed and (result.agreement > 0.97).all(), result.table()
+    turned_seq = Sequence.open(padded)
+    turned_seq.cameras = turned(turned_seq.cameras, "vr07", 1)
+    assert check_calibration(turned_seq, frames=2).culprit == "vr07"

@@ -383,10 +383,10 @@ def _add_world_options(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_masks(args) -> int:
-    from torchtrack.commands.masks import MaskOptions, write_sequence
     from torchtrack.pipeline import Progress
-    options = MaskOptions(method=args.method, threshold=args.threshold, shadows=not args.no_shadows,
-                          open_px=args.open, close_px=args.close, keep=args.keep)
+    from torchtrack.silhouettes.extract import MaskOptions, write_sequence
+    options = MaskOptions(threshold=args.threshold, shadows=not args.no_shadows, open_px=args.open,
+                          close_px=args.close, keep=args.keep, samples=args.samples, repair=not args.keep_plates)
     out = write_sequence(args.src, output_folder(args.out), options, args.unit, args.up, Progress("masks", 1))
     print(out)
     return 0
@@ -439,20 +439,29 @@ def cmd_export(args) -> int:
 
 
 def _add_recording_commands(add, common: argparse.ArgumentParser) -> None:
-    from torchtrack.commands.masks import METHODS
     from torchtrack.io.track import EXPORTS
+    from torchtrack.silhouettes.extract import MaskOptions
+    mo = MaskOptions
     p = add("masks", help="silhouettes from videos by background subtraction; writes a native sequence")
     p.add_argument("src", help="recording folder: videos/<view>.<ext> or images/<view>/, optional "
                                "background/<view>.<ext>, and a calibration")
     p.add_argument("--out", required=True, help="sequence folder to write (masks/, intri.yml, extri.yml)")
-    p.add_argument("--method", default="median", choices=METHODS,
-                   help="median (default): difference to the median background; mog2 / knn: OpenCV's models")
-    p.add_argument("--threshold", type=float, default=0.0, help="colour distance threshold of median (default: auto)")
+    p.add_argument("--threshold", type=float, default=mo.threshold,
+                   help="colour distance (0-441) above which a pixel is foreground (default 0: automatic per frame)")
     p.add_argument("--no-shadows", action="store_true", help="keep shadows (no shadow suppression)")
-    p.add_argument("--open", type=int, default=3, help="opening diameter in pixels (default 3)")
-    p.add_argument("--close", type=int, default=7, help="closing diameter in pixels (default 7)")
-    p.add_argument("--keep", default="largest", choices=["largest", "all"],
-                   help="largest: the largest component and those near it (default); all: every component")
+    p.add_argument("--open", type=int, default=mo.open_px, help="opening diameter in pixels (default %(default)s)")
+    p.add_argument("--close", type=int, default=mo.close_px, help="closing diameter in pixels (default %(default)s)")
+    p.add_argument("--keep", default=mo.keep, choices=["subject", "largest", "all"],
+                   help="subject (default): the components that the visual hull of all views supports, cut to "
+                        "it; largest: the largest component and those near it, each view alone; all: every "
+                        "component")
+    p.add_argument("--keep-plates", action="store_true",
+                   help="use the background plates as they are (by default a region that differs from every "
+                        "frame while nothing moves around it is taken from the recording: people or objects "
+                        "that were there when the plate was taken)")
+    p.add_argument("--samples", type=int, default=mo.samples,
+                   help="frames per view, spread over the recording, from which the background is built and "
+                        "repaired (default %(default)s)")
     _add_world_options(p)
     p.set_defaults(func=cmd_masks)
 

@@ -94,11 +94,12 @@ def carve(cams: Cameras, masks: np.ndarray, points: np.ndarray, off_image: bool 
     with ``off_image``). Points already outside two views' silhouettes are in no leave-one-out
     hull: they are not projected further and come out False.
 
-    masks: (V, H, W) {0, 1};  points: (N, 3) -> (V, N) bool"""
+    masks: (V, H, W) {0, 1} on one canvas (views smaller than it padded right and bottom, their own
+    sizes in ``cams.sizes``);  points: (N, 3) -> (V, N) bool"""
     disk = lambda r: cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     fat = np.stack([cv2.dilate(cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, disk(CLOSE_PX)),
                                disk(DILATE_PX)) > 0 for m in masks])
-    V, H, W = fat.shape
+    V = len(fat)
     out = np.zeros((V, len(points)), bool)
     misses = np.zeros(len(points), np.int8)
     for k in range(V):                      # cv2.projectPoints: OpenCV's own model, as Cameras.project
@@ -107,6 +108,8 @@ def carve(cams: Cameras, masks: np.ndarray, points: np.ndarray, off_image: bool 
                                cams.T[k].double().cpu().numpy(), cams.K[k].double().cpu().numpy(),
                                cams.dist[k].double().cpu().numpy())[0][:, 0]
         u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+        H, W = (int(x) for x in cams.sizes[k])                # the view's own image within the canvas
+        H, W = (H, W) if H and W else fat.shape[1:]
         seen = (u >= 0) & (u < W) & (v >= 0) & (v < H)
         hit = np.full(len(alive), off_image)
         hit[seen] = fat[k, v[seen], u[seen]]
@@ -185,7 +188,7 @@ def check_calibration(seq, views: list[str] | None = None, frames: int = 5) -> H
     views = views or seq.views
     cams = seq.cameras.select(views)
     picks = sorted({int(round(x)) for x in np.linspace(0, seq.num_frames - 1, max(1, min(frames, seq.num_frames)))})
-    masks = [np.stack([seq.mask(f, v) for v in views]) for f in picks]
+    masks = [seq.masks(f, views).numpy() for f in picks]      # one canvas; each view's own size in its camera
     agree, others = check_hull(cams, masks)
     best = int(np.argmax(others))
     stands_out = others[best] - float(np.median(others)) > STANDS_OUT

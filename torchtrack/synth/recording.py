@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import BodyModel
+from torchtrack.body.model import PART_NAMES, BodyModel
+from torchtrack.fit.render import render_silhouettes
 from torchtrack.io.pose2sim import write_toml
 from torchtrack.io.sequence import Sequence
 from torchtrack.synth.synthesize import _floor_shadows
@@ -35,19 +36,30 @@ def _texture(rng: np.random.Generator, shape, colours: np.ndarray, scale: float)
 
 def write_recording(seq_dir: str | Path, out: str | Path, seed: int = 0, flicker: float = 0.08,
                     sensor_noise: float = 4.0, shadow: float = 0.55, background_frames: int = 10,
-                    fps: float = 30.0) -> Path:
+                    fps: float = 30.0, plate_person: tuple[float, float] | None = None, bystander: str | None = None,
+                    plates: bool = True) -> Path:
     """Write ``out/videos/<view>.avi``, ``out/background/<view>.avi`` and ``out/calib.toml``.
 
     flicker: amplitude of the per-frame brightness gain; sensor_noise: std in grey levels;
-    shadow: brightness factor inside the foot shadows (1 = none). Returns ``out``."""
+    shadow: brightness factor inside the foot shadows (1 = none);  plate_person: a second person
+    standing in the empty-scene videos (as when plates are taken at calibration), (dx, dy) metres
+    from the first frame's pose, in every view;  bystander: a view in whose recording (only) a
+    second figure, larger than the person, walks in at the image's left;  plates: write the
+    empty-scene videos at all. Returns ``out``."""
     seq = Sequence.open(seq_dir, dtype=torch.float64)
     gt = json.loads((Path(seq_dir) / "groundtruth.json").read_text())
     body = BodyModel(gt["body"], dtype=torch.float64)
     poses = torch.tensor(gt["poses"], dtype=torch.float64)
     joints = forward_kinematics(body, poses).joints
     shadows = _floor_shadows(body, poses, joints, seq.cameras, 0.5) if shadow < 1 else None
+    ghost = None
+    if plate_person is not None:
+        other = poses[:1].clone()
+        other[0, :2] += torch.tensor(plate_person, dtype=other.dtype)
+        ghost = [render_silhouettes(body, other, seq.cameras.select([v]), list(range(len(PART_NAMES))))[0, 0].numpy()
+                 for v in seq.views]
     out = Path(out)
-    for d in ("videos", "background"):
+    for d in ("videos", "background") if plates else ("videos",):
         (out / d).mkdir(parents=True, exist_ok=True)
     write_toml(seq.cameras, out / "calib.toml")
     rng = np.random.default_rng([seed, 7])
@@ -60,14 +72,19 @@ def write_recording(seq_dir: str | Path, out: str | Path, seed: int = 0, flicker
         bg *= (0.9 + 0.1 * (((xx // 40) + (yy // 40)) % 2))[..., None]          # floor tiles / wall panels
         clothes = _texture(rng, (H, W), rng.uniform(20, 235, (5, 3)), 3.0)
         writers = {name: cv2.VideoWriter(str(out / name / f"{view}.avi"), fourcc, fps, (W, H))
-                   for name in ("videos", "background")}
+                   for name in (("videos", "background") if plates else ("videos",))}
+        plate = bg.copy()
+        if ghost is not None:
+            other_clothes = _texture(rng, (H, W), rng.uniform(20, 235, (5, 3)), 3.0)
+            a = cv2.GaussianBlur(ghost[v].astype(np.float32), (0, 0), 0.6)[..., None]
+            plate = plate * (1 - a) + other_clothes * a
 
         def emit(name, img, gain):
             noisy = img * gain + rng.normal(0, sensor_noise, img.shape)
             writers[name].write(np.clip(noisy, 0, 255).astype(np.uint8))
 
-        for f in range(background_frames):
-            emit("background", bg, gains[seq.num_frames + f])
+        for f in range(background_frames if plates else 0):
+            emit("background", plate, gains[seq.num_frames + f])
         for f in range(seq.num_frames):
             img = bg.copy()
             if shadows is not None:
@@ -79,6 +96,10 @@ def write_recording(seq_dir: str | Path, out: str | Path, seed: int = 0, flicker
                 img *= (1 - (1 - shadow) * dark)[..., None]
             alpha = cv2.GaussianBlur(seq.mask(f, view).astype(np.float32), (0, 0), 0.6)[..., None]
             img = img * (1 - alpha) + clothes * alpha
+            if view == bystander:              # a figure near the camera, larger than the person, at the left
+                x = int(W * (0.02 + 0.1 * f / max(seq.num_frames - 1, 1)))
+                cv2.rectangle(img, (x, H // 4), (x + W // 7, H - H // 10), (60, 90, 160), -1)
+                cv2.circle(img, (x + W // 14, H // 4 - W // 28), W // 24, (80, 120, 190), -1)
             emit("videos", img, gains[f])
         for w in writers.values():
             w.release()

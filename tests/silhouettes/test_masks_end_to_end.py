@@ -43,3 +43,23 @@ def test_video_to_masks_to_track(tmp_path):
         ankle[name] = evaluate(seq, read_track(out))["ankle_px_mean"]
     print(f"ankle error: true masks {ankle['true']:.2f} px, masks from video {ankle['video']:.2f} px")
     assert abs(ankle["video"] - ankle["true"]) <= 2.0
+
+
+@pytest.mark.slow
+def test_a_plate_with_a_person_and_a_bystander_in_one_view(tmp_path):
+    """The plates show another person who has left (every view); one view's recording has a
+    figure larger than the subject that no other camera sees: the masks hold the subject alone,
+    as with a clean scene, where one view alone would keep the larger figure."""
+    views = ["vr03", "vr05", "vr13"]
+    true_dir = synthesize(tmp_path / "true", frames=8, views=views, noise=0, seed=3)
+    rec = write_recording(true_dir, tmp_path / "rec", seed=3, plate_person=(1.5, -1.0), bystander="vr05")
+    truth = Sequence.open(true_dir)
+    es = {}
+    for keep in ("subject", "largest"):
+        assert main(["masks", str(rec), "--out", str(tmp_path / keep), "--keep", keep, "--quiet"]) == 0
+        es[keep] = mask_errors(truth, Sequence.open(tmp_path / keep)).numpy().mean(0)   # (V,)
+    assert (es["subject"] < 0.10).all() and es["subject"].mean() < 0.07, es["subject"]
+    assert es["largest"][1] > 1.0                          # the view alone takes the bystander
+    subject = Sequence.open(tmp_path / "subject")
+    H, W = subject.mask(0, "vr05").shape
+    assert all(subject.mask(f, "vr05")[H // 3:, : W // 10].sum() == 0 for f in range(8))   # where it walks

@@ -1,0 +1,205 @@
+"""A view's background and its foreground, in OpenCV operations.
+
+The background is given (``silhouettes.extract`` builds it from a plate or the recording and
+repairs it where the person is not); while masks are made, ``Background.update`` keeps learning
+the pixels that the subject does not cover: slowly where they are background, which follows auto
+exposure and drifting light, and fast where they were foreground that no other camera supports
+(a ghost of the person left in the background where they stood, a bystander who left).
+
+The foreground of a frame (``Background.distance``, ``foreground``): its global brightness is
+matched to the background's (the median luminance ratio over a sparse grid of pixels), the colour
+distance is the Euclidean distance of the BGR values, and the threshold is ``threshold`` or
+automatically 0.35 times the median distance of the pixels above the noise floor (4 times the
+median distance, at least 18 grey levels), so that an edge pixel less than a third covered by the
+person, as optical blur leaves it, stays background. A pixel darker than the background by a
+factor in [0.3, 0.92] with the same chromaticity is a shadow (Cucchiara et al.'s rule in
+normalized RGB), not foreground.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+AGREE = 30            # grey levels: two pixels within this of each other (max channel) agree
+PLATE_WRONG = 0.05    # a plate pixel agreeing with fewer of the samples than this fraction is repaired ...
+RARELY = 0.25         # (its soft edges: pixels agreeing with fewer than this fraction)
+SAMPLES_STABLE = 0.5  # ... where at least this fraction of the samples agree with their median, ...
+CHANGES = 0.1         # a pixel where this fraction of consecutive samples differ moves
+RING, MOVING = 0.03, 0.05   # a region with over 5 % of the pixels within 3 % of the image height around it moving
+EDGE_BAND = 3         # pixels each side of a region's rim where plate and recording are compared for edges
+SLOW, FAST = 0.02, 0.25   # update rates of uncovered background, and of rejected foreground
+SQUARES = (np.arange(256, dtype=np.float32) ** 2)[None]   # a grey-level difference's square, by table
+SPARSE = 8            # the brightness gain and the automatic threshold read every 8th row and column
+
+
+def temporal_median(frames: list[np.ndarray]) -> np.ndarray:
+    """Per-pixel median of a few (H, W, 3) uint8 frames, row block by row block (memory)."""
+    stack = np.stack(frames)
+    out = np.empty(stack.shape[1:], np.uint8)
+    for r in range(0, stack.shape[1], 256):
+        out[r:r + 256] = np.median(stack[:, r:r + 256], axis=0)
+    return out
+
+
+def agreement(frames: list[np.ndarray], reference: np.ndarray) -> np.ndarray:
+    """Fraction of ``frames`` (H, W, 3) uint8 whose pixel agrees with ``reference``'s -> (H, W) float32."""
+    count = np.zeros(reference.shape[:2], np.float32)
+    for f in frames:
+        d = cv2.absdiff(f, reference)
+        count += cv2.max(cv2.max(d[..., 0], d[..., 1]), d[..., 2]) < AGREE
+    return count / max(len(frames), 1)
+
+
+@dataclass
+class PlateEvidence:
+    """What the samples say of a plate: plate (H, W, 3) uint8 (the samples brightness matched to
+    it);  wrong (H, W) uint8: pixels that agree with almost none of the samples (``PLATE_WRONG``)
+    while the samples agree with each other (``SAMPLES_STABLE``): something there when the plate
+    was taken has left -- or a person stands still there in every sample;  moving (H, W) uint8:
+    pixels where consecutive samples differ in ``CHANGES`` of the pairs at least;  known (H, W)
+    uint8: around the pixels that agree with almost no sample, where ``median`` (H, W, 3) uint8,
+    the samples' median, is computed (0 elsewhere);  rarely (H, W) uint8: pixels that agree
+    with few samples (``RARELY``), how far a repaired region's soft edges may reach."""
+    plate: np.ndarray
+    wrong: np.ndarray
+    moving: np.ndarray
+    known: np.ndarray
+    median: np.ndarray
+    rarely: np.ndarray
+
+    def repaired(self, where: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The plate with the ``wrong`` pixels of ``where`` (H, W) uint8, and the soft edges
+        around them, taken from the samples' median -> ((H, W, 3) uint8, the pixels taken (H, W) uint8)."""
+        grown = cv2.dilate(self.wrong & where, np.ones((9, 9), np.uint8)) & self.known & self.rarely
+        out = self.plate.copy()
+        out[grown > 0] = self.median[grown > 0]
+        return out, grown
+
+    def left(self) -> np.ndarray:
+        """The ``wrong`` regions that show, in the plate, something that has left: (H, W) uint8.
+
+        Plate and recording differ there in every sample, so one of them shows an object that the
+        other does not: a person who stood there when the plate was taken, or a person standing
+        still in every sample. An object has an outline where the background around it does not
+        continue: the region is taken for something that left where the plate's edges along its
+        rim are stronger than the samples' median's (``EDGE_BAND`` pixels each side) -- and where
+        nothing moves around it (``MOVING`` of the pixels within ``RING`` of the image height):
+        next to a moving person, it may be that person's still part."""
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(self.wrong, connectivity=8)
+        if n <= 1:
+            return np.zeros_like(self.wrong)
+        band = cv2.morphologyEx(self.wrong, cv2.MORPH_GRADIENT, np.ones((2 * EDGE_BAND + 1,) * 2, np.uint8))
+        band &= self.known                                     # where the median is computed
+        owner = cv2.dilate(labels.astype(np.float32), np.ones((2 * EDGE_BAND + 1,) * 2, np.uint8)).astype(np.int64)
+        edges = [_edges(image) for image in (self.plate, self.median)]
+        at = band > 0
+        count = np.bincount(owner[at], minlength=n)
+        plate_edges = np.bincount(owner[at], weights=edges[0][at], minlength=n)
+        median_edges = np.bincount(owner[at], weights=edges[1][at], minlength=n)
+        left = (plate_edges > median_edges) & (count > 0)
+        ring = max(9, int(RING * self.wrong.shape[0])) | 1
+        # each region's ring: the pixels its dilation reaches (where rings meet, the higher label's)
+        grown = cv2.dilate(labels.astype(np.float32), np.ones((ring, ring), np.uint8)).astype(np.int64)
+        in_ring = (grown > 0) & (self.wrong == 0)
+        area = np.bincount(grown[in_ring], minlength=n)
+        moving = np.bincount(grown[in_ring & (self.moving > 0)], minlength=n)
+        left &= moving < MOVING * np.maximum(area, 1)
+        left[0] = False
+        return left.astype(np.uint8)[labels]
+
+
+def _edges(image: np.ndarray) -> np.ndarray:
+    """Gradient magnitude of a colour image (H, W, 3) uint8, the largest over its channels -> (H, W) float32."""
+    out = np.zeros(image.shape[:2], np.float32)
+    for c in cv2.split(image):
+        gx = cv2.Sobel(c, cv2.CV_32F, 1, 0, ksize=3)
+        gy = cv2.Sobel(c, cv2.CV_32F, 0, 1, ksize=3)
+        out = np.maximum(out, cv2.magnitude(gx, gy))
+    return out
+
+
+def plate_evidence(plate: np.ndarray, samples: list[np.ndarray]) -> PlateEvidence:
+    """``PlateEvidence`` of a plate (H, W, 3) uint8 from samples spread over the recording."""
+    samples = [cv2.convertScaleAbs(s, alpha=1 / max(brightness_gain(s, plate), 1e-3)) for s in samples]
+    agree = agreement(samples, plate)
+    seldom = (agree < PLATE_WRONG).astype(np.uint8)
+    grown = cv2.dilate(seldom, np.ones((9, 9), np.uint8))
+    ys, xs = np.nonzero(grown)
+    median = np.zeros_like(plate)
+    median[ys, xs] = np.median(np.stack([s[ys, xs] for s in samples]), axis=0).astype(np.uint8)
+    near = [np.abs(s[ys, xs].astype(np.int16) - median[ys, xs]).max(-1) < AGREE for s in samples]
+    wrong = np.zeros(plate.shape[:2], np.uint8)
+    wrong[ys, xs] = np.mean(near, axis=0) >= SAMPLES_STABLE
+    wrong &= seldom
+    changes = np.zeros(plate.shape[:2], np.float32)
+    for a, b in zip(samples[:-1], samples[1:]):
+        d = cv2.absdiff(a, b)
+        changes += cv2.max(cv2.max(d[..., 0], d[..., 1]), d[..., 2]) >= AGREE
+    moving = (changes >= CHANGES * max(len(samples) - 1, 1)).astype(np.uint8)
+    return PlateEvidence(plate, wrong, moving, grown, median, (agree < RARELY).astype(np.uint8))
+
+
+def luminance(img: np.ndarray) -> np.ndarray:
+    """(H, W, 3) BGR -> (H, W) float32 luminance (ITU-R BT.601 weights)."""
+    return img.astype(np.float32) @ np.array([0.114, 0.587, 0.299], np.float32)
+
+
+def brightness_gain(frame: np.ndarray, reference: np.ndarray) -> float:
+    """The global gain of ``frame`` relative to ``reference`` (both (H, W, 3)): the median
+    luminance ratio over a sparse grid of pixels bright enough to measure (the person is a
+    minority of them)."""
+    lf, lr = luminance(frame[::SPARSE, ::SPARSE]), luminance(reference[::SPARSE, ::SPARSE])
+    ok = lr > 12
+    return float(np.median(lf[ok] / lr[ok])) if ok.any() else 1.0
+
+
+class Background:
+    """The background of one view: image (H, W, 3) uint8 BGR, kept as float32 for ``update``.
+
+    threshold: the colour distance (0-441) above which a pixel is foreground, 0 = automatic;
+    shadows: whether shadow pixels are excluded."""
+
+    def __init__(self, image: np.ndarray, threshold: float = 0.0, shadows: bool = True):
+        self.model = image.astype(np.float32)
+        self.image = image
+        self.threshold, self.shadows = threshold, shadows
+
+    def distance(self, frame: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, float]:
+        """The squared colour distance of ``frame`` (H, W, 3) uint8 to the background, brightness
+        matched, shadows at 0, within ``box`` (x, y, w, h) -> ((h, w) float32, the threshold of
+        the (unsquared) distance)."""
+        gain = brightness_gain(frame, self.image)
+        x, y, w, h = box
+        f = frame[y:y + h, x:x + w]
+        b = cv2.convertScaleAbs(self.image[y:y + h, x:x + w], alpha=gain)
+        sq = cv2.transform(cv2.LUT(cv2.absdiff(f, b), SQUARES), np.ones((1, 3), np.float32))
+        threshold = self.threshold
+        if not threshold:                          # from the whole image, whatever the box
+            step = SPARSE // 2
+            d = cv2.absdiff(frame[::step, ::step], cv2.convertScaleAbs(self.image[::step, ::step], alpha=gain))
+            sparse = np.sqrt(cv2.transform(cv2.LUT(d, SQUARES), np.ones((1, 3), np.float32)))
+            floor = max(18.0, 4.0 * float(np.median(sparse)))             # above the sensor noise
+            above = sparse[sparse > floor]
+            threshold = max(floor, 0.35 * float(np.median(above))) if above.size else floor
+        if self.shadows:
+            ys, xs = np.nonzero(sq > threshold ** 2)
+            if len(ys):
+                fp, bp = f[ys, xs].astype(np.float32), b[ys, xs].astype(np.float32)
+                sf, sb = fp.sum(-1) + 1e-3, bp.sum(-1) + 1e-3
+                ratio = sf / sb
+                chroma = np.linalg.norm(fp / sf[:, None] - bp / sb[:, None], axis=-1)
+                shadow = (ratio > 0.3) & (ratio < 0.92) & (chroma < 0.035)
+                sq[ys[shadow], xs[shadow]] = 0.0
+        return sq, threshold
+
+    def update(self, frame: np.ndarray, subject: np.ndarray, rejected: np.ndarray) -> None:
+        """Learn the pixels the subject does not cover: ``SLOW`` where the frame is background,
+        ``FAST`` where it was foreground that no other view supports (``rejected``).
+        frame (H, W, 3) uint8; subject, rejected (H, W) uint8 {0, 1}."""
+        free = cv2.dilate(subject, np.ones((15, 15), np.uint8)) == 0
+        f = frame.astype(np.float32)
+        cv2.accumulateWeighted(f, self.model, SLOW, mask=(free & (rejected == 0)).astype(np.uint8))
+        cv2.accumulateWeighted(f, self.model, FAST, mask=(free & (rejected > 0)).astype(np.uint8))
+        self.image = cv2.convertScaleAbs(self.model)

@@ -1,0 +1,108 @@
+"""The colour frames of a recording folder: ``videos/<view>.<ext>`` or ``images/<view>/``, and
+the empty-scene plates in ``background/``."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from torchtrack.checks import InputError
+
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".mpg", ".mpeg", ".m4v", ".wmv", ".webm", ".mts", ".mjpeg")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".pbm")
+
+
+class Frames:
+    """The colour frames of one view: a video file (any container OpenCV reads), an image, or a
+    folder of images (sorted by name). ``count`` is the number of frames (-1 if the container
+    does not say); iterating yields (H, W, 3) uint8 BGR arrays."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        if self.path.is_dir():
+            self.files = sorted(p for p in self.path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+            if not self.files:
+                raise InputError(f"{self.path}: no images ({', '.join(IMAGE_SUFFIXES)})")
+            self.count = len(self.files)
+        elif self.path.suffix.lower() in IMAGE_SUFFIXES:
+            self.files, self.count = [self.path], 1
+        else:
+            self.files = None
+            cap = self._capture()
+            self.count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+            self.count = self.count if self.count > 0 else -1
+            self.fps = cap.get(cv2.CAP_PROP_FPS)
+            cap.release()
+
+    def _capture(self) -> cv2.VideoCapture:
+        cap = cv2.VideoCapture(str(self.path))
+        if not cap.isOpened():
+            raise InputError(f"{self.path}: OpenCV cannot open this video")
+        return cap
+
+    def __iter__(self):
+        if self.files is not None:
+            for p in self.files:
+                img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+                if img is None:
+                    raise InputError(f"{p}: cannot read this image")
+                yield img
+            return
+        cap = self._capture()
+        try:
+            while True:
+                ok, img = cap.read()
+                if not ok:
+                    return
+                yield img
+        finally:
+            cap.release()
+
+    def sample(self, n: int) -> list[np.ndarray]:
+        """Up to ``n`` frames spread evenly over the source (a video's others are grabbed, not
+        decoded into images)."""
+        step = max(1, self.count // n) if self.count > 0 else 1
+        if self.files is not None:
+            out = [img for i, img in enumerate(self) if i % step == 0]
+        else:
+            out, cap, i = [], self._capture(), 0
+            try:
+                while cap.grab():
+                    if i % step == 0:
+                        ok, img = cap.retrieve()
+                        if ok:
+                            out.append(img)
+                    i += 1
+            finally:
+                cap.release()
+        return out[:: max(1, len(out) // n)][:n]
+
+
+def recording_views(src: Path) -> dict[str, Frames]:
+    """The views of a recording folder: ``videos/<view>.<ext>`` or ``images/<view>/*``."""
+    if (src / "videos").is_dir():
+        files = sorted(p for p in (src / "videos").iterdir() if p.suffix.lower() in VIDEO_SUFFIXES)
+        views = {p.stem: Frames(p) for p in files}
+        where = src / "videos"
+    elif (src / "images").is_dir():
+        views = {d.name: Frames(d) for d in sorted((src / "images").iterdir()) if d.is_dir()}
+        where = src / "images"
+    else:
+        raise InputError(f"{src}: a recording folder holds videos/<view>.<ext> or images/<view>/ (neither found)")
+    if not views:
+        raise InputError(f"{where}: no videos ({', '.join(VIDEO_SUFFIXES)}) or image folders")
+    return views
+
+
+def background_frames(src: Path, view: str) -> Frames | None:
+    """``background/<view>.<ext>`` (an empty-scene video or image) or ``background/<view>/``."""
+    folder = src / "background"
+    if not folder.is_dir():
+        return None
+    if (folder / view).is_dir():
+        return Frames(folder / view)
+    for p in sorted(folder.iterdir()):
+        if p.stem == view and p.suffix.lower() in VIDEO_SUFFIXES + IMAGE_SUFFIXES:
+            return Frames(p)
+    return None
