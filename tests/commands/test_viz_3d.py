@@ -174,3 +174,27 @@ def test_lost_frames_and_masks_of_other_formats(tracked, tmp_path):
     assert images["frame/EncodedImage:media_type"] == [["image/png"]] * 4           # one image per frame
     decoded = cv2.imdecode(np.asarray(images["frame/EncodedImage:blob"][2][0], np.uint8), cv2.IMREAD_GRAYSCALE)
     assert decoded.shape == (488, 648) and (decoded == pbm_seq.mask(2, "vr13") * 255).all()
+
+
+def test_a_sequence_from_masks_shows_its_video_frames(tmp_path):
+    """``torchtrack masks`` records its videos (recording.json): the recording logs each view's
+    frames under its silhouette, one JPEG per tracked frame."""
+    pytest.importorskip("rerun")
+    from torchtrack.synth.recording import write_recording
+    true_dir = synthesize(tmp_path / "true", frames=3, views=["vr03", "vr05", "vr13"], noise=0, seed=2)
+    rec_dir = write_recording(true_dir, tmp_path / "rec", seed=2)
+    assert main(["masks", str(rec_dir), "--out", str(tmp_path / "seq"), "--quiet"]) == 0
+    shutil.copy(true_dir / "groundtruth.json", tmp_path / "seq")
+    seq = Sequence.open(tmp_path / "seq")
+    assert json.loads((seq.path / "recording.json").read_text())["videos"]["vr05"].endswith("vr05.avi")
+    out = tmp_path / "out"
+    out.mkdir()
+    track_sequence(seq, seq.views, TrackerConfig(), init="groundtruth", frames=range(3), out_dir=out)
+    path = tmp_path / "track.rrd"
+    assert main(["view", str(seq.path), str(out), "--no-video", "--rerun", str(path), "--quiet"]) == 0
+    rec = read_back(path)
+    for view in seq.views:
+        blobs = rec[f"/world/cameras/{view}/image/video"]["frame/EncodedImage:blob"]
+        assert len(blobs) == 3
+        first = cv2.imdecode(np.asarray(blobs[0], np.uint8).ravel(), cv2.IMREAD_COLOR)
+        assert first.shape[:2] == tuple(int(s) for s in seq.cameras.sizes[seq.views.index(view)])

@@ -26,8 +26,8 @@ whose values are sequence frame numbers, ``Track.first_frame + i``):
   frame: both ankles over the track's views, where ground truth exists) and ``plots/lost``
   (1 on frames track.json lists as lost, else 0).
 
-The video frames behind the silhouettes are not logged: a sequence folder records no source
-video (``torchtrack masks`` writes masks and calibration only).
+Where the sequence came from ``torchtrack masks``, each camera's video frames are logged under
+its silhouette, JPEG-encoded (``silhouettes.extract.source_videos``).
 
 Everything is sent as columns (one call per entity for all frames, ``send_columns``), and the
 silhouettes as their PNG/JPEG files' bytes, undecoded, so a 340-frame, 6-view track is written
@@ -59,6 +59,7 @@ from torchtrack.metrics import ankle_errors
 log = logging.getLogger(__name__)
 
 TIMELINE = "frame"
+JPEG_QUALITY = 75       # the video frames' (a 2-megapixel frame: ~150 kB)
 #: The skeleton's 16 bones as (parent, child) joint names of ``JOINT_NAMES``.
 BONES = [("pelvis", "l_hip"), ("pelvis", "r_hip"), ("l_hip", "l_knee"), ("r_hip", "r_knee"),
          ("l_knee", "l_ankle"), ("r_knee", "r_ankle"), ("l_ankle", "l_toe"), ("r_ankle", "r_toe"),
@@ -189,6 +190,29 @@ def _silhouettes(seq: Sequence, views: list[str], frames: np.ndarray, threads: i
     return out
 
 
+def _video_frames(seq: Sequence, views: list[str], frames: np.ndarray) -> dict[str, list[bytes]]:
+    """view -> JPEG bytes of the video frames ``frames`` (sorted sequence frame numbers) of the
+    views whose masks came from a video that still exists (``torchtrack masks``' record)."""
+    from torchtrack.silhouettes.extract import source_videos
+    from torchtrack.silhouettes.frames import Frames
+    wanted, out = set(int(f) for f in frames), {}
+    for view, path in source_videos(seq.path).items():
+        if view not in views:
+            continue
+        blobs = []
+        for f, img in enumerate(Frames(path)):
+            if f > frames[-1]:
+                break
+            if f in wanted:
+                ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+                blobs.append(jpg.tobytes())
+        if len(blobs) == len(frames):
+            out[view] = blobs
+        else:
+            log.warning("%s: %d of the track's %d frames; its video is not shown", path, len(blobs), len(frames))
+    return out
+
+
 def _send_series(rec, rr, seq: Sequence, track: Track, times: np.ndarray) -> None:
     """E_S per tracking view (%), the ankle error per frame (px, where ground truth exists) and
     the lost frames (1 or 0) as scalar series under ``plots/``."""
@@ -246,6 +270,7 @@ def write_recording(seq: Sequence, track: Track, path: str | Path, views: list[s
     if threads is None:
         threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     images = _silhouettes(seq, views, times, threads)
+    videos = _video_frames(seq, views, times)
 
     rec = rr.RecordingStream("torchtrack", recording_id=f"{track.sequence}-{path.stem}")
     rec.set_log_time_enabled(False)                                       # the frame timeline only
@@ -263,8 +288,12 @@ def write_recording(seq: Sequence, track: Track, path: str | Path, views: list[s
                            times)
         for v, view in enumerate(views):
             blobs, kinds = images.pop(view)
-            rec.send_columns(f"world/cameras/{view}/image/silhouette", index,
-                             rr.EncodedImage.columns(blob=blobs, media_type=kinds))
+            video = videos.pop(view, None)
+            if video is not None:                      # under the silhouette, which then lets it show through
+                rec.send_columns(f"world/cameras/{view}/image/video", index, rr.EncodedImage.columns(
+                    blob=video, media_type=["image/jpeg"] * len(times), draw_order=[-1.0] * len(times)))
+            rec.send_columns(f"world/cameras/{view}/image/silhouette", index, rr.EncodedImage.columns(
+                blob=blobs, media_type=kinds, opacity=[0.5 if video is not None else 1.0] * len(times)))
             _send_skeleton(rec, rr, f"world/cameras/{view}/image", uv[:, v], times, dims=2)
         _send_series(rec, rr, seq, track, times)
         rec.flush()
