@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from torchtrack.fit import render
 from torchtrack.body.model import DOF_INDEX
 from torchtrack.fit.render import render_silhouettes, silhouette_error_at, silhouette_error_product
 from torchtrack.fit.tracker import TrackerConfig, cropped_pyramid
@@ -101,7 +102,11 @@ def test_es_counts_a_views_own_image_only(pair):
         b = silhouette_error_product(model, base, groups, padded.cameras.select(VIEWS).to(dtype=torch.float64),
                                      parts, obs_padded, 0.5)
         assert torch.equal(a[..., same], b[..., same])
-    assert pad[:, H:].sum() == 0 and pad[:, :, W:].sum() == 0 and torch.equal(pad[:, :H, :W], own)
+    assert pad[:, H:].sum() == 0 and pad[:, :, W:].sum() == 0
+    if render._exact():
+        assert torch.equal(pad[:, :H, :W], own)
+    else:       # cv2's four half-pixel-moved fills (the fallback, an approximation) vary with the canvas
+        assert int((pad[:, :H, :W] ^ own).sum()) <= 1e-4 * int(own.sum())
 
 
 def test_pyramid_of_a_padded_view_is_its_own(pair):
