@@ -39,7 +39,6 @@ from torchtrack.silhouettes.hull import SCALE, CaptureGrid
 
 log = logging.getLogger(__name__)
 
-METHODS = ("median",)
 SUPPORTED = 0.5       # a component with at least this fraction of its pixels in the hull's support is the subject's
 HOLE = 0.01           # enclosed holes under this fraction of the silhouette are filled
 MARGIN = 0.15         # the box searched in a frame: the subject's box before, widened by this fraction + 40 px
@@ -50,13 +49,12 @@ NEAR, PART = 0.10, 0.02   # without a hull (one view): the largest component and
 
 @dataclass
 class MaskOptions:
-    """method: median (the background model);  threshold: colour distance (0-441), 0 = automatic;
+    """threshold: colour distance (0-441) above which a pixel is foreground, 0 = automatic;
     shadows: suppress shadows;  open_px, close_px: structuring element diameters;
     keep: 'subject' (what the cameras together support; one view: the largest component and
     those near it), 'largest' (that rule in every view) or 'all';  samples: frames per view for
     the background;  threads: views processed in parallel (0: one per CPU);  repair: repair the
     plates where they show what has left (``background.PlateEvidence``)."""
-    method: str = "median"
     threshold: float = 0.0
     shadows: bool = True
     open_px: int = 3
@@ -67,8 +65,6 @@ class MaskOptions:
     repair: bool = True
 
     def check(self) -> "MaskOptions":
-        if self.method not in METHODS:
-            raise InputError(f"--method {self.method!r}: expected one of {', '.join(METHODS)}")
         if self.keep not in ("subject", "largest", "all"):
             raise InputError(f"--keep {self.keep!r}: expected subject, largest or all")
         if self.threshold < 0 or self.open_px < 0 or self.close_px < 0 or self.samples < 1 or self.threads < 0:
@@ -303,29 +299,12 @@ def source_videos(seq_dir: Path) -> dict[str, Path]:
     return {v: Path(p) for v, p in videos.items() if Path(p).exists()}
 
 
-def _small(mask: np.ndarray) -> np.ndarray:
-    """(H, W) uint8 {0, 1} -> (H // SCALE, W // SCALE) uint8: where any of a cell's pixels is set."""
-    H, W = mask.shape
-    return (cv2.resize(mask[:H // SCALE * SCALE, :W // SCALE * SCALE], (W // SCALE, H // SCALE),
-                       interpolation=cv2.INTER_AREA) > 0).astype(np.uint8)
-
-
-@dataclass
-class FirstBackground:
-    """A view's first background: image (H, W, 3) uint8; with a plate, the plate (brightness
-    matched) and the pixels repaired from the recording (H, W) uint8."""
-    image: np.ndarray
-    plate: np.ndarray | None = None
-    repaired: np.ndarray | None = None
-
-
-def _first_backgrounds(views, samples, plates, sizes, pool, src, repair: bool) -> dict[str, FirstBackground]:
-    """Per view the samples' median without a plate; with one, the plate repaired where it shows
-    what has left (``background.PlateEvidence``), except in regions with motion around them,
-    which may be a person standing still."""
-    def first(v: str) -> FirstBackground:
+def _first_backgrounds(views, samples, plates, sizes, pool, src, repair: bool) -> dict[str, np.ndarray]:
+    """Per view its first background (H, W, 3) uint8: the samples' median without a plate; with
+    one, the plate repaired where it shows what has left (``background.PlateEvidence.left``)."""
+    def first(v: str) -> np.ndarray:
         if plates[v] is None:
-            return FirstBackground(temporal_median(samples[v]))
+            return temporal_median(samples[v])
         plate = next(iter(plates[v]))
         if plate.shape[:2] != sizes[v]:
             raise InputError(f"{plates[v].path}: the plate is {plate.shape[1]}x{plate.shape[0]}, "
@@ -334,7 +313,7 @@ def _first_backgrounds(views, samples, plates, sizes, pool, src, repair: bool) -
         image, repaired = evidence.repaired(evidence.left() if repair else np.zeros_like(evidence.wrong))
         log.info("%s: %.1f %% of the plate of %s shows what has left: taken from the recording", src,
                  100 * float(repaired.mean()), v)
-        return FirstBackground(image, evidence.plate, repaired)
+        return image
     return dict(zip(views, pool.map(first, views)))
 
 
@@ -383,7 +362,7 @@ def write_sequence(src: str | Path, out: str | Path, options: MaskOptions, unit:
             log.info("%s: the capture volume's hull: %d voxels of %.0f mm", src, len(grid.points), 1000 * grid.voxel)
 
         firsts = _first_backgrounds(views, samples, plates, sizes, pool, src, options.repair)
-        vm = [ViewMasks(Background(firsts[v].image, options.threshold, options.shadows), sizes[v], options)
+        vm = [ViewMasks(Background(firsts[v], options.threshold, options.shadows), sizes[v], options)
               for v in views]
         extractor = Extractor(vm, grid, pool)
         n_samples = min(len(samples[v]) for v in views)
@@ -399,7 +378,7 @@ def write_sequence(src: str | Path, out: str | Path, options: MaskOptions, unit:
 
         def repaired(k: int) -> np.ndarray:
             v = views[k]
-            return _free_background(firsts[v].image, samples[v][:n_samples], [m[k] for m in masks_of_samples],
+            return _free_background(firsts[v], samples[v][:n_samples], [m[k] for m in masks_of_samples],
                                     plates[v] is not None)
         for k, bg in enumerate(pool.map(repaired, range(len(views)))):
             vm[k].background = Background(bg, options.threshold, options.shadows)
