@@ -198,3 +198,23 @@ def test_a_sequence_from_masks_shows_its_video_frames(tmp_path):
         assert len(blobs) == 3
         first = cv2.imdecode(np.asarray(blobs[0], np.uint8).ravel(), cv2.IMREAD_COLOR)
         assert first.shape[:2] == tuple(int(s) for s in seq.cameras.sizes[seq.views.index(view)])
+
+
+def test_a_reference_trc_is_shown_beside_the_track(tracked, tmp_path, capsys):
+    """``--reference FILE.trc``: another tool's keypoints, read as ``evaluate`` reads them, logged
+    per frame under world/reference (here the ground truth written as TRC: the same joints)."""
+    pytest.importorskip("rerun")
+    from torchtrack.body.model import JOINT_NAMES
+    from torchtrack.io.trc import write_trc
+    seq, out = tracked
+    trc = write_trc(tmp_path / "ref.trc", seq.groundtruth, JOINT_NAMES, seq.fps)
+    path = tmp_path / "track.rrd"
+    assert main(["view", str(seq.path), str(out), "--no-video", "--rerun", str(path), "--reference", str(trc),
+                 "--quiet"]) == 0
+    logged = read_back(path)["/world/reference/joints"]["frame/Points3D:positions"]
+    track = read_track(out)
+    assert len(logged) == track.num_frames
+    truth = seq.groundtruth[track.first_frame].double().numpy()
+    assert np.allclose(np.asarray(logged[0], float), truth[np.isfinite(truth).all(-1)], atol=1e-5)
+    assert main(["view", str(seq.path), str(out), "--reference", str(trc)]) == 2          # needs --rerun
+    assert "--rerun" in capsys.readouterr().err

@@ -213,8 +213,8 @@ def cmd_view(args) -> int:
     from torchtrack.commands import viz
     from torchtrack.io.sequence import Sequence
     from torchtrack.io.track import read_track
-    if args.spawn and not args.rerun:
-        raise InputError("--spawn: opens the --rerun FILE.rrd recording; name one")
+    if (args.spawn or args.reference) and not args.rerun:
+        raise InputError(f"--{'spawn' if args.spawn else 'reference'}: goes with --rerun FILE.rrd; name one")
     if args.rerun:
         from torchtrack.commands import viz_3d
         viz_3d.require_rerun()                     # before any drawing: the missing extra is one line
@@ -224,7 +224,9 @@ def cmd_view(args) -> int:
     out = Path(args.dir) if Path(args.dir).is_dir() else Path(args.dir).parent
     written = viz.write_overlays(seq, track, out, frame=args.frame, views=views)
     if args.rerun:
-        written.append(viz_3d.write_recording(seq, track, args.rerun, views=views))
+        reference = _read_reference(args)
+        written.append(viz_3d.write_recording(seq, track, args.rerun, views=views,
+                                              reference=None if reference is None else reference.joints))
         if args.spawn:
             viz_3d.open_viewer(args.rerun)
     if not args.no_video:
@@ -339,6 +341,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a Rerun recording: cameras, silhouettes, the "
                                                        "body in 3D and the plots (pip install 'torchtrack[rerun]')")
     p.add_argument("--spawn", action="store_true", help="open the --rerun recording in the Rerun viewer")
+    p.add_argument("--reference", metavar="FILE.trc", help="with --rerun: another tool's keypoints (Pose2Sim, "
+                                                           "OpenCap TRC) shown beside the track's joints")
+    p.add_argument("--up", help="the --reference file's up axis (+y, +z, ...; default: detected)")
     p.set_defaults(func=cmd_view)
     p = add("bench", help="ms/frame and hypotheses/s of the fit: views x iterations x hypotheses x sequences "
                           "in one batch, each against the per-hypothesis loop, poses checked equal")

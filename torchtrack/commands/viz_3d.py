@@ -21,7 +21,8 @@ whose values are sequence frame numbers, ``Track.first_frame + i``):
   pose's shape frame (``Kinematics.frames``). Parts the track's DOF set did not fit are grey.
 * ``world/body/joints``, ``world/body/bones``: the 17 tracked joints (track.json's
   ``joints3d``) and the 16 bones between them; ``world/groundtruth/...`` the same of
-  groundtruth.json where the sequence has it (unknown joints left out).
+  groundtruth.json where the sequence has it, ``world/reference/...`` of another tool's keypoints
+  (``--reference FILE.trc``, ``io.trc.read_reference``) where given (unknown joints left out).
 * ``plots/E_S/<view>`` (%, the track's views), ``plots/ankle_px`` (the paper's ankle error per
   frame: both ankles over the track's views, where ground truth exists) and ``plots/lost``
   (1 on frames track.json lists as lost, else 0).
@@ -68,6 +69,7 @@ BONES = [("pelvis", "l_hip"), ("pelvis", "r_hip"), ("l_hip", "l_knee"), ("r_hip"
 BONE_INDEX = np.array([[JOINT_INDEX[a], JOINT_INDEX[b]] for a, b in BONES])       # (16, 2)
 UNFITTED = (150, 150, 150)           # RGB of parts the track's DOF set did not fit
 TRUTH = (235, 235, 235)              # RGB of the ground truth's joints and bones
+REFERENCE = (240, 200, 40)           # RGB of another tool's keypoints (--reference)
 _ENCODED = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg"}   # logged as the files are
 
 
@@ -141,10 +143,11 @@ def _log_static(rec, rr, cams, views: list[str], model: BodyModel, fitted: set[i
             verts, normals, tris = frustum_mesh(*params[p])
             rec.log(f"world/body/{name}", rr.Mesh3D(vertex_positions=verts, vertex_normals=normals,
                                                     triangle_indices=tris, albedo_factor=colour), static=True)
-    for path, colours in (("world/body", [_side_rgb(n) for n in JOINT_NAMES]), ("world/groundtruth", [TRUTH])):
+    for path, colours in (("world/body", [_side_rgb(n) for n in JOINT_NAMES]), ("world/groundtruth", [TRUTH]),
+                          ("world/reference", [REFERENCE])):
         rec.log(f"{path}/joints", rr.Points3D.from_fields(colors=colours, radii=0.02), static=True)
         rec.log(f"{path}/bones", rr.LineStrips3D.from_fields(
-            colors=[_side_rgb(b) for _, b in BONES] if path == "world/body" else [TRUTH], radii=0.008), static=True)
+            colors=[_side_rgb(b) for _, b in BONES] if path == "world/body" else colours, radii=0.008), static=True)
 
 
 def _send_skeleton(rec, rr, path: str, joints: np.ndarray, times, dims: int = 3) -> None:
@@ -249,10 +252,11 @@ def _blueprint(rr, views: list[str]):
 
 
 def write_recording(seq: Sequence, track: Track, path: str | Path, views: list[str] | None = None,
-                    threads: int | None = None) -> Path:
+                    threads: int | None = None, reference: torch.Tensor | None = None) -> Path:
     """Write the Rerun recording of a track (module text: what it holds) to ``path`` (.rrd);
     views default to the track's (any view of the sequence may be shown, each at its own image
-    size). ``threads`` read and encode the silhouettes (default: the CPUs). Returns the path.
+    size). ``threads`` read and encode the silhouettes (default: the CPUs); ``reference`` (F_r, 17, 3)
+    world metres, NaN where unknown, row k sequence frame k: another tool's joints. Returns the path.
     InputError without the Rerun SDK."""
     rr = require_rerun()
     views = _check(seq, track, views)
@@ -283,6 +287,11 @@ def write_recording(seq: Sequence, track: Track, path: str | Path, views: list[s
             rec.send_columns(f"world/body/{name}", index, rr.Transform3D.columns(
                 translation=shape_frames[:, p, :3, 3], mat3x3=shape_frames[:, p, :3, :3]))
         _send_skeleton(rec, rr, "world/body", joints.numpy(), times)
+        if reference is not None:
+            rows = torch.full((len(times), *reference.shape[1:]), float("nan"), dtype=torch.float64)
+            known = times[times < len(reference)]
+            rows[: len(known)] = reference[torch.from_numpy(known)].double()
+            _send_skeleton(rec, rr, "world/reference", rows.numpy(), times)
         if seq.groundtruth is not None:
             _send_skeleton(rec, rr, "world/groundtruth", seq.groundtruth[torch.from_numpy(times)].double().numpy(),
                            times)
