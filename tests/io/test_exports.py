@@ -3,6 +3,7 @@ reads back to the same joints, TRC and C3D also through independent readers from
 index (trc-data-reader, ezc3d)."""
 import json
 import sys
+from pathlib import Path
 
 import ezc3d  # independent readers (the test extra installs them)
 import numpy as np
@@ -149,3 +150,41 @@ def test_autosave_spaces_writes_by_their_own_cost(monkeypatch):
         clock[0] += 0.1
         save(write)
     assert writes[4] == 25 and writes[5] - writes[4] == 200 and writes[6] - writes[5] == 200
+
+
+def test_export_out_paths_and_frame_rates(track, tmp_path, capsys):
+    """Issue 26's export causes: --out in a folder that does not exist yet is written (its parents
+    made); a folder, a symbolic link or a device where a file is wanted, a frame rate <= 0 and an
+    empty track are one exit-2 line naming the path, and nothing is replaced."""
+    import dataclasses
+    write_track(tmp_path, track, bvh=False)
+    deep = tmp_path / "new" / "deeper" / "walk.trc"
+    assert main(["export", str(tmp_path), "--format", "trc", "--out", str(deep), "--quiet"]) == 0
+    assert deep.is_file()
+    (tmp_path / "afolder").mkdir()
+    target = tmp_path / "kept.bvh"
+    target.write_text("keep me")
+    (tmp_path / "link.bvh").symlink_to(target)
+    for out, says in ((tmp_path / "afolder", "is a folder"), (tmp_path / "link.bvh", "symbolic link"),
+                      (Path("/dev/null"), "not a regular file")):
+        assert main(["export", str(tmp_path), "--format", "bvh", "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert says in err and len(err.strip().splitlines()) == 1, err
+    assert target.read_text() == "keep me"
+    for bad in (dataclasses.replace(track, fps=0.0), dataclasses.replace(track, fps=float("nan"))):
+        with pytest.raises(InputError, match="frame rate"):
+            export_track(bad, "trc", tmp_path / "x.trc")
+    empty = dataclasses.replace(track, poses=track.poses[:0], joints=track.joints[:0], es=track.es[:0])
+    with pytest.raises(InputError, match="no frames"):
+        export_track(empty, "c3d", tmp_path / "x.c3d")
+
+
+def test_json_written_is_strict(tmp_path):
+    """NaN and inf (an ankle error without ground-truth ankles) are written as null: strict JSON
+    that any reader takes."""
+    from torchtrack.io.track import write_json_atomic
+    write_json_atomic(tmp_path / "m.json", {"ankle_px_mean": float("nan"), "per_view": {"a": float("inf"), "b": 1.5},
+                                             "frames": [1, float("-inf")]})
+    text = (tmp_path / "m.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    assert json.loads(text) == {"ankle_px_mean": None, "per_view": {"a": None, "b": 1.5}, "frames": [1, None]}

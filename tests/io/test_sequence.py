@@ -178,3 +178,12 @@ def test_stream_reads_ahead_in_order(tmp_path):
     assert len(got) == len(frames)
     for f, m in zip(frames, got):
         assert torch.equal(m, seq.masks(f, ["vr13"]))
+
+
+def test_a_view_named_twice_is_refused(tmp_path, make_cameras):
+    """--views vr03,vr03,vr05 would make two cameras count as three (and choose the DOF set of
+    three views): one line naming the view."""
+    seq = Sequence.open(_native(tmp_path, make_cameras))
+    assert seq.parse_views("a,b") == ["a", "b"]
+    with pytest.raises(InputError, match="a named more than once"):
+        seq.parse_views("a,a,b")

@@ -145,7 +145,7 @@ def cmd_track(args) -> int:
 
 def cmd_evaluate(args) -> int:
     from torchtrack.io.sequence import Sequence
-    from torchtrack.io.track import read_track, write_json_atomic
+    from torchtrack.io.track import read_track, strict_json, write_json_atomic
     from torchtrack.metrics import evaluate
     from torchtrack.pipeline import Progress
     seq = Sequence.open(args.seq)
@@ -160,7 +160,7 @@ def cmd_evaluate(args) -> int:
         log.info("%s", format_reference(metrics["reference"]))
     out = Path(args.dir) / "metrics.json" if Path(args.dir).is_dir() else Path(args.dir).with_name("metrics.json")
     write_json_atomic(out, metrics)
-    print(json.dumps(metrics, indent=2))
+    print(json.dumps(strict_json(metrics), indent=2))
     return 0
 
 

@@ -78,6 +78,9 @@ class Sequence:
         if bad or not views:
             raise InputError(f"{self.path}: no view named {', '.join(bad) or repr(text)} "
                              f"(views: {', '.join(self.views)})")
+        twice = sorted({v for v in views if views.count(v) > 1})
+        if twice:       # a camera listed twice would count as two (and pick the DOF set of more views)
+            raise InputError(f"--views {','.join(views)}: {', '.join(twice)} named more than once")
         return views
 
     def canvas(self, views: list[str] | None = None) -> tuple[int, int]:

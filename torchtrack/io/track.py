@@ -8,6 +8,7 @@ all 29 DOFs in ``DOF_NAMES`` order (the ones a DOF set does not optimize keep th
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 import time
@@ -80,13 +81,30 @@ class Track:
         }
 
 
+def strict_json(data):
+    """``data`` with every float that is not finite (NaN, inf) as None: JSON has no such numbers
+    (``null`` means unknown or undefined, e.g. an ankle error without ground-truth ankles)."""
+    if isinstance(data, float):
+        return data if math.isfinite(data) else None
+    if isinstance(data, dict):
+        return {k: strict_json(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [strict_json(v) for v in data]
+    return data
+
+
 def write_json_atomic(path: str | Path, data: dict) -> None:
-    """Write JSON to ``path`` through a temporary file and a rename."""
+    """Write strict JSON (no NaN or inf: ``null``; ``strict_json``) to ``path`` through a temporary
+    file and a rename."""
     path = Path(path)
+    try:
+        text = json.dumps(data, separators=(",", ":"), allow_nan=False)   # one C-encoded string: fast
+    except ValueError:
+        text = json.dumps(strict_json(data), separators=(",", ":"), allow_nan=False)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "w") as f:
-            f.write(json.dumps(data, separators=(",", ":")))   # one C-encoded string: faster than json.dump's chunks
+            f.write(text)
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)
@@ -162,6 +180,23 @@ def export_track(track: Track, fmt: str, out: str | Path) -> Path:
     """Write the track as ``fmt`` (bvh: y up, degrees; trc: OpenSim as Pose2Sim writes it; c3d:
     points in metres; json: EasyMocap keypoints3d, a folder of per-frame files) to ``out``."""
     out = Path(out)
+    if fmt not in EXPORTS:
+        raise InputError(f"--format {fmt!r}: expected one of {', '.join(EXPORTS)}")
+    if not track.num_frames:
+        raise InputError(f"{out}: the track has no frames to export")
+    if not (math.isfinite(track.fps) and track.fps > 0):
+        raise InputError(f"{out}: the track's frame rate is {track.fps} (from the sequence's groundtruth.json?); "
+                         f"an export needs a positive one")
+    if out.is_dir() and fmt != "json":
+        raise InputError(f"--out {out}: is a folder; name the {fmt} file to write")
+    if out.exists() and not out.is_file() and not out.is_dir():
+        raise InputError(f"--out {out}: is not a regular file (a device or a socket); name a file to write")
+    if out.is_symlink():
+        raise InputError(f"--out {out}: is a symbolic link; name the file itself")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"--out {out}: cannot create its folder ({e.strerror})") from None
     if fmt == "bvh":
         from torchtrack.io.bvh import write_bvh
         return write_bvh(out, track.model(), track.poses.double(), track.fps)
