@@ -70,7 +70,8 @@ class Sequence:
         return list(DEFAULT_VIEWS) if all(v in self.views for v in DEFAULT_VIEWS) else self.views
 
     def parse_views(self, text: str | list[str] | None) -> list[str]:
-        """A comma-separated view list or a list (None: the defaults), checked against the sequence."""
+        """A comma-separated view list (a user's ``--views``: each view once) or a list (None: the
+        defaults), checked against the sequence."""
         if not text:
             return self.default_views()
         views = [v.strip() for v in (text.split(",") if isinstance(text, str) else text) if v.strip()]
@@ -78,8 +79,8 @@ class Sequence:
         if bad or not views:
             raise InputError(f"{self.path}: no view named {', '.join(bad) or repr(text)} "
                              f"(views: {', '.join(self.views)})")
-        twice = sorted({v for v in views if views.count(v) > 1})
-        if twice:       # a camera listed twice would count as two (and pick the DOF set of more views)
+        twice = sorted({v for v in views if views.count(v) > 1}) if isinstance(text, str) else []
+        if twice:       # a user's --views naming a camera twice would count it as two (and pick a DOF set for more)
             raise InputError(f"--views {','.join(views)}: {', '.join(twice)} named more than once")
         return views
 
