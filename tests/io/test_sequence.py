@@ -187,3 +187,21 @@ def test_a_view_named_twice_is_refused(tmp_path, make_cameras):
     assert seq.parse_views("a,b") == ["a", "b"]
     with pytest.raises(InputError, match="a named more than once"):
         seq.parse_views("a,a,b")
+
+
+@pytest.mark.parametrize("saved", ["0/1", "16-bit", "16-bit 0/1", "colour", "16-bit 0/255"])
+def test_masks_as_users_save_them(tmp_path, make_cameras, saved):
+    """Masks saved as 0/1, as 16-bit PNGs (0/65535, 0/1, 0/255) or in colour read as the 0/255
+    grey masks do (before, 0/1 masks read as empty: E_S of millions of percent)."""
+    reference = Sequence.open(_native(tmp_path / "ref", make_cameras))
+    path = _native(tmp_path / "user", make_cameras)
+    for file in sorted((path / "masks").rglob("*.png")):
+        m = cv2.imread(str(file), cv2.IMREAD_GRAYSCALE)
+        out = {"0/1": (m > 127).astype(np.uint8), "16-bit": (m > 127).astype(np.uint16) * 65535,
+               "16-bit 0/1": (m > 127).astype(np.uint16), "colour": cv2.cvtColor(m, cv2.COLOR_GRAY2BGR),
+               "16-bit 0/255": m.astype(np.uint16)}[saved]
+        cv2.imwrite(str(file), out)
+    seq = Sequence.open(path)
+    for f in range(seq.num_frames):
+        assert torch.equal(seq.masks(f), reference.masks(f))
+        assert int(seq.masks(f).sum()) > 0

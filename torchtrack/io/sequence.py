@@ -38,6 +38,15 @@ MASK_SUFFIXES = (".png", ".jpg", ".jpeg", ".pbm", ".pgm", ".bmp")
 DEFAULT_VIEWS = ("vr03", "vr05", "vr07", "vr13")
 
 
+def _foreground(img: np.ndarray) -> np.ndarray:
+    """A mask's foreground: above half its largest value's range -- 1 where the values stop at 1
+    (masks saved as 0/1), 255 where they stop at 255 (0/255, also in a 16-bit file), else the
+    type's largest (0/65535) -- (H, W) bool."""
+    top = int(img.max()) if img.size else 0
+    full = 1 if top <= 1 else 255 if top <= 255 else int(np.iinfo(img.dtype).max) if img.dtype.kind in "ui" else top
+    return img > full / 2
+
+
 @dataclass
 class Sequence:
     """An opened sequence.
@@ -121,17 +130,18 @@ class Sequence:
                 yield pending.popleft().result()
 
     def mask(self, frame: int, view: str) -> np.ndarray:
-        """One silhouette (H, W) uint8 in {0, 1}."""
+        """One silhouette (H, W) uint8 in {0, 1}, from a mask saved as users save them: grey or
+        colour, 8 or 16 bits, foreground 1, 255 or 65535 (``_foreground``)."""
         path = self.frames[view][frame]
         img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)          # an 8-bit grey PNG as is: faster
-        if img is not None and (img.ndim != 2 or img.dtype != np.uint8):   # than through
-            img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)               # IMREAD_GRAYSCALE
+        if img is not None and img.ndim == 3:                      # colour: its grey, at its own depth
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
         if img is None:
             raise InputError(f"{path}: cannot read this mask image")
         h, w = (int(s) for s in self.cameras.sizes[self.cameras.names.index(view)])
         if img.shape != (h, w):
             raise InputError(f"{path}: mask is {img.shape[1]}x{img.shape[0]}, calibration says {w}x{h}")
-        fg = img > 127
+        fg = _foreground(img)
         if view not in self._flip:
             self._flip[view] = bool(fg.mean() > 0.5) if self.layout == "mobo" else False
             if self._flip[view]:
