@@ -69,6 +69,8 @@ def test_evaluate_prints_and_writes_metrics(seq_dir, tracked, capsys):
     (["track", "{seq}", "--out", "{out}", "--threads", "0"], "--threads"),
     (["track", "{seq}", "--out", "{out}", "--end-spacing", "0"], "--end-spacing"),
     (["track", "{seq}", "--out", "{out}", "--end-spacing", "nan"], "--end-spacing"),
+    (["track", "{seq}", "--out", "{out}", "--scales", "12"], "at most --scales 5"),     # 640x486: 486 / 2^4 >= 16
+    (["track", "{seq}", "--out", "{out}", "--views", "vr03,vr03,vr05"], "named more than once"),
     (["experiment", "track", "--data", "{seq}", "--out", "{out}", "--workers", "0"], "--workers"),
     (["experiment", "track", "--data", "{seq}", "--out", "{out}", "--workers", "two"], "--workers"),
 ])

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import signal
 import sys
 import threading
@@ -97,6 +98,20 @@ def _tracker_config(args) -> TrackerConfig:
                          shadows=False if args.keep_soles else None)
 
 
+COARSEST_PX = 16       # the coarsest pyramid level keeps at least this many pixels on the image's shorter side
+
+
+def _check_scales(config: TrackerConfig, size: tuple[int, int]) -> None:
+    """InputError unless the pyramid's coarsest level of an image of ``size`` (H, W) keeps
+    ``COARSEST_PX`` pixels on its shorter side (a person there is a few pixels tall already)."""
+    short = min(size) * config.levels()[0]
+    if short < COARSEST_PX:
+        most = max(1, 1 + int(math.floor(math.log2(min(size) * config.finest / COARSEST_PX))))
+        raise InputError(f"--scales {config.scales}: the coarsest level of these {size[1]}x{size[0]} images would be "
+                         f"{short:.0f} px on its shorter side (at least {COARSEST_PX}); at most --scales {most} "
+                         f"with --finest {config.finest:g}")
+
+
 def _pipeline_config(args) -> PipelineConfig:
     return PipelineConfig(body_fit=not args.no_body_fit, arm_search=not args.no_arm_search,
                           leg_search=not args.no_leg_search, end_hypotheses=args.end_hypotheses, seed=args.seed)
@@ -123,6 +138,7 @@ def cmd_track(args) -> int:
     seq = Sequence.open(args.seq)
     views = seq.parse_views(args.views)
     config = _tracker_config(args)
+    _check_scales(config, seq.canvas(views))
     frames = parse_frames(args.frames, seq.num_frames)
     device = _check_device(args.device)
     out = output_folder(args.out)  # only once every option is known to be good: no empty folder on bad input
