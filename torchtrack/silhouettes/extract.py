@@ -114,7 +114,7 @@ class ViewMasks:
         self.raw = np.zeros((0, 0), np.uint8)
         self.sq = np.zeros((0, 0), np.float32)
         self.threshold = 0.0
-        self.rejected = np.zeros(size, np.uint8)   # the last frame's raw foreground not kept (whole image)
+        self.used = self.box                      # the box the last frame was searched in (``raw``'s)
 
     def foreground(self, frame: np.ndarray) -> np.ndarray:
         """The opened and closed raw foreground of ``frame`` (H, W, 3) in the box, and at
@@ -153,10 +153,10 @@ class ViewMasks:
         keep[0] = 0
         return _filled(keep[labels] & support)    # a bystander merged with the subject is cut where no view agrees
 
-    def full(self, mask: np.ndarray) -> np.ndarray:
-        """A mask of the box -> (H, W) uint8 of the whole image."""
+    def full(self, mask: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+        """A mask (h, w) of ``box`` (x, y, w, h) -> (H, W) uint8 of the whole image."""
         out = np.zeros(self.size, np.uint8)
-        x, y, w, h = self.box
+        x, y, w, h = box
         out[y:y + h, x:x + w] = mask
         return out
 
@@ -241,17 +241,19 @@ class Extractor:
         def finish(k: int) -> np.ndarray:
             view = self.views[k]
             support = self.grid.support(k, occupied) if occupied is not None else None
-            mask = view.full(view.select(support))
-            x, y, w, h = view.box
-            view.rejected = view.full(view.raw) & (1 - mask)
-            view.next_box(mask[y:y + h, x:x + w], support)
-            return mask
+            inside = view.select(support)
+            view.used = view.box
+            view.next_box(inside, support)
+            return view.full(inside, view.used)
         return list(self.pool.map(finish, range(len(self.views))))
 
     def update(self, frames: list[np.ndarray], masks: list[np.ndarray]) -> None:
         """The backgrounds learn what the subjects leave uncovered (``Background.update``)."""
-        list(self.pool.map(lambda k: self.views[k].background.update(frames[k], masks[k], self.views[k].rejected),
-                           range(len(self.views))))
+        def one(k: int) -> None:
+            view = self.views[k]
+            rejected = view.full(view.raw, view.used) & (1 - masks[k])    # raw foreground the subject left out
+            view.background.update(frames[k], masks[k], rejected)
+        list(self.pool.map(one, range(len(self.views))))
 
 
 def _free_background(first: np.ndarray, samples: list[np.ndarray], masks: list[np.ndarray],
