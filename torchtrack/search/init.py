@@ -26,6 +26,7 @@ from torchtrack.checks import InputError
 from torchtrack.fit.tracker import Tracker, TrackerConfig
 from torchtrack.geometry.camera import Cameras
 from torchtrack.geometry.triangulation import silhouette_top, triangulate_centroid
+from torchtrack.search.posture import PostureSearch
 from torchtrack.search.scoring import CoarseScorer, leg_hypotheses
 from torchtrack.search.shapefit import fit_shape, select_frames
 
@@ -39,6 +40,8 @@ FIT_DOF = "full"
 HEIGHT_SPREAD = 0.06      # heights searched around the one the silhouettes' top implies (m)
 FIT_WORSE = 0.05          # E_S fraction by which a body fit may explain frame 0 worse before it is rejected
 KEEP = 3                  # (height, heading) pairs of the coarse stage searched in full
+POSTURE_HEIGHTS = (1.55, 1.70, 1.85)   # body heights (m) of the posture search
+POSTURE_GAIN = 0.02       # E_S fraction by which a posture other than standing must explain frame 0 better
 
 
 @dataclass
@@ -118,8 +121,29 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
         heading = float(best.pose[0, DOF_INDEX["rz"]]) + np.pi
         opposite = standing_start(best.model, cams, masks, config, score, centre, heading, starts)
         best = facing(best, opposite, cams, frame_masks, num_frames, config)
+    posed = any_posture(best, cams, masks, config, centre)
+    if posed.es < best.es - POSTURE_GAIN:
+        best = posed
     log.info("automatic initialization: height %.2f m, heading %.0f deg, E_S %.1f%%", best.model.shape["height"],
              np.degrees(float(best.pose[0, DOF_INDEX["rz"]])), 100 * best.es)
+    return best
+
+
+def any_posture(standing: Initialization, cams: Cameras, masks: torch.Tensor, config: TrackerConfig,
+                centre: torch.Tensor) -> Initialization:
+    """The posture search (``search.posture``) from a standing initialization, for bodies of
+    each height of ``POSTURE_HEIGHTS`` (the standing search's height comes from the
+    silhouettes' top, which arms raised, a seat or a lean move); each height's bodies fitted
+    by the tracker, the lowest E_S kept (at the search's coarse level the limbs' placement
+    varies more between heights than the height's own effect). masks: (V, H, W) of the frame."""
+    best = None
+    for height in POSTURE_HEIGHTS:
+        model = BodyModel(default_shape(height), dtype=standing.model.dtype, device=standing.model.device)
+        search = PostureSearch(model, cams, masks, config, centre)
+        poses, es = search.fit(search.place(standing.pose.to(model.dtype))[0])
+        log.debug("init: posture search at %.2f m: E_S %.1f%%", height, 100 * float(es[0]))
+        if best is None or float(es[0]) < best.es:
+            best = Initialization(model, poses[:1], float(es[0]))
     return best
 
 
