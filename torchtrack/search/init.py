@@ -41,7 +41,7 @@ HEIGHT_SPREAD = 0.06      # heights searched around the one the silhouettes' top
 FIT_WORSE = 0.05          # E_S fraction by which a body fit may explain frame 0 worse before it is rejected
 KEEP = 3                  # (height, heading) pairs of the coarse stage searched in full
 POSTURE_HEIGHTS = (1.55, 1.70, 1.85)   # body heights (m) of the posture search
-POSTURE_GAIN = 0.02       # E_S fraction by which a posture other than standing must explain frame 0 better
+POSTURE_GAIN = 0.05       # E_S fraction by which another posture must explain frame 0 better (any_posture)
 
 
 @dataclass
@@ -95,7 +95,8 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
               starts: int = 8, frame_masks=None, num_frames: int = 1) -> Initialization:
     """Hypothesize and test (see the module docstring). masks: (V, H, W) of the first frame.
     With ``frame_masks(i)`` (masks of the i-th frame) the heading is checked against the
-    opposite one over the first frames (``facing``)."""
+    opposite one over the first frames (``steadier``), and so is a posture other than standing
+    found by ``any_posture`` that explains the frame better."""
     centre = triangulate_centroid(cams, masks)
     score = CoarseScorer(cams, masks, config, dtype, device)
     # the silhouettes' top gives the height; E_S alone confuses height with girth (a body whose
@@ -120,10 +121,11 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
     if frame_masks is not None and num_frames > 1:
         heading = float(best.pose[0, DOF_INDEX["rz"]]) + np.pi
         opposite = standing_start(best.model, cams, masks, config, score, centre, heading, starts)
-        best = facing(best, opposite, cams, frame_masks, num_frames, config)
+        best = steadier(best, opposite, cams, frame_masks, num_frames, config)
     posed = any_posture(best, cams, masks, config, centre)
     if posed.es < best.es - POSTURE_GAIN:
-        best = posed
+        best = posed if frame_masks is None or num_frames < 2 else steadier(
+            best, posed, cams, frame_masks, num_frames, config)
     log.info("automatic initialization: height %.2f m, heading %.0f deg, E_S %.1f%%", best.model.shape["height"],
              np.degrees(float(best.pose[0, DOF_INDEX["rz"]])), 100 * best.es)
     return best
@@ -131,16 +133,23 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
 
 def any_posture(standing: Initialization, cams: Cameras, masks: torch.Tensor, config: TrackerConfig,
                 centre: torch.Tensor) -> Initialization:
-    """The posture search (``search.posture``) from a standing initialization, for bodies of
-    each height of ``POSTURE_HEIGHTS`` (the standing search's height comes from the
-    silhouettes' top, which arms raised, a seat or a lean move); each height's bodies fitted
+    """The posture search (``search.posture``) from a standing initialization: for its body,
+    the standing pose among the search's starts (the search may refine it), and for bodies of
+    each height of ``POSTURE_HEIGHTS`` more than 5 cm from it (the standing search's height comes from the
+    silhouettes' top, which arms raised, a seat or a lean move); each body's poses fitted
     by the tracker, the lowest E_S kept (at the search's coarse level the limbs' placement
-    varies more between heights than the height's own effect). masks: (V, H, W) of the frame."""
+    varies more between heights than the height's own effect). masks: (V, H, W) of the frame.
+    The caller keeps the result only where it explains the frame ``POSTURE_GAIN`` better than
+    standing: the postures standing cannot reach gain 10 points or more on synthetic frames
+    (experiments/init_any_pose.md), while on a real recording's masks a gain of 3 came with
+    an arm taken into the torso's outline that the tracking then never found again."""
     best = None
-    for height in POSTURE_HEIGHTS:
-        model = BodyModel(default_shape(height), dtype=standing.model.dtype, device=standing.model.device)
+    bodies = [standing.model] + [BodyModel(default_shape(h), dtype=standing.model.dtype, device=standing.model.device)
+                                 for h in POSTURE_HEIGHTS if abs(h - standing.model.shape["height"]) > 0.05]
+    for model in bodies:
         search = PostureSearch(model, cams, masks, config, centre)
-        poses, es = search.fit(search.place(standing.pose.to(model.dtype))[0])
+        poses, es = search.fit(search.place(standing.pose.to(model.dtype), keep=model is standing.model)[0])
+        height = model.shape["height"]
         log.debug("init: posture search at %.2f m: E_S %.1f%%", height, 100 * float(es[0]))
         if best is None or float(es[0]) < best.es:
             best = Initialization(model, poses[:1], float(es[0]))
@@ -158,24 +167,27 @@ def _kept_axes(coarse: list[tuple[float, float, float]]) -> list[tuple[float, fl
     return [(h, d) for a in kept for _, h, d in ranked if axis(h, d) == a]
 
 
-def facing(a: Initialization, b: Initialization, cams: Cameras, frame_masks, num_frames: int,
-           config: TrackerConfig, frames: int = 15) -> Initialization:
-    """Of two initializations facing opposite ways, the one that tracks the first ``frames``
-    frames with the lower mean E_S. From one frame a body facing backwards with its legs
-    exchanged outlines much the same; over a few frames the knees, which bend one way only, tell.
-    Both are tracked in one batch with ``a``'s body model, which ``b`` must share."""
-    if b.model is not a.model:
-        raise ValueError("facing: both initializations must share one body model")
+def steadier(a: Initialization, b: Initialization, cams: Cameras, frame_masks, num_frames: int,
+             config: TrackerConfig, frames: int = 15) -> Initialization:
+    """Of two initializations of frame 0, the one that tracks the first ``frames`` frames with
+    the lower mean E_S. From one frame a body facing backwards with its legs exchanged outlines
+    much the same; over a few frames the knees, which bend one way only, tell. On real masks a
+    posture that explains frame 0 a little better may be one the next frames do not follow (an
+    arm taken into the torso's outline). Initializations sharing a body model are tracked in
+    one batch, others each alone."""
     count = min(frames, num_frames)
-    tracker = Tracker(a.model, cams, config, a.pose[0, :3].detach().cpu())
-    p, total = torch.cat([a.pose, b.pose]), 0.0                  # both tracked in one batch
-    for i in range(count):
-        m = frame_masks(i).to(a.model.device)
-        p, _ = tracker.fit(p, m)
-        total = total + tracker.score(p, m)
-    totals = (total / count).tolist()
-    log.debug("heading: mean E_S %.1f%% facing %.0f deg, %.1f%% facing %.0f deg", 100 * totals[0],
-              np.degrees(float(a.pose[0, DOF_INDEX["rz"]])), 100 * totals[1],
+    groups = [[a, b]] if b.model is a.model else [[a], [b]]
+    totals = []
+    for group in groups:
+        tracker = Tracker(group[0].model, cams, config, group[0].pose[0, :3].detach().cpu())
+        p, total = torch.cat([x.pose for x in group]), 0.0
+        for i in range(count):
+            m = frame_masks(i).to(p.device)
+            p, _ = tracker.fit(p, m)
+            total = total + tracker.score(p, m)
+        totals += (total / count).tolist()
+    log.debug("over the first %d frames: mean E_S %.1f%% (heading %.0f deg) against %.1f%% (heading %.0f deg)", count,
+              100 * totals[0], np.degrees(float(a.pose[0, DOF_INDEX["rz"]])), 100 * totals[1],
               np.degrees(float(b.pose[0, DOF_INDEX["rz"]])))
     return a if totals[0] <= totals[1] else b
 
