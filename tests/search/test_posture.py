@@ -1,7 +1,5 @@
 """Initialization in any posture (``search.posture``): the widened scoring, the search's level,
 and postures the standing search cannot reach found from one frame."""
-import math
-
 import numpy as np
 import pytest
 import torch
@@ -68,7 +66,7 @@ def test_arms_raised_are_found_where_the_standing_search_fails(monkeypatch):
     # the raised arms also put the silhouettes' top 0.35 m above the head: the standing search's height is wrong
     cams, masks, joints = _frame(ARMS_RAISED, -0.35, seed=11)
     assert _error_mm(init.automatic(cams, masks, TrackerConfig()), joints) < 40
-    monkeypatch.setattr(init, "POSTURE_GAIN", math.inf)          # the standing search alone
+    monkeypatch.setattr(init, "any_posture", lambda standing, *args: standing)    # the standing search alone
     assert _error_mm(init.automatic(cams, masks, TrackerConfig()), joints) > 150
 
 
