@@ -22,9 +22,12 @@ from torchtrack.io.sequence import Sequence
 from torchtrack.io.track import Autosave, Track, write_track
 from torchtrack.search.init import Initialization, automatic, fit_body, from_groundtruth
 from torchtrack.search.limbs import folded_candidate, refit_ends, tracks
+from torchtrack.search.posture import replaced_limbs
 from torchtrack.search.recovery import HealthMonitor, bounds, recover, seen, unexplained
 
 log = logging.getLogger(__name__)
+
+LIMB_SEARCH_EVERY = 10    # frames: a frame the body cannot explain has its limbs searched again at most this often
 
 
 @dataclass(frozen=True)
@@ -117,6 +120,7 @@ class TrackState:
     generator: torch.Generator
     monitor: HealthMonitor = field(default_factory=HealthMonitor)
     previous: torch.Tensor | None = None
+    since_limbs: int = 10 ** 9            # frames since its limbs were last searched again (``LIMB_SEARCH_EVERY``)
 
 
 def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torch.Tensor,
@@ -170,9 +174,21 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
                 health = st.monitor.judge(float(candidate_es.mean()))
         if recovering:
             log.debug("E_S jumped x%.2f; recovery %s", health.ratio, "held" if health.healthy else "failed")
+        unexplained_now = unexplained(es[s], views_seen, limits)
+        st.since_limbs += 1
+        if unexplained_now and st.since_limbs > LIMB_SEARCH_EVERY:     # its limbs searched again, now and then
+            st.since_limbs = 0
+            candidate = replaced_limbs(tracker, new[s:s + 1], per_seq[s])
+            candidate_es = silhouette_error_at(tracker.model, candidate, cams, tracker.parts, per_seq[s])[0]
+            log.debug("frame not explained: limbs searched again, E_S %.1f -> %.1f %%", 100 * float(es[s].mean()),
+                      100 * float(candidate_es.mean()))
+            if float(candidate_es.mean()) < float(es[s].mean()):
+                new[s], es[s] = candidate[0], candidate_es
+                health = st.monitor.judge(float(candidate_es.mean()))
+                unexplained_now = unexplained(es[s], views_seen, limits)
         st.monitor.accept(health)
         st.previous = pose[s:s + 1].clone()
-        lost.append(unexplained(es[s], views_seen, limits))
+        lost.append(unexplained_now)
     return new, es, forward_kinematics(tracker.model, new).joints, lost
 
 

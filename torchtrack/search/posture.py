@@ -142,15 +142,18 @@ class PostureSearch:
     def _stage(self, poses: torch.Tensor, dofs: list[int], grid: tuple, parts: list[int], margin: float,
                around: bool) -> torch.Tensor:
         """Every pose (M, 29) with the limb's DOFs set to each alternative of ``grid`` (offsets
-        from its own values when ``around``), scored with the ``margin``'s widened body and
-        silhouettes, the rest drawn as it is; the ``BEAM`` best of all: (BEAM, 29), best first."""
+        from its own values when ``around``, else the grid and its own values), scored with the
+        ``margin``'s widened body and silhouettes, the rest drawn as it is; the ``BEAM`` best of
+        all: (BEAM, 29), best first."""
         model, masks = self.widened[margin]
         g = torch.tensor(grid, dtype=poses.dtype, device=poses.device)
-        values = [self.model.clamp_to_limits(g + p[dofs] if around else g, dofs) for p in poses]
+        # a pose's own values are among its alternatives: the beam keeps a limb the grid does not beat
+        values = [self.model.clamp_to_limits(g + p[dofs] if around else torch.cat([p[dofs][None], g]), dofs)
+                  for p in poses]
         es = torch.cat([silhouette_error_product(model, p, [(dofs, v)], self.small_cams, parts, masks).mean(-1)
                         for p, v in zip(poses, values)])
         best = torch.argsort(es)[:BEAM]
-        out = poses[best // len(g)].clone()
+        out = poses[best // len(values[0])].clone()
         out[:, dofs] = torch.cat(values)[best]
         return out
 
@@ -187,6 +190,17 @@ class PostureSearch:
         es = tracker.score(fitted, self.masks)
         order = torch.argsort(es)
         return fitted[order], es[order]
+
+
+def replaced_limbs(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+    """A frame the body cannot explain (``search.recovery.unexplained``) searched again with
+    this module's limb steps (2 and 3) from the tracked pose, its trunk kept, and fitted: the
+    best of the beam (1, 29). A limb the tracking lost (an arm taken into the torso's outline,
+    a leg on the wrong side) has no edges left to pull it back; the recovery's hypotheses move
+    the legs only. pose: (1, 29);  masks: (V, H, W) full size"""
+    search = PostureSearch(tracker.model, tracker.cams, masks, tracker.config, pose[0, :3].detach().cpu())
+    poses, _ = search.fit(search.limbs(pose))
+    return poses[:1]
 
 
 def _similar(a: torch.Tensor, b: torch.Tensor) -> bool:
