@@ -6,8 +6,6 @@ checked for the number of dimensions.
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import torch
 
 
@@ -24,12 +22,3 @@ def check_shape(t: torch.Tensor, shape: tuple, name: str) -> None:
     if not ok:
         raise ValueError(f"{name}: expected shape {tuple(shape)}, got {tuple(t.shape)}")
 
-
-def output_folder(path: str | Path) -> Path:
-    """Create (if needed) and return an output folder; InputError if that is impossible."""
-    out = Path(path)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"{out}: cannot create the output folder ({e.strerror})") from None
-    return out

@@ -229,12 +229,12 @@ def test_workers_auto_is_one_per_usable_cpu(monkeypatch):
     available memory holds; with --ray, 1."""
     from torchtrack.commands import cli, experiments
     monkeypatch.setattr(experiments.os, "sched_getaffinity", lambda pid: {0, 3, 5}, raising=False)
-    monkeypatch.setattr(experiments, "_available_memory", lambda: 100 * experiments.WORKER_BYTES)
+    monkeypatch.setattr(experiments, "available_memory", lambda: 100 * experiments.WORKER_BYTES)
     assert cli.parse_workers("auto", None) == 3 and cli.parse_workers("auto", "local") == 1
     assert cli.parse_workers("4", None) == 4
-    monkeypatch.setattr(experiments, "_available_memory", lambda: 2.5 * experiments.WORKER_BYTES)   # memory for two
+    monkeypatch.setattr(experiments, "available_memory", lambda: 2.5 * experiments.WORKER_BYTES)   # memory for two
     assert cli.parse_workers("auto", None) == 2 and isinstance(cli.parse_workers("auto", None), int)
-    monkeypatch.setattr(experiments, "_available_memory", lambda: 0)                        # still one
+    monkeypatch.setattr(experiments, "available_memory", lambda: 0)                        # still one
     assert cli.parse_workers("auto", None) == 1
-    monkeypatch.setattr(experiments, "_available_memory", lambda: None)                     # unknown: the CPUs
+    monkeypatch.setattr(experiments, "available_memory", lambda: None)                     # unknown: the CPUs
     assert cli.parse_workers("auto", None) == 3

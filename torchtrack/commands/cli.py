@@ -7,16 +7,19 @@ Exit codes: 0 success, 2 bad input (one line on stderr naming the file or option
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import logging
 import math
+import os
 import signal
 import sys
 import threading
 from pathlib import Path
 
 from torchtrack.body.model import DOF_SETS
-from torchtrack.checks import InputError, output_folder
+from torchtrack.checks import InputError
+from torchtrack.io.outputs import claim_folder, file_target
 from torchtrack.fit.tracker import TrackerConfig
 from torchtrack.io.sequence import DEFAULT_VIEWS
 from torchtrack.pipeline import PipelineConfig
@@ -141,15 +144,18 @@ def cmd_track(args) -> int:
     _check_scales(config, seq.canvas(views))
     frames = parse_frames(args.frames, seq.num_frames)
     device = _check_device(args.device)
-    out = output_folder(args.out)  # only once every option is known to be good: no empty folder on bad input
-    log.info("tracking %s: frames %d-%d, views %s, %s DOFs", seq.path, frames[0], frames[-1], ",".join(views),
-             config.dof)
-    try:
-        track = track_sequence(seq, views, config, args.init, frames, device, out,
-                               settings=_pipeline_config(args))
-    except KeyboardInterrupt:
-        log.warning("interrupted: the frames tracked so far are in %s", out / "track.json")
-        return 130
+    settings = _pipeline_config(args)
+    _check_hypotheses(config, settings, seq.canvas(views), len(views))
+    with claim_folder(args.out) as out:   # only once every option is known to be good: no empty folder on bad input
+        log.info("tracking %s: frames %d-%d, views %s, %s DOFs", seq.path, frames[0], frames[-1], ",".join(views),
+                 config.dof)
+        files = [file_target(out / "track.json"), file_target(out / "track.bvh")]   # a folder there: now, not after
+        before = [_stamp(f) for f in files]
+        try:
+            track = track_sequence(seq, views, config, args.init, frames, device, out, settings=settings)
+        except KeyboardInterrupt:
+            log.warning("interrupted: %s", _written(files, before))
+            return 130
     log.info("%d frames, %.1f ms/frame, E_S %.1f%% (tracking views); wrote %s and %s", track.num_frames,
              1000 * track.seconds_per_frame, 100 * float(track.es.mean()), out / "track.json", out / "track.bvh")
     from torchtrack.search.recovery import bounds, lost_report
@@ -157,6 +163,58 @@ def cmd_track(args) -> int:
     if report:
         log.warning("%s", report)                       # the closing line: lost frames and the likely cause
     return 0
+
+
+def _stamp(path: Path) -> tuple | None:
+    """What identifies one version of a file (every write replaces it: a new inode), None if absent."""
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return st.st_ino, st.st_mtime_ns
+
+
+def _written(files: list[Path], before: list) -> str:
+    """What an interrupted ``track`` wrote: ``files`` (track.json, track.bvh) whose ``_stamp``
+    changed since ``before``, with the frames track.json holds, or that nothing was."""
+    new = [f for f, b in zip(files, before) if _stamp(f) != b]
+    if not new:
+        earlier = [str(f) for f, b in zip(files, before) if b is not None]
+        return "nothing was written (it stopped before the first frame was tracked)" + (
+            f"; {' and '.join(earlier)} are from an earlier run" if earlier else "")
+    try:
+        frames = len(json.loads(files[0].read_text())["poses"]) if files[0] in new else None
+    except (OSError, ValueError, KeyError, TypeError):
+        frames = None
+    held = f"the {frames} frames tracked so far" if frames is not None else "what was tracked so far"
+    return f"{held} are in {' and '.join(str(f) for f in new)}"
+
+
+#: Bytes a fit's batch holds per hypothesis and per pixel of each view's pyramid (its levels' H x W
+#: summed): peak RSS of ``track --init groundtruth`` with 1, 64, 256 and 1024 hypotheses on 4 views of
+#: 640x486 at 2 scales grew 0.17-0.22 bytes per such pixel and hypothesis; doubled for a margin.
+BYTES_PER_PYRAMID_PIXEL = 0.4
+MEMORY_SHARE = 0.8      # of the memory available that the hypotheses may take
+
+
+def _check_hypotheses(config: TrackerConfig, settings: PipelineConfig, size: tuple[int, int], views: int) -> None:
+    """InputError if ``--hypotheses`` (or ``--end-hypotheses``) would need more memory than is
+    available (``BYTES_PER_PYRAMID_PIXEL`` per hypothesis, view and pyramid pixel)."""
+    from torchtrack.commands.experiments import available_memory
+    memory = available_memory()
+    if memory is None:                    # no MemAvailable: the machine's memory
+        try:
+            memory = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError):
+            return
+    pixels = views * sum(size[0] * size[1] * level ** 2 for level in config.levels())
+    per_hypothesis = BYTES_PER_PYRAMID_PIXEL * pixels
+    most = int(MEMORY_SHARE * memory // per_hypothesis)
+    for flag, k in (("--hypotheses", config.hypotheses), ("--end-hypotheses", settings.end_hypotheses)):
+        if k > most:
+            raise InputError(f"{flag} {k}: each hypothesis needs about {per_hypothesis / 2 ** 20:.2f} MB here "
+                             f"({views} views of {size[1]}x{size[0]}, {config.scales} scales) and "
+                             f"{memory / 2 ** 30:.1f} GB are available: at most {flag} {most}")
 
 
 def cmd_evaluate(args) -> int:
@@ -175,7 +233,8 @@ def cmd_evaluate(args) -> int:
         metrics["reference"] = reference_errors(track, reference)
         log.info("%s", format_reference(metrics["reference"]))
     out = Path(args.dir) / "metrics.json" if Path(args.dir).is_dir() else Path(args.dir).with_name("metrics.json")
-    write_json_atomic(out, metrics)
+    with claim_folder(out.parent):
+        write_json_atomic(out, metrics)
     print(json.dumps(strict_json(metrics), indent=2))
     return 0
 
@@ -207,9 +266,10 @@ def cmd_synth(args) -> int:
     if args.start < 0:
         raise InputError(f"--start: must be >= 0, got {args.start}")
     views = [v.strip() for v in args.views.split(",")] if args.views else None
-    path = synthesize(args.out, motion=args.motion, views=views, frames=args.frames, noise=args.noise,
-                      seed=args.seed, layout=args.layout, gait=args.gait, unit=args.unit, start=args.start,
-                      distortion=not args.no_distortion, build=args.build)
+    with claim_folder(args.out) as out:
+        path = synthesize(out, motion=args.motion, views=views, frames=args.frames, noise=args.noise,
+                          seed=args.seed, layout=args.layout, gait=args.gait, unit=args.unit, start=args.start,
+                          distortion=not args.no_distortion, build=args.build)
     log.info("wrote %s", path)
     print(path)
     return 0
@@ -218,8 +278,9 @@ def cmd_synth(args) -> int:
 def cmd_demo(args) -> int:
     from torchtrack.commands.demo import format_files, format_summary, run_demo
     views = [v.strip() for v in args.views.split(",") if v.strip()] if args.views else None
-    summary = run_demo(args.out, frames=args.frames, seed=args.seed, report=False,
-                       **({"views": views} if views else {}))
+    with claim_folder(args.out) as out:
+        summary = run_demo(out, frames=args.frames, seed=args.seed, report=False,
+                           **({"views": views} if views else {}))
     print(format_summary(summary))
     print(format_files(summary))
     return 0
@@ -237,23 +298,23 @@ def cmd_view(args) -> int:
     seq = Sequence.open(args.seq)
     track = read_track(args.dir)
     views = seq.parse_views(args.views) if args.views else list(track.views)
-    out = Path(args.dir) if Path(args.dir).is_dir() else Path(args.dir).parent
-    written = viz.write_overlays(seq, track, out, frame=args.frame, views=views)
-    if args.rerun:
-        reference = _read_reference(args)
-        written.append(viz_3d.write_recording(seq, track, args.rerun, views=views,
-                                              reference=None if reference is None else reference.joints))
-        if args.spawn:
-            viz_3d.open_viewer(args.rerun)
-    if not args.no_video:
-        written.append(viz.write_video(seq, track, out / "track.mp4", views=views))
-    if seq.groundtruth is not None:
-        try:
-            written.append(viz.plot_feet_x(seq, track, out / "feet_x.png"))
-        except ImportError as e:
-            log.warning("%s; skipping feet_x.png", e)
-    else:
-        log.info("%s has no groundtruth.json: no feet plot", seq.path)
+    with claim_folder(Path(args.dir) if Path(args.dir).is_dir() else Path(args.dir).parent) as out:
+        written = viz.write_overlays(seq, track, out, frame=args.frame, views=views)
+        if args.rerun:
+            reference = _read_reference(args)
+            written.append(viz_3d.write_recording(seq, track, args.rerun, views=views,
+                                                  reference=None if reference is None else reference.joints))
+            if args.spawn:
+                viz_3d.open_viewer(args.rerun)
+        if not args.no_video:
+            written.append(viz.write_video(seq, track, out / "track.mp4", views=views))
+        if seq.groundtruth is not None:
+            try:
+                written.append(viz.plot_feet_x(seq, track, out / "feet_x.png"))
+            except ImportError as e:
+                log.warning("%s; skipping feet_x.png", e)
+        else:
+            log.info("%s has no groundtruth.json: no feet plot", seq.path)
     for path in written:
         print(path)
     return 0
@@ -278,7 +339,8 @@ def cmd_experiment(args) -> int:
     workers = parse_workers(args.workers, args.ray)
     if args.batch < 1:
         raise InputError(f"--batch: must be at least 1, got {args.batch}")
-    print(run_experiment(args.name, args.data, output_folder(args.out), workers, args.ray, args.batch), end="")
+    with claim_folder(args.out) as out:
+        print(run_experiment(args.name, args.data, out, workers, args.ray, args.batch), end="")
     return 0
 
 
@@ -408,7 +470,8 @@ def cmd_masks(args) -> int:
     from torchtrack.silhouettes.extract import MaskOptions, write_sequence
     options = MaskOptions(threshold=args.threshold, shadows=not args.no_shadows, open_px=args.open,
                           close_px=args.close, keep=args.keep, samples=args.samples, repair=not args.keep_plates)
-    out = write_sequence(args.src, output_folder(args.out), options, args.unit, args.up, Progress("masks", 1))
+    with claim_folder(args.out) as folder:
+        out = write_sequence(args.src, folder, options, args.unit, args.up, Progress("masks", 1))
     print(out)
     return 0
 
@@ -419,8 +482,8 @@ def cmd_calib_convert(args) -> int:
     from torchtrack.io.calibration import read_calibration
     from torchtrack.io.easymocap import write_easymocap
     calib = read_calibration(args.file, unit=args.unit, up=args.up, dtype=torch.float64, detect=True)
-    out = output_folder(args.out)
-    write_easymocap(calib.cameras, out / "intri.yml", out / "extri.yml")
+    with claim_folder(args.out) as out:
+        write_easymocap(calib.cameras, out / "intri.yml", out / "extri.yml")
     log.info("%s (%s, %d cameras: %s) -> %s", calib.source, calib.kind, len(calib.cameras),
              ", ".join(calib.cameras.names), out)
     print(out / "intri.yml")
@@ -431,11 +494,10 @@ def cmd_calib_convert(args) -> int:
 def cmd_calib_check(args) -> int:
     from torchtrack.geometry.hull import check_calibration
     from torchtrack.io.sequence import Sequence
+    from torchtrack.pipeline import Progress
     seq = Sequence.open(args.seq)
-    if args.frames < 1:
-        raise InputError(f"--frames: must be at least 1, got {args.frames}")
     views = seq.parse_views(args.views) if args.views else seq.views
-    result = check_calibration(seq, views, args.frames)
+    result = check_calibration(seq, views, args.frames, Progress("calib check", args.frames))
     print(result.table())
     if result.culprit:
         raise InputError(f"{seq.path}: camera {result.culprit} disagrees with the others (its silhouettes agree "
@@ -510,6 +572,11 @@ def _add_recording_commands(add, common: argparse.ArgumentParser) -> None:
     p.set_defaults(func=cmd_export)
 
 
+#: errno values of a file system refusing (full, read-only, no permission, a path that cannot be): bad input, exit 2.
+FILE_SYSTEM_ERRORS = {errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOENT, errno.EISDIR,
+                      errno.ENOTDIR, errno.EEXIST, errno.ENAMETOOLONG, errno.ELOOP, errno.EXDEV}
+
+
 def _terminate(signum, frame):
     raise KeyboardInterrupt
 
@@ -555,6 +622,8 @@ def main(argv: list[str] | None = None) -> int:
         n = getattr(args, "threads", 1)
         if n < 1:
             raise InputError(f"--threads: must be at least 1, got {n}")
+        if isinstance(getattr(args, "out", None), str) and not args.out.strip():
+            raise InputError("--out '': name the output folder or file")
         torch.set_num_threads(n)
         if in_main_thread:
             signal.signal(signal.SIGTERM, _terminate)  # so that a killed run saves its frames like Ctrl-C
@@ -568,6 +637,10 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # an internal error: one line, the traceback with --debug
         if args.debug:
             raise
+        if isinstance(e, OSError) and e.errno in FILE_SYSTEM_ERRORS:
+            # the file system refused where no writer could say more (those of io.outputs say what was kept)
+            print(f"torchtrack {args.command}: error: {e.filename or 'a file'}: {e.strerror}", file=sys.stderr)
+            return 2
         print(f"torchtrack {args.command}: internal error: {type(e).__name__}: {e} (rerun with --debug for the "
               f"traceback)", file=sys.stderr)
         return 1

@@ -16,7 +16,8 @@ import logging
 import time
 from pathlib import Path
 
-from torchtrack.checks import InputError, output_folder
+from torchtrack.checks import InputError
+from torchtrack.io.outputs import output_folder
 from torchtrack.io.sequence import DEFAULT_VIEWS
 
 log = logging.getLogger(__name__)

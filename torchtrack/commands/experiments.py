@@ -14,6 +14,7 @@ sequence to ``DIR/summary.md`` and ``DIR/summary.csv``.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import logging
 import os
@@ -23,6 +24,7 @@ from pathlib import Path
 
 from torchtrack.checks import InputError
 from torchtrack.fit.tracker import TrackerConfig
+from torchtrack.io.outputs import write_bytes
 
 log = logging.getLogger(__name__)
 
@@ -125,7 +127,7 @@ def write_table(name: str, runs: list[Run], results: dict, path: Path) -> str:
                      f"{fmt(None if seconds is None else 1000 * seconds)}"
                      f" | {len(rows)} |")
     text = "\n".join(lines) + "\n"
-    path.write_text(text)
+    write_bytes(path, text)
     return text
 
 
@@ -141,7 +143,7 @@ def _track_job(job: tuple) -> list[dict]:
 WORKER_BYTES = 600 * 2 ** 20   # what one worker process may peak at (with a margin)
 
 
-def _available_memory() -> int | None:
+def available_memory() -> int | None:
     """Bytes the system can still give (Linux's MemAvailable), None where unknown."""
     try:
         with open("/proc/meminfo") as f:
@@ -157,7 +159,7 @@ def auto_workers(ray_address: str | None = None) -> int:
     if ray_address:
         return 1
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    memory = _available_memory()
+    memory = available_memory()
     return max(1, min(cpus, int(memory // WORKER_BYTES) if memory is not None else cpus))
 
 
@@ -260,9 +262,20 @@ def run_track(data: Path, seqs: list[Path], out: Path, workers: int = 1, ray_add
     from torchtrack.io.sequence import Sequence
     from torchtrack.lockstep import rig_key
     rigs: dict[tuple, list[Path]] = {}
+    unread = {}                             # a sequence that cannot be opened is left out, not the whole run
     for s in seqs:
-        seq = Sequence.open(s)
+        try:
+            seq = Sequence.open(s)
+        except InputError as e:
+            unread[_folder(data, s)] = e
+            continue
         rigs.setdefault(rig_key(seq, seq.default_views()), []).append(s)
+    if not rigs:
+        first = next(iter(unread.values()))
+        raise InputError(first if len(seqs) == 1 else f"none of the {len(seqs)} sequences under {data} can be "
+                                                      f"read; the first: {first}")
+    for e in unread.values():
+        log.warning("skipping a sequence (its row stays empty): %s", e)
     jobs = [([str(s) for s in chunk], [str(out / "runs" / _folder(data, s)) for s in chunk])
             for chunk in lockstep_batches(list(rigs.values()), batch, workers)]
     log.info("track: %d sequences, %d rig(s), %d batch(es) of at most %d, %s", len(seqs), len(rigs), len(jobs), batch,
@@ -276,7 +289,7 @@ def run_track(data: Path, seqs: list[Path], out: Path, workers: int = 1, ray_add
     finally:
         outs.close()
     log.info("track: %d sequences in %.1f s", len(rows), time.perf_counter() - t0)
-    rows.sort(key=lambda r: r["sequence"])
+    rows = sorted(rows + [dict(sequence=name) for name in unread], key=lambda r: r["sequence"])
     return write_summary(rows, out)
 
 
@@ -286,14 +299,14 @@ def write_summary(rows: list[dict], out: Path) -> str:
     get = lambda r, k: ("+".join(r.get(k) or []) if k == "tracking_views" else
                         None if k == "ms_per_frame" and r.get("seconds_per_frame") is None else
                         round(1000 * r["seconds_per_frame"], 2) if k == "ms_per_frame" else r.get(k))
-    with open(out / "summary.csv.tmp", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(SUMMARY_COLUMNS)
-        w.writerows([["" if get(r, k) is None else get(r, k) for k in SUMMARY_COLUMNS] for r in rows])
-    os.replace(out / "summary.csv.tmp", out / "summary.csv")
+    table = io.StringIO(newline="")
+    w = csv.writer(table)
+    w.writerow(SUMMARY_COLUMNS)
+    w.writerows([["" if get(r, k) is None else get(r, k) for k in SUMMARY_COLUMNS] for r in rows])
+    write_bytes(out / "summary.csv", table.getvalue())
     lines = ["# track", "", "| " + " | ".join(SUMMARY_COLUMNS) + " |", "|" + "---|" * len(SUMMARY_COLUMNS)]
     lines += ["| " + " | ".join("—" if get(r, k) is None else str(get(r, k)) for k in SUMMARY_COLUMNS) + " |"
               for r in rows]
     text = "\n".join(lines) + "\n"
-    (out / "summary.md").write_text(text)
+    write_bytes(out / "summary.md", text)
     return text

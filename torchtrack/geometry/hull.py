@@ -164,32 +164,40 @@ def _coverage(rays: np.ndarray, occupied: np.ndarray) -> float:
     return float(hit.any(1).mean())
 
 
-def check_hull(cams: Cameras, frames: list[np.ndarray], seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def check_hull(cams: Cameras, frames, seed: int = 0, progress=None) -> tuple[np.ndarray, np.ndarray]:
     """Agreement of every view with the others' hull, and of the others without it, averaged
-    over frames. frames: list of (V, H, W) {0, 1} masks -> (V,), (V,)"""
+    over frames. frames: an iterable of (V, H, W) {0, 1} masks (one at a time is held) -> (V,),
+    (V,); ``progress(done)`` after each frame."""
     V = len(cams)
     if V < 3:
         raise InputError(f"calib check needs at least 3 views (has {V}: {', '.join(cams.names)})")
     rng = np.random.default_rng(seed)
-    agree, others = np.zeros((len(frames), V)), np.zeros((len(frames), V))
+    agree, others = [], []
     for f, masks in enumerate(frames):
         grid = person_grid(cams, masks)
         inside = carve(cams, masks, grid.points())
         rays = [ray_voxels(cams, k, masks[k], grid, rng) for k in range(V)]
+        agree.append(np.zeros(V))
+        others.append(np.zeros(V))
         for v in range(V):
             hull = np.delete(inside, v, axis=0).all(0)
-            agree[f, v] = _coverage(rays[v], hull)
-            others[f, v] = np.nanmean([_coverage(rays[u], hull) for u in range(V) if u != v])
+            agree[f][v] = _coverage(rays[v], hull)
+            others[f][v] = np.nanmean([_coverage(rays[u], hull) for u in range(V) if u != v])
+        if progress:
+            progress(f + 1)
     return np.nanmean(agree, 0), np.nanmean(others, 0)
 
 
-def check_calibration(seq, views: list[str] | None = None, frames: int = 5) -> HullCheck:
-    """The visual-hull check of a sequence's calibration over ``frames`` frames spread over it."""
+def check_calibration(seq, views: list[str] | None = None, frames: int = 5, progress=None) -> HullCheck:
+    """The visual-hull check of a sequence's calibration over ``frames`` frames spread over it
+    (InputError if it has fewer); ``progress(done)`` after each frame."""
     views = views or seq.views
     cams = seq.cameras.select(views)
-    picks = sorted({int(round(x)) for x in np.linspace(0, seq.num_frames - 1, max(1, min(frames, seq.num_frames)))})
-    masks = [seq.masks(f, views).numpy() for f in picks]      # one canvas; each view's own size in its camera
-    agree, others = check_hull(cams, masks)
+    if not 1 <= frames <= seq.num_frames:
+        raise InputError(f"--frames {frames}: {seq.path} has {seq.num_frames} frames; give 1 to {seq.num_frames}")
+    picks = sorted({int(round(x)) for x in np.linspace(0, seq.num_frames - 1, frames)})
+    masks = (m.numpy() for m in seq.stream(picks, views))     # one canvas; each view's own size in its camera
+    agree, others = check_hull(cams, masks, progress=progress)
     best = int(np.argmax(others))
     stands_out = others[best] - float(np.median(others)) > STANDS_OUT
     misaligned = others[best] - agree[best] > STANDS_OUT      # not merely incomplete (occluded) silhouettes

@@ -34,6 +34,7 @@ import torch
 
 from torchtrack.body.model import JOINT_NAMES, JOINTS, NUM_DOFS, BodyModel
 from torchtrack.checks import InputError, check_shape
+from torchtrack.io.outputs import write_bytes
 
 logger = logging.getLogger(__name__)
 
@@ -542,9 +543,4 @@ def write_bvh(path: str | Path, model: BodyModel, poses: torch.Tensor, fps: floa
             table[:, c] = sign * np.degrees(pose[:, src])
     lines += ["MOTION", f"Frames: {F}", f"Frame Time: {1.0 / fps:.8f}"]
     lines += [" ".join(f"{v:.6f}" for v in row) for row in table]
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(path)
-    return path
+    return write_bytes(path, "\n".join(lines) + "\n")

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from torchtrack.checks import InputError
+from torchtrack.io.outputs import replacing
 
 
 def _c3d():
@@ -39,11 +40,9 @@ def write_c3d(path: str | Path, joints: torch.Tensor, names: list[str], fps: flo
         points[:, 3] = np.where(known, 0.0, -1.0)
         writer.add_frames([(points, np.zeros((0, 0), np.float32))])
     writer.set_start_frame(first_frame + 1)                     # C3D frames count from 1
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f, warnings.catch_warnings():
+    with replacing(path) as tmp, open(tmp, "wb") as f, warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)             # "no analog data": there is none
         writer.write(f)
-    tmp.replace(path)
     return path
 
 

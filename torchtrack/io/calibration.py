@@ -16,6 +16,7 @@ import torch
 from torchtrack.checks import InputError
 from torchtrack.geometry.camera import Cameras
 from torchtrack.io import easymocap, opencv_xml, pose2sim
+from torchtrack.io.camera_checks import check_cameras
 from torchtrack.io.world import to_torchtrack_world
 
 KINDS = "intri.yml/extri.yml, calib.toml (or one *.toml), or calib/<view>.xml|yml"
@@ -63,7 +64,8 @@ def find_calibration(path: str | Path, strict: bool = False) -> tuple[str, Path]
 def read_calibration(path: str | Path, unit: str | None = None, up: str | None = None,
                      image_sizes: dict | None = None, dtype=torch.float32, detect: bool | None = None,
                      strict: bool = False) -> Calibration:
-    """The calibration of a folder or file (``find_calibration``) in torchtrack's world.
+    """The calibration of a folder or file (``find_calibration``) in torchtrack's world, every
+    camera checked (``io.camera_checks``).
 
     unit, up: the file's length unit and up axis (None: detected when ``detect``, else metres and
     +z; ``detect`` None: for the other tools' formats, not for the native intri/extri.yml);
@@ -75,12 +77,17 @@ def read_calibration(path: str | Path, unit: str | None = None, up: str | None =
     kind, source = found
     detect = kind != "easymocap" if detect is None else detect
     if kind == "easymocap":
-        cams = easymocap.read_easymocap(source, source.with_name("extri.yml"), image_sizes, torch.float64)
+        extri = source.with_name("extri.yml")
+        cams = easymocap.read_easymocap(source, extri, image_sizes, torch.float64)
+        intrinsics, extrinsics = [source] * len(cams), [extri] * len(cams)
     elif kind == "pose2sim":
         cams = pose2sim.read_toml(source, image_sizes, torch.float64)
+        intrinsics = extrinsics = [source] * len(cams)
     else:
         files = opencv_xml.camera_files(source) if source.is_dir() else [source]
         cams = opencv_xml.read_camera_files(files, image_sizes, torch.float64)
+        intrinsics = extrinsics = files
+    check_cameras(cams, intrinsics, extrinsics)
     if detect or unit or up:
         cams = to_torchtrack_world(cams, unit or (None if detect else "m"), up or (None if detect else "+z"), source)
     return Calibration(cams.to(dtype=dtype), source, kind)

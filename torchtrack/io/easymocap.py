@@ -13,6 +13,7 @@ keypoints3d: one file per frame, ``DIR/000000.json`` ..., holding
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import cv2
@@ -21,6 +22,7 @@ import torch
 
 from torchtrack.checks import InputError
 from torchtrack.geometry.camera import Cameras
+from torchtrack.io.outputs import file_storage, output_folder, write_bytes
 
 
 def open_storage(path) -> cv2.FileStorage:
@@ -32,18 +34,38 @@ def open_storage(path) -> cv2.FileStorage:
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except (cv2.error, SystemError) as e:
-        detail = str(e).strip().splitlines()[-1] if isinstance(e, cv2.error) else "cannot be parsed"
-        raise InputError(f"{path}: not a readable OpenCV YAML/XML file ({detail})") from None
+        raise _unreadable(path, e) from None
     if not fs.isOpened():
         raise InputError(f"{path}: not a readable OpenCV YAML/XML file")
     return fs
 
 
+def _detail(e: Exception) -> str:
+    """OpenCV's reason (the last line of a cv2.error; its Python binding's SystemError says none)."""
+    return str(e).strip().splitlines()[-1] if isinstance(e, cv2.error) else "cannot be parsed"
+
+
+def _unreadable(path, e: Exception) -> InputError:
+    return InputError(f"{path}: not a readable OpenCV YAML/XML file ({_detail(e)})")
+
+
+def node(fs, path, key):
+    """The FileNode ``key`` of an open FileStorage; InputError naming the file where OpenCV fails
+    on it (a file cut short, a value its parser refuses)."""
+    try:
+        return fs.getNode(key)
+    except (cv2.error, SystemError) as e:
+        raise _unreadable(path, e) from None
+
+
 def read_matrix(fs, path, key, shape=None, required=True, size=None):
     """The matrix ``key`` of an open FileStorage as float64, checked against ``shape`` (or a
     number of values, ``size``); None when absent and not ``required``."""
-    node = fs.getNode(key)
-    m = None if node.empty() else node.mat()
+    n = node(fs, path, key)
+    try:
+        m = None if n.empty() else n.mat()
+    except (cv2.error, SystemError) as e:        # e.g. 'nan' in an XML <data>: not a plain number to OpenCV
+        raise InputError(f"{path}: {key} is not a matrix of plain numbers ({_detail(e)})") from None
     if m is None:
         if required:
             raise InputError(f"{path}: missing matrix {key}")
@@ -53,6 +75,27 @@ def read_matrix(fs, path, key, shape=None, required=True, size=None):
     if size is not None and m.size != size:
         raise InputError(f"{path}: {key} has {m.size} values, expected {size}")
     return m.astype(np.float64)
+
+
+def image_size(path, camera: str, h, w) -> tuple[int, int]:
+    """(H, W) from a file's height and width values; InputError unless both are positive
+    integers."""
+    try:
+        hw = (float(h), float(w))
+    except (TypeError, ValueError):
+        hw = (math.nan, math.nan)
+    if not all(math.isfinite(x) and x > 0 and x == int(x) for x in hw):
+        raise InputError(f"{path}: camera {camera}'s image size is {w} x {h}; expected positive whole pixels")
+    return int(hw[0]), int(hw[1])
+
+
+def read_size(fs, path, camera: str, h_key: str, w_key: str, image_sizes: dict | None) -> tuple[int, int]:
+    """A camera's (H, W) from the FileStorage keys ``h_key``/``w_key``, else from ``image_sizes``
+    (the masks'), else (0, 0): unknown."""
+    h, w = node(fs, path, h_key), node(fs, path, w_key)
+    if not h.empty() and not w.empty():
+        return image_size(path, camera, h.real(), w.real())
+    return tuple((image_sizes or {}).get(camera, (0, 0)))
 
 
 def distortion5(d: np.ndarray, path, key) -> np.ndarray:
@@ -69,10 +112,10 @@ def read_easymocap(intri: str | Path, extri: str | Path, image_sizes: dict | Non
     """Read ``intri.yml`` and ``extri.yml``. ``image_sizes`` maps view -> (H, W) where the files
     have no ``H_``/``W_``. Raises InputError naming the file and the missing entry."""
     fi, fe = open_storage(intri), open_storage(extri)
-    node = fi.getNode("names")
-    if node.empty() or not node.isSeq() or node.size() == 0:
+    seq = node(fi, intri, "names")
+    if seq.empty() or not seq.isSeq() or seq.size() == 0:
         raise InputError(f"{intri}: has no 'names' list of views")
-    names = [node.at(i).string() for i in range(node.size())]
+    names = [seq.at(i).string() for i in range(seq.size())]
     Ks, Ds, Rs, Ts, sizes = [], [], [], [], []
     for n in names:
         Ks.append(read_matrix(fi, intri, f"K_{n}", (3, 3)))
@@ -86,11 +129,7 @@ def read_easymocap(intri: str | Path, extri: str | Path, image_sizes: dict | Non
             rot = cv2.Rodrigues(read_matrix(fe, extri, f"R_{n}", size=3).reshape(3, 1))[0]
         Rs.append(rot)
         Ts.append(read_matrix(fe, extri, f"T_{n}", size=3).reshape(3))
-        h, w = fi.getNode(f"H_{n}"), fi.getNode(f"W_{n}")
-        if not h.empty() and not w.empty():
-            sizes.append((int(h.real()), int(w.real())))
-        else:
-            sizes.append(tuple((image_sizes or {}).get(n, (0, 0))))
+        sizes.append(read_size(fi, intri, n, f"H_{n}", f"W_{n}", image_sizes))
     return make_cameras(names, Ks, Ds, Rs, Ts, sizes, dtype)
 
 
@@ -101,9 +140,13 @@ def make_cameras(names, Ks, Ds, Rs, Ts, sizes, dtype=torch.float32) -> Cameras:
 
 
 def write_easymocap(cams: Cameras, intri: str | Path, extri: str | Path) -> None:
-    """Write ``intri.yml``/``extri.yml`` with both ``R_`` (Rodrigues) and ``Rot_``."""
-    fi = cv2.FileStorage(str(intri), cv2.FILE_STORAGE_WRITE)
-    fe = cv2.FileStorage(str(extri), cv2.FILE_STORAGE_WRITE)
+    """Write ``intri.yml``/``extri.yml`` with both ``R_`` (Rodrigues) and ``Rot_``, each
+    replaced atomically (``io.outputs.file_storage``)."""
+    with file_storage(intri) as fi, file_storage(extri) as fe:
+        _write_easymocap(cams, fi, fe)
+
+
+def _write_easymocap(cams: Cameras, fi: cv2.FileStorage, fe: cv2.FileStorage) -> None:
     for fs in (fi, fe):
         fs.startWriteStruct("names", cv2.FileNode_SEQ)
         for n in cams.names:
@@ -119,8 +162,6 @@ def write_easymocap(cams: Cameras, intri: str | Path, extri: str | Path) -> None
         fe.write(f"R_{n}", cv2.Rodrigues(R)[0])
         fe.write(f"Rot_{n}", R)
         fe.write(f"T_{n}", cams.T[i].double().cpu().numpy().reshape(3, 1))
-    fi.release()
-    fe.release()
 
 
 # ---- keypoints3d --------------------------------------------------------------------------
@@ -128,12 +169,11 @@ def write_easymocap(cams: Cameras, intri: str | Path, extri: str | Path) -> None
 def write_keypoints3d(folder: str | Path, joints: torch.Tensor, first_frame: int = 0) -> Path:
     """One EasyMocap keypoints3d file per frame. joints: (F, J, 3) world metres, NaN where
     unknown -> ``folder/<first_frame + f:06d>.json``; returns the folder."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = output_folder(folder)
     for f, frame in enumerate(joints.double().cpu().numpy()):
         known = np.isfinite(frame).all(-1)
         rows = [[round(float(c), 6) for c in p] + [1.0] if k else [0.0, 0.0, 0.0, 0.0] for p, k in zip(frame, known)]
-        (folder / f"{first_frame + f:06d}.json").write_text(json.dumps([{"id": 0, "keypoints3d": rows}]))
+        write_bytes(folder / f"{first_frame + f:06d}.json", json.dumps([{"id": 0, "keypoints3d": rows}]))
     return folder
 
 

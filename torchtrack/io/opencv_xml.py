@@ -15,7 +15,8 @@ import torch
 
 from torchtrack.checks import InputError
 from torchtrack.geometry.camera import Cameras
-from torchtrack.io.easymocap import distortion5, make_cameras, open_storage, read_matrix
+from torchtrack.io.easymocap import distortion5, image_size, make_cameras, open_storage, read_matrix, read_size
+from torchtrack.io.outputs import file_storage, output_folder
 
 SUFFIXES = (".xml", ".yml", ".yaml")
 
@@ -51,31 +52,26 @@ def read_camera_files(files: list[Path], image_sizes: dict | None = None, dtype=
         Rs.append(rot)
         Ts.append(_first(fs, path, ("Translation", "TranslationValues"), size=3).reshape(3))
         size = read_matrix(fs, path, "ImageSize", required=False, size=2)
-        w, h = fs.getNode("image_width"), fs.getNode("image_height")
         if size is not None:
-            sizes.append((int(size.reshape(2)[1]), int(size.reshape(2)[0])))
-        elif not w.empty() and not h.empty():
-            sizes.append((int(h.real()), int(w.real())))
+            sizes.append(image_size(path, path.stem, size.reshape(2)[1], size.reshape(2)[0]))
         else:
-            sizes.append(tuple((image_sizes or {}).get(path.stem, (0, 0))))
+            sizes.append(read_size(fs, path, path.stem, "image_height", "image_width", image_sizes))
         names.append(path.stem)
     return make_cameras(names, Ks, Ds, Rs, Ts, sizes, dtype)
 
 
 def write_camera_files(cams: Cameras, folder: str | Path, scale: float = 1.0, suffix: str = ".xml") -> list[Path]:
     """Write ``folder/<view><suffix>`` per camera; ``scale``: file units per metre (1000 for mm)."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = output_folder(folder)
     out = []
     for i, name in enumerate(cams.names):
         path = folder / f"{name}{suffix}"
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
-        fs.write("CameraMatrix", cams.K[i].double().cpu().numpy())
-        fs.write("DistortionCoeffs", cams.dist[i].double().cpu().numpy().reshape(1, 5))
-        fs.write("Rotation", cv2.Rodrigues(cams.R[i].double().cpu().numpy())[0])
-        fs.write("Translation", (cams.T[i].double().cpu().numpy() * scale).reshape(3, 1))
-        fs.write("image_width", int(cams.sizes[i, 1]))
-        fs.write("image_height", int(cams.sizes[i, 0]))
-        fs.release()
+        with file_storage(path) as fs:
+            fs.write("CameraMatrix", cams.K[i].double().cpu().numpy())
+            fs.write("DistortionCoeffs", cams.dist[i].double().cpu().numpy().reshape(1, 5))
+            fs.write("Rotation", cv2.Rodrigues(cams.R[i].double().cpu().numpy())[0])
+            fs.write("Translation", (cams.T[i].double().cpu().numpy() * scale).reshape(3, 1))
+            fs.write("image_width", int(cams.sizes[i, 1]))
+            fs.write("image_height", int(cams.sizes[i, 0]))
         out.append(path)
     return out

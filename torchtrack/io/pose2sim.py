@@ -16,7 +16,8 @@ import torch
 
 from torchtrack.checks import InputError
 from torchtrack.geometry.camera import Cameras
-from torchtrack.io.easymocap import distortion5, make_cameras
+from torchtrack.io.easymocap import distortion5, image_size, make_cameras
+from torchtrack.io.outputs import write_bytes
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -50,8 +51,8 @@ def read_toml(path: str | Path, image_sizes: dict | None = None, dtype=torch.flo
             T = np.asarray(cam["translation"], dtype=np.float64).reshape(3)
             D = distortion5(cam.get("distortions", [0.0] * 4), path, f"{name}.distortions")
             if "size" in cam:
-                w, h = (int(round(float(s))) for s in cam["size"])
-                size = (h, w)
+                w, h = cam["size"]
+                size = image_size(path, name, h, w)
             else:
                 size = tuple((image_sizes or {}).get(name, (0, 0)))
         except (KeyError, TypeError, ValueError) as e:
@@ -86,5 +87,4 @@ def write_toml(cams: Cameras, path: str | Path, scale: float = 1.0) -> Path:
                   "rotation = [ " + ", ".join(f(x) for x in r) + "]",
                   "translation = [ " + ", ".join(f(x) for x in T) + "]", "fisheye = false", ""]
     lines += ["[metadata]", "adjusted = false", "error = 0.0", ""]
-    Path(path).write_text("\n".join(lines))
-    return Path(path)
+    return write_bytes(path, "\n".join(lines))

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -236,7 +237,9 @@ def _read_groundtruth(path: Path, num_frames: int, dtype) -> tuple[float, torch.
             for j, src in enumerate(order):
                 if src < len(row) and row[src] is not None:
                     out[f, j] = row[src]
-        fps = float(data.get("fps") or 30.0)
+        fps = 30.0 if data.get("fps") is None else float(data["fps"])      # absent or null: 30
     except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as e:
         raise InputError(f"{path}: not a groundtruth file ({type(e).__name__}: {e})") from None
+    if not (math.isfinite(fps) and fps > 0):
+        raise InputError(f"{path}: fps is {data.get('fps')!r}; a frame rate must be a positive number")
     return fps, torch.tensor(out, dtype=dtype)

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +19,7 @@ import torch
 from torchtrack.body.model import (DEFAULT_DOF_SET, DOF_NAMES, JOINT_NAMES, BodyModel, DofSet, default_dof_set,
                                    default_shape)
 from torchtrack.checks import InputError
+from torchtrack.io.outputs import file_target, output_folder, write_bytes
 
 FORMAT = "torchtrack-track/1"
 OPTIONAL_BODY_KEYS = {"ankle_height", "torso_top"}   # added later; older tracks' bodies derive them (body.model)
@@ -95,23 +94,12 @@ def strict_json(data):
 
 def write_json_atomic(path: str | Path, data: dict) -> None:
     """Write strict JSON (no NaN or inf: ``null``; ``strict_json``) to ``path`` through a temporary
-    file and a rename."""
-    path = Path(path)
+    file and a rename (``io.outputs.write_bytes``), flushed to the disk first."""
     try:
         text = json.dumps(data, separators=(",", ":"), allow_nan=False)   # one C-encoded string: fast
     except ValueError:
         text = json.dumps(strict_json(data), separators=(",", ":"), allow_nan=False)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_bytes(path, text, sync=True)
 
 
 class Autosave:
@@ -187,16 +175,10 @@ def export_track(track: Track, fmt: str, out: str | Path) -> Path:
     if not (math.isfinite(track.fps) and track.fps > 0):
         raise InputError(f"{out}: the track's frame rate is {track.fps} (from the sequence's groundtruth.json?); "
                          f"an export needs a positive one")
-    if out.is_dir() and fmt != "json":
-        raise InputError(f"--out {out}: is a folder; name the {fmt} file to write")
-    if out.exists() and not out.is_file() and not out.is_dir():
-        raise InputError(f"--out {out}: is not a regular file (a device or a socket); name a file to write")
-    if out.is_symlink():
-        raise InputError(f"--out {out}: is a symbolic link; name the file itself")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"--out {out}: cannot create its folder ({e.strerror})") from None
+    if fmt == "json":
+        output_folder(out)
+    else:
+        file_target(out)
     if fmt == "bvh":
         from torchtrack.io.bvh import write_bvh
         return write_bvh(out, track.model(), track.poses.double(), track.fps)

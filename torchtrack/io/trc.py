@@ -27,6 +27,7 @@ import torch
 
 from torchtrack.body.model import JOINT_NAMES
 from torchtrack.checks import InputError
+from torchtrack.io.outputs import write_bytes
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +50,7 @@ def write_trc(path: str | Path, joints: torch.Tensor, names: list[str], fps: flo
         n = first_frame + f
         cells = ["" if not np.isfinite(x) else f"{x:.6f}" for x in q[f].reshape(-1)]
         lines.append("\t".join([str(n), f"{n / fps:.6f}", *cells]))
-    path.write_text("\n".join(lines) + "\n")
+    write_bytes(path, "\n".join(lines) + "\n")
     return path
 
 

@@ -33,6 +33,7 @@ import torch
 
 from torchtrack.checks import InputError
 from torchtrack.io.easymocap import write_easymocap
+from torchtrack.io.outputs import write_bytes, write_image
 from torchtrack.silhouettes.background import AGREE, Background, plate_evidence, temporal_median
 from torchtrack.silhouettes.frames import background_frames, recording_views
 from torchtrack.silhouettes.hull import SCALE, CaptureGrid
@@ -284,7 +285,7 @@ def write_source(out: Path, src: Path, videos: dict[str, Path]) -> None:
     """``out/recording.json``: {"recording": the folder, "videos": {view: its video or image
     folder}}, absolute paths, so that a viewer can show each mask over its frame."""
     record = {"recording": str(src.resolve()), "videos": {v: str(Path(p).resolve()) for v, p in videos.items()}}
-    (out / SOURCE).write_text(json.dumps(record, indent=1) + "\n")
+    write_bytes(out / SOURCE, json.dumps(record, indent=1) + "\n")
 
 
 def source_videos(seq_dir: Path) -> dict[str, Path]:
@@ -411,7 +412,7 @@ def write_sequence(src: str | Path, out: str | Path, options: MaskOptions, unit:
                     raise InputError(f"{sources[v].path}: frame {n} is {img.shape[1]}x{img.shape[0]}, "
                                      f"the others {sizes[v][1]}x{sizes[v][0]}")
             masks = extractor.frame(frames)
-            list(pool.map(lambda km: cv2.imwrite(str(dirs[views[km[0]]] / f"{n:06d}.png"), km[1] * np.uint8(255),
+            list(pool.map(lambda km: write_image(dirs[views[km[0]]] / f"{n:06d}.png", km[1] * np.uint8(255),
                                                  [cv2.IMWRITE_PNG_BILEVEL, 1]), enumerate(masks)))
             if n % UPDATE_EVERY == UPDATE_EVERY - 1:
                 extractor.update(frames, masks)

@@ -32,6 +32,7 @@ from torchtrack.fit.render import render_silhouettes
 from torchtrack.geometry.camera import Cameras
 from torchtrack.io.bvh import motion_joints, read_bvh
 from torchtrack.io.easymocap import write_easymocap
+from torchtrack.io.outputs import write_bytes, write_image
 from torchtrack.synth.gait import PRESETS, foot_heights, gait_poses
 
 logger = logging.getLogger(__name__)
@@ -371,7 +372,7 @@ def synthesize(out_dir: str | Path, motion: str | Path = "gait", views: list[str
                 if noise > 0:
                     r = np.random.default_rng([seed, 1, rig_index[v], f])
                     m = add_noise(m, noise, r, shadows[f, v], rail[v])
-                cv2.imwrite(str(dirs[v] / name(f)), m * np.uint8(255))
+                write_image(dirs[v] / name(f), m * np.uint8(255))
         done = min(n, c0 + chunk)
         if done // 30 > c0 // 30 or done == n:
             logger.info("%d of %d frames written", done, n)
@@ -381,6 +382,6 @@ def synthesize(out_dir: str | Path, motion: str | Path = "gait", views: list[str
           "joints3d": np.round(joints.numpy(), 5).tolist(),
           "dof_names": list(DOF_NAMES), "poses": poses.numpy().tolist(),          # exact: re-renders the masks
           "body": {k: float(v) for k, v in body.shape.items()}}
-    (seq_dir / "groundtruth.json").write_text(json.dumps(gt))
+    write_bytes(seq_dir / "groundtruth.json", json.dumps(gt))
     logger.info("wrote %s in %.1f s", seq_dir, time.perf_counter() - t_start)
     return seq_dir
