@@ -19,8 +19,9 @@ from pathlib import Path
 
 from torchtrack.body.model import DOF_SETS
 from torchtrack.checks import InputError
-from torchtrack.io.outputs import claim_folder, file_target
 from torchtrack.fit.tracker import TrackerConfig
+from torchtrack.geometry.hull import DEFAULT_FRAMES
+from torchtrack.io.outputs import claim_folder, file_target
 from torchtrack.io.sequence import DEFAULT_VIEWS
 from torchtrack.pipeline import PipelineConfig
 from torchtrack.search.limbs import LIMBS
@@ -497,7 +498,7 @@ def cmd_calib_check(args) -> int:
     from torchtrack.pipeline import Progress
     seq = Sequence.open(args.seq)
     views = seq.parse_views(args.views) if args.views else seq.views
-    result = check_calibration(seq, views, args.frames, Progress("calib check", args.frames))
+    result = check_calibration(seq, views, args.frames, Progress("calib check", 1))
     print(result.table())
     if result.culprit:
         raise InputError(f"{seq.path}: camera {result.culprit} disagrees with the others (its silhouettes agree "
@@ -562,7 +563,8 @@ def _add_recording_commands(add, common: argparse.ArgumentParser) -> None:
                                                          "disagrees (exit 2)")
     q.add_argument("seq", help="sequence folder (masks and calibration) to check")
     q.add_argument("--views", help="views to check (default all)")
-    q.add_argument("--frames", type=int, default=5, help="frames spread over the sequence (default 5)")
+    q.add_argument("--frames", type=int, help=f"frames spread over the sequence (default {DEFAULT_FRAMES}, or all "
+                                              f"of a shorter one)")
     q.set_defaults(func=cmd_calib_check)
 
     p = add("export", help="the track as BVH, OpenSim TRC, C3D or EasyMocap keypoints3d JSON")
@@ -629,7 +631,7 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(signal.SIGTERM, _terminate)  # so that a killed run saves its frames like Ctrl-C
         return args.func(args)
     except InputError as e:
-        print(f"torchtrack {args.command}: error: {e}", file=sys.stderr)
+        print(f"torchtrack {args.command}: error: {' '.join(str(e).split())}", file=sys.stderr)   # one line
         return 2
     except KeyboardInterrupt:
         print(f"torchtrack {args.command}: interrupted", file=sys.stderr)

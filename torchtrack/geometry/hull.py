@@ -33,6 +33,7 @@ from torchtrack.geometry.triangulation import triangulate_centroid
 log = logging.getLogger(__name__)
 
 HALF, COARSE, VOXEL, DILATE_PX, CLOSE_PX = 1.5, 0.06, 0.02, 2, 4
+DEFAULT_FRAMES = 5  # frames spread over the sequence that calib check carves
 STANDS_OUT = 0.03   # the others agree this much better without a camera than without a typical one
 FLOOR = 0.7         # below this median agreement the views disagree too broadly to name one
 RAYS = 1500
@@ -188,16 +189,18 @@ def check_hull(cams: Cameras, frames, seed: int = 0, progress=None) -> tuple[np.
     return np.nanmean(agree, 0), np.nanmean(others, 0)
 
 
-def check_calibration(seq, views: list[str] | None = None, frames: int = 5, progress=None) -> HullCheck:
+def check_calibration(seq, views: list[str] | None = None, frames: int | None = None, progress=None) -> HullCheck:
     """The visual-hull check of a sequence's calibration over ``frames`` frames spread over it
-    (InputError if it has fewer); ``progress(done)`` after each frame."""
+    (None: ``DEFAULT_FRAMES`` or all it has; InputError if it has fewer); ``progress(done, total)``
+    after each frame."""
     views = views or seq.views
     cams = seq.cameras.select(views)
+    frames = min(DEFAULT_FRAMES, seq.num_frames) if frames is None else frames
     if not 1 <= frames <= seq.num_frames:
         raise InputError(f"--frames {frames}: {seq.path} has {seq.num_frames} frames; give 1 to {seq.num_frames}")
     picks = sorted({int(round(x)) for x in np.linspace(0, seq.num_frames - 1, frames)})
     masks = (m.numpy() for m in seq.stream(picks, views))     # one canvas; each view's own size in its camera
-    agree, others = check_hull(cams, masks, progress=progress)
+    agree, others = check_hull(cams, masks, progress=progress and (lambda done: progress(done, len(picks))))
     best = int(np.argmax(others))
     stands_out = others[best] - float(np.median(others)) > STANDS_OUT
     misaligned = others[best] - agree[best] > STANDS_OUT      # not merely incomplete (occluded) silhouettes

@@ -48,7 +48,7 @@ def find_calibration(path: str | Path, strict: bool = False) -> tuple[str, Path]
         return None
     if not path.is_dir():
         return None
-    if (path / "intri.yml").is_file() and (path / "extri.yml").is_file():
+    if (path / "intri.yml").exists() or (path / "extri.yml").exists():    # the reader names one missing
         return "easymocap", path / "intri.yml"
     if (path / "calib.toml").is_file():
         return "pose2sim", path / "calib.toml"

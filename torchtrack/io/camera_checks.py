@@ -34,7 +34,8 @@ PARALLEL_EIG = 1e-3      # smallest eigenvalue of sum(I - d d^T) / V below which
 
 
 def _fmt(a) -> str:
-    return np.array2string(np.asarray(a, dtype=np.float64), precision=4, separator=", ", max_line_width=10**6)
+    """A value on one line, 4 significant digits."""
+    return str(np.vectorize(lambda x: float(f"{x:.4g}"))(np.asarray(a, dtype=np.float64)).tolist())
 
 
 def check_cameras(cams: Cameras, intrinsics: list[Path], extrinsics: list[Path]) -> None:

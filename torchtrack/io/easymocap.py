@@ -30,7 +30,8 @@ def open_storage(path) -> cv2.FileStorage:
     unparsable (OpenCV raises cv2.error, or a SystemError from its Python binding, for those)."""
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"{path}: calibration file not found")
+        raise InputError(f"{path}: calibration file not found" if not path.exists() else
+                         f"{path}: is not a file (a calibration file is expected here)")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except (cv2.error, SystemError) as e:

@@ -150,10 +150,13 @@ def read_track(path: str | Path) -> Track:
             raise InputError(f"{path}: its body lacks {', '.join(missing)}")
         if d["dof_names"] != DOF_NAMES:
             raise InputError(f"{path}: its dof_names differ from this version's model")
-        poses = torch.tensor(d["poses"], dtype=torch.float64).reshape(-1, len(DOF_NAMES))
+        numbers = lambda key: torch.from_numpy(np.array(d[key], dtype=np.float64))   # null (unknown): NaN
+        poses = numbers("poses").reshape(-1, len(DOF_NAMES))
+        if not torch.isfinite(poses).all():
+            raise InputError(f"{path}: its poses are not all numbers (null, NaN or inf)")
         return Track(d["sequence"], d["views"], float(d["fps"]), d["body"], poses,
-                     torch.tensor(d["joints3d"], dtype=torch.float64).reshape(-1, len(JOINT_NAMES), 3),
-                     torch.tensor(d["es"], dtype=torch.float64).reshape(poses.shape[0], len(d["views"])) / 100,
+                     numbers("joints3d").reshape(-1, len(JOINT_NAMES), 3),
+                     numbers("es").reshape(poses.shape[0], len(d["views"])) / 100,
                      int(d.get("first_frame", 0)), float(d.get("seconds_per_frame", 0.0)), d.get("config", {}),
                      [int(f) for f in d.get("lost", [])], str(d.get("kernels", "")))
     except (json.JSONDecodeError, KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
