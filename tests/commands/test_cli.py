@@ -69,8 +69,8 @@ def test_evaluate_prints_and_writes_metrics(seq_dir, tracked, capsys):
     (["track", "{seq}", "--out", "{out}", "--threads", "0"], "--threads"),
     (["track", "{seq}", "--out", "{out}", "--end-spacing", "0"], "--end-spacing"),
     (["track", "{seq}", "--out", "{out}", "--end-spacing", "nan"], "--end-spacing"),
-    (["track", "{seq}", "--out", "{out}", "--scales", "12"], "at most --scales 5"),     # 640x486: 486 / 2^4 >= 16
-    (["track", "{seq}", "--out", "{out}", "--views", "vr03,vr03,vr05"], "named more than once"),
+    (["track", "{seq}", "--out", "{out}", "--scales", "12"], "at most --scales 5"),     # issue 26 cause #13
+    (["track", "{seq}", "--out", "{out}", "--views", "vr03,vr03,vr05"], "named more than once"),   # cause #9
     (["experiment", "track", "--data", "{seq}", "--out", "{out}", "--workers", "0"], "--workers"),
     (["experiment", "track", "--data", "{seq}", "--out", "{out}", "--workers", "two"], "--workers"),
 ])
@@ -238,3 +238,80 @@ def test_workers_auto_is_one_per_usable_cpu(monkeypatch):
     assert cli.parse_workers("auto", None) == 1
     monkeypatch.setattr(experiments, "available_memory", lambda: None)                     # unknown: the CPUs
     assert cli.parse_workers("auto", None) == 3
+
+
+def test_sigterm_during_initialization_says_nothing_was_written(seq_dir, tmp_path, monkeypatch, caplog):
+    """issue 26 cause #11: SIGTERM while the start is searched printed "the frames tracked so far
+    are in OUT/track.json", and no such file existed. Now the message says what was written."""
+    import os
+    import signal
+
+    from torchtrack import pipeline
+    real_initialize = pipeline.initialize
+
+    def killed(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)            # the handler main installs raises KeyboardInterrupt
+        return real_initialize(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "initialize", killed)
+    out = tmp_path / "t"
+    caplog.set_level("WARNING", logger="torchtrack")
+    assert main(["track", str(seq_dir), "--out", str(out), "--init", "groundtruth", "--quiet"]) == 130
+    assert "interrupted: nothing was written" in caplog.text and "earlier run" not in caplog.text
+    assert not (out / "track.json").exists() and not list(out.iterdir())        # the lock's file gone too
+    caplog.clear()
+    (out / "track.json").write_text("{}")                                      # an earlier run's
+    assert main(["track", str(seq_dir), "--out", str(out), "--init", "groundtruth", "--quiet"]) == 130
+    assert "nothing was written" in caplog.text and f"{out / 'track.json'} are from an earlier run" in caplog.text
+    assert (out / "track.json").read_text() == "{}"
+
+
+def test_an_interrupted_track_says_how_many_frames_it_wrote_where(seq_dir, tmp_path, monkeypatch, caplog):
+    from torchtrack import pipeline
+    calls = {"n": 0}
+    real_frame = pipeline.track_frame
+
+    def track_frame(*args):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real_frame(*args)
+
+    monkeypatch.setattr(pipeline, "track_frame", track_frame)
+    out = tmp_path / "t"
+    caplog.set_level("WARNING", logger="torchtrack")
+    assert main(["track", str(seq_dir), "--out", str(out), "--init", "groundtruth", "--quiet"]) == 130
+    assert (f"interrupted: the 2 frames tracked so far are in {out / 'track.json'} and {out / 'track.bvh'}"
+            in caplog.text)
+    assert read_track(out).num_frames == 2
+
+
+def test_hypotheses_are_bounded_by_the_memory_available(seq_dir, tmp_path, monkeypatch, capsys):
+    """issue 26 cause #13: --hypotheses 100000 took 12 GB unasked. The bound is the memory the
+    batch's tensors would take (views x pyramid pixels per hypothesis) against what is available,
+    and the message gives the largest value that fits."""
+    import re
+
+    from torchtrack.commands import cli, experiments
+    monkeypatch.setattr(experiments, "available_memory", lambda: 2 ** 30)         # 1 GB
+    argv = ["track", str(seq_dir), "--out", str(tmp_path / "o"), "--init", "groundtruth", "--frames", "0:1",
+            "--quiet", "--hypotheses"]
+    assert main(argv + ["100000"]) == 2
+    err = capsys.readouterr().err
+    most = int(re.search(r"at most --hypotheses (\d+)", err).group(1))
+    per_hypothesis = cli.BYTES_PER_PYRAMID_PIXEL * 3 * 486 * 640 * (1 + 1 / 4)    # 3 views, levels 1 and 1/2
+    assert most == int(cli.MEMORY_SHARE * 2 ** 30 // per_hypothesis) and "1.0 GB are available" in err
+    assert main(argv + [str(most + 1)]) == 2 and f"at most --hypotheses {most}" in capsys.readouterr().err
+    assert main(argv + ["4"]) == 0                                                  # within: tracked
+    assert not (tmp_path / "o" / ".torchtrack.lock").exists()
+
+
+def test_calib_check_reports_progress_per_frame(seq_dir, capsys):
+    """issue 26 cause #14: calib check --frames N ran every frame without a word; --frames beyond
+    the sequence is one line (tests/commands/test_fuzz.py), and each frame carved is reported."""
+    from torchtrack.geometry.hull import check_calibration
+    calls = []
+    check_calibration(Sequence.open(seq_dir), frames=3, progress=lambda done, total: calls.append((done, total)))
+    assert calls == [(1, 3), (2, 3), (3, 3)]
+    assert main(["calib", "check", str(seq_dir), "--frames", "7", "--quiet"]) == 2
+    assert "has 6 frames; give 1 to 6" in capsys.readouterr().err

@@ -156,6 +156,8 @@ def calib_case(name: str, file: str, key: str, fn: Callable, needle: str, comman
 
 
 nan, inf = float("nan"), float("inf")
+# issue 26 causes #5 (NaN, inf, zero focal lengths; calib convert wrote them) and #8 (negative focal, a rotation
+# not orthonormal or reflected, a camera facing away, absurd distortion: tracked silently before)
 for label, value in (("nan", nan), ("inf", inf), ("zero", 0.0), ("negative", -800.0)):
     calib_case(f"intri_fx_{label}", "intri.yml", "K_vr05", set_at((0, 0), value), "intri.yml: camera vr05")
 calib_case("intri_fy_nan_convert", "intri.yml", "K_vr13", set_at((1, 1), nan), "intri.yml: camera vr13",
@@ -182,6 +184,7 @@ calib_case("extri_T_missing", "extri.yml", "T_vr13", lambda m: None, "missing ma
 calib_case("extri_T_shape", "extri.yml", "T_vr13", lambda m: np.zeros((2, 1)), "T_vr13 has 2 values")
 
 
+# issue 26 cause #4: an OpenCV YAML cut short (inside an !!opencv-matrix tag): a cv2 assertion as internal error
 def _cut_yml(name: str, file: str, marker: str, offset: int, command: str = "track"):
     def build(base, tmp, env):
         seq = copy(base, tmp)
@@ -259,7 +262,7 @@ def xml_case(name: str, fn: Callable[[str], str], needle: str):
     CASES.append(Case(name, build))
 
 
-def _first_data(text: str, value: str) -> str:
+def _first_data(text: str, value: str) -> str:   # issue 26 cause #4: 'nan' in an XML <data>
     start = text.index("<data>") + len("<data>")
     return text[:start] + value + " " + text[start:].split(None, 1)[1]
 
@@ -297,6 +300,7 @@ def gt_case(name: str, fn: Callable, needle):
     CASES.append(Case(name, build))
 
 
+# issue 26 cause #12: fps <= 0 from a groundtruth.json (a ZeroDivisionError, negative BVH frame times)
 gt_case("gt_fps_zero", lambda d: d.update(fps=0), "groundtruth.json: fps")
 gt_case("gt_fps_negative", lambda d: d.update(fps=-30), "groundtruth.json: fps")
 gt_case("gt_fps_text", lambda d: d.update(fps="fast"), "groundtruth.json")
@@ -354,7 +358,8 @@ track_case("track_json_export_keypoints", ["export", "{dir}", "--format", "json"
            lambda p: None, lambda tmp: len(list((tmp / "kp").glob("*.json"))) == 2 or pytest.fail("2 files"))
 
 
-# output paths: a file, a folder, a link, a device, empty, unwritable, full, locked
+# output paths: a file, a folder, a link, a device, empty, unwritable, full, locked (issue 26 cause #3; #1 and #10
+# for export; #6: a second run into one --out)
 @case("track_out_is_a_file")
 def _(base, tmp, env):
     (tmp / "o").write_text("a file")
@@ -490,7 +495,7 @@ CASES += [Case("track_locked", _locked(lambda b, t: track_argv(b / "seq", t / "o
                                                            "--out", str(t / "o"), "--workers", "1"]))]
 
 
-# options bounded by what exists
+# options bounded by what exists (issue 26 causes #13 and #14)
 @case("hypotheses_beyond_memory")
 def _(base, tmp, env):
     return track_argv(base / "seq", tmp / "o", "--hypotheses", "100000000"), "at most --hypotheses"
@@ -587,6 +592,19 @@ def _(base, tmp, env):
     cut_inside(seq / "intri.yml", "K_vr05: !!opencv-matrix", 11)
     return ["experiment", "track", "--data", str(tmp / "data"), "--out", str(tmp / "o"), "--workers", "1"], \
         "intri.yml"
+
+
+@case("experiment_one_sequence_unreadable_the_other_runs")
+def _(base, tmp, env):
+    """issue 26 cause #4 in experiment track: a bad sequence killed the whole run; now its row stays empty."""
+    copy(base, tmp / "data", "seq")
+    bad = Path(shutil.copytree(base / "seq", tmp / "data" / "bad"))
+    cut_inside(bad / "intri.yml", "K_vr05: !!opencv-matrix", 11)
+
+    def sane(tmp):
+        rows = (tmp / "o" / "summary.csv").read_text().splitlines()
+        assert len(rows) == 3 and rows[1].startswith("bad,,") and rows[2].startswith("seq,3,")
+    return ["experiment", "track", "--data", str(tmp / "data"), "--out", str(tmp / "o"), "--workers", "1"], sane
 
 
 @case("evaluate_reference_missing")

@@ -81,7 +81,7 @@ def test_opencv_xml_in_mm_with_a_z_down_floor_frame(seq_dir, tmp_path):
     assert check_calibration(back, frames=2).passed
 
 
-def test_views_of_two_image_sizes(seq_dir, tmp_path):
+def test_views_of_two_image_sizes(seq_dir, tmp_path):   # issue 26 cause #14 (masks of two sizes)
     """One view's masks padded right and bottom (a camera with a larger sensor), its size in
     intri.yml: the check passes as before, and a turned camera is still named."""
     padded = tmp_path / "padded"

@@ -152,7 +152,7 @@ def test_autosave_spaces_writes_by_their_own_cost(monkeypatch):
     assert writes[4] == 25 and writes[5] - writes[4] == 200 and writes[6] - writes[5] == 200
 
 
-def test_export_out_paths_and_frame_rates(track, tmp_path, capsys):
+def test_export_out_paths_and_frame_rates(track, tmp_path, capsys):   # issue 26 causes #1, #10, #12
     """Issue 26's export causes: --out in a folder that does not exist yet is written (its parents
     made); a folder, a symbolic link or a device where a file is wanted, a frame rate <= 0 and an
     empty track are one exit-2 line naming the path, and nothing is replaced."""
@@ -179,7 +179,7 @@ def test_export_out_paths_and_frame_rates(track, tmp_path, capsys):
         export_track(empty, "c3d", tmp_path / "x.c3d")
 
 
-def test_json_written_is_strict(tmp_path):
+def test_json_written_is_strict(tmp_path):                            # issue 26 cause #7
     """NaN and inf (an ankle error without ground-truth ankles) are written as null: strict JSON
     that any reader takes."""
     from torchtrack.io.track import write_json_atomic

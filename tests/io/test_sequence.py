@@ -180,7 +180,7 @@ def test_stream_reads_ahead_in_order(tmp_path):
         assert torch.equal(m, seq.masks(f, ["vr13"]))
 
 
-def test_a_view_named_twice_is_refused(tmp_path, make_cameras):
+def test_a_view_named_twice_is_refused(tmp_path, make_cameras):       # issue 26 cause #9
     """--views vr03,vr03,vr05 would make two cameras count as three (and choose the DOF set of
     three views): one line naming the view."""
     seq = Sequence.open(_native(tmp_path, make_cameras))
@@ -190,7 +190,7 @@ def test_a_view_named_twice_is_refused(tmp_path, make_cameras):
 
 
 @pytest.mark.parametrize("saved", ["0/1", "16-bit", "16-bit 0/1", "colour", "16-bit 0/255"])
-def test_masks_as_users_save_them(tmp_path, make_cameras, saved):
+def test_masks_as_users_save_them(tmp_path, make_cameras, saved):     # issue 26 cause #2
     """Masks saved as 0/1, as 16-bit PNGs (0/65535, 0/1, 0/255) or in colour read as the 0/255
     grey masks do (before, 0/1 masks read as empty: E_S of millions of percent)."""
     reference = Sequence.open(_native(tmp_path / "ref", make_cameras))
