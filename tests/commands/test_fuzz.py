@@ -166,6 +166,8 @@ calib_case("intri_K_last_row", "intri.yml", "K_vr03", set_at((2, 2), 0.0), "intr
 calib_case("intri_K_shape", "intri.yml", "K_vr03", lambda m: np.eye(2), "K_vr03 has shape")
 calib_case("intri_K_missing", "intri.yml", "K_vr05", lambda m: None, "missing matrix K_vr05")
 calib_case("intri_names_missing", "intri.yml", "names", lambda m: None, "names")
+calib_case("intri_name_twice", "intri.yml", "names", lambda m: ["vr03", "vr03", "vr13"], "listed more than once")
+calib_case("extri_T_far", "extri.yml", "T_vr13", set_at((0, 0), 1e300), "translation reaches")
 calib_case("intri_dist_absurd", "intri.yml", "dist_vr05", set_at((0, 0), 100.0), "radial distortion")
 calib_case("intri_dist_negative", "intri.yml", "dist_vr05", set_at((0, 0), -5.0), "radial distortion")
 calib_case("intri_dist_nan", "intri.yml", "dist_vr13", set_at((0, 1), nan), "intri.yml: camera vr13")
@@ -348,6 +350,13 @@ track_case("track_json_other_sequence", EVALUATE, lambda p: edit_json(p, lambda 
            "not of")
 track_case("track_json_unknown_view", ["view", "{seq}", "{dir}", "--no-video"],
            lambda p: edit_json(p, lambda d: d.update(views=["vr03", "vr99", "vr13"])), "vr99")
+track_case("track_json_body_negative", EVALUATE,
+           lambda p: edit_json(p, lambda d: d["body"].update(thigh_length=-0.4)), "thigh_length -0.4")
+track_case("track_json_body_null", ["export", "{dir}", "--format", "bvh"],
+           lambda p: edit_json(p, lambda d: d["body"].update(calf_length=None)), "track.json")
+track_case("track_json_first_frame_negative", EVALUATE,      # an IndexError in evaluate, an odd TRC from export
+           lambda p: edit_json(p, lambda d: d.update(first_frame=-5)), "first_frame (-5)")
+track_case("track_json_config_text", EVALUATE, lambda p: edit_json(p, lambda d: d.update(config="x")), "config")
 track_case("track_json_missing", EVALUATE, lambda p: p.unlink(), "track.json")
 track_case("track_json_unknown_joint_trc", EXPORT_TRC,        # null, as strict JSON writes NaN: an empty cell
            lambda p: edit_json(p, lambda d: d["joints3d"][0].__setitem__(3, [None, None, None])),
@@ -526,6 +535,41 @@ def _(base, tmp, env):
     return ["track", str(base / "seq"), "--out", str(tmp / "o"), "--frames", "5:9"], "--frames"
 
 
+@case("threads_beyond_the_cpus")
+def _(base, tmp, env):                          # 100000 threads crashed PyTorch (a segmentation fault)
+    return track_argv(base / "seq", tmp / "o", "--threads", "100000"), "at most --threads"
+
+
+@case("iterations_beyond")
+def _(base, tmp, env):                          # ran for hours on the first frame
+    return track_argv(base / "seq", tmp / "o", "--iterations", "100000000"), "at most 100"
+
+
+@case("spacing_tiny")
+def _(base, tmp, env):                          # asked PyTorch for 500 GB: an internal error
+    return track_argv(base / "seq", tmp / "o", "--spacing", "1e-9"), "--spacing"
+
+
+@case("end_spacing_inf")
+def _(base, tmp, env):                          # no samples at all: a track of nothing, exit 0
+    return track_argv(base / "seq", tmp / "o", "--end-spacing", "inf"), "--end-spacing"
+
+
+@case("bad_choice_is_one_line")
+def _(base, tmp, env):
+    return ["calib", "convert", str(base / "calib.toml"), "--out", str(tmp / "o"), "--unit", "km"], "--unit"
+
+
+@case("synth_noise_nan")
+def _(base, tmp, env):
+    return ["synth", "--out", str(tmp / "s"), "--frames", "1", "--noise", "nan"], "--noise"
+
+
+@case("synth_view_twice")
+def _(base, tmp, env):
+    return ["synth", "--out", str(tmp / "s"), "--frames", "1", "--views", "vr03,vr03"], "named more than once"
+
+
 # the other commands' inputs
 @case("masks_missing_recording")
 def _(base, tmp, env):
@@ -630,7 +674,10 @@ def test_every_bad_input_is_one_line_or_a_sane_success(case, base, tmp_path, cap
     with contextlib.ExitStack() as stack:
         argv, expect = case.build(base, tmp_path, SimpleNamespace(mp=monkeypatch, stack=stack))
         capsys.readouterr()
-        rc = main([str(a) for a in argv] + ["--quiet"])
+        try:
+            rc = main([str(a) for a in argv] + ["--quiet"])
+        except SystemExit as e:                     # argparse's refusals: exit 2 after one line
+            rc = e.code
     err = capsys.readouterr().err.strip()
     assert "Traceback" not in err and "internal error" not in err, err
     if callable(expect):

@@ -86,6 +86,10 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                                     "(-30: the last 30); one frame A alone (default all)")
 
 
+SPACING = (0.5, 64.0)    # pixels between contour samples that --spacing and --end-spacing may ask for
+MOST_ITERATIONS = 100    # Gauss-Newton iterations per level that --iterations may ask for
+
+
 def _tracker_config(args) -> TrackerConfig:
     for name in ("scales", "iterations", "hypotheses", "end_hypotheses", "window"):
         if getattr(args, name) < 1:
@@ -94,6 +98,12 @@ def _tracker_config(args) -> TrackerConfig:
         if not getattr(args, name) > 0:
             raise InputError(f"--{name.replace('_', '-')}: must be a positive number of pixels, got "
                              f"{getattr(args, name)}")
+        if not SPACING[0] <= getattr(args, name) <= SPACING[1]:   # closer samples the same edgels; farther, none
+            raise InputError(f"--{name.replace('_', '-')} {getattr(args, name)}: contour samples lie "
+                             f"{SPACING[0]:g} to {SPACING[1]:g} pixels apart")
+    if args.iterations > MOST_ITERATIONS:
+        raise InputError(f"--iterations {args.iterations}: at most {MOST_ITERATIONS} per level (the fit "
+                         f"converges within a few; each frame would take minutes)")
     if args.finest not in (1.0, 0.5, 0.25, 0.125):
         raise InputError(f"--finest: must be 1, 0.5, 0.25 or 0.125 (the pyramid halves), got {args.finest}")
     return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=args.finest, window=args.window,
@@ -266,7 +276,12 @@ def cmd_synth(args) -> int:
     from torchtrack.synth.synthesize import synthesize
     if args.start < 0:
         raise InputError(f"--start: must be >= 0, got {args.start}")
+    if not math.isfinite(args.noise):
+        raise InputError(f"--noise: must be a number >= 0, got {args.noise}")
     views = [v.strip() for v in args.views.split(",")] if args.views else None
+    if views and len(set(views)) < len(views):
+        raise InputError(f"--views {args.views}: {', '.join(sorted({v for v in views if views.count(v) > 1}))} "
+                         f"named more than once")
     with claim_folder(args.out) as out:
         path = synthesize(out, motion=args.motion, views=views, frames=args.frames, noise=args.noise,
                           seed=args.seed, layout=args.layout, gait=args.gait, unit=args.unit, start=args.start,
@@ -357,15 +372,22 @@ def cmd_bench(args) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, its errors one line (``torchtrack track: error: ...``, exit 2) without the usage."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (--help lists the options)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    common = argparse.ArgumentParser(add_help=False)
+    common = _Parser(add_help=False)
     common.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress messages")
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help="debug logging and tracebacks")
     common.add_argument("--threads", type=int, default=argparse.SUPPRESS,
                         help="PyTorch CPU threads (default 1: the per-frame tensors are small, and more threads "
                              "slow it down many times over when other work shares the cores)")
-    parser = argparse.ArgumentParser(prog="torchtrack", parents=[common],
+    parser = _Parser(prog="torchtrack", parents=[common],
                                      description="Multi-view body tracking from silhouettes (batched, PyTorch).")
     sub = parser.add_subparsers(dest="command", required=True)
     add = lambda name, **kw: sub.add_parser(name, parents=[common], **kw)
@@ -624,6 +646,9 @@ def main(argv: list[str] | None = None) -> int:
         n = getattr(args, "threads", 1)
         if n < 1:
             raise InputError(f"--threads: must be at least 1, got {n}")
+        if n > (os.cpu_count() or 1):                 # more only slows down (and very many crash PyTorch)
+            raise InputError(f"--threads {n}: this machine has {os.cpu_count()} CPUs; at most --threads "
+                             f"{os.cpu_count()}")
         if isinstance(getattr(args, "out", None), str) and not args.out.strip():
             raise InputError("--out '': name the output folder or file")
         torch.set_num_threads(n)

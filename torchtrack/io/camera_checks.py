@@ -12,6 +12,7 @@ A camera is refused, in one InputError line naming its file, the camera and the 
   farthest corner, the radial factor ``1 + k1 r^2 + k2 r^4 + k3 r^6`` stays within
   ``RADIAL_FACTOR`` (no pixel drawn more than twice or half as far from the centre as a pinhole
   would) and the distorted radius keeps growing with r; ``|p1|, |p2| <= TANGENTIAL_MAX``;
+* no camera is listed twice, nor has a translation beyond ``FARTHEST`` file units;
 * with two cameras or more whose optical axes are not all parallel, the capture volume -- the
   point nearest to all their optical axes (least squares) -- lies in front of every camera.
 
@@ -30,6 +31,7 @@ from torchtrack.geometry.camera import Cameras
 ORTHONORMAL_TOL = 1e-3
 RADIAL_FACTOR = (0.5, 2.0)
 TANGENTIAL_MAX = 0.1
+FARTHEST = 1e7           # file units a camera centre may lie from the origin (10 km in millimetres)
 PARALLEL_EIG = 1e-3      # smallest eigenvalue of sum(I - d d^T) / V below which the axes count as parallel
 
 
@@ -41,6 +43,10 @@ def _fmt(a) -> str:
 def check_cameras(cams: Cameras, intrinsics: list[Path], extrinsics: list[Path]) -> None:
     """InputError for the first camera that fails (the module's docstring). ``intrinsics``,
     ``extrinsics``: per camera, the file its K and distortion, and its R and T, came from."""
+    twice = sorted({n for n in cams.names if cams.names.count(n) > 1})
+    if twice:
+        where = intrinsics[cams.names.index(twice[0])]
+        raise InputError(f"{where}: camera {', '.join(twice)} is listed more than once")
     K, D = cams.K.double().cpu().numpy(), cams.dist.double().cpu().numpy()
     R, T = cams.R.double().cpu().numpy(), cams.T.double().cpu().numpy()
     sizes = cams.sizes.cpu().numpy()
@@ -49,6 +55,10 @@ def check_cameras(cams: Cameras, intrinsics: list[Path], extrinsics: list[Path])
         for what, value, where in (("K", K[i], fi), ("distortion", D[i], fi), ("R", R[i], fe), ("T", T[i], fe)):
             if not np.isfinite(value).all():
                 raise InputError(f"{where}: camera {name}'s {what} is not finite: {_fmt(value)}")
+        far = float(np.abs(T[i]).max())                        # |C| = |T| for a rotation R
+        if far > FARTHEST:
+            raise InputError(f"{fe}: camera {name}'s translation reaches {far:.3g} file units (at most "
+                             f"{FARTHEST:g}: 10 km in millimetres)")
         fx, fy = K[i, 0, 0], K[i, 1, 1]
         if not (fx > 0 and fy > 0):
             raise InputError(f"{fi}: camera {name}'s focal lengths (fx {fx:g}, fy {fy:g} px) must be positive")

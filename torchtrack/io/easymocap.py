@@ -117,6 +117,8 @@ def read_easymocap(intri: str | Path, extri: str | Path, image_sizes: dict | Non
     if seq.empty() or not seq.isSeq() or seq.size() == 0:
         raise InputError(f"{intri}: has no 'names' list of views")
     names = [seq.at(i).string() for i in range(seq.size())]
+    if not all(names):
+        raise InputError(f"{intri}: its 'names' list holds a value that is not a view name (a number?)")
     Ks, Ds, Rs, Ts, sizes = [], [], [], [], []
     for n in names:
         Ks.append(read_matrix(fi, intri, f"K_{n}", (3, 3)))

@@ -23,6 +23,7 @@ from torchtrack.io.outputs import file_target, output_folder, write_bytes
 
 FORMAT = "torchtrack-track/1"
 OPTIONAL_BODY_KEYS = {"ankle_height", "torso_top"}   # added later; older tracks' bodies derive them (body.model)
+_SIZES = ("_length", "_width", "_a", "_b", "_c", "_m", "height")   # body keys that are sizes (> 0)
 
 
 @dataclass
@@ -154,10 +155,22 @@ def read_track(path: str | Path) -> Track:
         poses = numbers("poses").reshape(-1, len(DOF_NAMES))
         if not torch.isfinite(poses).all():
             raise InputError(f"{path}: its poses are not all numbers (null, NaN or inf)")
-        return Track(d["sequence"], d["views"], float(d["fps"]), d["body"], poses,
+        body = {k: float(v) for k, v in d["body"].items()}
+        bad = [k for k, v in body.items() if not math.isfinite(v) or (k.endswith(_SIZES) and v <= 0)]
+        if bad:
+            raise InputError(f"{path}: its body's values must be finite, its sizes positive: "
+                             f"{', '.join(f'{k} {body[k]:g}' for k in bad[:3])}{' ...' if len(bad) > 3 else ''}")
+        views, first, config = d["views"], d.get("first_frame", 0), d.get("config", {})
+        if not (isinstance(views, list) and all(isinstance(v, str) for v in views)):
+            raise InputError(f"{path}: its views are not a list of view names")
+        if not (isinstance(first, int) and first >= 0):
+            raise InputError(f"{path}: its first_frame ({first!r}) must be a frame number >= 0")
+        if not isinstance(config, dict):
+            raise InputError(f"{path}: its config must be an object, not {type(config).__name__}")
+        return Track(d["sequence"], views, float(d["fps"]), body, poses,
                      numbers("joints3d").reshape(-1, len(JOINT_NAMES), 3),
-                     numbers("es").reshape(poses.shape[0], len(d["views"])) / 100,
-                     int(d.get("first_frame", 0)), float(d.get("seconds_per_frame", 0.0)), d.get("config", {}),
+                     numbers("es").reshape(poses.shape[0], len(views)) / 100,
+                     first, float(d.get("seconds_per_frame", 0.0)), config,
                      [int(f) for f in d.get("lost", [])], str(d.get("kernels", "")))
     except (json.JSONDecodeError, KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
         raise InputError(f"{path}: not a readable track file ({type(e).__name__}: {e})") from None
