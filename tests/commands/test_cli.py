@@ -262,7 +262,7 @@ def test_sigterm_during_initialization_says_nothing_was_written(seq_dir, tmp_pat
     caplog.clear()
     (out / "track.json").write_text("{}")                                      # an earlier run's
     assert main(["track", str(seq_dir), "--out", str(out), "--init", "groundtruth", "--quiet"]) == 130
-    assert "nothing was written" in caplog.text and f"{out / 'track.json'} are from an earlier run" in caplog.text
+    assert "nothing was written" in caplog.text and f"{out / 'track.json'} is from an earlier run" in caplog.text
     assert (out / "track.json").read_text() == "{}"
 
 

@@ -192,18 +192,20 @@ def _written(files: list[Path], before: list) -> str:
     if not new:
         earlier = [str(f) for f, b in zip(files, before) if b is not None]
         return "nothing was written (it stopped before the first frame was tracked)" + (
-            f"; {' and '.join(earlier)} are from an earlier run" if earlier else "")
+            f"; {' and '.join(earlier)} {'is' if len(earlier) == 1 else 'are'} from an earlier run" if earlier else "")
     try:
         frames = len(json.loads(files[0].read_text())["poses"]) if files[0] in new else None
     except (OSError, ValueError, KeyError, TypeError):
         frames = None
-    held = f"the {frames} frames tracked so far" if frames is not None else "what was tracked so far"
-    return f"{held} are in {' and '.join(str(f) for f in new)}"
+    where = " and ".join(str(f) for f in new)
+    if frames == 0:
+        return f"no frame was tracked yet; {where} {'holds' if len(new) == 1 else 'hold'} an empty track"
+    return f"{'what was tracked so far' if frames is None else f'the {frames} frames tracked so far'} are in {where}"
 
 
 #: Bytes a fit's batch holds per hypothesis and per pixel of each view's pyramid (its levels' H x W
 #: summed): peak RSS of ``track --init groundtruth`` with 1, 64, 256 and 1024 hypotheses on 4 views of
-#: 640x486 at 2 scales grew 0.17-0.22 bytes per such pixel and hypothesis; doubled for a margin.
+#: 640x486 at 2 scales grew 0.13-0.28 bytes per such pixel and hypothesis (experiments/bad_inputs.md); with a margin.
 BYTES_PER_PYRAMID_PIXEL = 0.4
 MEMORY_SHARE = 0.8      # of the memory available that the hypotheses may take
 
