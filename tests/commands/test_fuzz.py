@@ -286,8 +286,9 @@ def mask_case(name: str, frame: int, damage: Callable[[Path], None], expect):
     CASES.append(Case(name, build))
 
 
-mask_case("mask_cut_first_frame", 0, lambda p: cut(p, 0.5), "000000.png")
-mask_case("mask_empty_file_second_frame", 1, lambda p: p.write_bytes(b""), "000001.png")
+mask_case("mask_cut_first_frame", 0, lambda p: cut(p, 0.5), "000000.png")      # read as the sequence opens
+mask_case("mask_empty_file_second_frame", 1, lambda p: p.write_bytes(b""),
+          "000001.png: cannot read this mask image; the 1 frame tracked so far is in")
 mask_case("mask_text_second_frame", 1, lambda p: p.write_text("not a picture"), "000001.png")
 mask_case("mask_other_size", 1, lambda p: cv2.imwrite(str(p), np.zeros((100, 120), np.uint8)), "000001.png")
 mask_case("mask_sixteen_bit", 1, lambda p: cv2.imwrite(str(p), cv2.imread(str(p), 0).astype(np.uint16) * 257),

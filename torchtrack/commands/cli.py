@@ -21,7 +21,7 @@ from torchtrack.body.model import DOF_SETS
 from torchtrack.checks import InputError
 from torchtrack.fit.tracker import TrackerConfig
 from torchtrack.geometry.hull import DEFAULT_FRAMES
-from torchtrack.io.outputs import claim_folder, file_target
+from torchtrack.io.outputs import WriteError, claim_folder, file_target
 from torchtrack.io.sequence import DEFAULT_VIEWS
 from torchtrack.pipeline import PipelineConfig
 from torchtrack.search.limbs import LIMBS
@@ -167,6 +167,10 @@ def cmd_track(args) -> int:
         except KeyboardInterrupt:
             log.warning("interrupted: %s", _written(files, before))
             return 130
+        except WriteError:
+            raise                                    # it says what was kept
+        except InputError as e:                      # e.g. a mask that cannot be read, mid-sequence
+            raise InputError(f"{e}; {_written(files, before)}") from None
     log.info("%d frames, %.1f ms/frame, E_S %.1f%% (tracking views); wrote %s and %s", track.num_frames,
              1000 * track.seconds_per_frame, 100 * float(track.es.mean()), out / "track.json", out / "track.bvh")
     from torchtrack.search.recovery import bounds, lost_report
@@ -200,7 +204,8 @@ def _written(files: list[Path], before: list) -> str:
     where = " and ".join(str(f) for f in new)
     if frames == 0:
         return f"no frame was tracked yet; {where} {'holds' if len(new) == 1 else 'hold'} an empty track"
-    return f"{'what was tracked so far' if frames is None else f'the {frames} frames tracked so far'} are in {where}"
+    done = "what was tracked so far" if frames is None else f"the {frames} frame{'s' * (frames != 1)} tracked so far"
+    return f"{done} {'is' if frames == 1 else 'are'} in {where}"
 
 
 #: Bytes a fit's batch holds per hypothesis and per pixel of each view's pyramid (its levels' H x W

@@ -49,11 +49,14 @@ def file_target(path: str | Path) -> Path:
     return path
 
 
-def write_failed(path: Path, err: OSError, existed: bool) -> InputError:
-    """The one line of a write that failed (disk full, no permission, ...): the file, the
-    reason and what was kept."""
+class WriteError(InputError):
+    """A write the file system refused (disk full, no permission, ...); its message says what was kept."""
+
+
+def write_failed(path: Path, err: OSError, existed: bool) -> WriteError:
+    """The one line of a write that failed: the file, the reason and what was kept."""
     kept = "its previous version is kept" if existed else "nothing was written there"
-    return InputError(f"{path}: cannot write it ({err.strerror or err}); {kept}")
+    return WriteError(f"{path}: cannot write it ({err.strerror or err}); {kept}")
 
 
 @contextmanager
