@@ -395,7 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="PyTorch CPU threads (default 1: the per-frame tensors are small, and more threads "
                              "slow it down many times over when other work shares the cores)")
     parser = _Parser(prog="torchtrack", parents=[common],
-                                     description="Multi-view body tracking from silhouettes (batched, PyTorch).")
+                     description="Multi-view body tracking from silhouettes (batched, PyTorch).")
     sub = parser.add_subparsers(dest="command", required=True)
     add = lambda name, **kw: sub.add_parser(name, parents=[common], **kw)
 
@@ -663,7 +663,7 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(signal.SIGTERM, _terminate)  # so that a killed run saves its frames like Ctrl-C
         return args.func(args)
     except InputError as e:
-        print(f"torchtrack {args.command}: error: {' '.join(str(e).split())}", file=sys.stderr)   # one line
+        print(f"torchtrack {args.command}: error: {' '.join(str(e).splitlines())}", file=sys.stderr)   # one line
         return 2
     except KeyboardInterrupt:
         print(f"torchtrack {args.command}: interrupted", file=sys.stderr)
