@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,9 +19,11 @@ import torch
 from torchtrack.body.model import (DEFAULT_DOF_SET, DOF_NAMES, JOINT_NAMES, BodyModel, DofSet, default_dof_set,
                                    default_shape)
 from torchtrack.checks import InputError
+from torchtrack.io.outputs import file_target, output_folder, write_bytes
 
 FORMAT = "torchtrack-track/1"
 OPTIONAL_BODY_KEYS = {"ankle_height", "torso_top"}   # added later; older tracks' bodies derive them (body.model)
+_SIZES = ("_length", "_width", "_a", "_b", "_c", "_m", "height")   # body keys that are sizes (> 0)
 
 
 @dataclass
@@ -95,23 +95,12 @@ def strict_json(data):
 
 def write_json_atomic(path: str | Path, data: dict) -> None:
     """Write strict JSON (no NaN or inf: ``null``; ``strict_json``) to ``path`` through a temporary
-    file and a rename."""
-    path = Path(path)
+    file and a rename (``io.outputs.write_bytes``), flushed to the disk first."""
     try:
         text = json.dumps(data, separators=(",", ":"), allow_nan=False)   # one C-encoded string: fast
     except ValueError:
         text = json.dumps(strict_json(data), separators=(",", ":"), allow_nan=False)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_bytes(path, text, sync=True)
 
 
 class Autosave:
@@ -162,11 +151,26 @@ def read_track(path: str | Path) -> Track:
             raise InputError(f"{path}: its body lacks {', '.join(missing)}")
         if d["dof_names"] != DOF_NAMES:
             raise InputError(f"{path}: its dof_names differ from this version's model")
-        poses = torch.tensor(d["poses"], dtype=torch.float64).reshape(-1, len(DOF_NAMES))
-        return Track(d["sequence"], d["views"], float(d["fps"]), d["body"], poses,
-                     torch.tensor(d["joints3d"], dtype=torch.float64).reshape(-1, len(JOINT_NAMES), 3),
-                     torch.tensor(d["es"], dtype=torch.float64).reshape(poses.shape[0], len(d["views"])) / 100,
-                     int(d.get("first_frame", 0)), float(d.get("seconds_per_frame", 0.0)), d.get("config", {}),
+        numbers = lambda key: torch.from_numpy(np.array(d[key], dtype=np.float64))   # null (unknown): NaN
+        poses = numbers("poses").reshape(-1, len(DOF_NAMES))
+        if not torch.isfinite(poses).all():
+            raise InputError(f"{path}: its poses are not all numbers (null, NaN or inf)")
+        body = {k: float(v) for k, v in d["body"].items()}
+        bad = [k for k, v in body.items() if not math.isfinite(v) or (k.endswith(_SIZES) and v <= 0)]
+        if bad:
+            raise InputError(f"{path}: its body's values must be finite, its sizes positive: "
+                             f"{', '.join(f'{k} {body[k]:g}' for k in bad[:3])}{' ...' if len(bad) > 3 else ''}")
+        views, first, config = d["views"], d.get("first_frame", 0), d.get("config", {})
+        if not (isinstance(views, list) and all(isinstance(v, str) for v in views)):
+            raise InputError(f"{path}: its views are not a list of view names")
+        if not (isinstance(first, int) and first >= 0):
+            raise InputError(f"{path}: its first_frame ({first!r}) must be a frame number >= 0")
+        if not isinstance(config, dict):
+            raise InputError(f"{path}: its config must be an object, not {type(config).__name__}")
+        return Track(d["sequence"], views, float(d["fps"]), body, poses,
+                     numbers("joints3d").reshape(-1, len(JOINT_NAMES), 3),
+                     numbers("es").reshape(poses.shape[0], len(views)) / 100,
+                     first, float(d.get("seconds_per_frame", 0.0)), config,
                      [int(f) for f in d.get("lost", [])], str(d.get("kernels", "")))
     except (json.JSONDecodeError, KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
         raise InputError(f"{path}: not a readable track file ({type(e).__name__}: {e})") from None
@@ -187,16 +191,10 @@ def export_track(track: Track, fmt: str, out: str | Path) -> Path:
     if not (math.isfinite(track.fps) and track.fps > 0):
         raise InputError(f"{out}: the track's frame rate is {track.fps} (from the sequence's groundtruth.json?); "
                          f"an export needs a positive one")
-    if out.is_dir() and fmt != "json":
-        raise InputError(f"--out {out}: is a folder; name the {fmt} file to write")
-    if out.exists() and not out.is_file() and not out.is_dir():
-        raise InputError(f"--out {out}: is not a regular file (a device or a socket); name a file to write")
-    if out.is_symlink():
-        raise InputError(f"--out {out}: is a symbolic link; name the file itself")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"--out {out}: cannot create its folder ({e.strerror})") from None
+    if fmt == "json":
+        output_folder(out)
+    else:
+        file_target(out)
     if fmt == "bvh":
         from torchtrack.io.bvh import write_bvh
         return write_bvh(out, track.model(), track.poses.double(), track.fps)
