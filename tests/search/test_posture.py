@@ -73,3 +73,24 @@ def test_arms_raised_are_found_where_the_standing_search_fails(monkeypatch):
 def test_trunk_leaning_far_forward_is_found():
     cams, masks, joints = _frame(LEANING, 2.97, seed=12)
     assert _error_mm(init.automatic(cams, masks, TrackerConfig()), joints) < 50
+
+
+def test_a_lost_arm_is_found_again_with_the_trunk_kept():
+    from torchtrack.fit.tracker import Tracker
+    from torchtrack.search.posture import replaced_limbs
+    body = BodyModel(default_shape(1.7))
+    cams = mobo_rig(VIEWS, dtype=torch.float32)
+    true = body.rest_pose(1)
+    true[0, 0], true[0, DOF_INDEX["rz"]] = 0.1, 0.4
+    true[0, DOF_INDEX["l_shoulder_abd"]], true[0, DOF_INDEX["l_elbow_flex"]] = 1.3, 0.4   # the arm out to the side
+    true[0, 2] = 1.0 - float(foot_heights(body, true).min())
+    masks = render_silhouettes(body, true, cams, list(range(14)))[0].float()
+    lost = true.clone()
+    lost[0, DOF_INDEX["l_shoulder_abd"]], lost[0, DOF_INDEX["l_elbow_flex"]] = 0.0, 0.0   # tracked hanging by the torso
+    tracker = Tracker(body, cams, TrackerConfig(), true[0, :3])
+    wrist = JOINT_INDEX["l_wrist"]
+    at = lambda p: forward_kinematics(body, p).joints[0, wrist]
+    assert float((at(tracker.fit(lost, masks)[0]) - at(true)).norm()) > 0.2        # the fit alone does not find it
+    found = replaced_limbs(tracker, lost, masks)
+    assert float((at(found) - at(true)).norm()) < 0.05
+    assert torch.allclose(found[0, :6], true[0, :6], atol=0.03)                    # the trunk stays where it was
