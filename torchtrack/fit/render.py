@@ -32,9 +32,11 @@ _SHIFT = 4
 _HALF_PIXEL = np.array([(1, 0), (-1, 0), (0, 1), (0, -1)], np.int32) << (_SHIFT - 1)   # (4, 2) fixed point
 
 
-def _outline_pixels(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int]) -> np.ndarray:
-    """Outline vertices in cv2's fixed point (1/16 px): (B, V, P, M, 2) int32."""
-    uv = outline_points(model, forward_kinematics(model, pose), cams, parts).detach().cpu().double().numpy()
+def _outline_pixels(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int],
+                    outline: int = 24) -> np.ndarray:
+    """Outline vertices in cv2's fixed point (1/16 px): (B, V, P, M, 2) int32, M = 2 ``outline``
+    (``contour.outline_points``' n)."""
+    uv = outline_points(model, forward_kinematics(model, pose), cams, parts, outline).detach().cpu().double().numpy()
     return np.round(np.nan_to_num(uv, nan=-1e4).clip(-1e5, 1e5) * (1 << _SHIFT)).astype(np.int32)
 
 
@@ -174,7 +176,7 @@ def _observed_at(cams: Cameras, observed: torch.Tensor, factor: float) -> tuple[
 
 
 def silhouette_error_at(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int],
-                        observed: torch.Tensor, factor: float = 1.0) -> torch.Tensor:
+                        observed: torch.Tensor, factor: float = 1.0, outline: int = 24) -> torch.Tensor:
     """E_S at a pyramid level: the one place E_S is computed from poses (tracking, selection
     among hypotheses, initialization, metrics; ``silhouette_error_product`` is the same for a
     grid of poses). The observed masks are area-averaged to ``factor`` (1, 1/2, 1/4, ...) and
@@ -183,9 +185,10 @@ def silhouette_error_at(model: BodyModel, pose: torch.Tensor, cams: Cameras, par
     its own image only, as it would alone.
 
     pose: (B, 29);  cams: full-resolution;  observed: (V, H, W) or (S, V, H, W) full-size
-    silhouettes (sequence-major, B = S * K)  ->  (B, V) fractions"""
+    silhouettes (sequence-major, B = S * K);  outline: points per end ellipse of each part's
+    outline (``contour.outline_points``; fewer for many poses on small images)  ->  (B, V) fractions"""
     cams, obs, area = _observed_at(cams, observed, factor)
-    pts = _outline_pixels(model, pose, cams, parts)
+    pts = _outline_pixels(model, pose, cams, parts, outline)
     own = own_sizes(cams, obs.shape[-2:])
     if (own == obs.shape[-2:]).all():
         xor = _xor_counts(pts, obs, area)

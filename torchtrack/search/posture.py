@@ -32,13 +32,14 @@ import numpy as np
 import torch
 
 from torchtrack.body.model import DOF_INDEX, PART_INDEX, PART_NAMES, BodyModel, DofSet
-from torchtrack.fit.render import silhouette_error_at, silhouette_error_product
+from torchtrack.fit.render import silhouette_error_at
 from torchtrack.fit.tracker import Tracker, TrackerConfig
 from torchtrack.geometry.camera import Cameras
 from torchtrack.geometry.pyramid import mask_pyramid
 
 SEARCH_PX = 128           # the person's height in pixels at the search's level (at least)
 BEAM = 6                  # bodies carried from step to step
+OUTLINE = 8               # points per end ellipse of a part's outline at the search's level (the tracker's 24)
 WIDEN, WIDEN_FINE = 0.08, 0.03                # margins (m) of the limbs' coarse and fine grids
 LEAN = (-0.2, 0.0, 0.3, 0.6, 0.9, 1.2)        # forward lean (ry, rad)
 SIDE_LEAN = (-0.3, 0.0, 0.3)                  # sideways lean (rx, rad)
@@ -109,7 +110,7 @@ class PostureSearch:
 
     def _at(self, poses: torch.Tensor, parts: list[int]) -> torch.Tensor:
         """E_S of poses (B, 29) with ``parts`` drawn, mean over views -> (B,)"""
-        return silhouette_error_at(self.model, poses, self.small_cams, parts, self.small).mean(-1)
+        return silhouette_error_at(self.model, poses, self.small_cams, parts, self.small, outline=OUTLINE).mean(-1)
 
     def trunks(self, start: torch.Tensor, flip: float) -> torch.Tensor:
         """The ``BEAM`` best distinct trunk placements around ``start``'s place and heading (1, 29),
@@ -150,12 +151,10 @@ class PostureSearch:
         # a pose's own values are among its alternatives: the beam keeps a limb the grid does not beat
         values = [self.model.clamp_to_limits(g + p[dofs] if around else torch.cat([p[dofs][None], g]), dofs)
                   for p in poses]
-        es = torch.cat([silhouette_error_product(model, p, [(dofs, v)], self.small_cams, parts, masks).mean(-1)
-                        for p, v in zip(poses, values)])
-        best = torch.argsort(es)[:BEAM]
-        out = poses[best // len(values[0])].clone()
-        out[:, dofs] = torch.cat(values)[best]
-        return out
+        every = poses.repeat_interleave(len(values[0]), 0)
+        every[:, dofs] = torch.cat(values)
+        es = silhouette_error_at(model, every, self.small_cams, parts, masks, outline=OUTLINE).mean(-1)
+        return every[torch.argsort(es)[:BEAM]]
 
     def limbs(self, poses: torch.Tensor) -> torch.Tensor:
         """Each tracked leg then each tracked arm placed in turn (module docstring), coarse grid
