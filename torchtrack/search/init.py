@@ -148,7 +148,7 @@ def any_posture(standing: Initialization, cams: Cameras, masks: torch.Tensor, co
                                  for h in POSTURE_HEIGHTS if abs(h - standing.model.shape["height"]) > 0.05]
     for model in bodies:
         search = PostureSearch(model, cams, masks, config, centre)
-        poses, es = search.fit(search.place(standing.pose.to(model.dtype), keep=model is standing.model)[0])
+        poses, es = search.fit(search.place(standing.pose.to(model.dtype), keep=model is standing.model))
         height = model.shape["height"]
         log.debug("init: posture search at %.2f m: E_S %.1f%%", height, 100 * float(es[0]))
         if best is None or float(es[0]) < best.es:

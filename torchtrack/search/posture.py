@@ -169,16 +169,15 @@ class PostureSearch:
                 poses = self._stage(poses, dofs[s], FINE, parts, WIDEN_FINE, around=True)
         return poses
 
-    def place(self, start: torch.Tensor, keep: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
-        """The beams' bodies facing ``start``'s way (1, 29) and the opposite, and their E_S at
-        the search's level: (2 BEAM, 29), (2 BEAM,). The two facings are searched apart: a body
+    def place(self, start: torch.Tensor, keep: bool = False) -> torch.Tensor:
+        """The beams' bodies facing ``start``'s way (1, 29) and the opposite: (2 BEAM, 29), each
+        facing's best first. The two facings are searched apart: a body
         facing backwards with its limbs exchanged outlines much the same, and only the fit
         tells them apart. ``keep``: ``start`` itself joins its facing's trunk placements (limbs
         and all), so that the search can refine it as well as replace it."""
         first = self.trunks(start, 0.0)
         first = torch.cat([first, start.to(first)]) if keep else first
-        placed = torch.cat([self.limbs(first), self.limbs(self.trunks(start, math.pi))])
-        return placed, self._at(placed, self.parts)
+        return torch.cat([self.limbs(first), self.limbs(self.trunks(start, math.pi))])
 
     def fit(self, placed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Bodies (B, 29) fitted by the tracker at its levels -> poses (B, 29) and their E_S at
