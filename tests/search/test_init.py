@@ -85,3 +85,18 @@ def test_the_refined_headings_are_the_best_axes_each_facing_both_ways():
     # two heights: an axis is a (height, axis) pair, its two headings of that height
     coarse2 = coarse + [(e + 0.001, 1.75, h) for e, _, h in coarse]
     assert _kept_axes(coarse2)[:4] == [(1.7, HEADINGS[4]), (1.7, HEADINGS[0]), (1.75, HEADINGS[4]), (1.75, HEADINGS[0])]
+
+
+def test_steadier_keeps_the_initialization_the_next_frames_follow(seq):
+    """Of a right start and one with the legs bent wrong on a taller body (models of their own:
+    tracked each alone) or on the same body (one batch), the right one, whichever is given first."""
+    from torchtrack.body.model import BodyModel
+    from torchtrack.search.init import Initialization, steadier
+    right = from_groundtruth(seq.groundtruth[0])
+    bent = right.pose.clone()
+    bent[0, DOF_INDEX["l_knee_flex"]] = bent[0, DOF_INDEX["r_knee_flex"]] = 1.4
+    shape = dict(right.model.shape, thigh_length=right.model.shape["thigh_length"] * 1.15)
+    for model in (right.model, BodyModel(shape)):
+        wrong = Initialization(model, bent, float("nan"))
+        for a, b in ((right, wrong), (wrong, right)):
+            assert steadier(a, b, seq.cameras, seq.masks, seq.num_frames, TrackerConfig()) is right
