@@ -6,7 +6,8 @@ the pixels that the subject does not cover: slowly where they are background, wh
 exposure and drifting light, and fast where they were foreground that no other camera supports
 (a ghost of the person left in the background where they stood, a bystander who left).
 
-The foreground of a frame (``Background.distance``, ``foreground``): its global brightness is
+The foreground of a frame (``Background.distance`` at a reduced size, ``Background.at`` at full
+size along the outline): its global brightness is
 matched to the background's (the median luminance ratio over a sparse grid of pixels), the colour
 distance is the Euclidean distance of the BGR values, and the threshold is ``threshold`` or
 automatically 0.35 times the median distance of the pixels above the noise floor (4 times the
@@ -28,6 +29,7 @@ RARELY = 0.25         # (its soft edges: pixels agreeing with fewer than this fr
 SAMPLES_STABLE = 0.5  # ... where at least this fraction of the samples agree with their median, ...
 CHANGES = 0.1         # a pixel where this fraction of consecutive samples differ moves
 RING, MOVING = 0.03, 0.05   # a region with over 5 % of the pixels within 3 % of the image height around it moving
+CLEAR = 2.0           # ... is kept unless the plate's edges along its rim are this many times the samples'
 EDGE_BAND = 3         # pixels each side of a region's rim where plate and recording are compared for edges
 SLOW, FAST = 0.02, 0.25   # update rates of uncovered background, and of rejected foreground
 SQUARES = (np.arange(256, dtype=np.float32) ** 2)[None]   # a grey-level difference's square, by table
@@ -86,7 +88,8 @@ class PlateEvidence:
         continue: the region is taken for something that left where the plate's edges along its
         rim are stronger than the samples' median's (``EDGE_BAND`` pixels each side) -- and where
         nothing moves around it (``MOVING`` of the pixels within ``RING`` of the image height):
-        next to a moving person, it may be that person's still part."""
+        next to a moving person, it may be that person's still part -- unless the plate's edges
+        are ``CLEAR`` times the median's (the recording moves beside an outline it does not have)."""
         n, labels, stats, _ = cv2.connectedComponentsWithStats(self.wrong, connectivity=8)
         if n <= 1:
             return np.zeros_like(self.wrong)
@@ -105,7 +108,7 @@ class PlateEvidence:
         in_ring = (grown > 0) & (self.wrong == 0)
         area = np.bincount(grown[in_ring], minlength=n)
         moving = np.bincount(grown[in_ring & (self.moving > 0)], minlength=n)
-        left &= moving < MOVING * np.maximum(area, 1)
+        left &= (moving < MOVING * np.maximum(area, 1)) | (plate_edges > CLEAR * median_edges)
         left[0] = False
         return left.astype(np.uint8)[labels]
 
@@ -146,60 +149,116 @@ def luminance(img: np.ndarray) -> np.ndarray:
     return img.astype(np.float32) @ np.array([0.114, 0.587, 0.299], np.float32)
 
 
-def brightness_gain(frame: np.ndarray, reference: np.ndarray) -> float:
+def brightness_gain(frame: np.ndarray, reference: np.ndarray, step: int = SPARSE) -> float:
     """The global gain of ``frame`` relative to ``reference`` (both (H, W, 3)): the median
-    luminance ratio over a sparse grid of pixels bright enough to measure (the person is a
-    minority of them)."""
-    lf, lr = luminance(frame[::SPARSE, ::SPARSE]), luminance(reference[::SPARSE, ::SPARSE])
+    luminance ratio over the pixels on every ``step``-th row and column bright enough to measure
+    (the person is a minority of them)."""
+    lf, lr = luminance(frame[::step, ::step]), luminance(reference[::step, ::step])
     ok = lr > 12
     return float(np.median(lf[ok] / lr[ok])) if ok.any() else 1.0
 
 
+def shrink(image: np.ndarray, c: int) -> np.ndarray:
+    """(H, W, ...) -> (H // c, W // c, ...): the means of c x c blocks (the last H % c rows and
+    W % c columns dropped); ``image`` itself for c = 1."""
+    if c == 1:
+        return image
+    H, W = image.shape[:2]
+    return cv2.resize(image[:H - H % c, :W - W % c], (W // c, H // c), interpolation=cv2.INTER_AREA)
+
+
+def expand(mask: np.ndarray, size: tuple[int, int], c: int) -> np.ndarray:
+    """A mask (h, w) at 1/c -> (H, W) = ``size``, each pixel a c x c block, 0 past h c and w c."""
+    if c == 1 and mask.shape == tuple(size):
+        return mask
+    h, w = mask.shape
+    out = np.zeros(size, mask.dtype)
+    out[:h * c, :w * c] = cv2.resize(mask, (w * c, h * c), interpolation=cv2.INTER_NEAREST)
+    return out
+
+
+ONES = np.ones(3, np.float32)
+
+
+def _shadows(fp: np.ndarray, bp: np.ndarray) -> np.ndarray:
+    """Which of N pixels (N, 3) float32 of a frame are shadows on their background's (N, 3)
+    float32: darker by a factor in [0.3, 0.92] with the same chromaticity (normalized RGB within
+    0.035) -> (N,) bool."""
+    sf, sb = fp @ ONES + 1e-3, bp @ ONES + 1e-3
+    ratio = sf / sb
+    out = (ratio > 0.3) & (ratio < 0.92)
+    dark = np.flatnonzero(out)
+    d = fp[dark] / sf[dark, None] - bp[dark] / sb[dark, None]
+    out[dark] = np.einsum("ij,ij->i", d, d) < 0.035 ** 2
+    return out
+
+
 class Background:
-    """The background of one view: image (H, W, 3) uint8 BGR, kept as float32 for ``update``.
+    """The background of one view, at full size and at 1/``coarse`` (where most of a frame's
+    foreground is decided; full size only along its outline, ``at``).
 
-    threshold: the colour distance (0-441) above which a pixel is foreground, 0 = automatic;
-    shadows: whether shadow pixels are excluded."""
+    image (H, W, 3) uint8 BGR (kept as float32 ``model`` for ``update``);  small (H // coarse,
+    W // coarse, 3) uint8, its block means;  threshold: the colour distance (0-441) above which
+    a pixel is foreground, 0 = automatic;  shadows: whether shadow pixels are excluded."""
 
-    def __init__(self, image: np.ndarray, threshold: float = 0.0, shadows: bool = True):
-        self.model = image.astype(np.float32)
-        self.image = image
+    def __init__(self, image: np.ndarray, threshold: float = 0.0, shadows: bool = True, coarse: int = 1):
+        self.coarse = coarse
+        self.image = image.copy()
+        self.model = self.image.astype(np.float32)
+        self.small = shrink(self.image, coarse)
         self.threshold, self.shadows = threshold, shadows
 
-    def distance(self, frame: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, float]:
-        """The squared colour distance of ``frame`` (H, W, 3) uint8 to the background, brightness
-        matched, shadows at 0, within ``box`` (x, y, w, h) -> ((h, w) float32, the threshold of
-        the (unsquared) distance)."""
+    def distance(self, frame: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, float, float]:
+        """The squared colour distance of ``frame`` (H, W, 3) uint8 to the background within
+        ``box`` (x, y, w, h, multiples of ``coarse``) at 1/``coarse``, brightness matched,
+        shadows at 0 -> ((h // coarse, w // coarse) float32, the threshold of the (unsquared)
+        distance, the gain). Gain and threshold are read on a sparse grid of the whole image."""
+        c = self.coarse
         gain = brightness_gain(frame, self.image)
         x, y, w, h = box
-        f = frame[y:y + h, x:x + w]
-        b = cv2.convertScaleAbs(self.image[y:y + h, x:x + w], alpha=gain)
+        f = shrink(frame[y:y + h, x:x + w], c)
+        b = cv2.convertScaleAbs(self.small[y // c:(y + h) // c, x // c:(x + w) // c], alpha=gain)
         sq = cv2.transform(cv2.LUT(cv2.absdiff(f, b), SQUARES), np.ones((1, 3), np.float32))
         threshold = self.threshold
         if not threshold:                          # from the whole image, whatever the box
-            step = SPARSE // 2
-            d = cv2.absdiff(frame[::step, ::step], cv2.convertScaleAbs(self.image[::step, ::step], alpha=gain))
+            d = cv2.absdiff(frame[::SPARSE, ::SPARSE], cv2.convertScaleAbs(self.image[::SPARSE, ::SPARSE], alpha=gain))
             sparse = np.sqrt(cv2.transform(cv2.LUT(d, SQUARES), np.ones((1, 3), np.float32)))
             floor = max(18.0, 4.0 * float(np.median(sparse)))             # above the sensor noise
             above = sparse[sparse > floor]
             threshold = max(floor, 0.35 * float(np.median(above))) if above.size else floor
         if self.shadows:
-            ys, xs = np.nonzero(sq > threshold ** 2)
-            if len(ys):
-                fp, bp = f[ys, xs].astype(np.float32), b[ys, xs].astype(np.float32)
-                sf, sb = fp.sum(-1) + 1e-3, bp.sum(-1) + 1e-3
-                ratio = sf / sb
-                chroma = np.linalg.norm(fp / sf[:, None] - bp / sb[:, None], axis=-1)
-                shadow = (ratio > 0.3) & (ratio < 0.92) & (chroma < 0.035)
-                sq[ys[shadow], xs[shadow]] = 0.0
-        return sq, threshold
+            at = np.flatnonzero(sq > threshold ** 2)
+            if len(at):
+                shadow = _shadows(f.reshape(-1, 3)[at].astype(np.float32), b.reshape(-1, 3)[at].astype(np.float32))
+                sq.reshape(-1)[at[shadow]] = 0.0
+        return sq, threshold, gain
 
-    def update(self, frame: np.ndarray, subject: np.ndarray, rejected: np.ndarray) -> None:
-        """Learn the pixels the subject does not cover: ``SLOW`` where the frame is background,
-        ``FAST`` where it was foreground that no other view supports (``rejected``).
-        frame (H, W, 3) uint8; subject, rejected (H, W) uint8 {0, 1}."""
-        free = cv2.dilate(subject, np.ones((15, 15), np.uint8)) == 0
-        f = frame.astype(np.float32)
-        cv2.accumulateWeighted(f, self.model, SLOW, mask=(free & (rejected == 0)).astype(np.uint8))
-        cv2.accumulateWeighted(f, self.model, FAST, mask=(free & (rejected > 0)).astype(np.uint8))
-        self.image = cv2.convertScaleAbs(self.model)
+    def at(self, frame: np.ndarray, index: np.ndarray, gain: float, threshold: float) -> np.ndarray:
+        """Whether the full-size pixels ``index`` (N,) int (flat, row-major) of ``frame`` (H, W, 3)
+        uint8 are foreground (``distance``'s rule at full size, with its gain and threshold)
+        -> (N,) uint8 {0, 1}."""
+        fp = frame.reshape(-1, 3)[index].astype(np.float32)
+        bp = np.minimum(np.rint(self.image.reshape(-1, 3)[index] * np.float32(gain)), 255)
+        d = fp - bp
+        out = np.einsum("ij,ij->i", d, d) > threshold ** 2
+        if self.shadows and out.any():
+            out[out] = ~_shadows(fp[out], bp[out])
+        return out.astype(np.uint8)
+
+    def update(self, frame: np.ndarray, subject: np.ndarray, rejected: np.ndarray,
+               box: tuple[int, int, int, int]) -> None:
+        """Learn the pixels of ``box`` (x, y, w, h, multiples of ``coarse``: where foreground
+        is searched; elsewhere the gain follows the brightness) that the subject does not cover:
+        ``SLOW`` where the frame is background, ``FAST`` where it was foreground that no other
+        view supports (``rejected``). frame (H, W, 3) uint8; subject, rejected (h // coarse,
+        w // coarse) uint8 {0, 1}, the box's at 1/``coarse``."""
+        c = self.coarse
+        x, y, w, h = box
+        free = cv2.dilate(subject, np.ones((15 // c | 1,) * 2, np.uint8)) == 0
+        model = self.model[y:y + h, x:x + w]                   # a view: learnt in place
+        f = frame[y:y + h, x:x + w]
+        for m, rate in ((free & (rejected == 0), SLOW), (free & (rejected > 0), FAST)):
+            cv2.accumulateWeighted(f, model, rate, mask=expand(m.astype(np.uint8), (h, w), c))
+        self.image[y:y + h, x:x + w] = cv2.convertScaleAbs(model)
+        if c > 1:
+            self.small[y // c:(y + h) // c, x // c:(x + w) // c] = shrink(self.image[y:y + h, x:x + w], c)

@@ -12,7 +12,10 @@ Two passes over the videos, the views of a frame in parallel threads (OpenCV rel
 2. **Masks.** Each frame's raw foreground (``background.Background``) within a box around where
    the subject was in the frame before, opened and closed; the components that the visual hull
    of all views supports are kept, cut to that support, small holes filled; every few frames the
-   background learns what the subject leaves uncovered.
+   background learns what the subject leaves uncovered. All of this at 1/``MaskOptions.coarse``
+   of the image size (2 by default: a quarter of the pixels); the outline is then decided again
+   pixel by pixel at full size, one coarse pixel either side of it (``ViewMasks.refine``). Each
+   view's frames are decoded in a thread of their own, ahead of the work (``frames.Prefetch``).
 
 Views may have different image sizes; video and calibration names are matched ignoring case,
 separators and leading zeros (``match_names``).
@@ -26,6 +29,7 @@ import re
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -33,8 +37,9 @@ import torch
 
 from torchtrack.checks import InputError
 from torchtrack.io.easymocap import write_easymocap
-from torchtrack.silhouettes.background import AGREE, Background, plate_evidence, temporal_median
-from torchtrack.silhouettes.frames import background_frames, recording_views
+from torchtrack.silhouettes.background import (AGREE, Background, expand, plate_evidence, shrink,
+                                               temporal_median)
+from torchtrack.silhouettes.frames import Prefetch, background_frames, recording_views
 from torchtrack.silhouettes.hull import SCALE, CaptureGrid
 
 log = logging.getLogger(__name__)
@@ -45,6 +50,8 @@ MARGIN = 0.15         # the box searched in a frame: the subject's box before, w
 UPDATE_EVERY = 4      # frames between background updates
 FREE_PX = 41          # a sample's pixel this far from its subject mask is free of the person
 NEAR, PART = 0.10, 0.02   # without a hull (one view): the largest component and those near it
+COARSE_SIDE = 500     # the automatic reduction leaves at least this many pixels on the shorter side
+PNG = [cv2.IMWRITE_PNG_BILEVEL, 1, cv2.IMWRITE_PNG_COMPRESSION, 1]   # 1-bit, fast zlib: lossless all the same
 
 
 @dataclass
@@ -54,7 +61,10 @@ class MaskOptions:
     keep: 'subject' (what the cameras together support; one view: the largest component and
     those near it), 'largest' (that rule in every view) or 'all';  samples: frames per view for
     the background;  threads: views processed in parallel (0: one per CPU);  repair: repair the
-    plates where they show what has left (``background.PlateEvidence``)."""
+    plates where they show what has left (``background.PlateEvidence``);  coarse: the factor
+    (1, 2 or 4) by which the images are reduced to decide the foreground and choose the subject,
+    the outline then decided again at full size (1: full size throughout; 0: automatic, the
+    largest that leaves ``COARSE_SIDE`` pixels on the images' shorter side)."""
     threshold: float = 0.0
     shadows: bool = True
     open_px: int = 3
@@ -63,17 +73,30 @@ class MaskOptions:
     samples: int = 24
     threads: int = 0
     repair: bool = True
+    coarse: int = 0
 
     def check(self) -> "MaskOptions":
         if self.keep not in ("subject", "largest", "all"):
             raise InputError(f"--keep {self.keep!r}: expected subject, largest or all")
         if self.threshold < 0 or self.open_px < 0 or self.close_px < 0 or self.samples < 1 or self.threads < 0:
             raise InputError("--threshold, --open, --close and --threads must be >= 0, --samples >= 1")
+        if self.coarse not in (0, 1, 2, 4):
+            raise InputError(f"coarse {self.coarse}: expected 0 (automatic), 1, 2 or 4")
         return self
 
 
 def _disk(d: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d))
+
+
+def _opened_closed(m: np.ndarray, open_d: int, close_d: int) -> np.ndarray:
+    """``m`` (h, w) uint8 opened, then closed, by discs of these diameters (<= 1: not at all).
+    The second operation's anchor mirrors the first's, so that an even diameter shifts nothing."""
+    for d, first, second in ((open_d, cv2.erode, cv2.dilate), (close_d, cv2.dilate, cv2.erode)):
+        if d > 1:
+            a = d // 2
+            m = second(first(m, _disk(d), anchor=(a, a)), _disk(d), anchor=(d - 1 - a, d - 1 - a))
+    return m
 
 
 def _key(name: str) -> str:
@@ -106,27 +129,31 @@ def match_names(videos: list[str], cameras: list[str], source: Path) -> dict[str
 
 class ViewMasks:
     """One view's silhouettes frame by frame, within a box around where its subject was: the box
-    (x, y, w, h, multiples of ``hull.SCALE``), its raw foreground and squared colour distance."""
+    (x, y, w, h at full size, multiples of ``hull.SCALE``). A frame's foreground is decided at
+    1/``MaskOptions.coarse`` (``raw``: the box's, opened and closed), its subject chosen there
+    (``select``), and its outline decided again at full size (``refine``)."""
 
     def __init__(self, background: Background, size: tuple[int, int], options: MaskOptions):
         self.background, self.size, self.options = background, size, options
+        self.c = background.coarse
         self.box = self.whole = (0, 0, size[1] // SCALE * SCALE, size[0] // SCALE * SCALE)
         self.raw = np.zeros((0, 0), np.uint8)
-        self.sq = np.zeros((0, 0), np.float32)
-        self.threshold = 0.0
+        self.inside = self.raw
+        self.frame = np.zeros((0, 0, 3), np.uint8)
+        self.threshold, self.gain = 0.0, 1.0
         self.used = self.box                      # the box the last frame was searched in (``raw``'s)
 
     def foreground(self, frame: np.ndarray) -> np.ndarray:
-        """The opened and closed raw foreground of ``frame`` (H, W, 3) in the box, and at
-        1/``SCALE`` over the whole image for the hull -> (H // SCALE, W // SCALE) uint8 {0, 1}."""
+        """The opened and closed raw foreground of ``frame`` (H, W, 3) in the box, at
+        1/``coarse`` (``raw``), and at 1/``SCALE`` over the whole image for the hull
+        -> (H // SCALE, W // SCALE) uint8 {0, 1}."""
+        c = self.c
+        self.frame = frame
         x, y, w, h = self.box
-        self.sq, self.threshold = self.background.distance(frame, self.box)
-        m = (self.sq > self.threshold ** 2).astype(np.uint8)
+        sq, self.threshold, self.gain = self.background.distance(frame, self.box)
+        m = (sq > self.threshold ** 2).astype(np.uint8)
         o = self.options
-        if o.open_px > 1:
-            m = cv2.morphologyEx(m, cv2.MORPH_OPEN, _disk(o.open_px))
-        if o.close_px > 1:
-            m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, _disk(o.close_px))
+        m = _opened_closed(m, int(o.open_px / c + 0.5), int(o.close_px / c + 0.5))
         self.raw = m
         small = np.zeros((self.size[0] // SCALE, self.size[1] // SCALE), np.uint8)
         small[y // SCALE:(y + h) // SCALE, x // SCALE:(x + w) // SCALE] = cv2.resize(
@@ -134,10 +161,10 @@ class ViewMasks:
         return small
 
     def select(self, support_small: np.ndarray | None) -> np.ndarray:
-        """The subject's silhouette in the box from the raw foreground: with the hull's support
-        (at 1/``SCALE``, whole image), the supported components within the support; without
-        (None or empty), the largest component and those near it; small holes filled
-        -> (h, w) uint8 {0, 1} in the box."""
+        """The subject's silhouette in the box from the raw foreground, at 1/``coarse``: with the
+        hull's support (at 1/``SCALE``, whole image), the supported components within the support;
+        without (None or empty), the largest component and those near it; small holes filled
+        -> (h // coarse, w // coarse) uint8 {0, 1}."""
         m = self.raw
         if self.options.keep == "all":
             return _filled(m)
@@ -147,28 +174,47 @@ class ViewMasks:
         if support_small is None or not support_small.any() or self.options.keep == "largest":
             return _filled(_largest_and_near(labels, stats))
         x, y, w, h = self.box
-        support = cv2.resize(support_small[y // SCALE:(y + h) // SCALE, x // SCALE:(x + w) // SCALE], (w, h),
+        support = cv2.resize(support_small[y // SCALE:(y + h) // SCALE, x // SCALE:(x + w) // SCALE], m.shape[::-1],
                              interpolation=cv2.INTER_NEAREST)
-        keep = (_fraction(labels, support, n) >= SUPPORTED).astype(np.uint8)
+        keep = (_fraction(labels, support, n, SCALE // self.c) >= SUPPORTED).astype(np.uint8)
         keep[0] = 0
         return _filled(keep[labels] & support)    # a bystander merged with the subject is cut where no view agrees
 
-    def full(self, mask: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
-        """A mask (h, w) of ``box`` (x, y, w, h) -> (H, W) uint8 of the whole image."""
-        out = np.zeros(self.size, np.uint8)
-        x, y, w, h = box
+    def refine(self, mask: np.ndarray) -> np.ndarray:
+        """The silhouette ``mask`` (h // coarse, w // coarse) of the box at full size: each pixel
+        a coarse x coarse block, decided again pixel by pixel (``Background.at``) in the blocks
+        on either side of its outline -> (h, w) uint8 {0, 1}."""
+        c = self.c
+        if c == 1:
+            return mask
+        x, y, w, h = self.box
+        out = expand(mask, (h, w), c)
+        band = np.flatnonzero(cv2.morphologyEx(mask, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)))
+        if len(band):
+            ys, xs = np.divmod(band, mask.shape[1])
+            dy, dx = np.divmod(np.arange(c * c), c)
+            ys, xs = (ys[:, None] * c + dy).ravel(), (xs[:, None] * c + dx).ravel()
+            out.reshape(-1)[ys * w + xs] = self.background.at(self.frame, (ys + y) * self.frame.shape[1] + xs + x,
+                                                              self.gain, self.threshold)
+        return out
+
+    def full(self, mask: np.ndarray, box: tuple[int, int, int, int], c: int = 1) -> np.ndarray:
+        """A mask (h // c, w // c) of ``box`` (x, y, w, h) at 1/c -> (H // c, W // c) uint8 of the whole image."""
+        out = np.zeros((self.size[0] // c, self.size[1] // c), np.uint8)
+        x, y, w, h = (v // c for v in box)
         out[y:y + h, x:x + w] = mask
         return out
 
     def next_box(self, mask: np.ndarray, support_small: np.ndarray | None) -> None:
-        """The box the next frame is searched in: around the subject (``mask`` of this box) and
-        its support, widened by ``MARGIN``; the whole image where there is neither."""
+        """The box the next frame is searched in: around the subject (``mask`` of this box at
+        1/``coarse``) and its support, widened by ``MARGIN``; the whole image where there is neither."""
         x, y, w, h = self.box
+        c = self.c
         boxes = []
         pts = cv2.findNonZero(mask)
         if pts is not None:
             bx, by, bw, bh = cv2.boundingRect(pts)
-            boxes.append((bx + x, by + y, bw, bh))
+            boxes.append((bx * c + x, by * c + y, bw * c, bh * c))
         if support_small is not None and support_small.any():
             bx, by, bw, bh = cv2.boundingRect(cv2.findNonZero(support_small))
             boxes.append((bx * SCALE, by * SCALE, bw * SCALE, bh * SCALE))
@@ -212,18 +258,23 @@ def _fraction(labels: np.ndarray, support: np.ndarray, n: int, step: int = SCALE
 
 
 def _filled(m: np.ndarray) -> np.ndarray:
-    """``m`` (h, w) uint8 with its enclosed holes under ``HOLE`` of its area filled."""
+    """``m`` (h, w) uint8 {0, 1} with its enclosed holes under ``HOLE`` of its area filled."""
     area = int(cv2.countNonZero(m))
     if not area:
         return m
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(1 - m, connectivity=4)
-    H, W = m.shape
+    bx, by, bw, bh = cv2.boundingRect(m)                  # holes lie within the mask's bounding box
+    x0, y0, x1, y1 = max(bx - 1, 0), max(by - 1, 0), min(bx + bw + 1, m.shape[1]), min(by + bh + 1, m.shape[0])
+    sub = m[y0:y1, x0:x1]
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(1 - sub, connectivity=4)
+    H, W = sub.shape
     x, y, w, h, a = (stats[:, i] for i in range(5))
     fill = (x > 0) & (y > 0) & (x + w < W) & (y + h < H) & (a < HOLE * area)
     fill[0] = False
     if not fill.any():
         return m
-    return m | fill.astype(np.uint8)[labels]
+    out = m.copy()
+    out[y0:y1, x0:x1] |= fill.astype(np.uint8)[labels]
+    return out
 
 
 class Extractor:
@@ -232,47 +283,76 @@ class Extractor:
 
     def __init__(self, views: list[ViewMasks], grid: CaptureGrid | None, pool: ThreadPoolExecutor):
         self.views, self.grid, self.pool = views, grid, pool
+        self.smalls: list[np.ndarray] = []        # the last frame's hull inputs (``ViewMasks.foreground``)
 
-    def frame(self, frames: list[np.ndarray]) -> list[np.ndarray]:
-        """V (H_k, W_k, 3) uint8 frames -> V (H_k, W_k) uint8 {0, 1} silhouettes."""
-        smalls = list(self.pool.map(lambda vf: vf[0].foreground(vf[1]), zip(self.views, frames)))
+    def frame(self, frames: list[np.ndarray], write: Callable[[int, np.ndarray], None] | None = None) -> None:
+        """The silhouettes of V (H_k, W_k, 3) uint8 frames, left in each view's ``inside`` (at
+        1/``coarse``, of its box ``used``); with ``write``, each view's full-size silhouette
+        (H_k, W_k) uint8 {0, 1} is refined along its outline and given to ``write(k, mask)`` in
+        the view's thread."""
+        smalls = self.smalls = list(self.pool.map(lambda vf: vf[0].foreground(vf[1]), zip(self.views, frames)))
         occupied = self.grid.occupied(smalls) if self.grid is not None else None
 
-        def finish(k: int) -> np.ndarray:
+        def finish(k: int) -> None:
             view = self.views[k]
             support = self.grid.support(k, occupied) if occupied is not None else None
-            inside = view.select(support)
+            view.inside = view.select(support)
+            if write is not None:
+                write(k, view.full(view.refine(view.inside), view.box))
             view.used = view.box
-            view.next_box(inside, support)
-            return view.full(inside, view.used)
-        return list(self.pool.map(finish, range(len(self.views))))
+            view.next_box(view.inside, support)
+        list(self.pool.map(finish, range(len(self.views))))
 
-    def update(self, frames: list[np.ndarray], masks: list[np.ndarray]) -> None:
-        """The backgrounds learn what the subjects leave uncovered (``Background.update``)."""
+    def seen_by_others(self, k: int) -> np.ndarray:
+        """Where the other views' hull of the last frame puts the subject in view k (its support,
+        ``CaptureGrid.support``); with fewer than 3 other views, whose hull is too loose, or
+        without a hull, view k's own silhouette: (H_k // c, W_k // c) uint8 {0, 1} at the
+        views' 1/c (``SCALE`` where the hull is used)."""
+        if self.grid is None or len(self.views) <= 3:
+            return self.coarse(k)
+        return self.grid.support(k, self.grid.occupied(self.smalls, without=k))
+
+    def coarse(self, k: int) -> np.ndarray:
+        """View k's last silhouette at 1/``coarse`` over the whole image: (H_k // c, W_k // c) uint8 {0, 1}."""
+        view = self.views[k]
+        return view.full(view.inside, view.used, view.c)
+
+    def update(self) -> None:
+        """The backgrounds learn what the subjects of the last frames leave uncovered (``Background.update``)."""
         def one(k: int) -> None:
             view = self.views[k]
-            rejected = view.full(view.raw, view.used) & (1 - masks[k])    # raw foreground the subject left out
-            view.background.update(frames[k], masks[k], rejected)
+            rejected = view.raw & (1 - view.inside)          # raw foreground the subject left out
+            view.background.update(view.frame, view.inside, rejected, view.used)
         list(self.pool.map(one, range(len(self.views))))
 
 
 def _free_background(first: np.ndarray, samples: list[np.ndarray], masks: list[np.ndarray],
-                     plate: bool) -> np.ndarray:
-    """Per pixel the mean of the samples in which it is free of the person (``FREE_PX`` from
-    their masks), where there are at least 3 such samples; elsewhere ``first``. With a plate,
-    ``first`` is kept where it agrees with that mean."""
+                     plate: np.ndarray | None, repaired: np.ndarray, seen: list[np.ndarray],
+                     c: int) -> np.ndarray:
+    """Per pixel the mean of the samples (H, W, 3) uint8 in which it is free of the person
+    (``FREE_PX`` from their masks, (H // c, W // c) uint8 at 1/c), where there are at least 3
+    such samples; elsewhere ``first``. With a plate (H, W, 3) uint8, the plate is kept where it
+    agrees with that mean, and where ``first`` repaired it (``repaired`` (H, W) bool) from the
+    samples' median at 1/c, the mean is taken; where the person seldom leaves and, as the other
+    views see it (``seen``: per sample (H // c, W // c) uint8), stands in most samples (their
+    median shows the person, and this view's masks may have missed it), the plate again."""
     total = np.zeros(first.shape, np.float32)
     count = np.zeros(first.shape[:2], np.float32)
-    for img, m in zip(samples, masks):
-        free = (cv2.dilate(m, np.ones((FREE_PX, FREE_PX), np.uint8)) == 0).astype(np.uint8)
-        cv2.accumulate(img.astype(np.float32), total, mask=free)
+    covered = np.zeros(masks[0].shape, np.float32)
+    for img, m, s in zip(samples, masks, seen):
+        covered += s
+        free = expand((cv2.dilate(m, np.ones((FREE_PX // c | 1,) * 2, np.uint8)) == 0).astype(np.uint8),
+                      first.shape[:2], c)
+        cv2.accumulate(img, total, mask=free)
         count += free
     ok = count >= 3
     mean = cv2.convertScaleAbs(total / np.maximum(count, 1)[..., None])
     out = first.copy()
-    if plate:
-        d = cv2.absdiff(mean, first)
-        ok &= cv2.max(cv2.max(d[..., 0], d[..., 1]), d[..., 2]) >= AGREE
+    if plate is not None:
+        d = cv2.absdiff(mean, plate)
+        back = repaired & ~ok & (expand((covered > len(masks) / 2).astype(np.uint8), first.shape[:2], c) > 0)
+        out[back] = plate[back]
+        ok &= (cv2.max(cv2.max(d[..., 0], d[..., 1]), d[..., 2]) >= AGREE) | repaired
     out[ok] = mean[ok]
     return out
 
@@ -301,21 +381,32 @@ def source_videos(seq_dir: Path) -> dict[str, Path]:
     return {v: Path(p) for v, p in videos.items() if Path(p).exists()}
 
 
-def _first_backgrounds(views, samples, plates, sizes, pool, src, repair: bool) -> dict[str, np.ndarray]:
+def _first_backgrounds(views, samples, smalls, plates, sizes, pool, src, repair: bool,
+                       c: int) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
     """Per view its first background (H, W, 3) uint8: the samples' median without a plate; with
-    one, the plate repaired where it shows what has left (``background.PlateEvidence.left``)."""
-    def first(v: str) -> np.ndarray:
+    one, the plate repaired where it shows what has left (``background.PlateEvidence.left``).
+    Both are worked out on the samples at 1/c (``smalls``) and brought to full size bilinearly,
+    and returned with the pixels so made, (H, W) bool (``_free_background`` puts the samples'
+    full-size pixels there wherever the person leaves them), and the plate (or None)."""
+    def first(v: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        H, W = sizes[v]
         if plates[v] is None:
-            return temporal_median(samples[v])
+            return (cv2.resize(temporal_median(smalls[v]), (W, H), interpolation=cv2.INTER_LINEAR),
+                    np.ones((H, W), bool), None)
         plate = next(iter(plates[v]))
         if plate.shape[:2] != sizes[v]:
             raise InputError(f"{plates[v].path}: the plate is {plate.shape[1]}x{plate.shape[0]}, "
-                             f"the videos {sizes[v][1]}x{sizes[v][0]}")
-        evidence = plate_evidence(plate, samples[v])
+                             f"the videos {W}x{H}")
+        evidence = plate_evidence(shrink(plate, c), smalls[v])
         image, repaired = evidence.repaired(evidence.left() if repair else np.zeros_like(evidence.wrong))
         log.info("%s: %.1f %% of the plate of %s shows what has left: taken from the recording", src,
                  100 * float(repaired.mean()), v)
-        return image
+        take = expand(repaired, (H, W), c) > 0
+        if not repaired.any():
+            return plate, take, plate
+        out = plate.copy()
+        out[take] = cv2.resize(image, (W, H), interpolation=cv2.INTER_LINEAR)[take]
+        return out, take, plate
     return dict(zip(views, pool.map(first, views)))
 
 
@@ -324,9 +415,19 @@ def write_sequence(src: str | Path, out: str | Path, options: MaskOptions, unit:
     """Silhouettes of every view of a recording folder, written as a native sequence:
     ``out/masks/<view>/000000.png`` and the calibration converted to ``out/intri.yml``,
     ``extri.yml`` (with each view's image size). Frames of all views are taken in step; views with
-    different frame counts are an InputError naming them. ``progress(i, n)`` is called per frame."""
+    different frame counts are an InputError naming them. ``progress(i, n)`` is called per frame.
+    OpenCV runs one thread inside each of ours meanwhile (``MaskOptions.threads`` of them)."""
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        return _write_sequence(Path(src), Path(out), options, unit, up, progress)
+    finally:
+        cv2.setNumThreads(threads)
+
+
+def _write_sequence(src: Path, out: Path, options: MaskOptions, unit: str | None, up: str | None,
+                    progress) -> Path:
     from torchtrack.io.calibration import read_calibration
-    src, out = Path(src), Path(out)
     options.check()
     if not src.is_dir():
         raise InputError(f"{src}: recording folder not found")
@@ -336,7 +437,7 @@ def write_sequence(src: str | Path, out: str | Path, options: MaskOptions, unit:
     sources = {names[v]: f for v, f in sources.items()}
     views = [v for v in calib.cameras.names if v in sources]
     counts = {v: sources[v].count for v in views}
-    if len({c for c in counts.values() if c > 0}) > 1:
+    if len({n for n in counts.values() if n > 0}) > 1:
         raise InputError(f"{src}: views have different frame counts: "
                          + ", ".join(f"{v}={n}" for v, n in counts.items()) + " (dropped frames?)")
     total = max(counts.values())
@@ -359,32 +460,37 @@ def write_sequence(src: str | Path, out: str | Path, options: MaskOptions, unit:
                                  f"({sizes[v][1]}x{sizes[v][0]})")
             cams.sizes[cams.names.index(v)] = torch.tensor(sizes[v])
         cams = cams.select(views)
-        grid = CaptureGrid(cams) if options.keep == "subject" and len(views) >= 2 else None
+        side = min(min(s) for s in sizes.values())
+        c = options.coarse or max(k for k in (1, 2, 4) if k == 1 or side // k >= COARSE_SIDE)
+        log.info("%s: foreground decided at 1/%d of the image size, outlines at full size", src, c)
+        grid = pool.submit(CaptureGrid, cams) if options.keep == "subject" and len(views) >= 2 else None
+        smalls = dict(zip(views, pool.map(lambda v: [shrink(f, c) for f in samples[v]], views)))
+        firsts = _first_backgrounds(views, samples, smalls, plates, sizes, pool, src, options.repair, c)
+        smalls.clear()
         if grid is not None:
+            grid = grid.result()
             log.info("%s: the capture volume's hull: %d voxels of %.0f mm", src, len(grid.points), 1000 * grid.voxel)
-
-        firsts = _first_backgrounds(views, samples, plates, sizes, pool, src, options.repair)
-        vm = [ViewMasks(Background(firsts[v], options.threshold, options.shadows), sizes[v], options)
+        # where the person is in each sample: at the hull's 1/SCALE, which is all that "free" needs
+        vm = [ViewMasks(Background(firsts[v][0], options.threshold, options.shadows, SCALE), sizes[v], options)
               for v in views]
         extractor = Extractor(vm, grid, pool)
         n_samples = min(len(samples[v]) for v in views)
-
-        def sample_masks() -> list[list[np.ndarray]]:
-            out = []
-            for i in range(n_samples):
-                for view in vm:
-                    view.box = view.whole
-                out.append(extractor.frame([samples[v][i] for v in views]))
-            return out
-        masks_of_samples = sample_masks()
+        masks_of_samples, seen = [], []
+        for i in range(n_samples):
+            for view in vm:
+                view.box = view.whole
+            extractor.frame([samples[v][i] for v in views])
+            masks_of_samples.append([extractor.coarse(k) for k in range(len(views))])
+            seen.append([extractor.seen_by_others(k) for k in range(len(views))])
 
         def repaired(k: int) -> np.ndarray:
             v = views[k]
-            return _free_background(firsts[v], samples[v][:n_samples], [m[k] for m in masks_of_samples],
-                                    plates[v] is not None)
-        for k, bg in enumerate(pool.map(repaired, range(len(views)))):
-            vm[k].background = Background(bg, options.threshold, options.shadows)
-            vm[k].box = vm[k].whole
+            first, made, plate = firsts[v]
+            return _free_background(first, samples[v][:n_samples], [m[k] for m in masks_of_samples], plate,
+                                    made, [s[k] for s in seen], SCALE)
+        vm = [ViewMasks(Background(bg, options.threshold, options.shadows, c), sizes[v], options)
+              for v, bg in zip(views, pool.map(repaired, range(len(views))))]
+        extractor = Extractor(vm, grid, pool)
         samples.clear()
         masks_of_samples.clear()
 
@@ -396,30 +502,34 @@ def write_sequence(src: str | Path, out: str | Path, options: MaskOptions, unit:
             d.mkdir(parents=True, exist_ok=True)
             for old in d.glob("*.png"):
                 old.unlink()
-        iters = {v: iter(sources[v]) for v in views}
+        readers = {v: Prefetch(sources[v]) for v in views}
         n = 0
-        while True:
-            frames = list(pool.map(lambda v: next(iters[v], None), views))
-            ended = [v for v, f in zip(views, frames) if f is None]
-            if len(ended) == len(views):
-                break
-            if ended:
-                raise InputError(f"{src}: views {', '.join(ended)} end at frame {n} while "
-                                 f"{', '.join(v for v in views if v not in ended)} go on (dropped frames?)")
-            for v, img in zip(views, frames):
-                if img.shape[:2] != sizes[v]:
-                    raise InputError(f"{sources[v].path}: frame {n} is {img.shape[1]}x{img.shape[0]}, "
-                                     f"the others {sizes[v][1]}x{sizes[v][0]}")
-            masks = extractor.frame(frames)
-            list(pool.map(lambda km: cv2.imwrite(str(dirs[views[km[0]]] / f"{n:06d}.png"), km[1] * np.uint8(255),
-                                                 [cv2.IMWRITE_PNG_BILEVEL, 1]), enumerate(masks)))
-            if n % UPDATE_EVERY == UPDATE_EVERY - 1:
-                extractor.update(frames, masks)
-            n += 1
-            if progress:
-                progress(n, max(total, n))
+        try:
+            while True:
+                frames = [next(readers[v], None) for v in views]
+                ended = [v for v, f in zip(views, frames) if f is None]
+                if len(ended) == len(views):
+                    break
+                if ended:
+                    raise InputError(f"{src}: views {', '.join(ended)} end at frame {n} while "
+                                     f"{', '.join(v for v in views if v not in ended)} go on (dropped frames?)")
+                for v, img in zip(views, frames):
+                    if img.shape[:2] != sizes[v]:
+                        raise InputError(f"{sources[v].path}: frame {n} is {img.shape[1]}x{img.shape[0]}, "
+                                         f"the others {sizes[v][1]}x{sizes[v][0]}")
+
+                def write(k: int, mask: np.ndarray, n: int = n) -> None:
+                    cv2.imwrite(str(dirs[views[k]] / f"{n:06d}.png"), mask * np.uint8(255), PNG)
+                extractor.frame(frames, write)
+                if n % UPDATE_EVERY == UPDATE_EVERY - 1:
+                    extractor.update()
+                n += 1
+                if progress:
+                    progress(n, max(total, n))
+        finally:
+            for r in readers.values():
+                r.close()
     if n == 0:
         raise InputError(f"{src}: the recording has no frames")
     log.info("wrote %d frames x %d views of masks to %s", n, len(views), out / "masks")
     return out
-

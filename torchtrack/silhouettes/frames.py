@@ -2,6 +2,8 @@
 the empty-scene plates in ``background/``."""
 from __future__ import annotations
 
+import queue
+import threading
 from pathlib import Path
 
 import cv2
@@ -77,6 +79,58 @@ class Frames:
             finally:
                 cap.release()
         return out[:: max(1, len(out) // n)][:n]
+
+
+class Prefetch:
+    """Iterates ``source`` in a thread of its own, at most ``depth`` items ahead (OpenCV decodes
+    without the GIL, so one view's next frames are decoded while the others' are worked on).
+    ``next(it, None)`` is None at the end; an exception raised in the thread is raised there,
+    in its place. ``close`` stops the thread."""
+
+    _END = object()
+
+    def __init__(self, source, depth: int = 2):
+        self.queue: queue.Queue = queue.Queue(depth)
+        self.stop = threading.Event()
+        self.done = False
+        self.thread = threading.Thread(target=self._run, args=(source,), daemon=True)
+        self.thread.start()
+
+    def _run(self, source) -> None:
+        try:
+            for item in source:
+                if not self._put((item, None)):
+                    return
+            self._put((self._END, None))
+        except BaseException as e:          # handed to the consumer, raised there
+            self._put((self._END, e))
+
+    def _put(self, entry) -> bool:
+        while not self.stop.is_set():
+            try:
+                self.queue.put(entry, timeout=0.1)
+                return True
+            except queue.Full:
+                pass
+        return False
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        if self.done:
+            raise StopIteration
+        item, error = self.queue.get()
+        if item is self._END:
+            self.done = True
+            if error is not None:
+                raise error
+            raise StopIteration
+        return item
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join()
 
 
 def recording_views(src: Path) -> dict[str, Frames]:

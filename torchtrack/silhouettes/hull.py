@@ -89,20 +89,27 @@ class CaptureGrid:
         H, W = (int(s) for s in self.cams.sizes[k])
         h, w = H // SCALE, W // SCALE
         z = points @ R[2] + T[2]
-        uv = cv2.projectPoints(points, cv2.Rodrigues(R)[0], T, K, dist)[0][:, 0] / SCALE
+        # only what a pinhole sees within half an image of the frame is projected with the distortion
+        pin = (points @ R.T + T) @ K.T
+        pu, pv = pin[:, 0] / np.maximum(pin[:, 2], 1e-9), pin[:, 1] / np.maximum(pin[:, 2], 1e-9)
+        near = np.flatnonzero((z > 0.3) & (pu > -W / 2) & (pu < 1.5 * W) & (pv > -H / 2) & (pv < 1.5 * H))
+        uv = np.full((len(points), 2), -1.0)
+        if len(near):
+            uv[near] = cv2.projectPoints(points[near], cv2.Rodrigues(R)[0], T, K, dist)[0][:, 0] / SCALE
         uv = np.clip(np.nan_to_num(uv, nan=-1.0, posinf=-1.0, neginf=-1.0), -1.0, 1e6)
         u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
         seen = (z > 0.3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
         radius = (K[0, 0] * self.voxel * 0.87 / np.maximum(z, 0.3) / SCALE).astype(np.float32)
         return ViewLookup(np.where(seen, v * w + u, 0), seen, radius, (h, w))
 
-    def occupied(self, smalls: list[np.ndarray]) -> np.ndarray:
+    def occupied(self, smalls: list[np.ndarray], without: int | None = None) -> np.ndarray:
         """Voxels inside the visual hull of the views' foreground: smalls V (H_k // SCALE,
-        W_k // SCALE) uint8 {0, 1} -> (N,) bool."""
+        W_k // SCALE) uint8 {0, 1} (view ``without`` left out) -> (N,) bool."""
         occ = np.ones(len(self.points), bool)
-        for lk, m in zip(self.views, smalls):
-            dt = cv2.distanceTransform((m == 0).astype(np.uint8), cv2.DIST_L2, 3).ravel()
-            occ &= ~lk.seen | (dt[lk.index] <= lk.radius + 1.0)
+        for k, (lk, m) in enumerate(zip(self.views, smalls)):
+            if k != without:
+                dt = cv2.distanceTransform((m == 0).astype(np.uint8), cv2.DIST_L2, 3).ravel()
+                occ &= ~lk.seen | (dt[lk.index] <= lk.radius + 1.0)
         return occ
 
     def support(self, k: int, occupied: np.ndarray) -> np.ndarray:
