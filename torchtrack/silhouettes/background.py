@@ -164,7 +164,9 @@ def shrink(image: np.ndarray, c: int) -> np.ndarray:
     if c == 1:
         return image
     H, W = image.shape[:2]
-    return cv2.resize(image[:H - H % c, :W - W % c], (W // c, H // c), interpolation=cv2.INTER_AREA)
+    # halving, bilinear interpolation is the 2 x 2 mean, and faster than OpenCV's INTER_AREA
+    return cv2.resize(image[:H - H % c, :W - W % c], (W // c, H // c),
+                      interpolation=cv2.INTER_LINEAR if c == 2 else cv2.INTER_AREA)
 
 
 def expand(mask: np.ndarray, size: tuple[int, int], c: int) -> np.ndarray:
@@ -206,6 +208,7 @@ class Background:
         self.image = image.copy()
         self.model = self.image.astype(np.float32)
         self.small = shrink(self.image, coarse)
+        self.sparse = np.ascontiguousarray(self.image[::SPARSE, ::SPARSE])   # where gain and threshold are read
         self.threshold, self.shadows = threshold, shadows
 
     def distance(self, frame: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, float, float]:
@@ -214,14 +217,15 @@ class Background:
         shadows at 0 -> ((h // coarse, w // coarse) float32, the threshold of the (unsquared)
         distance, the gain). Gain and threshold are read on a sparse grid of the whole image."""
         c = self.coarse
-        gain = brightness_gain(frame, self.image)
+        fs, bs = np.ascontiguousarray(frame[::SPARSE, ::SPARSE]), self.sparse
+        gain = brightness_gain(fs, bs, 1)
         x, y, w, h = box
         f = shrink(frame[y:y + h, x:x + w], c)
         b = cv2.convertScaleAbs(self.small[y // c:(y + h) // c, x // c:(x + w) // c], alpha=gain)
         sq = cv2.transform(cv2.LUT(cv2.absdiff(f, b), SQUARES), np.ones((1, 3), np.float32))
         threshold = self.threshold
         if not threshold:                          # from the whole image, whatever the box
-            d = cv2.absdiff(frame[::SPARSE, ::SPARSE], cv2.convertScaleAbs(self.image[::SPARSE, ::SPARSE], alpha=gain))
+            d = cv2.absdiff(fs, cv2.convertScaleAbs(bs, alpha=gain))
             sparse = np.sqrt(cv2.transform(cv2.LUT(d, SQUARES), np.ones((1, 3), np.float32)))
             floor = max(18.0, 4.0 * float(np.median(sparse)))             # above the sensor noise
             above = sparse[sparse > floor]
@@ -260,5 +264,6 @@ class Background:
         for m, rate in ((free & (rejected == 0), SLOW), (free & (rejected > 0), FAST)):
             cv2.accumulateWeighted(f, model, rate, mask=expand(m.astype(np.uint8), (h, w), c))
         self.image[y:y + h, x:x + w] = cv2.convertScaleAbs(model)
+        self.sparse = np.ascontiguousarray(self.image[::SPARSE, ::SPARSE])
         if c > 1:
             self.small[y // c:(y + h) // c, x // c:(x + w) // c] = shrink(self.image[y:y + h, x:x + w], c)

@@ -41,6 +41,7 @@ from torchtrack.silhouettes.background import (AGREE, Background, expand, plate_
                                                temporal_median)
 from torchtrack.silhouettes.frames import Prefetch, background_frames, recording_views
 from torchtrack.silhouettes.hull import SCALE, CaptureGrid
+from torchtrack.silhouettes.png import write_mask_png
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +52,6 @@ UPDATE_EVERY = 4      # frames between background updates
 FREE_PX = 41          # a sample's pixel this far from its subject mask is free of the person
 NEAR, PART = 0.10, 0.02   # without a hull (one view): the largest component and those near it
 COARSE_SIDE = 500     # the automatic reduction leaves at least this many pixels on the shorter side
-PNG = [cv2.IMWRITE_PNG_BILEVEL, 1, cv2.IMWRITE_PNG_COMPRESSION, 1]   # 1-bit, fast zlib: lossless all the same
 
 
 @dataclass
@@ -283,15 +283,16 @@ class Extractor:
 
     def __init__(self, views: list[ViewMasks], grid: CaptureGrid | None, pool: ThreadPoolExecutor):
         self.views, self.grid, self.pool = views, grid, pool
-        self.smalls: list[np.ndarray] = []        # the last frame's hull inputs (``ViewMasks.foreground``)
+        self.near: list[np.ndarray] = []          # the last frame's ``CaptureGrid.near``
 
     def frame(self, frames: list[np.ndarray], write: Callable[[int, np.ndarray], None] | None = None) -> None:
         """The silhouettes of V (H_k, W_k, 3) uint8 frames, left in each view's ``inside`` (at
         1/``coarse``, of its box ``used``); with ``write``, each view's full-size silhouette
         (H_k, W_k) uint8 {0, 1} is refined along its outline and given to ``write(k, mask)`` in
         the view's thread."""
-        smalls = self.smalls = list(self.pool.map(lambda vf: vf[0].foreground(vf[1]), zip(self.views, frames)))
-        occupied = self.grid.occupied(smalls) if self.grid is not None else None
+        smalls = list(self.pool.map(lambda vf: vf[0].foreground(vf[1]), zip(self.views, frames)))
+        self.near = self.grid.near(smalls) if self.grid is not None else []
+        occupied = self.grid.occupied(self.near) if self.grid is not None else None
 
         def finish(k: int) -> None:
             view = self.views[k]
@@ -310,7 +311,7 @@ class Extractor:
         views' 1/c (``SCALE`` where the hull is used)."""
         if self.grid is None or len(self.views) <= 3:
             return self.coarse(k)
-        return self.grid.support(k, self.grid.occupied(self.smalls, without=k))
+        return self.grid.support(k, self.grid.occupied(self.near, without=k))
 
     def coarse(self, k: int) -> np.ndarray:
         """View k's last silhouette at 1/``coarse`` over the whole image: (H_k // c, W_k // c) uint8 {0, 1}."""
@@ -344,7 +345,7 @@ def _free_background(first: np.ndarray, samples: list[np.ndarray], masks: list[n
         free = expand((cv2.dilate(m, np.ones((FREE_PX // c | 1,) * 2, np.uint8)) == 0).astype(np.uint8),
                       first.shape[:2], c)
         cv2.accumulate(img, total, mask=free)
-        count += free
+        cv2.accumulate(free, count)
     ok = count >= 3
     mean = cv2.convertScaleAbs(total / np.maximum(count, 1)[..., None])
     out = first.copy()
@@ -519,7 +520,7 @@ def _write_sequence(src: Path, out: Path, options: MaskOptions, unit: str | None
                                          f"the others {sizes[v][1]}x{sizes[v][0]}")
 
                 def write(k: int, mask: np.ndarray, n: int = n) -> None:
-                    cv2.imwrite(str(dirs[views[k]] / f"{n:06d}.png"), mask * np.uint8(255), PNG)
+                    write_mask_png(dirs[views[k]] / f"{n:06d}.png", mask)
                 extractor.frame(frames, write)
                 if n % UPDATE_EVERY == UPDATE_EVERY - 1:
                     extractor.update()

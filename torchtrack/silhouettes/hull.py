@@ -53,6 +53,7 @@ class CaptureGrid:
         self.voxel = max(MIN_VOXEL, (volume / MAX_VOXELS) ** (1 / 3))
         axes = [np.arange(lo[i] + self.voxel / 2, hi[i], self.voxel) for i in range(3)]
         points = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        points = points[np.sum([self._near(k, points) for k in range(V)], 0) >= self.need]
         looks = [self._lookup(k, points) for k in range(V)]
         keep = np.sum([lk.seen for lk in looks], 0) >= self.need
         self.points = points[keep]
@@ -84,15 +85,22 @@ class CaptureGrid:
         lo, hi = pts.min(0), pts.max(0)
         return np.r_[lo[:2], 0.0], np.r_[hi[:2], HEIGHT]
 
+    def _near(self, k: int, points: np.ndarray) -> np.ndarray:
+        """Which points (N, 3) a pinhole camera k (no distortion) sees in front of it within half
+        an image of its frame -> (N,) bool: the others are not projected with the distortion."""
+        K, _, R, T = self._camera(k)
+        H, W = (int(s) for s in self.cams.sizes[k])
+        pin = np.einsum("ij,kj->ik", np.einsum("ij,kj->ik", points, R) + T, K)   # (N, 3) @ (3, 3) is slow in NumPy
+        z = np.maximum(pin[:, 2], 1e-9)
+        pu, pv = pin[:, 0] / z, pin[:, 1] / z
+        return (points @ R[2] + T[2] > 0.3) & (pu > -W / 2) & (pu < 1.5 * W) & (pv > -H / 2) & (pv < 1.5 * H)
+
     def _lookup(self, k: int, points: np.ndarray) -> ViewLookup:
         K, dist, R, T = self._camera(k)
         H, W = (int(s) for s in self.cams.sizes[k])
         h, w = H // SCALE, W // SCALE
         z = points @ R[2] + T[2]
-        # only what a pinhole sees within half an image of the frame is projected with the distortion
-        pin = (points @ R.T + T) @ K.T
-        pu, pv = pin[:, 0] / np.maximum(pin[:, 2], 1e-9), pin[:, 1] / np.maximum(pin[:, 2], 1e-9)
-        near = np.flatnonzero((z > 0.3) & (pu > -W / 2) & (pu < 1.5 * W) & (pv > -H / 2) & (pv < 1.5 * H))
+        near = np.flatnonzero(self._near(k, points))
         uv = np.full((len(points), 2), -1.0)
         if len(near):
             uv[near] = cv2.projectPoints(points[near], cv2.Rodrigues(R)[0], T, K, dist)[0][:, 0] / SCALE
@@ -102,14 +110,23 @@ class CaptureGrid:
         radius = (K[0, 0] * self.voxel * 0.87 / np.maximum(z, 0.3) / SCALE).astype(np.float32)
         return ViewLookup(np.where(seen, v * w + u, 0), seen, radius, (h, w))
 
-    def occupied(self, smalls: list[np.ndarray], without: int | None = None) -> np.ndarray:
-        """Voxels inside the visual hull of the views' foreground: smalls V (H_k // SCALE,
-        W_k // SCALE) uint8 {0, 1} (view ``without`` left out) -> (N,) bool."""
+    def near(self, smalls: list[np.ndarray]) -> list[np.ndarray]:
+        """Per view, which voxels have the view's foreground within their projected radius (a
+        distance transform of it; unseen voxels count as near): smalls V (H_k // SCALE,
+        W_k // SCALE) uint8 {0, 1} -> V (N,) bool."""
+        out = []
+        for lk, m in zip(self.views, smalls):
+            dt = cv2.distanceTransform((m == 0).astype(np.uint8), cv2.DIST_L2, 3).ravel()
+            out.append(~lk.seen | (dt[lk.index] <= lk.radius + 1.0))
+        return out
+
+    def occupied(self, near: list[np.ndarray], without: int | None = None) -> np.ndarray:
+        """Voxels inside the visual hull of the views' foreground, given as their ``near`` V (N,)
+        bool (view ``without`` left out) -> (N,) bool."""
         occ = np.ones(len(self.points), bool)
-        for k, (lk, m) in enumerate(zip(self.views, smalls)):
+        for k, n in enumerate(near):
             if k != without:
-                dt = cv2.distanceTransform((m == 0).astype(np.uint8), cv2.DIST_L2, 3).ravel()
-                occ &= ~lk.seen | (dt[lk.index] <= lk.radius + 1.0)
+                occ &= n
         return occ
 
     def support(self, k: int, occupied: np.ndarray) -> np.ndarray:
