@@ -8,11 +8,13 @@ projected with the sequence's calibration: *inside*, the share of the limb keypo
 ankles, shoulders, elbows, wrists, neck) within 5 px of the silhouette; *stray*, the share of the
 silhouette farther than 25 cm, at the subject's depth, from the reference skeleton (bones between
 the keypoints, the head and the feet). In the same run, OpenCV's plain decode of the same videos
-is timed, one thread, one video after the other. Writes experiments/masks_real_scene.md.
+is timed, one thread, one video after the other, and the CPU time of both (less sensitive to
+other work on the machine than the wall-clock ratio). Writes experiments/masks_real_scene.md.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 import time
@@ -71,6 +73,11 @@ def score(seq: Path, trc: Path) -> dict[str, dict]:
     return out
 
 
+def cpu_seconds() -> float:
+    t = os.times()
+    return t.user + t.system
+
+
 def decode_seconds(videos: Path) -> tuple[float, int]:
     cv2.setNumThreads(1)
     t0, n = time.perf_counter(), 0
@@ -88,16 +95,22 @@ def run(argv):
     args = ap.parse_args(argv)
     rec, out = Path(args.rec), Path(args.out)
     shutil.rmtree(out, ignore_errors=True)
+    load = os.getloadavg()[0]
+    c0 = cpu_seconds()
     decode, frames = decode_seconds(rec / "videos")
+    c1 = cpu_seconds()
     t0 = time.perf_counter()
     assert main(["masks", str(rec), "--out", str(out), "--quiet"]) == 0
     masks = time.perf_counter() - t0
+    c2 = cpu_seconds()
     scores = score(out, rec / "reference" / "balancing.trc")
     lines = [f"# Masks of a real recording against its keypoint reference ({rec.name})", "",
              "`.venv/bin/python experiments/masks_real_scene.py`", "",
              f"`torchtrack masks` with the default settings: {masks:.1f} s for {frames} view-frames "
              f"({1000 * masks / frames:.0f} ms each); OpenCV's plain decode of the same videos in the same run "
-             f"{decode:.1f} s ({1000 * decode / frames:.1f} ms each): {masks / decode:.1f}x.", "",
+             f"{decode:.1f} s ({1000 * decode / frames:.1f} ms each): {masks / decode:.1f}x. CPU time (all "
+             f"threads): masks {c2 - c1:.1f} s, decode {c1 - c0:.1f} s ({(c2 - c1) / (c1 - c0):.1f}x); the "
+             f"machine's load average at the start {load:.1f} on {os.cpu_count()} cores.", "",
              "| view | keypoints inside (5 px) % | silhouette stray (> 25 cm) % |", "|---|---|---|"]
     lines += [f"| {v} | {s['inside']:.1f} | {s['stray']:.1f} |" for v, s in scores.items()]
     text = "\n".join(lines) + "\n"
