@@ -26,7 +26,7 @@ def test_the_hull_supports_the_person_in_views_of_two_sizes():
              .numpy() for k, v in enumerate(cams.names)]
     masks[0][20:200, 10:60] = 1                                      # a figure only the first view sees
     grid = CaptureGrid(cams)
-    occupied = grid.occupied(grid.near([_small(m) for m in masks]))
+    occupied = grid.occupied([grid.near(k, _small(m)) for k, m in enumerate(masks)])
     assert occupied.any() and occupied.mean() < 0.05
     for k, m in enumerate(masks):
         support = grid.support(k, occupied)

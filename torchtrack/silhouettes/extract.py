@@ -283,15 +283,18 @@ class Extractor:
 
     def __init__(self, views: list[ViewMasks], grid: CaptureGrid | None, pool: ThreadPoolExecutor):
         self.views, self.grid, self.pool = views, grid, pool
-        self.near: list[np.ndarray] = []          # the last frame's ``CaptureGrid.near``
+        self.near: list[np.ndarray] = []          # the last frame's ``CaptureGrid.near`` per view
 
     def frame(self, frames: list[np.ndarray], write: Callable[[int, np.ndarray], None] | None = None) -> None:
         """The silhouettes of V (H_k, W_k, 3) uint8 frames, left in each view's ``inside`` (at
         1/``coarse``, of its box ``used``); with ``write``, each view's full-size silhouette
         (H_k, W_k) uint8 {0, 1} is refined along its outline and given to ``write(k, mask)`` in
         the view's thread."""
-        smalls = list(self.pool.map(lambda vf: vf[0].foreground(vf[1]), zip(self.views, frames)))
-        self.near = self.grid.near(smalls) if self.grid is not None else []
+        def start(k: int) -> np.ndarray | None:
+            small = self.views[k].foreground(frames[k])
+            return self.grid.near(k, small) if self.grid is not None else None
+        near = list(self.pool.map(start, range(len(self.views))))
+        self.near = near if self.grid is not None else []
         occupied = self.grid.occupied(self.near) if self.grid is not None else None
 
         def finish(k: int) -> None:
@@ -482,7 +485,7 @@ def _write_sequence(src: Path, out: Path, options: MaskOptions, unit: str | None
                 view.box = view.whole
             extractor.frame([samples[v][i] for v in views])
             masks_of_samples.append([extractor.coarse(k) for k in range(len(views))])
-            seen.append([extractor.seen_by_others(k) for k in range(len(views))])
+            seen.append(list(pool.map(extractor.seen_by_others, range(len(views)))))
 
         def repaired(k: int) -> np.ndarray:
             v = views[k]

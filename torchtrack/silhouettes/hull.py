@@ -110,19 +110,17 @@ class CaptureGrid:
         radius = (K[0, 0] * self.voxel * 0.87 / np.maximum(z, 0.3) / SCALE).astype(np.float32)
         return ViewLookup(np.where(seen, v * w + u, 0), seen, radius, (h, w))
 
-    def near(self, smalls: list[np.ndarray]) -> list[np.ndarray]:
-        """Per view, which voxels have the view's foreground within their projected radius (a
-        distance transform of it; unseen voxels count as near): smalls V (H_k // SCALE,
-        W_k // SCALE) uint8 {0, 1} -> V (N,) bool."""
-        out = []
-        for lk, m in zip(self.views, smalls):
-            dt = cv2.distanceTransform((m == 0).astype(np.uint8), cv2.DIST_L2, 3).ravel()
-            out.append(~lk.seen | (dt[lk.index] <= lk.radius + 1.0))
-        return out
+    def near(self, k: int, small: np.ndarray) -> np.ndarray:
+        """Which voxels have view k's foreground ``small`` (H_k // SCALE, W_k // SCALE) uint8
+        {0, 1} within their projected radius (a distance transform of it; voxels it does not
+        see count as near) -> (N,) bool."""
+        lk = self.views[k]
+        dt = cv2.distanceTransform((small == 0).astype(np.uint8), cv2.DIST_L2, 3).ravel()
+        return ~lk.seen | (dt[lk.index] <= lk.radius + 1.0)
 
     def occupied(self, near: list[np.ndarray], without: int | None = None) -> np.ndarray:
         """Voxels inside the visual hull of the views' foreground, given as their ``near`` V (N,)
-        bool (view ``without`` left out) -> (N,) bool."""
+        bool (``near``; view ``without`` left out) -> (N,) bool."""
         occ = np.ones(len(self.points), bool)
         for k, n in enumerate(near):
             if k != without:
