@@ -34,6 +34,7 @@ BONES = [(s + a, s + b) for s in "RL" for a, b in (("Hip", "Knee"), ("Knee", "An
 BONES += [("LHip", "RHip"), ("Neck", "LShoulder"), ("Neck", "RShoulder"), ("Neck", "Head"), ("Head", "Nose"),
           ("Neck", "Nose")]
 TOLERANCE_PX, STRAY_M = 5, 0.25
+HISTORY = "## History"       # from this line on, masks_real_scene.md is written by hand and kept
 
 
 def read_trc(path: Path) -> tuple[dict[str, int], np.ndarray]:
@@ -113,8 +114,10 @@ def run(argv):
              f"machine's load average at the start {load:.1f} on {os.cpu_count()} cores.", "",
              "| view | keypoints inside (5 px) % | silhouette stray (> 25 cm) % |", "|---|---|---|"]
     lines += [f"| {v} | {s['inside']:.1f} | {s['stray']:.1f} |" for v, s in scores.items()]
-    text = "\n".join(lines) + "\n"
-    (Path(__file__).parent / "masks_real_scene.md").write_text(text)
+    md = Path(__file__).parent / "masks_real_scene.md"
+    old = md.read_text() if md.exists() else ""
+    text = "\n".join(lines) + "\n" + ("\n" + old[old.index(HISTORY):] if HISTORY in old else "")
+    md.write_text(text)
     print(text)
 
 
