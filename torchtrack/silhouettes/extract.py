@@ -165,7 +165,8 @@ class ViewMasks:
 
     def select(self, support_small: np.ndarray | None) -> np.ndarray:
         """The subject's silhouette in the box from the raw foreground, at 1/``coarse``: with the
-        hull's support (at 1/``SCALE``, whole image), the supported components within the support;
+        hull's support (at 1/``SCALE``, whole image), the supported components but small ones away
+        from the largest (``_large_or_near``), within the support;
         without (None or empty), the largest component and those near it; small holes filled
         -> (h // coarse, w // coarse) uint8 {0, 1}."""
         m = self.raw
@@ -179,9 +180,13 @@ class ViewMasks:
         x, y, w, h = self.box
         support = cv2.resize(support_small[y // SCALE:(y + h) // SCALE, x // SCALE:(x + w) // SCALE], m.shape[::-1],
                              interpolation=cv2.INTER_NEAREST)
-        keep = (_fraction(labels, support, n, SCALE // self.c) >= SUPPORTED).astype(np.uint8)
-        keep[0] = 0
-        return _filled(keep[labels] & support)    # a bystander merged with the subject is cut where no view agrees
+        keep = _fraction(labels, support, n, SCALE // self.c) >= SUPPORTED
+        keep[0] = False
+        if not keep.any():
+            return np.zeros_like(m)
+        keep &= _large_or_near(stats, keep)       # one person: no small blobs away from the rest
+        # a bystander merged with the subject is cut where no view agrees
+        return _filled(keep.astype(np.uint8)[labels] & support)
 
     def refine(self, mask: np.ndarray) -> np.ndarray:
         """The silhouette ``mask`` (h // coarse, w // coarse) of the box at full size: each pixel
@@ -248,6 +253,18 @@ def _largest_and_near(labels: np.ndarray, stats: np.ndarray) -> np.ndarray:
         gap_y = max(0, ky - (y + h), y - (ky + kh))
         keep[k] = np.hypot(gap_x, gap_y) <= NEAR * h
     return keep[labels]
+
+
+def _large_or_near(stats: np.ndarray, among: np.ndarray) -> np.ndarray:
+    """Of the components ``among`` (n,) bool with their ``stats`` (n, 5), those at least ``PART``
+    of the largest's area or within ``NEAR`` of its height of it -> (n,) bool."""
+    areas = np.where(among, stats[:, cv2.CC_STAT_AREA], 0)
+    largest = int(np.argmax(areas))
+    x, y, w, h = stats[largest, :4]
+    kx, ky, kw, kh = (stats[:, i] for i in range(4))
+    gap = np.hypot(np.maximum(0, np.maximum(kx - (x + w), x - (kx + kw))),
+                   np.maximum(0, np.maximum(ky - (y + h), y - (ky + kh))))
+    return among & ((areas >= PART * areas[largest]) | (gap <= NEAR * h))
 
 
 def _fraction(labels: np.ndarray, support: np.ndarray, n: int, step: int = SCALE) -> np.ndarray:
