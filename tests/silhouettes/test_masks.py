@@ -205,3 +205,17 @@ def test_a_view_ending_early_is_caught_in_step(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(masks.Frames, "__init__", unknown_count)
     assert main(["masks", str(src), "--out", str(tmp_path / "seq")]) == 2
     assert "views vr13 end at frame 3 while vr03, vr05 go on" in capsys.readouterr().err
+
+
+def test_with_a_hull_small_supported_blobs_away_from_the_subject_are_dropped():
+    fg = np.zeros((100, 100), np.uint8)
+    fg[10:45, 40:60] = 1                                                       # trunk
+    fg[62:95, 40:60] = 1                                                       # legs, 17 px below (a dark gap)
+    fg[46:50, 61:65] = 1                                                       # a hand near the trunk
+    fg[4:7, 88:92] = 1                                                         # a small blob far away
+    support = np.ones((25, 25), np.uint8)                                      # the hull supports all of it
+    view = _view(np.zeros((100, 100, 3), np.uint8), open_px=0, close_px=0)
+    view.box, view.raw = view.whole, fg
+    m = view.select(support)
+    assert m[80, 50] == 1 and m[48, 62] == 1                                   # legs and hand kept
+    assert m[6, 91] == 0                                                       # the far blob dropped
