@@ -180,18 +180,18 @@ def expand(mask: np.ndarray, size: tuple[int, int], c: int) -> np.ndarray:
 
 
 ONES = np.ones(3, np.float32)
+CHROMA = 0.035        # a shadow's normalized RGB is within this of its background's
 
 
 def _shadows(fp: np.ndarray, bp: np.ndarray) -> np.ndarray:
     """Which of N pixels (N, 3) float32 of a frame are shadows on their background's (N, 3)
-    float32: darker by a factor in [0.3, 0.92] with the same chromaticity (normalized RGB within
-    0.035) -> (N,) bool."""
+    float32: darker by a factor in [0.3, 0.92] with the same chromaticity (``CHROMA``) -> (N,) bool."""
     sf, sb = fp @ ONES + 1e-3, bp @ ONES + 1e-3
     ratio = sf / sb
     out = (ratio > 0.3) & (ratio < 0.92)
     dark = np.flatnonzero(out)
     d = fp[dark] / sf[dark, None] - bp[dark] / sb[dark, None]
-    out[dark] = np.einsum("ij,ij->i", d, d) < 0.035 ** 2
+    out[dark] = np.einsum("ij,ij->i", d, d) < CHROMA ** 2
     return out
 
 
@@ -230,11 +230,14 @@ class Background:
             floor = max(18.0, 4.0 * float(np.median(sparse)))             # above the sensor noise
             above = sparse[sparse > floor]
             threshold = max(floor, 0.35 * float(np.median(above))) if above.size else floor
-        if self.shadows:
-            at = np.flatnonzero(sq > threshold ** 2)
-            if len(at):
-                shadow = _shadows(f.reshape(-1, 3)[at].astype(np.float32), b.reshape(-1, 3)[at].astype(np.float32))
-                sq.reshape(-1)[at[shadow]] = 0.0
+        if self.shadows:                           # brightness ratio over the box, chromaticity where dark
+            sf = cv2.transform(f.astype(np.float32), ONES[None]) + 1e-3
+            sb = cv2.transform(b.astype(np.float32), ONES[None]) + 1e-3
+            ratio = sf / sb
+            at = np.flatnonzero((sq > threshold ** 2) & (ratio > 0.3) & (ratio < 0.92))
+            d = (f.reshape(-1, 3)[at].astype(np.float32) / sf.reshape(-1)[at, None]
+                 - b.reshape(-1, 3)[at].astype(np.float32) / sb.reshape(-1)[at, None])
+            sq.reshape(-1)[at[np.einsum("ij,ij->i", d, d) < CHROMA ** 2]] = 0.0
         return sq, threshold, gain
 
     def at(self, frame: np.ndarray, index: np.ndarray, gain: float, threshold: float) -> np.ndarray:
