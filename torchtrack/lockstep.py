@@ -98,7 +98,7 @@ def _lockstep(seqs, starts, inits, out_dirs, views, config, settings, device, sa
     cams_full = cams.to(dtype=model.dtype, device=device)
     S = len(seqs)
     pose = torch.cat([s.pose for s in starts])                              # (S, 29)
-    states = [TrackState(torch.Generator().manual_seed(settings.seed)) for _ in seqs]
+    states = [TrackState(torch.Generator().manual_seed(settings.seed), fps=seq.fps) for seq in seqs]
     for o in out_dirs:
         Path(o).mkdir(parents=True, exist_ok=True)
     logs = [TrackLog(seq, views, model, 0, dict(asdict(config), **asdict(settings), init=init, device=device,
@@ -112,23 +112,30 @@ def _lockstep(seqs, starts, inits, out_dirs, views, config, settings, device, sa
                         f"{', ...' if S > 3 else ''})", length)
     out: dict[int, dict] = {}
     active = list(range(S))
+    times = [[] for _ in seqs]                       # per sequence: seconds of its frames not yet written
+    add = lambda s, d: logs[s].add(d.pose, d.es, d.joints, times[s].pop(0) if times[s] else 0.0, d.lost)
     try:
         for n in range(length):
             t0 = time.perf_counter()
             masks = torch.stack([next(streams[s]) for s in active]).to(device)   # (S', V, H, W)
-            new, es, joints, lost = track_frame(tracker, cams_full, pose[active], masks, [states[s] for s in active],
-                                                settings)
-            pose[active] = new
+            pose[active], *_ = track_frame(tracker, cams_full, pose[active], masks, [states[s] for s in active],
+                                           settings)
             dt = (time.perf_counter() - t0) / len(active)                        # per sequence-frame
-            for k, s in enumerate(active):
-                logs[s].add(new[k], es[k], joints[k], dt, lost[k])
+            for s in active:
+                times[s].append(dt)
+                for d in states[s].take():
+                    add(s, d)
                 saves[s](lambda: write_track(out_dirs[s], logs[s].track(), bvh=False))
             progress(n + 1)
             for s in [s for s in active if n + 1 == seqs[s].num_frames]:
+                for d in states[s].finish():
+                    add(s, d)
                 out[ids[s]] = _finish(seqs[s], logs[s], out_dirs[s], inits[s])
             active = [s for s in active if n + 1 < seqs[s].num_frames]
     finally:
         for s in active:                                  # interrupted: keep what was tracked
+            for d in states[s].finish():                  # the undecided frames as their best path's
+                add(s, d)
             write_track(out_dirs[s], logs[s].track(), bvh=False)
         for st in streams:
             st.close()

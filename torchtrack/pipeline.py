@@ -22,6 +22,7 @@ from torchtrack.io.sequence import Sequence
 from torchtrack.io.track import Autosave, Track, write_track
 from torchtrack.search.init import Initialization, automatic, fit_body, from_groundtruth
 from torchtrack.search.limbs import folded_candidate, refit_ends, tracks
+from torchtrack.search.hypotheses import Decided, PathWindow, distinct, leg_points, proposals
 from torchtrack.search.recovery import HealthMonitor, bounds, recover, seen, unexplained
 
 log = logging.getLogger(__name__)
@@ -37,13 +38,25 @@ class PipelineConfig:
     (``search.limbs``), with DOF sets that track them;  end_hypotheses: starts from which a staged
     set's last stage (``body``: head, arms, feet) is refitted after each frame's fit, the tracked
     pose and random perturbations of it (``search.limbs.refit_ends``); 1: not searched;
-    seed: of each sequence's random generator (the fit's perturbed hypotheses, the end stage's starts).
+    seed: of each sequence's random generator (the fit's perturbed hypotheses, the end stage's starts);
+    tracks: hypotheses carried from frame to frame (``search.hypotheses``), the written pose
+    decided ``delay`` frames later over the path of the frames between; 1: the best of each
+    frame is written at once; 0: by the views (``FEW_VIEWS_TRACKS`` with two views, else 1).
     """
     body_fit: bool = True
     arm_search: bool = True
     leg_search: bool = True
     end_hypotheses: int = 1
     seed: int = 0
+    tracks: int = 0
+    delay: int = 15
+
+    def tracks_for(self, views: int) -> int:
+        """``tracks`` with 0 resolved for ``views`` tracking views."""
+        return self.tracks or (FEW_VIEWS_TRACKS if views <= 2 else 1)
+
+
+FEW_VIEWS_TRACKS = 4   # hypotheses carried with two views, where the legs are ambiguous (README, Method)
 
 
 class Progress:
@@ -112,11 +125,72 @@ def initialize(seq: Sequence, views: list[str], config: TrackerConfig, init: str
 
 @dataclass
 class TrackState:
-    """What the loop keeps of one sequence between frames: its frame-health reference and the
-    pose before the current one (for the constant-velocity prediction)."""
+    """What the loop keeps of one sequence between frames: its frame-health reference, the pose
+    before the current one (for the constant-velocity prediction) and, carrying several
+    hypotheses (``PipelineConfig.tracks``), the M <= K kept ones (M, 29), the kept poses of the
+    frame before they were fitted from (M, 29) and the undecided frames
+    (``search.hypotheses.PathWindow``);  decided: the frames decided and not yet taken
+    (``take``), in order;  fps: the sequence's frame rate."""
     generator: torch.Generator
     monitor: HealthMonitor = field(default_factory=HealthMonitor)
     previous: torch.Tensor | None = None
+    fps: float = 30.0
+    kept: torch.Tensor | None = None
+    parents: torch.Tensor | None = None
+    window: PathWindow | None = None
+    decided: list[Decided] = field(default_factory=list)
+
+    def take(self) -> list[Decided]:
+        """The frames decided since the last call, oldest first."""
+        out, self.decided = self.decided, []
+        return out
+
+    def finish(self) -> list[Decided]:
+        """``take`` and then the undecided frames as the best path's (a sequence's end or an
+        interruption: nothing tracked is left out)."""
+        return self.take() + (self.window.flush() if self.window is not None else [])
+
+
+def _limbs(tracker: Tracker, settings: PipelineConfig) -> tuple[str, ...]:
+    """The folded limbs re-searched after each frame's fit."""
+    searched = (("arm", settings.arm_search and tracks(tracker, "arm")),
+                ("leg", settings.leg_search and tracks(tracker, "leg")))
+    return tuple(k for k, on in searched if on)
+
+
+def _checked(tracker: Tracker, cams: Cameras, start: torch.Tensor, previous: torch.Tensor | None,
+             fitted: torch.Tensor, es: torch.Tensor, masks: torch.Tensor, crops: list, s: int,
+             monitor: HealthMonitor, limbs: tuple[str, ...]) -> tuple[torch.Tensor, torch.Tensor, bool, bool]:
+    """One sequence's frame health on its fitted pose, and recovery where it failed, else the
+    folded limbs' re-search; the other pose is kept where its full-size E_S is lower. A blank
+    frame keeps ``start``.
+
+    start, previous: (1, 29) the pose the fit started from and the one before;  fitted: (1, 29);
+    es: (V,) its E_S;  masks: (V, H, W);  crops: the frame fit's (``Tracker.crops``), sequence
+    ``s``'s rows  ->  pose (29,), E_S (V,), judged lost, blank"""
+    views_seen = seen(masks)
+    if sum(views_seen) < 2:                                              # blank: no one to fit
+        return start[0], silhouette_error_at(tracker.model, start, cams, tracker.parts, masks)[0], True, True
+    pose = fitted[0]
+    health = monitor.judge(float(es.mean()))
+    candidate, recovering = None, not health.healthy   # another pose for the frame, kept if E_S is lower
+    if recovering:
+        candidate, _ = recover(tracker, start, previous, masks)
+    elif limbs:
+        candidate = folded_candidate(tracker, fitted, masks, limbs)
+        if candidate is not None:
+            V = len(cams)                                      # the frame fit's crops, this sequence's rows
+            mine = [(m[s * V:(s + 1) * V], o[s * V:(s + 1) * V]) for m, o in crops]
+            candidate, _ = tracker.fit(candidate, masks, mine)
+    if candidate is not None:
+        candidate_es = silhouette_error_at(tracker.model, candidate, cams, tracker.parts, masks)[0]
+        if float(candidate_es.mean()) < float(es.mean()):
+            pose, es = candidate[0], candidate_es
+            health = monitor.judge(float(candidate_es.mean()))
+    if recovering:
+        log.debug("E_S jumped x%.2f; recovery %s", health.ratio, "held" if health.healthy else "failed")
+    monitor.accept(health)
+    return pose, es, unexplained(es, views_seen, bounds(tracker.parts)), False
 
 
 def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torch.Tensor,
@@ -128,52 +202,97 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     sequence's frame health, and recovery where it failed (``torchtrack.search.recovery``), else the
     folded limbs' re-search (``torchtrack.search.limbs``). A blank frame keeps the pose. A frame is
     lost when blank or when the body does not explain it (``recovery.unexplained``, the absolute
-    judgement; the relative one only starts recovery).
+    judgement; the relative one only starts recovery). With several hypotheses carried through
+    time (``settings.tracks_for(V)`` > 1) the frame goes to ``track_paths``. The frames decided
+    are appended to each state's ``decided`` (here: this frame, at once).
 
     pose: (S, 29) predictions;  masks: (S, V, H, W), or (V, H, W) when S = 1;  cams: the
     tracking views at full size  ->  poses (S, 29), E_S (S, V) at full size, joints (S, 17, 3),
     lost (S,) whether each frame was judged lost"""
+    if settings.tracks_for(len(cams)) > 1:
+        return track_paths(tracker, cams, pose, masks, states, settings)
     per_seq = masks if masks.dim() == 4 else masks[None]
     hyps = torch.cat([tracker.hypotheses(p[None], st.generator, st.previous) for p, st in zip(pose, states)])
     crops = tracker.crops(masks)
     fitted, _ = tracker.fit(hyps, masks, crops)
     new = fitted[tracker.best(fitted, masks)] if len(hyps) > len(pose) else fitted
     es = silhouette_error_at(tracker.model, new, cams, tracker.parts, masks)
-    arms = tracks(tracker, "arm")
-    searched = (("arm", settings.arm_search and arms), ("leg", settings.leg_search and tracks(tracker, "leg")))
-    limbs = tuple(k for k, on in searched if on)
-    if settings.end_hypotheses > 1 and tracker.dofset.stages and arms:
+    if settings.end_hypotheses > 1 and tracker.dofset.stages and tracks(tracker, "arm"):
         new, es = refit_ends(tracker, new, es, per_seq, [st.generator for st in states], settings.end_hypotheses,
                              crops[:1])
-    lost, limits = [], bounds(tracker.parts)
+    lost, limbs = [], _limbs(tracker, settings)
     for s, st in enumerate(states):
-        views_seen = seen(per_seq[s])
-        if sum(views_seen) < 2:                                          # blank: no one to fit
-            new[s], es[s] = pose[s], silhouette_error_at(tracker.model, pose[s:s + 1], cams, tracker.parts,
-                                                         per_seq[s])[0]
-            lost.append(True)
+        new[s], es[s], lost_s, blank = _checked(tracker, cams, pose[s:s + 1], st.previous, new[s:s + 1], es[s],
+                                                per_seq[s], crops, s, st.monitor, limbs)
+        if not blank:
+            st.previous = pose[s:s + 1].clone()
+        lost.append(lost_s)
+    joints = forward_kinematics(tracker.model, new).joints
+    for s, st in enumerate(states):
+        st.decided.append(Decided(new[s], es[s], joints[s], lost[s]))
+    return new, es, joints, lost
+
+
+def track_paths(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torch.Tensor,
+                states: list[TrackState], settings: PipelineConfig
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[bool]]:
+    """``track_frame`` carrying K = ``settings.tracks_for(V)`` hypotheses per sequence
+    (``search.hypotheses``): each kept one and it with its legs swapped, S x 2K starts fitted in
+    one batch; frame health, recovery and the limbs' searches on each sequence's lowest-E_S
+    fit; the K cheapest distinct by path cost kept and pushed to the sequence's ``PathWindow``,
+    which appends the frames it decides to ``decided``. A blank frame keeps the hypotheses.
+
+    The arguments as ``track_frame`` (``pose`` starts a sequence's hypotheses on its first
+    frame)  ->  per sequence its cheapest kept hypothesis now: poses (S, 29), E_S (S, V),
+    joints (S, 17, 3), lost (S,)"""
+    K = settings.tracks_for(len(cams))
+    N = 2 * K
+    per_seq = masks if masks.dim() == 4 else masks[None]
+    for s, st in enumerate(states):
+        if st.kept is None:
+            st.kept, st.parents, st.window = pose[s:s + 1], pose[s:s + 1], PathWindow(settings.delay, st.fps)
+    starts, origins = zip(*(proposals(tracker, st.kept, st.parents, N, st.generator) for st in states))
+    starts = torch.cat(starts)                                                     # (S N, 29)
+    crops = tracker.crops(masks)
+    fitted, _ = tracker.fit(starts, masks, crops)
+    es = silhouette_error_at(tracker.model, fitted, cams, tracker.parts, masks)    # (S N, V)
+    best = [s * N + int(es[s * N:(s + 1) * N].mean(-1).argmin()) for s in range(len(states))]
+    if settings.end_hypotheses > 1 and tracker.dofset.stages and tracks(tracker, "arm"):
+        fitted[best], es[best] = refit_ends(tracker, fitted[best], es[best], per_seq, [st.generator for st in states],
+                                            settings.end_hypotheses, crops[:1])
+    limbs, limits = _limbs(tracker, settings), bounds(tracker.parts)
+    blank, lost = [], [False] * len(fitted)
+    for s, (st, b) in enumerate(zip(states, best)):
+        k = origins[s][b - s * N]                                  # the kept hypothesis it was fitted from
+        parent = st.parents[k:k + 1]
+        fitted[b], es[b], lost[b], is_blank = _checked(tracker, cams, starts[b:b + 1], parent, fitted[b:b + 1],
+                                                       es[b], per_seq[s], crops, s, st.monitor, limbs)
+        blank.append(is_blank)
+    joints = forward_kinematics(tracker.model, fitted).joints
+    out = []
+    for s, st in enumerate(states):
+        rows = slice(s * N, (s + 1) * N)
+        if blank[s]:                                  # the kept hypotheses stay, each judged lost
+            es_kept = silhouette_error_at(tracker.model, st.kept, cams, tracker.parts, per_seq[s])
+            j_kept = forward_kinematics(tracker.model, st.kept).joints
+            nodes = [Decided(st.kept[k], es_kept[k], j_kept[k], True) for k in range(len(st.kept))]
+            st.decided += st.window.push(es_kept.mean(-1).double().cpu().numpy(), leg_points(j_kept), nodes)
+            out.append(nodes[0])
             continue
-        health = st.monitor.judge(float(es[s].mean()))
-        candidate, recovering = None, not health.healthy   # another pose for the frame, kept if E_S is lower
-        if recovering:
-            candidate, _ = recover(tracker, pose[s:s + 1], st.previous, per_seq[s])
-        elif limbs:
-            candidate = folded_candidate(tracker, new[s:s + 1], per_seq[s], limbs)
-            if candidate is not None:
-                V = len(cams)                                  # the frame fit's crops, this sequence's rows
-                mine = [(m[s * V:(s + 1) * V], o[s * V:(s + 1) * V]) for m, o in crops]
-                candidate, _ = tracker.fit(candidate, per_seq[s], mine)
-        if candidate is not None:
-            candidate_es = silhouette_error_at(tracker.model, candidate, cams, tracker.parts, per_seq[s])[0]
-            if float(candidate_es.mean()) < float(es[s].mean()):
-                new[s], es[s] = candidate[0], candidate_es
-                health = st.monitor.judge(float(candidate_es.mean()))
-        if recovering:
-            log.debug("E_S jumped x%.2f; recovery %s", health.ratio, "held" if health.healthy else "failed")
-        st.monitor.accept(health)
-        st.previous = pose[s:s + 1].clone()
-        lost.append(unexplained(es[s], views_seen, limits))
-    return new, es, forward_kinematics(tracker.model, new).joints, lost
+        seen_s = seen(per_seq[s])
+        for n in range(rows.start, rows.stop):
+            if n != best[s]:
+                lost[n] = unexplained(es[n], seen_s, limits)
+        points = leg_points(joints[rows])
+        es_mean = es[rows].mean(-1).double().cpu().numpy()
+        keep = distinct(st.window.costs(es_mean, points), points, K)
+        nodes = [Decided(fitted[rows.start + k], es[rows.start + k], joints[rows.start + k], lost[rows.start + k])
+                 for k in keep]
+        st.decided += st.window.push(es_mean[keep], points[keep], nodes)
+        st.kept, st.parents = fitted[rows][keep].clone(), st.kept[[origins[s][k] for k in keep]]
+        out.append(nodes[0])
+    return (torch.stack([d.pose for d in out]), torch.stack([d.es for d in out]), torch.stack([d.joints for d in out]),
+            [d.lost for d in out])
 
 
 class TrackLog:
@@ -222,7 +341,7 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
     model, pose = start.model, start.pose
     tracker = Tracker(model, cams, config, pose[0, :3].detach().cpu())
     cams_full = cams.to(dtype=dtype, device=device)
-    states = [TrackState(torch.Generator().manual_seed(settings.seed))]
+    states = [TrackState(torch.Generator().manual_seed(settings.seed), fps=seq.fps)]
     log_ = TrackLog(seq, views, model, frames[0], dict(asdict(config), **asdict(settings), init=init, device=device,
                                                        views=list(views),
                                                        body_factors=start.body_factors,
@@ -230,17 +349,23 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
     progress = Progress(f"tracking {seq.name}", len(frames))
     autosave = Autosave(save_every)
     rest = seq.stream(frames[1:], views)  # read ahead on a thread, a few frames held at a time
+    times = []                            # seconds of the frames tracked and not yet written
+    add = lambda d: log_.add(d.pose, d.es, d.joints, times.pop(0) if times else 0.0, d.lost)
     try:
         for n, f in enumerate(frames):
             t0 = time.perf_counter()
             masks = (first if n == 0 else next(rest)).to(device)
-            pose, es, joints, lost = track_frame(tracker, cams_full, pose, masks, states, settings)
-            log_.add(pose[0], es[0], joints[0], time.perf_counter() - t0, lost[0])
+            pose, *_ = track_frame(tracker, cams_full, pose, masks, states, settings)
+            times.append(time.perf_counter() - t0)
+            for d in states[0].take():
+                add(d)
             progress(n + 1)
             if out_dir:
                 autosave(lambda: write_track(out_dir, log_.track(), bvh=False))
     finally:
         rest.close()
+        for d in states[0].finish():      # the undecided frames as their best path's
+            add(d)
         track = log_.track()
         if out_dir:
             write_track(out_dir, track, bvh=True)

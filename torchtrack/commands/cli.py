@@ -74,6 +74,12 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                    help="with a staged DOF set (body): K starts for the head, arms and feet after each frame's "
                         "fit, the tracked pose and K-1 random perturbations of it refitted at the coarsest level; "
                         "the best E_S is kept; 1 (default): no search")
+    p.add_argument("--tracks", type=int, default=loop.tracks,
+                   help="pose hypotheses carried from frame to frame (each also tried with its legs swapped), the "
+                        "written pose decided --delay frames later by the best path; 1: the best of each frame; 0 "
+                        "(default): 4 with two views, else 1")
+    p.add_argument("--delay", type=int, default=loop.delay,
+                   help="frames the decision among --tracks hypotheses waits for (default %(default)s)")
     p.add_argument("--no-body-fit", action="store_true",
                    help="with --init auto: keep the anthropometric body of the best height instead of fitting "
                         "its dimensions to the first frames' silhouettes")
@@ -113,8 +119,12 @@ def _check_scales(config: TrackerConfig, size: tuple[int, int]) -> None:
 
 
 def _pipeline_config(args) -> PipelineConfig:
+    for name in ("tracks", "delay"):
+        if getattr(args, name) < 0:
+            raise InputError(f"--{name}: must be at least 0, got {getattr(args, name)}")
     return PipelineConfig(body_fit=not args.no_body_fit, arm_search=not args.no_arm_search,
-                          leg_search=not args.no_leg_search, end_hypotheses=args.end_hypotheses, seed=args.seed)
+                          leg_search=not args.no_leg_search, end_hypotheses=args.end_hypotheses, seed=args.seed,
+                          tracks=args.tracks, delay=args.delay)
 
 
 def _check_device(name: str) -> str:
