@@ -26,7 +26,7 @@ from torchtrack.body.model import JOINT_INDEX
 from torchtrack.fit.tracker import Tracker
 
 ES_UNIT = 0.01          # E_S (fraction, mean over the tracking views) worth one unit of path cost: one point
-ACCEL_UNIT = 30.0       # m/s^2 of one leg joint's acceleration worth one unit (squared) of path cost
+ACCEL_UNIT = 60.0       # m/s^2 of one leg joint's acceleration worth one unit (squared) of path cost
 DISTINCT = 0.05         # metres: kept hypotheses differ by at least this at some knee or ankle
 #: The joints whose positions tell hypotheses apart and whose accelerations the path cost penalizes
 PATH_JOINTS = [JOINT_INDEX[n] for n in ("l_knee", "l_ankle", "r_knee", "r_ankle")]
