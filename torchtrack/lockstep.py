@@ -72,7 +72,8 @@ def track_together(paths: list[str], out_dirs: list[str], config: TrackerConfig 
     if todo:
         seqs = {i: Sequence.open(paths[i]) for i in todo}
         views = seqs[todo[0]].default_views()
-        asked, config = config, config.resolved(len(views))  # initialize resolves for itself
+        asked = settings.asked(config, len(views))
+        config = asked.resolved(len(views))                  # initialize resolves for itself
         dtype = torch.float32
         starts, inits = {}, {}
         for i in todo:

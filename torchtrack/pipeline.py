@@ -6,7 +6,7 @@ from __future__ import annotations
 import logging
 import statistics
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -55,8 +55,17 @@ class PipelineConfig:
         """``tracks`` with 0 resolved for ``views`` tracking views."""
         return self.tracks or (FEW_VIEWS_TRACKS if views <= 2 else 1)
 
+    def asked(self, config: TrackerConfig, views: int) -> TrackerConfig:
+        """The fit's settings as asked for, with ``dof`` "auto" made ``CARRIED_DOF`` where
+        hypotheses are carried through time (``TrackerConfig.resolved`` then does the rest)."""
+        carried = config.dof == "auto" and self.tracks_for(views) > 1
+        return replace(config, dof=CARRIED_DOF) if carried else config
 
-FEW_VIEWS_TRACKS = 4   # hypotheses carried with two views, where the legs are ambiguous (README, Method)
+
+FEW_VIEWS_TRACKS = 6   # hypotheses carried with two views, where the legs are ambiguous (README, Method)
+#: The DOF set tracked by default where hypotheses are carried: the whole body, whose hip rotation and
+#: torso orientation let one pose swap the legs with two views (``body.model.default_dof_set``)
+CARRIED_DOF = "body"
 
 
 class Progress:
@@ -333,7 +342,8 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
     and on any exit (Ctrl-C included), ``track.bvh`` at the end.
     ``settings``: the loop's (``PipelineConfig``)."""
     frames = frames if frames is not None else range(seq.num_frames)
-    asked, config = config, config.resolved(len(views))      # initialize resolves for itself
+    asked = settings.asked(config, len(views))
+    config = asked.resolved(len(views))                      # initialize resolves for itself
     dtype = torch.float32
     cams = seq.cameras.select(views)
     first = seq.masks(frames[0], views)

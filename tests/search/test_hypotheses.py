@@ -6,11 +6,13 @@ import torch
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
 from torchtrack.body.kinematics import forward_kinematics
 from torchtrack.body.model import BodyModel
+from torchtrack.commands.cli import main
 from torchtrack.fit.tracker import _LEFT_LEG, _RIGHT_LEG, Tracker, TrackerConfig
 from torchtrack.io.sequence import Sequence
 from torchtrack.io.track import read_track
 from torchtrack.metrics import leg_swaps
-from torchtrack.pipeline import PipelineConfig, TrackState, track_frame, track_sequence
+from torchtrack.pipeline import (CARRIED_DOF, FEW_VIEWS_TRACKS, PipelineConfig, TrackState, track_frame,
+                                 track_sequence)
 from torchtrack.search import hypotheses
 from torchtrack.search.hypotheses import PathWindow, best_path, brute_force_path, distinct
 from torchtrack.synth.synthesize import synthesize
@@ -160,3 +162,21 @@ def test_an_interrupted_track_keeps_its_undecided_frames(walk, tmp_path, monkeyp
     track = read_track(tmp_path / "track.json")
     assert track.num_frames == 20
     assert int(leg_swaps(track.joints.double(), walk.groundtruth[:20].double()).sum()) == 0
+
+
+def test_hypotheses_are_carried_by_default_with_two_views_only():
+    """Two views carry ``FEW_VIEWS_TRACKS`` hypotheses and track the whole body (whose swaps the
+    path decides); three or four carry one, their DOF set unchanged; a DOF set asked for stays."""
+    settings = PipelineConfig()
+    assert settings.tracks_for(2) == FEW_VIEWS_TRACKS > 1 and settings.tracks_for(3) == settings.tracks_for(4) == 1
+    assert settings.asked(TrackerConfig(), 2).resolved(2).dof == CARRIED_DOF
+    assert settings.asked(TrackerConfig(), 4) == TrackerConfig()
+    assert settings.asked(TrackerConfig(dof="gait"), 2).dof == "gait"
+    assert PipelineConfig(tracks=1).asked(TrackerConfig(), 2).resolved(2).dof == "gait_feet"
+
+
+@pytest.mark.parametrize("flag", ["--tracks", "--delay"])
+def test_negative_tracks_or_delay_are_one_line_and_exit_2(walk, tmp_path, capsys, flag):
+    assert main(["track", str(walk.path), "--out", str(tmp_path / "o"), flag, "-1", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert flag in err and len(err.splitlines()) == 1 and not (tmp_path / "o").exists()

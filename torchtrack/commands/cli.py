@@ -151,12 +151,12 @@ def cmd_track(args) -> int:
     _check_scales(config, seq.canvas(views))
     frames = parse_frames(args.frames, seq.num_frames)
     device = _check_device(args.device)
+    settings = _pipeline_config(args)
     out = output_folder(args.out)  # only once every option is known to be good: no empty folder on bad input
     log.info("tracking %s: frames %d-%d, views %s, %s DOFs", seq.path, frames[0], frames[-1], ",".join(views),
              config.dof)
     try:
-        track = track_sequence(seq, views, config, args.init, frames, device, out,
-                               settings=_pipeline_config(args))
+        track = track_sequence(seq, views, config, args.init, frames, device, out, settings=settings)
     except KeyboardInterrupt:
         log.warning("interrupted: the frames tracked so far are in %s", out / "track.json")
         return 130
