@@ -1,5 +1,6 @@
 """Tracking a whole sequence: initialization (and the body's dimensions), the per-frame loop
-with multi-hypothesis selection, frame health and recovery (``torchtrack.search.recovery``),
+with multi-hypothesis selection or hypotheses carried through time and the written frame decided
+later (``torchtrack.search.hypotheses``), frame health and recovery (``torchtrack.search.recovery``),
 progress on stderr and progressive, atomic saving of ``track.json``."""
 from __future__ import annotations
 

@@ -45,7 +45,8 @@ class TrackerConfig:
     in pixels;  ambiguity: de-weight edgels that other parts could explain (the paper's ambiguity test);
     residual: "line" (one row per sample, along the normal) or "point" (the paper's two rows
     per sample, eq. 9);  dof: a DOF set of ``body.model.DofSet`` or "auto" (``default_dof_set``
-    for the number of views);  hypotheses: poses fitted in parallel each frame, the best E_S
+    for the number of views; ``body`` where the sequence loop carries hypotheses through time:
+    ``pipeline.PipelineConfig.asked``);  hypotheses: poses fitted in parallel each frame, the best E_S
     kept: 1 the previous pose (the paper), 2 also the constant-velocity prediction, 3 also the
     legs swapped, more add random perturbations (``Tracker.hypotheses``);  spacing: pixels
     between contour samples at every level;  damping, limit_stiffness: the Gauss-Newton step's
