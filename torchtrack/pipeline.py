@@ -21,9 +21,9 @@ from torchtrack.fit.tracker import Tracker, TrackerConfig
 from torchtrack.geometry.camera import Cameras
 from torchtrack.io.sequence import Sequence
 from torchtrack.io.track import Autosave, Track, write_track
+from torchtrack.search.hypotheses import Decided, PathWindow, distinct, leg_points, proposals
 from torchtrack.search.init import Initialization, automatic, fit_body, from_groundtruth
 from torchtrack.search.limbs import folded_candidate, refit_ends, tracks
-from torchtrack.search.hypotheses import Decided, PathWindow, distinct, leg_points, proposals
 from torchtrack.search.recovery import HealthMonitor, bounds, recover, seen, unexplained
 
 log = logging.getLogger(__name__)

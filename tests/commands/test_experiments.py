@@ -80,9 +80,11 @@ def test_track_experiment_lockstep_equals_one_after_another(rig_root, tmp_path, 
     experiments.run_experiment("track", rig_root, tmp_path / "alone", batch=1)
     lock, alone = _rows(tmp_path / "lock"), _rows(tmp_path / "alone")
     assert sorted(lock) == ["fast", "short", "slow"] and lock["short"]["frames"] == "3"
+    # two views track the whole body with 6 hypotheses carried: a batched fit agrees with one alone to
+    # float32 rounding (~3e-6 rad a fit), which the arms, weakly held by two views, grow within frames
     for name in lock:
-        for key in ("es_percent", "ankle_px_mean", "mpjpe_mm"):
-            assert abs(float(lock[name][key]) - float(alone[name][key])) <= 0.02, (name, key)  # rounding of 0.01
+        for key, tol in (("es_percent", 0.05), ("ankle_px_mean", 0.05), ("mpjpe_mm", 0.2)):
+            assert abs(float(lock[name][key]) - float(alone[name][key])) <= tol, (name, key)
     assert lock["fast"]["es_percent"] != lock["slow"]["es_percent"]       # really different sequences
     assert (tmp_path / "lock" / "runs" / "short" / "track.bvh").is_file()
     # finished sequences are not redone: a marker in one's metrics survives a rerun

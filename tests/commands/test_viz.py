@@ -139,7 +139,8 @@ def test_drawn_samples_are_the_trackers_finest_level(tracked):
     seq, _, out = tracked
     track = read_track(out)
     start = from_groundtruth(seq.groundtruth[0])
-    tracker = Tracker(start.model, seq.cameras.select(VIEWS), TrackerConfig(), start.pose[0, :3])
+    tracker = Tracker(start.model, seq.cameras.select(VIEWS), TrackerConfig(dof=track.config["dof"]),
+                      start.pose[0, :3])                  # the DOF set the track was fitted with
     assert track.config["pixels_per_metre"] == pytest.approx(tracker.pixels_per_metre)
     drawn = viz.TrackContours.of(seq, track, VIEWS).template
     used = tracker.levels[-1].samples

@@ -4,16 +4,17 @@
 With few views the legs are ambiguous where they cross: the pose with the legs' angles
 exchanged explains the silhouettes about as well, and a wrong choice there is never revisited
 by a tracker that keeps one pose. So each sequence keeps ``K`` hypotheses from frame to frame.
-Every frame each kept hypothesis proposes itself and its legs swapped (``proposals``; where fewer
-than ``K`` are distinct, the first one's constant-velocity prediction and random perturbations
-fill up to ``2 K``), all are fitted in one batch, and the ``K`` cheapest that differ in where
-the legs are (``distinct``) are kept. Which of them is written is decided ``delay`` frames later by dynamic programming over
-the kept hypotheses of the frames between (``PathWindow``, a fixed-lag Viterbi search): a
-path's cost is the sum over its frames of the E_S of its pose (in units of ``ES_UNIT``) and of
-the squared acceleration of the legs' joints (knees and ankles, in units of ``ACCEL_UNIT``)
-from the path's two frames before. Legs that bounce off each other instead of crossing are
-continuous in position but not in velocity, and a swap between two hypotheses is a jump; the
-second-order term is what tells them from the true crossing while the silhouettes cannot.
+Every frame each kept hypothesis proposes itself and its legs swapped (``proposals``; where
+fewer than ``K`` are distinct, the first one's constant-velocity prediction and random
+perturbations fill up to ``2 K``), all are fitted in one batch, and the ``K`` cheapest that
+differ in where the legs are (``distinct``) are kept. Which of them is written is decided
+``delay`` frames later by dynamic programming over the kept hypotheses of the frames between
+(``PathWindow``, a fixed-lag Viterbi search): a path's cost is the sum over its frames of the
+E_S of its pose (in units of ``ES_UNIT``) and of the squared acceleration of the legs' joints
+(knees and ankles, in units of ``ACCEL_UNIT``) from the path's two frames before. Legs that
+bounce off each other instead of crossing are continuous in position but not in velocity, and
+a swap between two hypotheses is a jump; the second-order term is what tells them from the
+true crossing while the silhouettes cannot.
 """
 from __future__ import annotations
 
