@@ -1,4 +1,7 @@
 """Hypotheses carried through time and the track decided over a window (torchtrack.search.hypotheses)."""
+import shutil
+
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -10,7 +13,7 @@ from torchtrack.commands.cli import main
 from torchtrack.fit.tracker import _LEFT_LEG, _RIGHT_LEG, Tracker, TrackerConfig
 from torchtrack.io.sequence import Sequence
 from torchtrack.io.track import read_track
-from torchtrack.metrics import leg_swaps
+from torchtrack.metrics import ankle_errors, leg_swaps
 from torchtrack.pipeline import (CARRIED_DOF, FEW_VIEWS_TRACKS, PipelineConfig, TrackState, track_frame,
                                  track_sequence)
 from torchtrack.search import hypotheses
@@ -180,3 +183,22 @@ def test_negative_tracks_or_delay_are_one_line_and_exit_2(walk, tmp_path, capsys
     assert main(["track", str(walk.path), "--out", str(tmp_path / "o"), flag, "-1", "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert flag in err and len(err.splitlines()) == 1 and not (tmp_path / "o").exists()
+
+
+def test_blank_frames_keep_the_hypotheses_and_are_listed_lost(walk, tmp_path):
+    """Frames 10-14 blank in both views: carried through them unfitted, each listed lost, every
+    frame written, and the walk tracked again after them."""
+    path = tmp_path / "gap"
+    shutil.copytree(walk.path, path)
+    for v in VIEWS:
+        for f in range(10, 15):
+            name = str(path / "masks" / v / f"{f:06d}.png")
+            cv2.imwrite(name, np.zeros_like(cv2.imread(name, cv2.IMREAD_GRAYSCALE)))
+    seq = Sequence.open(path)
+    track = track_sequence(seq, VIEWS, TrackerConfig(), init="groundtruth", frames=range(30),
+                           settings=PipelineConfig(tracks=4))
+    assert track.num_frames == 30 and set(range(10, 15)) <= set(track.lost)
+    assert torch.equal(track.poses[10], track.poses[14])                # not fitted while blank
+    err = ankle_errors(seq.cameras.select(VIEWS).to(dtype=torch.float64), track.joints.double(),
+                       seq.groundtruth[:30].double()).nanmean(dim=(1, 2))
+    assert float(err[20:].max()) < 5, err.tolist()
