@@ -77,7 +77,7 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tracks", type=int, default=loop.tracks,
                    help="pose hypotheses carried from frame to frame (each also tried with its legs swapped), the "
                         "written pose decided --delay frames later by the best path; 1: the best of each frame; 0 "
-                        "(default): 4 with two views, else 1")
+                        "(default): 6 with two views (--dof auto then tracks body), else 1")
     p.add_argument("--delay", type=int, default=loop.delay,
                    help="frames the decision among --tracks hypotheses waits for (default %(default)s)")
     p.add_argument("--no-body-fit", action="store_true",
