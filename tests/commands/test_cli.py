@@ -149,18 +149,23 @@ def test_groundtruth_init_without_groundtruth_is_bad_input(seq_dir, tmp_path, ca
     assert "groundtruth.json" in capsys.readouterr().err
 
 
-def test_ctrl_c_keeps_the_frames_tracked(seq_dir, tmp_path, monkeypatch):
+def _interrupt_at(monkeypatch, call: int) -> None:
+    """Ctrl-C in the ``call``-th call of ``pipeline.track_frame``."""
     from torchtrack import pipeline
     calls = {"n": 0}
     real_frame = pipeline.track_frame
 
     def track_frame(*args):
         calls["n"] += 1
-        if calls["n"] == 4:
+        if calls["n"] == call:
             raise KeyboardInterrupt
         return real_frame(*args)
 
     monkeypatch.setattr(pipeline, "track_frame", track_frame)
+
+
+def test_ctrl_c_keeps_the_frames_tracked(seq_dir, tmp_path, monkeypatch):
+    _interrupt_at(monkeypatch, 4)
     out = tmp_path / "t"
     assert main(["track", str(seq_dir), "--out", str(out), "--init", "groundtruth", "--quiet"]) == 130
     assert read_track(out).num_frames == 3
@@ -267,17 +272,7 @@ def test_sigterm_during_initialization_says_nothing_was_written(seq_dir, tmp_pat
 
 
 def test_an_interrupted_track_says_how_many_frames_it_wrote_where(seq_dir, tmp_path, monkeypatch, caplog):
-    from torchtrack import pipeline
-    calls = {"n": 0}
-    real_frame = pipeline.track_frame
-
-    def track_frame(*args):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt
-        return real_frame(*args)
-
-    monkeypatch.setattr(pipeline, "track_frame", track_frame)
+    _interrupt_at(monkeypatch, 3)
     out = tmp_path / "t"
     caplog.set_level("WARNING", logger="torchtrack")
     assert main(["track", str(seq_dir), "--out", str(out), "--init", "groundtruth", "--quiet"]) == 130

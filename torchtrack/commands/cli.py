@@ -56,8 +56,8 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                    help="walk: the paper's 7 DOFs; gait: walk + hip ab/adduction; gait_feet: gait + ankles and "
                         "feet; gait_rot: gait + hip rotation; legs: gait_rot + ankles and feet; body: the whole body "
                         "(torso orientation, head, shoulders, elbows, ankles besides the legs; trunk and legs solved "
-                        "first, then the rest given them); full: 29 DOFs, 14 parts; auto (default): body with 3 "
-                        "views or more, gait_feet with 2")
+                        "first, then the rest given them); full: 29 DOFs, 14 parts; auto (default): body, but "
+                        "gait_feet with two views and --tracks 1")
     p.add_argument("--residual", default=fit.residual, choices=["line", "point"],
                    help="line: distance along the normal (default); point: the paper's two rows per edgel")
     p.add_argument("--hypotheses", type=int, default=fit.hypotheses,
