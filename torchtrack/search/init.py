@@ -8,7 +8,9 @@ few leg poses are rendered at the coarsest tracking level and scored by E_S; for
 ``KEEP`` (height, walking axis) pairs, each facing both ways along the axis, the full grid of
 leg poses (hip and knee flexion of both legs, so either leg may be in front) is scored, and
 its best hypotheses are refined by the tracker itself, each at a few forward torso leans; the
-refined pose with the lowest E_S wins.
+refined pose with the lowest E_S wins. A posture other than standing or walking (seated, on one
+leg, leaning, arms raised) is then searched part by part (``any_posture``, ``search.posture``)
+and replaces it where it explains the frame clearly better and tracks the first frames better.
 The body's dimensions are then fitted to several frames (``fit_body``).
 """
 from __future__ import annotations

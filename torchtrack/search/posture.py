@@ -5,12 +5,13 @@ tall the silhouettes are, for a body standing or walking. From there this search
 body part by part, each step one batch of hypotheses scored by E_S (``fit.render``) at a
 pyramid level where the person is about ``SEARCH_PX`` pixels tall:
 
-1. the trunk alone (torso and head drawn): forward and sideways lean, the heading around the
-   searched one (and, searched apart, facing the other way), the pelvis from standing height down to a seat or a
-   crouch, and shifted forwards or backwards along the heading (a lean moves the silhouettes'
-   centroid away from the pelvis);
+1. the trunk alone (torso and head drawn), from a rest pose at the start's place and heading:
+   forward and sideways lean, the heading around the start's (and, searched apart, facing the
+   other way), the pelvis from standing height down to a seat or a crouch, shifted forwards or
+   backwards along the heading (a lean moves the silhouettes' centroid away from the pelvis);
 2. each leg in turn, the other held (hip flexion, abduction, knee), the trunk and both legs
-   drawn: a coarse grid, then a finer one around each of the beam's choices;
+   drawn: a coarse grid (with each pose's own leg among the alternatives, so that the beam keeps
+   a leg the grid does not beat), then a finer one around each of the beam's choices;
 3. each arm in the same way, every tracked part drawn.
 
 A limb a grid step away from its silhouette overlaps none of it, so every wrong alternative
@@ -20,7 +21,9 @@ wider basin: the body inflated by a margin (``inflated``; ``WIDEN`` m for the co
 
 A beam of the ``BEAM`` best bodies is carried from step to step (distinct trunk placements
 after step 1); the tracker fits the last beam at its own levels and the lowest E_S at the
-finest wins. Every hypothesis is within the joint limits.
+finest wins. Every hypothesis is within the joint limits. Which body heights are searched,
+and when the result replaces the standing one: ``search.init.any_posture``. The same limb
+steps from a tracked pose search a frame the body cannot explain again (``replaced_limbs``).
 """
 from __future__ import annotations
 
