@@ -310,3 +310,17 @@ def test_calib_check_reports_progress_per_frame(seq_dir, capsys):
     assert calls == [(1, 3), (2, 3), (3, 3)]
     assert main(["calib", "check", str(seq_dir), "--frames", "7", "--quiet"]) == 2
     assert "has 6 frames; give 1 to 6" in capsys.readouterr().err
+
+
+def test_masks_coarse_option_reaches_the_extractor(tmp_path, monkeypatch, capsys):
+    from torchtrack.silhouettes import extract
+    seen = {}
+
+    def write_sequence(src, out, options, *args):
+        seen["coarse"] = options.check().coarse
+        return out
+    monkeypatch.setattr(extract, "write_sequence", write_sequence)
+    assert main(["masks", str(tmp_path), "--out", str(tmp_path / "seq"), "--coarse", "1", "--quiet"]) == 0
+    assert seen["coarse"] == 1
+    assert main(["masks", str(tmp_path), "--out", str(tmp_path / "seq2"), "--coarse", "3", "--quiet"]) == 2
+    assert "--coarse 3" in capsys.readouterr().err and not (tmp_path / "seq2").exists()

@@ -509,7 +509,8 @@ def cmd_masks(args) -> int:
     from torchtrack.pipeline import Progress
     from torchtrack.silhouettes.extract import MaskOptions, write_sequence
     options = MaskOptions(threshold=args.threshold, shadows=not args.no_shadows, open_px=args.open,
-                          close_px=args.close, keep=args.keep, samples=args.samples, repair=not args.keep_plates)
+                          close_px=args.close, keep=args.keep, samples=args.samples, repair=not args.keep_plates,
+                          coarse=args.coarse).check()             # before the output folder is made
     with claim_folder(args.out) as folder:
         out = write_sequence(args.src, folder, options, args.unit, args.up, Progress("masks", 1))
     print(out)
@@ -585,6 +586,10 @@ def _add_recording_commands(add, common: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", type=int, default=mo.samples,
                    help="frames per view, spread over the recording, from which the background is built and "
                         "repaired (default %(default)s)")
+    p.add_argument("--coarse", type=int, default=mo.coarse,
+                   help="decide the foreground and the subject on images reduced by this factor, the outline "
+                        "again at full size; 1: full size throughout (slower); 0 (default): automatic, the "
+                        "largest that keeps 500 px on the shorter side")
     _add_world_options(p)
     p.set_defaults(func=cmd_masks)
 

@@ -85,7 +85,7 @@ class MaskOptions:
         if self.threshold < 0 or self.open_px < 0 or self.close_px < 0 or self.samples < 1 or self.threads < 0:
             raise InputError("--threshold, --open, --close and --threads must be >= 0, --samples >= 1")
         if self.coarse not in (0, 1, 2, 4):
-            raise InputError(f"coarse {self.coarse}: expected 0 (automatic), 1, 2 or 4")
+            raise InputError(f"--coarse {self.coarse}: expected 0 (automatic), 1, 2 or 4")
         return self
 
 
