@@ -186,36 +186,33 @@ def _checked(tracker: Tracker, cams: Cameras, start: torch.Tensor, previous: tor
     views_seen = seen(masks)
     if sum(views_seen) < 2:                                              # blank: no one to fit
         return start[0], silhouette_error_at(tracker.model, start, cams, tracker.parts, masks)[0], True, True
-    pose, monitor = fitted[0], state.monitor
+    pose, monitor, limits = fitted[0], state.monitor, bounds(tracker.parts)
     health = monitor.judge(float(es.mean()))
-    candidate, recovering = None, not health.healthy   # another pose for the frame, kept if E_S is lower
-    if recovering:
-        candidate, _ = recover(tracker, start, previous, masks)
+
+    def take(candidate: torch.Tensor) -> None:
+        """``candidate`` (1, 29) for the frame where its full-size E_S is lower (health judged again)."""
+        nonlocal pose, es, health
+        candidate_es = silhouette_error_at(tracker.model, candidate, cams, tracker.parts, masks)[0]
+        log.debug("another pose for the frame: E_S %.1f -> %.1f %%", 100 * float(es.mean()),
+                  100 * float(candidate_es.mean()))
+        if float(candidate_es.mean()) < float(es.mean()):
+            pose, es = candidate[0], candidate_es
+            health = monitor.judge(float(candidate_es.mean()))
+
+    if not health.healthy:
+        take(recover(tracker, start, previous, masks)[0])
+        log.debug("E_S jumped x%.2f; recovery %s", health.ratio, "held" if health.healthy else "failed")
     elif limbs:
         candidate = folded_candidate(tracker, fitted, masks, limbs)
         if candidate is not None:
             V = len(cams)                                      # the frame fit's crops, this sequence's rows
             mine = [(m[s * V:(s + 1) * V], o[s * V:(s + 1) * V]) for m, o in crops]
-            candidate, _ = tracker.fit(candidate, masks, mine)
-    if candidate is not None:
-        candidate_es = silhouette_error_at(tracker.model, candidate, cams, tracker.parts, masks)[0]
-        if float(candidate_es.mean()) < float(es.mean()):
-            pose, es = candidate[0], candidate_es
-            health = monitor.judge(float(candidate_es.mean()))
-    if recovering:
-        log.debug("E_S jumped x%.2f; recovery %s", health.ratio, "held" if health.healthy else "failed")
-    lost = unexplained(es, views_seen, bounds(tracker.parts))
+            take(tracker.fit(candidate, masks, mine)[0])
     state.since_limbs += 1
-    if lost and state.since_limbs > LIMB_SEARCH_EVERY:
+    if unexplained(es, views_seen, limits) and state.since_limbs > LIMB_SEARCH_EVERY:
         state.since_limbs = 0
-        candidate = replaced_limbs(tracker, pose[None], masks)
-        candidate_es = silhouette_error_at(tracker.model, candidate, cams, tracker.parts, masks)[0]
-        log.debug("frame not explained: limbs searched again, E_S %.1f -> %.1f %%", 100 * float(es.mean()),
-                  100 * float(candidate_es.mean()))
-        if float(candidate_es.mean()) < float(es.mean()):
-            pose, es = candidate[0], candidate_es
-            health = monitor.judge(float(candidate_es.mean()))
-            lost = unexplained(es, views_seen, bounds(tracker.parts))
+        take(replaced_limbs(tracker, pose[None], masks))
+    lost = unexplained(es, views_seen, limits)
     monitor.accept(health)
     return pose, es, lost, False
 
