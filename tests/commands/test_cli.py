@@ -320,7 +320,7 @@ def test_masks_coarse_option_reaches_the_extractor(tmp_path, monkeypatch, capsys
         seen["coarse"] = options.check().coarse
         return out
     monkeypatch.setattr(extract, "write_sequence", write_sequence)
-    assert main(["masks", str(tmp_path), "--out", str(tmp_path / "seq"), "--coarse", "1", "--quiet"]) == 0
+    assert main(["masks", str(tmp_path), "--out", str(tmp_path / "seq"), "--coarse", "1", "--no-align", "--quiet"]) == 0
     assert seen["coarse"] == 1
     assert main(["masks", str(tmp_path), "--out", str(tmp_path / "seq2"), "--coarse", "3", "--quiet"]) == 2
     assert "--coarse 3" in capsys.readouterr().err and not (tmp_path / "seq2").exists()

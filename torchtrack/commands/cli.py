@@ -513,8 +513,27 @@ def cmd_masks(args) -> int:
                           coarse=args.coarse).check()             # before the output folder is made
     with claim_folder(args.out) as folder:
         out = write_sequence(args.src, folder, options, args.unit, args.up, Progress("masks", 1))
+        if not args.no_align:
+            _align(out)
     print(out)
     return 0
+
+
+def _align(folder: Path, views: list[str] | None = None) -> None:
+    """Align a sequence's views (all, or ``views``) with its silhouettes (``geometry.alignment``)
+    and write the calibration so aligned where that is worth it, saying so in one line."""
+    import torch
+
+    from torchtrack.geometry.alignment import align_sequence, write_aligned
+    from torchtrack.io.sequence import Sequence
+    seq = Sequence.open(folder, dtype=torch.float64)
+    alignment = align_sequence(seq, views)
+    if alignment is None or not alignment.worth_it:
+        log.info("%s: the views agree with their silhouettes as calibrated", folder)
+        return
+    path = write_aligned(seq, alignment)
+    log.warning("%s: the calibration disagreed with the silhouettes: %s; the calibration as given is kept as "
+                "%s", path, alignment.summary(), path.with_name("intri.given.yml").name)
 
 
 def cmd_calib_convert(args) -> int:
@@ -538,6 +557,9 @@ def cmd_calib_check(args) -> int:
     from torchtrack.pipeline import Progress
     seq = Sequence.open(args.seq)
     views = seq.parse_views(args.views) if args.views else seq.views
+    if args.align:
+        _align(seq.path, views)
+        seq = Sequence.open(args.seq)
     result = check_calibration(seq, views, args.frames, Progress("calib check", 1))
     print(result.table())
     if result.culprit:
@@ -586,6 +608,9 @@ def _add_recording_commands(add, common: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", type=int, default=mo.samples,
                    help="frames per view, spread over the recording, from which the background is built and "
                         "repaired (default %(default)s)")
+    p.add_argument("--no-align", action="store_true", help="keep the calibration as given (default: move the views' "
+                                                           "principal points to where the silhouettes agree, if that "
+                                                           "gains)")
     p.add_argument("--coarse", type=int, default=mo.coarse,
                    help="decide the foreground and the subject on images reduced by this factor, the outline "
                         "again at full size; 1: full size throughout (slower); 0 (default): automatic, the "
@@ -609,6 +634,9 @@ def _add_recording_commands(add, common: argparse.ArgumentParser) -> None:
     q.add_argument("--views", help="views to check (default all)")
     q.add_argument("--frames", type=int, help=f"frames spread over the sequence (default {DEFAULT_FRAMES}, or all "
                                               f"of a shorter one)")
+    q.add_argument("--align", action="store_true", help="first move the views' principal points to where their "
+                                                         "silhouettes agree best, if that gains (intri.yml rewritten, "
+                                                         "the given one kept as intri.given.yml), then check")
     q.set_defaults(func=cmd_calib_check)
 
     p = add("export", help="the track as BVH, OpenSim TRC, C3D or EasyMocap keypoints3d JSON")

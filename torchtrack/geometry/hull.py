@@ -97,26 +97,46 @@ def carve(cams: Cameras, masks: np.ndarray, points: np.ndarray, off_image: bool 
 
     masks: (V, H, W) {0, 1} on one canvas (views smaller than it padded right and bottom, their own
     sizes in ``cams.sizes``);  points: (N, 3) -> (V, N) bool"""
-    disk = lambda r: cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    fat = np.stack([cv2.dilate(cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, disk(CLOSE_PX)),
-                               disk(DILATE_PX)) > 0 for m in masks])
+    fat = fattened(masks)
     V = len(fat)
     out = np.zeros((V, len(points)), bool)
     misses = np.zeros(len(points), np.int8)
-    for k in range(V):                      # cv2.projectPoints: OpenCV's own model, as Cameras.project
+    for k in range(V):
         alive = np.flatnonzero(misses < 2)
-        uv = cv2.projectPoints(points[alive], cv2.Rodrigues(cams.R[k].double().cpu().numpy())[0],
-                               cams.T[k].double().cpu().numpy(), cams.K[k].double().cpu().numpy(),
-                               cams.dist[k].double().cpu().numpy())[0][:, 0]
-        u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
-        H, W = (int(x) for x in cams.sizes[k])                # the view's own image within the canvas
-        H, W = (H, W) if H and W else fat.shape[1:]
-        seen = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        hit = np.full(len(alive), off_image)
-        hit[seen] = fat[k, v[seen], u[seen]]
+        hit = inside_view(cams, k, fat[k], project_points(cams, k, points[alive]), off_image)
         out[k, alive] = hit
         misses[alive] += ~hit
     return out
+
+
+def fattened(masks: np.ndarray) -> np.ndarray:
+    """Silhouettes as the hull carves with them: closed by ``CLOSE_PX``, dilated by ``DILATE_PX``.
+    masks: (V, H, W) {0, 1} -> (V, H, W) bool"""
+    disk = lambda r: cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    return np.stack([cv2.dilate(cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, disk(CLOSE_PX)),
+                                disk(DILATE_PX)) > 0 for m in masks])
+
+
+def project_points(cams: Cameras, view: int, points: np.ndarray) -> np.ndarray:
+    """Points (N, 3) in view ``view`` by cv2.projectPoints (OpenCV's own model, as
+    ``Cameras.project``): (N, 2) float64 (x, y)."""
+    if len(points) == 0:
+        return np.zeros((0, 2))
+    return cv2.projectPoints(points, cv2.Rodrigues(cams.R[view].double().cpu().numpy())[0],
+                             cams.T[view].double().cpu().numpy(), cams.K[view].double().cpu().numpy(),
+                             cams.dist[view].double().cpu().numpy())[0][:, 0]
+
+
+def inside_view(cams: Cameras, view: int, fat: np.ndarray, uv: np.ndarray, off_image: bool) -> np.ndarray:
+    """Whether projections uv (N, 2) fall in one view's silhouette fat (H, W) bool (on the canvas;
+    the view's own image size in ``cams.sizes``), or off its image with ``off_image``: (N,) bool."""
+    u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+    H, W = (int(x) for x in cams.sizes[view])                 # the view's own image within the canvas
+    H, W = (H, W) if H and W else fat.shape
+    seen = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    hit = np.full(len(u), off_image)
+    hit[seen] = fat[v[seen], u[seen]]
+    return hit
 
 
 def person_grid(cams: Cameras, masks: np.ndarray) -> Grid:
@@ -140,13 +160,25 @@ def person_grid(cams: Cameras, masks: np.ndarray) -> Grid:
 def ray_voxels(cams: Cameras, view: int, mask: np.ndarray, grid: Grid, rng: np.random.Generator) -> np.ndarray:
     """Voxel indices along the rays of up to RAYS silhouette pixels of one view: (P, S), -1
     outside the grid."""
+    return pixel_ray_voxels(cams, view, silhouette_pixels(mask, rng), grid)
+
+
+def silhouette_pixels(mask: np.ndarray, rng: np.random.Generator, count: int = RAYS) -> np.ndarray:
+    """Up to ``count`` silhouette pixels of a (H, W) mask drawn at random: (P, 2) float64 (x, y)."""
     ys, xs = np.nonzero(mask)
     if len(xs) == 0:
+        return np.zeros((0, 2))
+    pick = rng.choice(len(xs), size=min(count, len(xs)), replace=False)
+    return np.stack([xs[pick], ys[pick]], -1).astype(np.float64)
+
+
+def pixel_ray_voxels(cams: Cameras, view: int, px: np.ndarray, grid: Grid, step: float = 0.5) -> np.ndarray:
+    """Voxel indices along the viewing rays of pixels (P, 2) (x, y) of one view, sampled every
+    ``step`` voxels: (P, S), -1 outside the grid."""
+    if len(px) == 0:
         return np.full((0, 1), -1)
-    pick = rng.choice(len(xs), size=min(RAYS, len(xs)), replace=False)
-    px = np.stack([xs[pick], ys[pick]], -1).astype(np.float64)[:, None]
     K, dist = cams.K[view].double().numpy(), cams.dist[view].double().numpy()
-    xy = cv2.undistortPoints(px, K, dist)[:, 0]                                          # (P, 2)
+    xy = cv2.undistortPoints(px[:, None], K, dist)[:, 0]                                 # (P, 2)
     R = cams.R[view].double().numpy()
     d = np.concatenate([xy, np.ones((len(xy), 1))], 1) @ R                              # rows R^T [x y 1]
     d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -154,7 +186,7 @@ def ray_voxels(cams: Cameras, view: int, mask: np.ndarray, grid: Grid, rng: np.r
     box = np.stack([grid.corner, grid.corner + np.asarray(grid.shape) * grid.voxel])    # (2, 3)
     near = float(np.linalg.norm(box.mean(0) - c))
     reach = float(np.linalg.norm(box[1] - box[0])) / 2
-    t = np.arange(max(0.0, near - reach), near + reach, grid.voxel / 2)
+    t = np.arange(max(0.0, near - reach), near + reach, grid.voxel * step)
     return grid.index(c + d[:, None, :] * t[None, :, None])                              # (P, S)
 
 
