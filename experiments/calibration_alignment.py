@@ -3,6 +3,7 @@ with one view's principal point moved, and what aligning does on a real recordin
 
     .venv/bin/python experiments/calibration_alignment.py [--seq ../shared/sequences/dev_walk1]
         [--masks /tmp/masks_real]   # a p2s_balance sequence written by `torchtrack masks` (aligned)
+        [--real-only]               # part 2 only
 
 Part 1: the sequence (exact calibration) as it is and with one view's principal point moved by
 each of a few offsets: the offsets found for every view (the moved view should get the opposite
@@ -115,9 +116,11 @@ def run(argv):
     ap.add_argument("--seq", default=str(SHARED / "sequences/dev_walk1"))
     ap.add_argument("--masks", help="a p2s_balance sequence written by `torchtrack masks`")
     ap.add_argument("--tmp", default="/tmp/calibration_alignment")
+    ap.add_argument("--real-only", action="store_true", help="skip part 1")
     args = ap.parse_args(argv)
     tmp = Path(args.tmp)
-    print("\n".join(synthetic(Path(args.seq), tmp)))
+    if not args.real_only:
+        print("\n".join(synthetic(Path(args.seq), tmp)))
     if args.masks:
         print("\n".join(real(Path(args.masks), tmp)))
 

@@ -33,9 +33,10 @@ from torchtrack.geometry.hull import Grid, fattened, person_grid, project_points
 log = logging.getLogger(__name__)
 
 FRAMES = 3          # frames spread over the sequence
-VOXEL = 0.03        # metres: the search's grid
+VOXEL = 0.04        # metres: the search's grid
 MARGIN = 0.10       # metres around the person's box (the hull grows as the views align)
-RAYS = 300          # silhouette pixels per view and frame
+RAYS = 600          # silhouette pixels per view and frame, drawn within BAND_PX of its outline
+BAND_PX = 6
 SPAN_PX = 48        # offsets searched: +-SPAN_PX pixels around the current ones, per axis and round
 LIMIT_PX = 2 * SPAN_PX + 8   # no offset beyond this
 PAD = LIMIT_PX + 8
@@ -103,7 +104,7 @@ class _Frame:
             self.flat.append(padded.reshape(-1))
             self.index.append(v * padded.shape[1] + u)
             self.width.append(padded.shape[1])
-            self.rays.append(self._rays(cams, k, silhouette_pixels(masks[k], rng, RAYS)))
+            self.rays.append(self._rays(cams, k, silhouette_pixels(_band(masks[k]), rng, RAYS)))
 
     def _rays(self, cams: Cameras, k: int, px: np.ndarray) -> tuple:
         """Points along the rays of pixels px (P, 2) of view k, one a voxel apart in depth, in voxel
@@ -149,6 +150,14 @@ class _Frame:
             rays = self.ray_hits[k]
             out[k] = hull[rays].any(1).mean() if len(rays) else np.nan
         return out
+
+
+def _band(mask: np.ndarray) -> np.ndarray:
+    """The silhouette's pixels within ``BAND_PX`` of its outline (H, W) bool: the rays that can
+    miss the others' hull when a view moves (those further in pass through its middle)."""
+    m = mask.astype(np.uint8)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * BAND_PX + 1, 2 * BAND_PX + 1))
+    return (m > 0) & (cv2.erode(m, kernel) == 0)
 
 
 def _jacobian(cams: Cameras, point: np.ndarray) -> np.ndarray:
