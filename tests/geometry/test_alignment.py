@@ -3,11 +3,12 @@ principal point is off by tens of pixels is found and moved back, a consistent r
 alone, and ``calib check --align`` / ``masks`` write the aligned calibration beside the given one."""
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
-from torchtrack.commands.cli import main
+from torchtrack.commands.cli import _align, main
 from torchtrack.geometry.alignment import Alignment, align_sequence
 from torchtrack.geometry.camera import Cameras
 from torchtrack.io.easymocap import write_easymocap
@@ -70,3 +71,15 @@ def test_calib_check_align_writes_and_keeps_the_given(seq_dir, tmp_path):
     k = fixed.names.index("vr07")
     assert abs(float(fixed.K[k, 0, 2] - seq.cameras.K[k, 0, 2])) <= 3.0
     assert abs(float(fixed.K[k, 1, 2] - seq.cameras.K[k, 1, 2])) <= 3.0
+
+
+def test_masks_without_the_person_leave_the_calibration(seq_dir, tmp_path, caplog):
+    blank = tmp_path / "blank"
+    shutil.copytree(seq_dir, blank)
+    for view in ("vr05", "vr07", "vr13"):                # three views see no one: no hull anywhere
+        for png in (blank / "masks" / view).glob("*.png"):
+            cv2.imwrite(str(png), np.zeros_like(cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)))
+    given = (blank / "intri.yml").read_text()
+    _align(blank)
+    assert (blank / "intri.yml").read_text() == given and not (blank / "intri.given.yml").exists()
+    assert "not aligned" in caplog.text

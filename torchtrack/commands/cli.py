@@ -527,7 +527,11 @@ def _align(folder: Path, views: list[str] | None = None) -> None:
     from torchtrack.geometry.alignment import align_sequence, write_aligned
     from torchtrack.io.sequence import Sequence
     seq = Sequence.open(folder, dtype=torch.float64)
-    alignment = align_sequence(seq, views)
+    try:
+        alignment = align_sequence(seq, views)
+    except InputError as e:                  # e.g. frames where fewer than two views see the person
+        log.warning("%s: the views were not aligned with the silhouettes: %s", folder, e)
+        return
     if alignment is None or not alignment.worth_it:
         log.info("%s: the views agree with their silhouettes as calibrated", folder)
         return

@@ -153,7 +153,8 @@ def lost_report(es: torch.Tensor, lost: list[int], views: list[str], first_frame
     if V >= 3 and per_view[worst] > limits[1] and per_view[worst] > 2 * others and others <= limits[0]:
         return head + (f"view {views[worst]} is explained far worse than the others (median E_S "
                        f"{100 * float(per_view[worst]):.0f} % against {100 * others:.0f} %): its calibration "
-                       f"may not belong to its images, or its masks are wrong (torchtrack calib check)")
+                       f"may not belong to its images or be off by some pixels, or its masks are wrong "
+                       f"(torchtrack calib check SEQ --align)")
     if lost[0] == first_frame and len(lost) >= F / 2:
         return head + ("every view is explained poorly from the first frame on: check the calibration (cameras "
                        "exchanged, a camera that does not belong to its images, unit, axes) and the masks; or the "
