@@ -7,7 +7,7 @@ view's principal point (``K``'s cx, cy; for the small angles involved the same a
 camera by offset / focal length) that make the visual hull agree best with every view: the
 mean, over views and a few frames, of the **agreement** of ``geometry.hull`` (the fraction of a
 view's silhouette rays through the hull carved by the other views), searched view by view along
-each image axis, coarse to fine, on a fixed voxel grid around the person.
+each image axis, coarse to fine and then once more fine, on a fixed voxel grid around the person.
 
 Moving the person moves its image in every view at once, so the silhouettes cannot tell
 offsets that a translation of the person explains (three of the 2V numbers) from none:
@@ -41,7 +41,6 @@ SPAN_PX = 48        # offsets searched: +-SPAN_PX pixels around the current ones
 LIMIT_PX = 2 * SPAN_PX + 8   # no offset beyond this
 PAD = LIMIT_PX + 8
 STEPS = (8, 2, 1)   # the line search's steps, coarse to fine (each searches +-1.5 of the previous)
-ROUNDS = 2          # rounds of the line searches over the views moved
 GAIN = 0.01         # the mean agreement must rise this much ...
 MIN_PX = 3.0        # ... and some view move this far for the calibration to change
 
@@ -121,7 +120,7 @@ class _Frame:
         z = np.arange(max(1e-3, depth - reach), depth + reach, self.grid.voxel)
         base = (c + z[None, :, None] * d[:, None, :] - self.grid.corner) / self.grid.voxel
         per_px = -np.stack([R[0] / K[0, 0], R[1] / K[1, 1]]) / self.grid.voxel     # (2, 3) per unit of z
-        return base, z, per_px
+        return base.astype(np.float32), z.astype(np.float32), per_px
 
     def move(self, k: int, offset: np.ndarray) -> None:
         """View k's voxels inside its silhouette and its rays' voxels with its principal point moved
@@ -130,8 +129,8 @@ class _Frame:
         n = self.inside.shape[1] - 1
         self.inside[k, :n] = self.flat[k][self.index[k] + dy * self.width[k] + dx]
         base, z, per_px = self.rays[k]
-        ijk = np.floor(base + z[None, :, None] * (offset @ per_px)).astype(np.int64)
-        shape = np.asarray(self.grid.shape)
+        ijk = np.floor(base + z[None, :, None] * (offset @ per_px).astype(np.float32)).astype(np.int32)
+        shape = np.asarray(self.grid.shape, np.int32)
         ok = ((ijk >= 0) & (ijk < shape)).all(-1)
         flat = (ijk[..., 0] * shape[1] + ijk[..., 1]) * shape[2] + ijk[..., 2]
         self.ray_hits[k] = np.where(ok, flat, n)
@@ -199,14 +198,15 @@ def align_views(cams: Cameras, frames: list[np.ndarray], seed: int = 0) -> Align
         return np.nanmean([s.agreement() for s in states], 0)
 
     def descend(offsets: np.ndarray, movable) -> tuple[np.ndarray, float]:
-        """``ROUNDS`` rounds of line searches, view by view and axis by axis, coarse to fine."""
+        """Line searches view by view and axis by axis, coarse to fine (``STEPS``), then a round of
+        the fine steps only."""
         offsets = offsets.copy()
         place(offsets)
         best = float(agreement().mean())
-        for k in [k for _ in range(ROUNDS) for k in movable]:
+        for k, steps in [(k, STEPS) for k in movable] + [(k, STEPS[1:]) for k in movable]:
             for axis in (0, 1):
-                span = SPAN_PX
-                for step in STEPS:
+                span = SPAN_PX if steps is STEPS else 1.5 * STEPS[0]
+                for step in steps:
                     centre = offsets[k, axis]
                     for d in np.arange(-span, span + 1e-9, step):
                         trial = offsets[k].copy()
