@@ -13,8 +13,11 @@ Moving the person moves its image in every view at once, so the silhouettes cann
 offsets that a translation of the person explains (three of the 2V numbers) from none:
 different views' offsets trade against each other at nearly the same agreement, and each choice
 moves the person by a few centimetres. That translation is chosen robustly (``_held_in_place``):
-where one camera is off, the others keep the person where they put it. The calibration is changed only where that
-buys at least ``GAIN`` of mean agreement and some view moves by ``MIN_PX`` or more.
+where one camera is off, the others keep the person where they put it. The calibration is
+changed only where that buys at least ``GAIN`` of mean agreement and some view moves by
+``MIN_PX`` or more. The agreement here counts rays from the silhouettes' outer ``BAND_PX``
+pixels only (those further in pass through the hull's middle whatever the offsets), so it reads
+lower than ``calib check``'s.
 """
 from __future__ import annotations
 
@@ -36,7 +39,7 @@ FRAMES = 3          # frames spread over the sequence
 VOXEL = 0.04        # metres: the search's grid
 MARGIN = 0.10       # metres around the person's box (the hull grows as the views align)
 RAYS = 600          # silhouette pixels per view and frame, drawn within BAND_PX of its outline
-BAND_PX = 6
+BAND_PX = 6         # pixels: the silhouette's outer band the rays are drawn from
 SPAN_PX = 48        # offsets searched: +-SPAN_PX pixels around the current ones, per axis and round
 LIMIT_PX = 2 * SPAN_PX + 8   # no offset beyond this
 PAD = LIMIT_PX + 8
@@ -56,13 +59,14 @@ class Alignment:
 
     @property
     def worth_it(self) -> bool:
+        """Whether the offsets gain ``GAIN`` of mean agreement and move some view ``MIN_PX`` or more."""
         return bool(self.after.mean() - self.before.mean() >= GAIN
                     and np.linalg.norm(self.offsets, axis=1).max() >= MIN_PX)
 
     def summary(self) -> str:
         """One line: the views moved, by how much, and the agreement gained."""
-        return (f"principal points moved by {self.moved()} px (mean agreement with the others' visual hull "
-                f"{100 * self.before.mean():.1f} -> {100 * self.after.mean():.1f} %)")
+        return (f"principal points moved by {self.moved()} px (the outlines' mean agreement with the others' "
+                f"visual hull {100 * self.before.mean():.1f} -> {100 * self.after.mean():.1f} %)")
 
     def moved(self) -> str:
         """The views moved by ``MIN_PX`` or more, as 'cam_03 (+24, +21)' items."""
