@@ -96,6 +96,11 @@ class _Frame:
         self.points = points
         n = len(points)
         self.inside = np.zeros((len(cams), n + 1), bool)        # column n: "outside the grid", never inside
+        # a ray's samples index a grid one voxel larger on every side, whose rim maps to column n
+        self.outer = np.asarray(self.grid.shape, np.int32) + 2
+        rim = np.full(tuple(self.outer), n, np.int32)
+        rim[1:-1, 1:-1, 1:-1] = np.arange(n, dtype=np.int32).reshape(self.grid.shape)
+        self.lookup = rim.reshape(-1)
         self.flat, self.index, self.width, self.rays, self.ray_hits = [], [], [], [], [None] * len(cams)
         for k, fat in enumerate(fattened(masks)):
             H, W = (int(x) for x in cams.sizes[k])
@@ -133,11 +138,10 @@ class _Frame:
         n = self.inside.shape[1] - 1
         self.inside[k, :n] = self.flat[k][self.index[k] + dy * self.width[k] + dx]
         base, z, per_px = self.rays[k]
-        ijk = np.floor(base + z[None, :, None] * (offset @ per_px).astype(np.float32)).astype(np.int32)
-        shape = np.asarray(self.grid.shape, np.int32)
-        ok = ((ijk >= 0) & (ijk < shape)).all(-1)
-        flat = (ijk[..., 0] * shape[1] + ijk[..., 1]) * shape[2] + ijk[..., 2]
-        self.ray_hits[k] = np.where(ok, flat, n)
+        ijk = np.floor(base + z[None, :, None] * (offset @ per_px).astype(np.float32)).astype(np.int32) + 1
+        np.clip(ijk, 0, self.outer - 1, out=ijk)
+        flat = (ijk[..., 0] * self.outer[1] + ijk[..., 1]) * self.outer[2] + ijk[..., 2]
+        self.ray_hits[k] = self.lookup[flat]
 
     def centre(self) -> np.ndarray:
         """(3,) the centre of the voxels inside all views' silhouettes but at most one."""
