@@ -14,7 +14,7 @@ import torch
 
 from torchtrack import kernels
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import BodyModel
+from torchtrack.body.model import DOF_NAMES, LEG_JOINTS, BodyModel, DofSet
 from torchtrack.checks import InputError
 from torchtrack.fit.render import silhouette_error_at
 from torchtrack.fit.tracker import Tracker, TrackerConfig
@@ -125,15 +125,36 @@ def initialize(seq: Sequence, views: list[str], config: TrackerConfig, init: str
     if init == "groundtruth":
         if seq.groundtruth is None:
             raise InputError(f"{seq.path}: --init groundtruth needs a groundtruth.json")
-        return from_groundtruth(seq.groundtruth[frames[0]], dtype, device)
-    if init != "auto":
+        start = from_groundtruth(seq.groundtruth[frames[0]], dtype, device)
+    elif init != "auto":
         raise InputError(f"--init {init!r}: expected 'auto' or 'groundtruth'")
-    cams = seq.cameras.select(views)
-    frame_masks = lambda i: first_masks if i == 0 else seq.masks(frames[i], views)
-    start = automatic(cams, first_masks, config, dtype, device, frame_masks=frame_masks, num_frames=len(frames))
-    if body_fit:
-        start = fit_body(start, cams, frame_masks, len(frames), config)
-    return start
+    else:
+        cams = seq.cameras.select(views)
+        frame_masks = lambda i: first_masks if i == 0 else seq.masks(frames[i], views)
+        start = automatic(cams, first_masks, config, dtype, device, frame_masks=frame_masks, num_frames=len(frames))
+        if body_fit:
+            start = fit_body(start, cams, frame_masks, len(frames), config)
+    return replace(start, pose=legs_at_rest(start.pose, config.resolved(len(views)).dof))
+
+
+#: The legs' DOFs (hips, knees, ankles of both sides)
+LEG_DOFS = [i for i, n in enumerate(DOF_NAMES) if n[:2] in ("l_", "r_") and n[2:].split("_")[0] in LEG_JOINTS]
+
+
+def legs_at_rest(pose: torch.Tensor, dof: str) -> torch.Tensor:
+    """``pose`` with the legs' DOFs that the set ``dof`` does not track at 0 (hip ab/adduction and
+    rotation: each leg in its sagittal plane; the ankle square). Held through the whole track, the
+    start's values would be one moment's: a swing leg's rotation at the first frame turns every
+    later knee bend sideways, which views from the front see (the paper's 7-DOF ``walk`` flexes
+    legs in their sagittal planes). Sets that track every leg DOF keep the start as it is.
+    pose: (B, 29) -> (B, 29)"""
+    tracked = set(DofSet.named(dof).indices)
+    held = [i for i in LEG_DOFS if i not in tracked]
+    if not held:
+        return pose
+    out = pose.clone()
+    out[:, held] = 0.0
+    return out
 
 
 @dataclass
