@@ -43,10 +43,30 @@ def test_experiment_runs_every_sequence_resumes_and_tables(data_root, tmp_path, 
     # a finished run is not redone: a marker in its metrics survives a second call
     first = metrics[0]
     data = json.loads(first.read_text())
-    data["ankle_px_mean"] = 123.0
+    data["table_ankle_px_mean"] = 123.0
     first.write_text(json.dumps(data))
     text2 = experiments.run_experiment("tiny", data_root, tmp_path)
     assert text2 != text and (tmp_path / "tiny.md").read_text() == text2
+
+
+def test_table_ankles_are_measured_in_the_papers_four_views_whatever_the_views_tracked(tmp_path):
+    """A track of two views is measured in vr03, vr05, vr07 and vr13 (the paper's Table 1 averages
+    over its four views for every row): the error of legs moved sideways, which the side view
+    vr03 hardly sees and the frontal vr07 sees fully, is the mean over those four."""
+    import torch
+
+    from torchtrack.io.sequence import Sequence
+    from torchtrack.metrics import ankle_errors
+    seq = Sequence.open(synthesize(tmp_path / "s", frames=2, views=["vr03", "vr05", "vr07", "vr13", "vr16"],
+                                   noise=0.0, seed=4))
+    joints = seq.groundtruth.clone()
+    joints[..., 1] += 0.05                                              # 5 cm to the walker's left
+    got = experiments.measured_ankles(seq, joints, 0)
+    assert got["table_ankle_views"] == ["vr03", "vr13", "vr05", "vr07"]
+    per_view = ankle_errors(seq.cameras.to(dtype=torch.float64), joints.double(), seq.groundtruth.double())
+    per_view = dict(zip(seq.views, per_view.mean((0, 2)).tolist()))
+    assert got["table_ankle_px_mean"] == pytest.approx(sum(per_view[v] for v in experiments.MEASURED) / 4, abs=1e-3)
+    assert per_view["vr07"] > 3 * per_view["vr03"]                       # the frontal view sees what the side hides
 
 
 def test_unknown_experiment_and_missing_data_are_input_errors(tmp_path):

@@ -29,6 +29,10 @@ from torchtrack.io.outputs import write_bytes
 log = logging.getLogger(__name__)
 
 _2V, _3V, _4V = ("vr03", "vr13"), ("vr03", "vr13", "vr05"), ("vr03", "vr13", "vr05", "vr07")
+#: The views the table's ankle errors are measured in, whatever the views tracked: the paper's Table 1
+#: averages over all four of them "regardless of the number of views being used for tracking" (a row
+#: measured in its own views would compare two side views with four that include frontal ones)
+MEASURED = _4V
 
 
 @dataclass(frozen=True)
@@ -101,17 +105,36 @@ def run_one(seq_path: str, run: Run, out_dir: str) -> dict:
     init = "groundtruth" if seq.groundtruth is not None else "auto"
     track = track_sequence(seq, views, run.config, init=init, out_dir=out)
     metrics = dict(evaluate(seq, track, tracked=True), run=run.name, init=init)
+    if seq.groundtruth is not None:
+        metrics.update(measured_ankles(seq, track.joints, track.first_frame))
     write_json_atomic(done, metrics)
     return metrics
 
 
+def measured_ankles(seq, joints, first_frame: int) -> dict:
+    """The ankle error (mean and RMS px) in the ``MEASURED`` views the sequence has (else all of
+    its views), JSON-ready: ``table_ankle_px_mean``, ``table_ankle_px_rms``, ``table_ankle_views``.
+    joints: (F, 17, 3) the track's, from sequence frame ``first_frame``"""
+    import torch
+
+    from torchtrack.metrics import ankle_errors
+    views = [v for v in MEASURED if v in seq.views] or list(seq.views)
+    truth = seq.groundtruth[first_frame:first_frame + len(joints)].double()
+    ank = ankle_errors(seq.cameras.select(views).to(dtype=torch.float64), joints.double(), truth)
+    valid = torch.isfinite(ank)
+    return {"table_ankle_px_mean": round(float(ank[valid].mean()), 3),
+            "table_ankle_px_rms": round(float(ank[valid].pow(2).mean().sqrt()), 3), "table_ankle_views": views}
+
+
 def _mean(rows: list[dict], key: str):
-    vals = [r[key] for r in rows if r.get(key) is not None]
+    vals = [r.get(key, r.get(key.removeprefix("table_"))) for r in rows]   # runs measured before: their own views
+    vals = [v for v in vals if v is not None]
     return sum(vals) / len(vals) if vals else None
 
 
 def write_table(name: str, runs: list[Run], results: dict, path: Path) -> str:
-    """Markdown table: one row per run, metrics averaged over the sequences."""
+    """Markdown table: one row per run, metrics averaged over the sequences (the ankles as
+    ``measured_ankles``)."""
     head = ("| run | views | scales | iterations | ambiguity | DOFs | E_S (%) | ankle mean (px) | ankle RMS (px) "
             "| MPJPE (mm) | swaps | failures | ms/frame | sequences |")
     lines = [f"# {name}", "", head, "|" + "---|" * 14]
@@ -121,7 +144,7 @@ def write_table(name: str, runs: list[Run], results: dict, path: Path) -> str:
         c, seconds = run.config, _mean(rows, "seconds_per_frame")
         lines.append(f"| {run.name} | {'+'.join(run.views)} | {c.scales} | {c.iterations} | "
                      f"{'on' if c.ambiguity else 'off'} | {c.dof} | {fmt(_mean(rows, 'es_percent'))} | "
-                     f"{fmt(_mean(rows, 'ankle_px_mean'))} | {fmt(_mean(rows, 'ankle_px_rms'))} | "
+                     f"{fmt(_mean(rows, 'table_ankle_px_mean'))} | {fmt(_mean(rows, 'table_ankle_px_rms'))} | "
                      f"{fmt(_mean(rows, 'mpjpe_mm'), 0)} | {sum(r.get('leg_swaps', 0) for r in rows)} | "
                      f"{sum(r.get('failures', 0) for r in rows)} | "
                      f"{fmt(None if seconds is None else 1000 * seconds)}"
