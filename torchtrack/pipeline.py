@@ -120,7 +120,8 @@ def initialize(seq: Sequence, views: list[str], config: TrackerConfig, init: str
                body_fit: bool = True) -> Initialization:
     """The sized model and first pose of a sequence tracked over ``frames``: ``init`` is
     "groundtruth" (the paper's protocol) or "auto", which also fits the body's segment lengths
-    to the first frames' silhouettes unless ``body_fit`` is off (``search.init.fit_body``).
+    to the first frames' silhouettes unless ``body_fit`` is off (``search.init.fit_body``); the
+    legs' DOFs that ``config``'s set does not track at rest (``legs_at_rest``).
     first_masks: (V, H, W) of ``frames[0]``."""
     if init == "groundtruth":
         if seq.groundtruth is None:
