@@ -3,7 +3,7 @@ the subject walks towards +x, its left is +y).
 
 Two independent checks of ``torchtrack.body.model.JOINTS``:
 
-* for every one of the 29 DOFs, that its positive direction moves the named part the
+* for every one of the 32 DOFs, that its positive direction moves the named part the
   anatomical way in world coordinates, from a pose where that motion is visible;
 * a pytorch-kinematics chain built here by hand from those anatomical conventions (the axes
   below are written out, not read from the model; only the rest positions of the joints,
@@ -77,10 +77,15 @@ CASES = [
     ("tx", {}, "pelvis", X, +1, "tx moves the body forward"),
     ("ty", {}, "pelvis", Y, +1, "ty moves the body to its left"),
     ("tz", {}, "pelvis", Z, +1, "tz moves the body up"),
-    ("rz", {}, "front:torso", Y, +1, "rz turns the body to its left (counter-clockwise seen from above)"),
+    ("rz", {}, "front:pelvis", Y, +1, "rz turns the body to its left (counter-clockwise seen from above)"),
     ("rz", {}, "l_shoulder", X, -1, "... so the left shoulder moves back"),
     ("ry", {}, "neck", X, +1, "ry pitches the trunk forward (the paper's forward lean)"),
     ("rx", {}, "neck", Y, -1, "rx rolls the trunk towards the subject's right"),
+    ("lumbar_flex", {}, "neck", X, +1, "lumbar flexion bends the chest forward"),
+    ("lumbar_flex", {}, "l_shoulder", Z, -1, "... and lowers the shoulders"),
+    ("lumbar_lat", {}, "neck", Y, -1, "lateral bend tilts the chest to the subject's right"),
+    ("lumbar_rot", {}, "front:chest", Y, +1, "lumbar rotation turns the chest to the subject's left"),
+    ("lumbar_rot", {}, "l_shoulder", X, -1, "... so the left shoulder moves back"),
     ("neck_flex", {}, "head", X, +1, "neck flexion nods the head forward"),
     ("neck_lat", {}, "head", Y, -1, "lateral flexion tilts the head to the subject's right"),
     ("neck_rot", {}, "front:head", Y, +1, "neck rotation turns the face to the subject's left"),
@@ -132,7 +137,9 @@ def test_elbow_flexion_brings_the_wrist_towards_the_shoulder():
 # of the left limbs (down -> +y) is about +x, of the right limbs about -x. Internal rotation
 # (front -> midline) of the left limbs is about -z, of the right ones about +z. The trunk:
 # rz, ry, rx about +z, +y, +x through the pelvis, after the translations along x, y, z; the
-# neck nods about +y (head forward), tilts about +x, turns about +z.
+# chest on the lumbar joint bends forward about +y, sideways about +x, turns about +z, and
+# carries the neck and shoulders; the neck nods about +y (head forward), tilts about +x,
+# turns about +z.
 _MY, _PY, _PX, _MX, _PZ, _MZ = (0, -1, 0), (0, 1, 0), (1, 0, 0), (-1, 0, 0), (0, 0, 1), (0, 0, -1)
 
 
@@ -142,11 +149,13 @@ def _hand_written_tree():
     t = [("tx", "prismatic", _PX, None, "pelvis"), ("ty", "prismatic", (0, 1, 0), "tx", "pelvis"),
          ("tz", "prismatic", _PZ, "ty", "pelvis"), ("rz", "revolute", _PZ, "tz", "pelvis"),
          ("ry", "revolute", _PY, "rz", "pelvis"), ("rx", "revolute", _PX, "ry", "pelvis"),
-         ("neck_flex", "revolute", _PY, "rx", "neck"), ("neck_lat", "revolute", _PX, "neck_flex", "neck"),
+         ("lumbar_flex", "revolute", _PY, "rx", "lumbar"), ("lumbar_lat", "revolute", _PX, "lumbar_flex", "lumbar"),
+         ("lumbar_rot", "revolute", _PZ, "lumbar_lat", "lumbar"),
+         ("neck_flex", "revolute", _PY, "lumbar_rot", "neck"), ("neck_lat", "revolute", _PX, "neck_flex", "neck"),
          ("neck_rot", "revolute", _PZ, "neck_lat", "neck")]
     carrier = {"pelvis": "rx", "neck": "neck_rot", "head": "neck_rot"}
     for s, out, internal in (("l", _PX, _MZ), ("r", _MX, _PZ)):
-        t += [(f"{s}_shoulder_flex", "revolute", _MY, "rx", f"{s}_shoulder"),
+        t += [(f"{s}_shoulder_flex", "revolute", _MY, "lumbar_rot", f"{s}_shoulder"),
               (f"{s}_shoulder_abd", "revolute", out, f"{s}_shoulder_flex", f"{s}_shoulder"),
               (f"{s}_shoulder_rot", "revolute", internal, f"{s}_shoulder_abd", f"{s}_shoulder"),
               (f"{s}_elbow_flex", "revolute", _MY, f"{s}_shoulder_rot", f"{s}_elbow"),
@@ -181,7 +190,7 @@ def _pk_chain(rest: dict[str, torch.Tensor]) -> tuple[pk.Chain, dict]:
 
 def test_fk_matches_a_hand_written_pytorch_kinematics_chain():
     model = _model()
-    rest = {n: model.rest_joints[i] for i, n in enumerate(JOINT_NAMES)}
+    rest = {n: torch.tensor(q, dtype=torch.float64) for n, q in model.rest_points.items()}   # joints and lumbar
     chain, at = _pk_chain(rest)
     tree, carrier = _hand_written_tree()
     assert sorted(chain.get_joint_parameter_names()) == sorted(DOF_NAMES)

@@ -7,8 +7,8 @@ import pytorch_kinematics as pk
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics, point_jacobian
-from torchtrack.body.model import (DOF_INDEX, DOF_NAMES, JOINT_INDEX, JOINTS, NUM_DOFS, PART_INDEX, PART_NAMES,
-                                   BodyModel, DofSet, default_shape)
+from torchtrack.body.model import (DOF_INDEX, DOF_NAMES, DOF_SETS, JOINT_INDEX, JOINTS, LUMBAR_DOFS, NUM_DOFS,
+                                   PART_INDEX, PART_NAMES, BodyModel, DofSet, default_shape)
 from torchtrack.body.urdf import to_urdf
 
 
@@ -36,7 +36,7 @@ def test_fk_matches_pytorch_kinematics():
     kin = forward_kinematics(model, pose)
     for p, part in enumerate(PART_NAMES):
         joint = next(j for j in JOINTS if j.part == part)
-        q = model.rest_joints[JOINT_INDEX[joint.at]]
+        q = torch.tensor(model.rest_points[joint.at], dtype=torch.float64)
         translation = torch.eye(4, dtype=torch.float64)
         translation[:3, 3] = q
         ours = kin.motions[:, p] @ translation                            # (B, 4, 4)
@@ -76,7 +76,8 @@ def test_rest_pose_places_the_model_standing():
     kin = forward_kinematics(model, model.rest_pose(2))
     lift = torch.tensor([0.0, 0.0, model.shape["pelvis_height"]], dtype=torch.float64)
     torch.testing.assert_close(kin.joints, (model.rest_joints + lift).expand(2, -1, -1))
-    torch.testing.assert_close(kin.motions[..., :3, :3], torch.eye(3, dtype=torch.float64).expand(2, 14, 3, 3))
+    eye = torch.eye(3, dtype=torch.float64).expand(2, len(PART_NAMES), 3, 3)
+    torch.testing.assert_close(kin.motions[..., :3, :3], eye)
     assert 0.0 <= float(kin.joints[0, :, 2].min()) < 0.06    # the toes touch the floor
     assert float(kin.joints[0, JOINT_INDEX["l_hip"], 1]) > 0  # the subject's left is +y
 
@@ -107,9 +108,9 @@ def test_point_jacobian_matches_autograd(dtype):
     model = BodyModel(_odd_shape(), dtype=dtype)
     pose = random_poses(model, 3, seed=2)
     kin = forward_kinematics(model, pose)
-    J = point_jacobian(kin, model, kin.joints, model.joint_part)         # (B, 17, 3, 29)
+    J = point_jacobian(kin, model, kin.joints, model.joint_part)         # (B, 17, 3, 32)
     full = torch.autograd.functional.jacobian(lambda p: forward_kinematics(model, p).joints, pose)
-    ref = torch.stack([full[b, :, :, b] for b in range(3)])              # (B, 17, 3, 29)
+    ref = torch.stack([full[b, :, :, b] for b in range(3)])              # (B, 17, 3, 32)
     tol = dict(atol=1e-4, rtol=1e-4) if dtype == torch.float32 else dict(atol=1e-10, rtol=1e-10)
     torch.testing.assert_close(J, ref, **tol)
     # a DOF subset selects columns; per-batch part indices give the same as shared ones
@@ -123,7 +124,7 @@ def test_point_jacobian_of_surface_points_matches_finite_differences():
     model = BodyModel(dtype=torch.float64)
     pose = random_poses(model, 2, seed=3)
     gen = torch.Generator().manual_seed(4)
-    parts = torch.arange(14).repeat(3)
+    parts = torch.arange(len(PART_NAMES)).repeat(3)
     local = torch.randn(len(parts), 3, generator=gen, dtype=torch.float64) * 0.1
 
     def world(p):
@@ -142,23 +143,46 @@ def test_point_jacobian_of_surface_points_matches_finite_differences():
 
 def test_dof_sets_and_limits():
     walk = DofSet.named("walk")
-    assert len(walk.indices) == 7 and len(walk.part_indices) == 6
+    assert len(walk.indices) == 7 and len(walk.part_indices) == 7                  # the trunk is two parts
     assert set(walk.dofs) == {"tx", "ty", "tz", "l_hip_flex", "r_hip_flex", "l_knee_flex", "r_knee_flex"}
-    full = DofSet.named("full")
+    full = DofSet.named("full", "bending")
     assert full.indices == list(range(NUM_DOFS)) and full.part_indices == list(range(len(PART_NAMES)))
     with pytest.raises(ValueError):
         DofSet.named("dance")
-    model = BodyModel()
-    for s in "lr":
-        assert float(model.lower[DOF_INDEX[f"{s}_knee_flex"]]) == 0.0
-        assert float(model.upper[DOF_INDEX[f"{s}_knee_flex"]]) > 2.0
-        assert float(model.lower[DOF_INDEX[f"{s}_elbow_flex"]]) == 0.0
-    assert bool((model.lower < model.upper).all())
-    clamped = model.clamp_to_limits(torch.full((1, NUM_DOFS), -5.0))
-    assert float(clamped[0, DOF_INDEX["l_knee_flex"]]) == 0.0 and float(clamped[0, 0]) == -5.0
-    # the thigh's pose depends on the root and its own hip, not on the other leg
-    anc = model.ancestors[PART_INDEX["l_thigh"]]
-    assert anc[DOF_INDEX["l_hip_flex"]] and anc[DOF_INDEX["tx"]] and not anc[DOF_INDEX["r_hip_flex"]]
+    with pytest.raises(ValueError, match="body model"):
+        DofSet.named("body", "stiff")
+
+
+def test_only_the_bending_body_frees_the_lumbar_angles():
+    """The paper's body: no DOF set frees the lumbar angles (its torso stays rigid); the bending
+    body frees them with the trunk, in ``body``'s first stage and in ``full``, and nowhere else."""
+    lumbar = set(LUMBAR_DOFS)
+    for name in DOF_SETS:
+        paper, bending = DofSet.named(name, "paper"), DofSet.named(name, "bending")
+        assert not lumbar & set(paper.dofs) and not any(lumbar & set(s.dofs) for s in paper.stages), name
+        assert (lumbar <= set(bending.dofs)) == (name in ("body", "full")), name
+        assert set(bending.dofs) - lumbar == set(paper.dofs) and bending.parts == paper.parts, name
+    trunk, ends = DofSet.named("body", "bending").stages
+    assert lumbar <= set(trunk.dofs) and not lumbar & set(ends.dofs)
+    assert DofSet.named("full").indices == [i for i, n in enumerate(DOF_NAMES) if n not in lumbar]
+
+
+def test_the_two_trunk_parts_are_the_paper_torso_cut_in_two():
+    """Pelvis and chest: one frustum cut at the lumbar joint, so that with the lumbar angles at 0
+    their union is the paper's torso (girth continuous at the cut, the same cone above and below)."""
+    model = BodyModel(_odd_shape(), dtype=torch.float64)
+    s = model.shape
+    (h0, a0, b0, m0), (h1, a1, b1, m1) = model.part_params[[PART_INDEX["pelvis"], PART_INDEX["chest"]]].tolist()
+    z0 = float(model.rest_frames[PART_INDEX["pelvis"], 2, 3])
+    z1 = float(model.rest_frames[PART_INDEX["chest"], 2, 3])
+    assert z0 + h0 == pytest.approx(z1) == pytest.approx(model.rest_points["lumbar"][2])
+    assert (a1, b1) == pytest.approx((a0 * m0, b0 * m0))                         # continuous girth at the cut
+    assert (a0, b0) == pytest.approx((s["torso_a"], s["torso_b"]))
+    assert z1 + h1 == pytest.approx(s["torso_length"] + s["torso_top"])          # the top above the neck
+    assert (m1 - 1) / h1 * m0 == pytest.approx((m0 - 1) / h0)                   # one cone: the same taper
+    # the paper's torso widened from torso_a at its bottom to torso_m times that at the neck
+    neck = s["torso_length"]
+    assert m0 * (1 + (m1 - 1) * (neck - z1) / h1) == pytest.approx(s["torso_m"])
 
 
 def test_directional_jacobian_matches_autograd(dtype):
@@ -179,7 +203,7 @@ def test_directional_jacobian_matches_autograd(dtype):
     kin = forward_kinematics(model, pose)
     dofs = DofSet.named("full").indices[::2]                               # a subset, out of the identity order
     rows = directional_jacobian(kin, model, world(pose), dirs, parts, dofs)   # (B, N, D)
-    full = torch.autograd.functional.jacobian(world, pose)                 # (B, N, 3, B, 29)
+    full = torch.autograd.functional.jacobian(world, pose)                 # (B, N, 3, B, 32)
     ref = torch.stack([torch.einsum("nc,ncd->nd", dirs[b], full[b, :, :, b][..., dofs]) for b in range(2)])
     tol = dict(atol=1e-4, rtol=1e-4) if dtype == torch.float32 else dict(atol=1e-10, rtol=1e-10)
     torch.testing.assert_close(rows, ref, **tol)
@@ -187,5 +211,5 @@ def test_directional_jacobian_matches_autograd(dtype):
 
 
 def test_forward_kinematics_names_a_badly_shaped_pose():
-    with pytest.raises(ValueError, match=r"^pose: expected shape \('B', 29\), got \(2, 5\)$"):
+    with pytest.raises(ValueError, match=r"^pose: expected shape \('B', 32\), got \(2, 5\)$"):
         forward_kinematics(BodyModel(), torch.zeros(2, 5))

@@ -38,7 +38,7 @@ def test_track_writes_spec_outputs(tracked):
     assert data["first_frame"] == 1 and data["seconds_per_frame"] > 0
     assert (tracked / "track.bvh").read_text().startswith("HIERARCHY")
     track = read_track(tracked)
-    assert track.poses.shape == (4, 29)
+    assert track.poses.shape == (4, 32)
 
 
 def test_evaluate_prints_and_writes_metrics(seq_dir, tracked, capsys):

@@ -34,7 +34,7 @@ def test_overlay_colours_the_sample_pixels():
     mask[10:30, 10:30] = 1
     uv = np.array([[12.2, 20.4], [40.0, 5.0], [55.0, 45.0], [200.0, 10.0]])
     valid = np.array([True, True, False, True])
-    part = np.array([PART_INDEX["l_thigh"], PART_INDEX["r_calf"], PART_INDEX["torso"], PART_INDEX["head"]])
+    part = np.array([PART_INDEX["l_thigh"], PART_INDEX["r_calf"], PART_INDEX["chest"], PART_INDEX["head"]])
     img = viz.overlay(mask, uv, valid, part)
     assert img.shape == (50, 60, 3) and img.dtype == np.uint8
     assert tuple(img[20, 12]) == viz.LEFT                # foreground pixel under a left-limb sample
@@ -46,7 +46,7 @@ def test_overlay_colours_the_sample_pixels():
 
 def test_overlay_joins_consecutive_samples_of_one_curve():
     uv = np.array([[10.0, 10.0], [10.0, 20.0], [30.0, 10.0]])
-    part = np.array([PART_INDEX["torso"]] * 3)
+    part = np.array([PART_INDEX["chest"]] * 3)
     kind = np.array([GEN0, GEN0, GEN0 + 1])
     img = viz.overlay(np.zeros((40, 40), np.uint8), uv, np.ones(3, bool), part, kind)
     assert all(tuple(img[y, 10]) == viz.CENTRE for y in range(10, 21))     # joined along the curve

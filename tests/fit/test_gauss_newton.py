@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_INDEX, PART_INDEX, BodyModel
+from torchtrack.body.model import DOF_INDEX, PART_INDEX, BodyModel, NUM_DOFS, PART_NAMES
 from torchtrack.fit.contour import occluding_contours
 from torchtrack.fit.edges import search_edges
 from torchtrack.fit.render import render_silhouettes
@@ -36,7 +36,7 @@ def problem(make_cameras):
     truth = model.rest_pose(1)
     for name, value in (("l_hip_flex", 0.3), ("r_hip_flex", -0.15), ("l_knee_flex", 0.25), ("r_knee_flex", 0.5)):
         truth[0, DOF_INDEX[name]] = value
-    masks = render_silhouettes(model, truth, cams, list(range(14)))[0]
+    masks = render_silhouettes(model, truth, cams, list(range(len(PART_NAMES))))[0]
     start = truth.clone()
     start[0, DOF_INDEX["r_knee_flex"]] += math.radians(6)
     start[0, DOF_INDEX["l_hip_flex"]] -= math.radians(4)
@@ -173,5 +173,5 @@ def test_score_is_es_at_the_finest_level(problem):
 def test_two_hypotheses_are_the_prediction_and_its_legs_swapped(problem):
     model, cams, _, start = problem
     h = Tracker(model, cams, TrackerConfig(hypotheses=2), start[0, :3]).hypotheses(start, torch.Generator())
-    assert h.shape == (2, 29) and torch.equal(h[0], start[0])
+    assert h.shape == (2, NUM_DOFS) and torch.equal(h[0], start[0])
     assert h[1, DOF_INDEX["l_knee_flex"]] == start[0, DOF_INDEX["r_knee_flex"]]

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from torchtrack.fit import render
-from torchtrack.body.model import DOF_INDEX
+from torchtrack.body.model import DOF_INDEX, PART_NAMES
 from torchtrack.fit.render import render_silhouettes, silhouette_error_at, silhouette_error_product
 from torchtrack.fit.tracker import TrackerConfig, cropped_pyramid
 from torchtrack.geometry.pyramid import mask_pyramid
@@ -67,7 +67,7 @@ def test_padded_view_tracks_as_unpadded(pair):
 
 def _crossing(seq):
     """The ground truth's frame-0 model and poses moved sideways so that vr03's outline crosses the
-    right or bottom edge of its image in some of them: (model, (K, 29))."""
+    right or bottom edge of its image in some of them: (model, (K, 32))."""
     start = from_groundtruth(seq.groundtruth[0], torch.float64)
     shifts = torch.linspace(-1.5, 1.5, 13, dtype=torch.float64)
     poses = start.pose.repeat(len(shifts) ** 2, 1)
@@ -81,7 +81,7 @@ def test_es_counts_a_views_own_image_only(pair):
     at every pyramid level, by poses and by a product grid."""
     plain, padded = pair
     model, poses = _crossing(plain)
-    parts = list(range(14))
+    parts = list(range(len(PART_NAMES)))
     cams = plain.cameras.select(VIEWS).to(dtype=torch.float64)
     own = render_silhouettes(model, poses, plain.cameras.select(["vr03"]).to(dtype=torch.float64), parts)[:, 0]
     H, W = own.shape[-2:]

@@ -4,7 +4,7 @@ import torch
 
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, PART_NAMES, BodyModel, default_shape
+from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, PART_NAMES, BodyModel, default_shape, NUM_DOFS
 from torchtrack.fit.render import render_silhouettes, silhouette_error
 
 ALL = list(range(len(PART_NAMES)))
@@ -130,7 +130,7 @@ def test_error_at_equals_rendered_masks_xor(cams, dtype):
     g = torch.Generator().manual_seed(1)
     pose = model.rest_pose(6)
     pose[:, :3] += torch.randn(6, 3, generator=g, dtype=dtype) * 0.3
-    pose[:, 3:] += torch.randn(6, 26, generator=g, dtype=dtype) * 0.2
+    pose[:, 3:] += torch.randn(6, NUM_DOFS - 3, generator=g, dtype=dtype) * 0.2
     pose[5, 0] = 50.0                                                       # out of every view
     observed = render_silhouettes(model, pose[:2] + 0.02, cams, ALL)          # (2, V, H, W): two sequences
     ref = torch.cat([silhouette_error(render_silhouettes(model, pose[3 * s:3 * s + 3], cams, ALL), observed[s])
@@ -150,7 +150,7 @@ def test_product_of_leg_alternatives_equals_scoring_every_pose(cams, dtype):
     model = BodyModel(dtype=dtype)
     g = torch.Generator().manual_seed(2)
     base = model.rest_pose(1)[0]
-    base[3:] += torch.randn(26, generator=g, dtype=dtype) * 0.1
+    base[3:] += torch.randn(NUM_DOFS - 3, generator=g, dtype=dtype) * 0.1
     observed = render_silhouettes(model, (base + 0.03)[None], cams, ALL)[0]
     left = [DOF_INDEX["l_hip_flex"], DOF_INDEX["l_knee_flex"]]
     right = [DOF_INDEX["r_hip_flex"], DOF_INDEX["r_knee_flex"], DOF_INDEX["r_ankle_flex"]]
@@ -171,16 +171,16 @@ def test_product_of_leg_alternatives_equals_scoring_every_pose(cams, dtype):
 
 
 def test_torso_reaches_above_the_neck_and_keeps_its_outline_below():
-    """``torso_top``: the torso's frustum ends that far above the neck joint, widening at the
-    rate of one ending at the neck (same outline below it); a body saved without the key
-    (older tracks) ends at the neck as before."""
+    """``torso_top``: the trunk's upper frustum (the chest) ends that far above the neck joint,
+    widening at the rate of one ending at the neck (same outline below it); a body saved
+    without the key (older tracks) ends at the neck as before."""
     shape = default_shape(1.75)
     old = {k: v for k, v in shape.items() if k != "torso_top"}
     new, before = BodyModel(shape, dtype=torch.float64), BodyModel(old, dtype=torch.float64)
-    t = PART_NAMES.index("torso")
+    t = PART_NAMES.index("chest")
     (h, a, b, m), (h0, a0, b0, m0) = new.part_params[t].tolist(), before.part_params[t].tolist()
     assert shape["torso_top"] > 0.03 and h == pytest.approx(h0 + shape["torso_top"])
-    assert (a, b) == (a0, b0) and m0 == pytest.approx(shape["torso_m"])
+    assert (a, b) == (a0, b0) and b0 * m0 == pytest.approx(shape["torso_b"] * shape["torso_m"])
     assert b * (1 + (m - 1) * h0 / h) == pytest.approx(b0 * m0)             # the same width at the neck
     kin = forward_kinematics(new, new.rest_pose(1))
     neck = kin.joints[0, JOINT_INDEX["neck"], 2]

@@ -55,7 +55,7 @@ def test_only_the_lower_legs_undersides_face_the_floor(stride):
     tilted = _facing(c, parts, lift=-1.0)[0, 0] & ~facing[0] & c.valid[0, 0]
     assert int((tilted & (parts == PART_INDEX["r_calf"]) & (z[0] > FLOOR_REACH + 0.05)).sum()) >= 5
     # the torso's lower end faces the floor as well, but is kept
-    torso = (parts == PART_INDEX["torso"]) & c.valid[0, 0]
+    torso = ((parts == PART_INDEX["pelvis"]) | (parts == PART_INDEX["chest"])) & c.valid[0, 0]
     assert bool((~facing[0][torso]).all())
 
 

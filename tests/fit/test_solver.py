@@ -1,7 +1,9 @@
 """Batched damped Gauss-Newton step and joint-limit penalties (paper §4.3, §4.5)."""
 import torch
 
-from torchtrack.fit.solver import compute_delta, limit_penalty, normal_equations
+from torchtrack.body.model import LUMBAR_DOFS
+from torchtrack.fit.solver import LUMBAR_PRIOR, compute_delta, limit_penalty, normal_equations, pose_prior
+from torchtrack.fit.stages import solve_stages
 
 
 def test_normal_equations_match_weighted_least_squares(dtype):
@@ -80,3 +82,26 @@ def test_non_finite_data_gives_a_zero_step():
     delta = compute_delta(H, g, damping=0.0, ridge=0.0)
     assert torch.isfinite(delta).all()
     assert (delta[:, 0] == 0).all()
+
+
+def test_the_pose_prior_pulls_only_the_lumbar_angles_towards_0():
+    """With the data asking for the same step on every DOF (decoupled, H = h I), the lumbar
+    angles' step falls short of it by what the prior pulls towards 0: the minimum of
+    h (D - 1)^2 + p (theta + D)^2 with p = LUMBAR_PRIOR (h + 1); the other DOFs take it fully."""
+    dofs = ("tx", "ry", LUMBAR_DOFS[0], "l_hip_flex", LUMBAR_DOFS[2])
+    prior = pose_prior(dofs, torch.float64)
+    assert prior.tolist() == [0.0, 0.0, LUMBAR_PRIOR, 0.0, LUMBAR_PRIOR]
+    assert pose_prior(("tx", "l_hip_flex")) is None                    # nothing to pull: no work
+    h, D = 50.0, len(dofs)
+    F = torch.zeros(1, 1, D + 1, D + 1, dtype=torch.float64)
+    F[0, 0, :D, :D] = h * torch.eye(D, dtype=torch.float64)
+    F[0, 0, :D, D] = h                                                  # g = h: the data's step is 1
+    theta = torch.full((1, D), 0.3, dtype=torch.float64)
+    inf = torch.full((D,), float("inf"), dtype=torch.float64)
+    columns = [torch.arange(D)]
+    delta = solve_stages(F, theta, -inf, inf, columns, 10.0, 0.0, prior)
+    p = LUMBAR_PRIOR * (h + 1)
+    expected = torch.tensor([1.0, 1.0, (h - p * 0.3) / (h + p), 1.0, (h - p * 0.3) / (h + p)], dtype=torch.float64)
+    torch.testing.assert_close(delta[0], expected, atol=1e-6, rtol=0)
+    torch.testing.assert_close(solve_stages(F, theta, -inf, inf, columns, 10.0, 0.0), torch.ones(1, D,
+                               dtype=torch.float64), atol=1e-6, rtol=0)

@@ -17,7 +17,7 @@ LEGS = ("l_hip_flex", "r_hip_flex", "l_knee_flex", "r_knee_flex", "l_hip_abd", "
 @pytest.fixture(scope="module")
 def scene(make_cameras):
     """A default body mid-stride, arms swinging and bent, seen by four cameras (side, front
-    oblique, front, rear oblique); its silhouettes rendered with all 14 parts."""
+    oblique, front, rear oblique); its silhouettes rendered with all 15 parts."""
     cams = make_cameras(azimuths_deg=(-90.0, -45.0, 0.0, -135.0), distance=5.0, focal=1000.0, size=(486, 640),
                         dist=(-0.12, 0.05, 0.0, 0.0, 0.0), dtype=torch.float32)
     model = BodyModel(dtype=torch.float64)

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet
+from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet, NUM_DOFS, PART_NAMES
 from torchtrack.fit.render import render_silhouettes
 from torchtrack.fit.tracker import Tracker, TrackerConfig, _boxes, _reduced_boxes, cropped_pyramid
 from torchtrack.geometry.pyramid import mask_pyramid
@@ -85,7 +85,7 @@ def test_inactive_dofs_are_untouched(scene):
     start[0, DOF_INDEX["tx"]] += 0.03
     tr = _tracker(scene)
     fitted, _ = tr.fit(start, masks)
-    inactive = torch.ones(29, dtype=torch.bool)
+    inactive = torch.ones(NUM_DOFS, dtype=torch.bool)
     inactive[tr.dofs] = False
     assert torch.equal(fitted[0, inactive], start[0, inactive])
 
@@ -119,7 +119,7 @@ def test_hypotheses_include_prediction_and_leg_swap(scene):
     _, truth, _ = scene
     tr = _tracker(scene, hypotheses=5)
     h = tr.hypotheses(truth, torch.Generator().manual_seed(0))
-    assert h.shape == (5, 29)
+    assert h.shape == (5, NUM_DOFS)
     assert torch.equal(h[0], truth[0])
     assert h[1, DOF_INDEX["l_knee_flex"]] == truth[0, DOF_INDEX["r_knee_flex"]]
     assert h[1, DOF_INDEX["r_hip_flex"]] == truth[0, DOF_INDEX["l_hip_flex"]]
@@ -205,8 +205,8 @@ def test_end_spacing_thins_only_the_last_stage_of_a_staged_set(scene):
     cams, truth, _ = scene
     counts = lambda dof, level=-1, **kw: torch.bincount(
         Tracker(BodyModel(dtype=torch.float32), cams, TrackerConfig(dof=dof, **kw), truth[0, :3]).levels[level]
-        .samples.part, minlength=14)
-    last = torch.zeros(14, dtype=torch.bool)
+        .samples.part, minlength=len(PART_NAMES))
+    last = torch.zeros(len(PART_NAMES), dtype=torch.bool)
     last[DofSet.named("body").stages[-1].part_indices] = True
     dense, sparse = counts("body", end_spacing=2.0), counts("body", end_spacing=3.0)
     assert torch.equal(dense[~last], sparse[~last]) and bool((dense[~last] > 0).any())

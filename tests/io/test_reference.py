@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchtrack.body.model import JOINT_NAMES
+from torchtrack.body.model import JOINT_NAMES, NUM_DOFS
 from torchtrack.checks import InputError
 from torchtrack.commands.cli import main
 from torchtrack.fit.tracker import TrackerConfig
@@ -36,7 +36,8 @@ def _truth_track(seq, first=0) -> Track:
     """A 'track' whose joints are the ground truth from frame ``first``."""
     joints = seq.groundtruth[first:].double()
     n = len(joints)
-    return Track(seq.name, ["vr03"], seq.fps, {}, torch.zeros(n, 29), joints, torch.zeros(n, 1), first_frame=first)
+    return Track(seq.name, ["vr03"], seq.fps, {}, torch.zeros(n, NUM_DOFS), joints, torch.zeros(n, 1),
+                 first_frame=first)
 
 
 def test_own_trc_reads_back_as_the_truth(walk):

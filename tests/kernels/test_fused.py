@@ -18,7 +18,7 @@ import torch
 
 from torchtrack import kernels
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_INDEX, BodyModel, default_shape
+from torchtrack.body.model import DOF_INDEX, BodyModel, default_shape, NUM_DOFS
 from torchtrack.fit.contour import ContourTemplate, SamplePlan, outline_points
 from torchtrack.fit.edges import ambiguity_weights, sample_chunks, search_edges
 from torchtrack.fit.render import _outline_pixels, render_silhouettes, silhouette_error_at
@@ -112,10 +112,10 @@ def test_ambiguity_equals_the_reference(dtype, atol):
 
 
 def _poses(model: BodyModel, B: int, seed: int, spread: float = 0.4) -> torch.Tensor:
-    """B random poses around the rest pose: (B, 29) in the model's dtype."""
+    """B random poses around the rest pose: (B, 32) in the model's dtype."""
     g = torch.Generator().manual_seed(seed)
     pose = model.rest_pose(B).double()
-    pose[:, 3:] += spread * torch.randn(B, 26, generator=g, dtype=torch.float64)
+    pose[:, 3:] += spread * torch.randn(B, NUM_DOFS - 3, generator=g, dtype=torch.float64)
     pose[:, :3] += 0.1 * torch.randn(B, 3, generator=g, dtype=torch.float64)
     return pose.to(model.dtype)
 
@@ -188,24 +188,24 @@ def test_outline_points_equal_the_reference(make_cameras, dtype):
         assert np.array_equal(*_both(_outline_pixels, model, _poses(model, 4, 4), cams, parts))
 
 
-def _rendered(make_cameras, dtype, dof, B):
+def _rendered(make_cameras, dtype, dof, B, body_model="paper"):
     cams = make_cameras(azimuths_deg=(-90.0, -45.0, 0.0, -135.0), distance=5.0, focal=1000.0, size=(486, 640),
                         dtype=dtype)
     model = BodyModel(dtype=dtype)
     truth = model.rest_pose(1)
     truth[0, DOF_INDEX["l_hip_flex"]], truth[0, DOF_INDEX["r_knee_flex"]] = 0.3, 0.5
-    tracker = Tracker(model, cams, TrackerConfig(dof=dof), truth[0, :3])
+    tracker = Tracker(model, cams, TrackerConfig(dof=dof, body_model=body_model), truth[0, :3])
     masks = render_silhouettes(model.to(torch.float64), truth.double(), cams.to(dtype=torch.float64),
                                tracker.parts)[0].to(dtype)
     start = truth.repeat(B, 1)
-    start[1:, 6:] += (0.08 * torch.randn(B - 1, 23, generator=torch.Generator().manual_seed(1))).to(dtype)
+    start[1:, 6:] += (0.08 * torch.randn(B - 1, NUM_DOFS - 6, generator=torch.Generator().manual_seed(1))).to(dtype)
     return tracker, masks, start
 
 
-@pytest.mark.parametrize("dof", ["gait", "body"])
-def test_normal_systems_equal_the_reference(make_cameras, dof):
+@pytest.mark.parametrize("dof, body_model", [("gait", "paper"), ("body", "paper"), ("body", "bending")])
+def test_normal_systems_equal_the_reference(make_cameras, dof, body_model):
     """The summed normal equations per stage against the rows multiplied (float64)."""
-    tracker, masks, start = _rendered(make_cameras, torch.float64, dof, 3)
+    tracker, masks, start = _rendered(make_cameras, torch.float64, dof, 3, body_model)
     level = tracker.levels[-1]
     (F, used), (ref, rused) = _both(tracker.normal_systems, start, masks, level)
     D = len(tracker.dofs)
@@ -230,7 +230,8 @@ def test_edgels_equal_the_reference(make_cameras, shadows, ambiguity):
     masks = render_silhouettes(model, truth, cams, tracker.parts)                     # (S=2, V, H, W)
     K = 3
     start = truth.repeat_interleave(K, 0)
-    start[:, 6:] += 0.05 * torch.randn(2 * K, 23, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    start[:, 6:] += 0.05 * torch.randn(2 * K, NUM_DOFS - 6, generator=torch.Generator().manual_seed(2),
+                                       dtype=torch.float64)
     level = tracker.levels[-1]
     crops, origin = cropped_pyramid(masks.flatten(0, 1), [level.factor])[0]
     crops = crops.reshape(2, len(cams), *crops.shape[-2:]).double()
@@ -339,19 +340,21 @@ def test_damped_step_equals_the_reference():
 
 
 def test_a_fit_is_the_same_on_both_paths(make_cameras):
-    """Whole staged fits of perturbed hypotheses: float32 rounding apart, the same poses."""
+    """Whole staged fits of perturbed hypotheses: float32 rounding apart, the same poses; the
+    bending body's, so that its lumbar angles and their prior are fitted on both paths."""
     cams = make_cameras(azimuths_deg=(-90.0, -45.0, 0.0, -135.0), distance=5.0, focal=1000.0, size=(486, 640),
                         dtype=torch.float32)
     model = BodyModel(dtype=torch.float32)
     truth = model.rest_pose(1)
     truth[0, DOF_INDEX["l_hip_flex"]], truth[0, DOF_INDEX["r_knee_flex"]] = 0.3, 0.5
-    tracker = Tracker(model, cams, TrackerConfig(dof="body"), truth[0, :3])
+    tracker = Tracker(model, cams, TrackerConfig(dof="body", body_model="bending"), truth[0, :3])
+    assert tracker.prior is not None
     masks = render_silhouettes(model.to(torch.float64), truth.double(), cams.to(dtype=torch.float64),
                                tracker.parts)[0]
     start = truth.repeat(4, 1)
-    start[:, 6:] += 0.08 * torch.randn(4, 23, generator=torch.Generator().manual_seed(1))
+    start[:, 6:] += 0.08 * torch.randn(4, NUM_DOFS - 6, generator=torch.Generator().manual_seed(1))
     (pose, _), (ref, _) = _both(tracker.fit, start, masks)
-    assert (pose - ref).abs().max() < 1e-4
+    assert (pose - ref).abs().max() < 2e-4                                   # measured 1.0e-4 (the lumbar angles free)
     assert (ref - start).abs().max() > 0.05                                  # the fit moved them
 
 

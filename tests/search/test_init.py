@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_INDEX, JOINT_INDEX
+from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, NUM_DOFS
 from torchtrack.fit.tracker import TrackerConfig
 from torchtrack.geometry.camera import Cameras
 from torchtrack.geometry.triangulation import triangulate_centroid
@@ -49,7 +49,7 @@ def test_automatic_init_finds_the_legs_without_ground_truth(seq):
 
 def test_multi_hypothesis_tracking_runs_and_keeps_one_pose_per_frame(seq):
     track = track_sequence(seq, VIEWS[:2], TrackerConfig(hypotheses=3), init="groundtruth")
-    assert track.poses.shape == (3, 29) and torch.isfinite(track.poses).all()
+    assert track.poses.shape == (3, NUM_DOFS) and torch.isfinite(track.poses).all()
     err = (track.joints[:, JOINT_INDEX["l_ankle"]] - seq.groundtruth[:, JOINT_INDEX["l_ankle"]].double()).norm(dim=-1)
     assert float(err.max()) < 0.05
 

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, PART_NAMES, BodyModel
+from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, PART_NAMES, BodyModel, NUM_DOFS
 from torchtrack.fit.render import render_silhouettes, silhouette_error_at
 from torchtrack.fit.tracker import Tracker, TrackerConfig
 from torchtrack.pipeline import PipelineConfig, TrackState, track_frame
@@ -22,7 +22,7 @@ ARM = ("r_shoulder_flex", "r_shoulder_abd", "r_shoulder_rot", "r_elbow_flex")
 
 def _scene(cams, **arm):
     """A default body mid-stride, the right arm forwards with the elbow bent 0.7 rad unless
-    ``arm`` says otherwise; its silhouettes rendered with all 14 parts."""
+    ``arm`` says otherwise; its silhouettes rendered with all 15 parts."""
     model = BodyModel(dtype=torch.float64)
     truth = model.rest_pose(1)
     for name, value in {"l_hip_flex": 0.35, "r_hip_flex": -0.2, "l_knee_flex": 0.3, "r_knee_flex": 0.6,
@@ -187,7 +187,7 @@ def test_refit_ends_moves_only_the_last_stage_and_never_raises_es(scene):
     es = silhouette_error_at(tracker.model, start, tracker.cams, tracker.parts, masks)
     pose, new_es = refit_ends(tracker, start, es, masks[None], [torch.Generator().manual_seed(0)], 4)
     ends = set(tracker.dofs[tracker.stage_columns[-1]].tolist())
-    others = [i for i in range(29) if i not in ends]
+    others = [i for i in range(NUM_DOFS) if i not in ends]
     assert torch.equal(pose[0, others], start[0, others])
     assert max(_degrees(pose, truth, ("r_shoulder_flex", "l_elbow_flex"))) < 3.0
     assert float(new_es.mean()) < 0.8 * float(es.mean())

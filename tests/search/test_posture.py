@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, LIMB_JOINTS, BodyModel, default_shape
+from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, LIMB_JOINTS, BodyModel, default_shape, PART_NAMES
 from torchtrack.fit.render import render_silhouettes
 from torchtrack.fit.tracker import TrackerConfig
 from torchtrack.search import init
@@ -48,7 +48,7 @@ def _frame(values: dict, heading: float, seed: int):
         pose[0, DOF_INDEX[k]] = v
     pose[0, 2] = 1.0 - float(foot_heights(body, pose).min())
     cams = mobo_rig(VIEWS)
-    true = render_silhouettes(body, pose, cams, list(range(14)))[0].numpy()
+    true = render_silhouettes(body, pose, cams, list(range(len(PART_NAMES))))[0].numpy()
     masks = torch.from_numpy(np.stack([add_noise(m, 1.0, rng) for m in true])).float()
     return cams, masks, forward_kinematics(body, pose).joints[0, LIMBS]
 
@@ -84,7 +84,7 @@ def test_a_lost_arm_is_found_again_with_the_trunk_kept():
     true[0, 0], true[0, DOF_INDEX["rz"]] = 0.1, 0.4
     true[0, DOF_INDEX["l_shoulder_abd"]], true[0, DOF_INDEX["l_elbow_flex"]] = 1.3, 0.4   # the arm out to the side
     true[0, 2] = 1.0 - float(foot_heights(body, true).min())
-    masks = render_silhouettes(body, true, cams, list(range(14)))[0].float()
+    masks = render_silhouettes(body, true, cams, list(range(len(PART_NAMES))))[0].float()
     lost = true.clone()
     lost[0, DOF_INDEX["l_shoulder_abd"]], lost[0, DOF_INDEX["l_elbow_flex"]] = 0.0, 0.0   # tracked hanging by the torso
     tracker = Tracker(body, cams, TrackerConfig(), true[0, :3])

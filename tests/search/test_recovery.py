@@ -8,7 +8,7 @@ import torch
 
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_INDEX, BodyModel
+from torchtrack.body.model import DOF_INDEX, BodyModel, PART_NAMES
 from torchtrack.fit.render import render_silhouettes
 from torchtrack.fit.tracker import TrackerConfig
 from torchtrack.io.sequence import Sequence
@@ -61,7 +61,8 @@ def gap(tmp_path_factory):
     model = BodyModel(shape_from_joints(seq.groundtruth), dtype=torch.float64)
     back = pose_from_joints(model, seq.groundtruth[28:].double())
     back[:, DOF_INDEX["ty"]] += 0.4
-    sil = render_silhouettes(model, back, seq.cameras.select(VIEWS).to(dtype=torch.float64), list(range(14)))
+    sil = render_silhouettes(model, back, seq.cameras.select(VIEWS).to(dtype=torch.float64),
+                             list(range(len(PART_NAMES))))
     for i, v in enumerate(VIEWS):
         folder = path / "masks" / v
         blank = np.zeros_like(cv2.imread(str(folder / "000000.png"), cv2.IMREAD_GRAYSCALE))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchtrack.body.model import DOF_INDEX, BodyModel
+from torchtrack.body.model import DOF_INDEX, BodyModel, NUM_DOFS
 from torchtrack.synth.gait import PRESETS, foot_heights, gait_angles, gait_poses
 
 PHASE = np.linspace(0, 1, 401)[:-1]
@@ -51,7 +51,7 @@ def test_legs_and_arms_half_a_cycle_apart():
 def test_treadmill_poses(preset):
     model = BodyModel(dtype=torch.float64)
     p = gait_poses(90, fps=30, preset=preset, model=model, dtype=torch.float64)
-    assert p.shape == (90, 29)
+    assert p.shape == (90, NUM_DOFS)
     assert torch.equal(model.clamp_to_limits(p)[:, 6:], p[:, 6:])          # inside the joint limits
     assert p[:, DOF_INDEX["tx"]].abs().max() < 1e-9                          # treadmill: no progression
     assert p[:, DOF_INDEX["ty"]].abs().max() < 0.05

@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics, point_jacobian
-from torchtrack.body.model import (DOF_INDEX, JOINT_INDEX, NUM_DOFS, BodyModel, default_shape, height_from_legs,
-                                   standing_pelvis_height)
+from torchtrack.body.model import (DEFAULT_MODEL, DOF_INDEX, JOINT_INDEX, BodyModel, DofSet, default_shape,
+                                   height_from_legs, standing_pelvis_height)
 from torchtrack.checks import check_shape
 from torchtrack.fit.solver import damped_step, normal_equations
 
@@ -65,11 +65,13 @@ def shape_from_joints(joints: torch.Tensor) -> dict[str, float]:
     return shape
 
 
-def pose_from_joints(model: BodyModel, joints: torch.Tensor, iterations: int = 60) -> torch.Tensor:
-    """The full pose whose joints best fit the given ones (damped Gauss-Newton, joint limits),
-    the pelvis taken between the hips (``model_pelvis``).
+def pose_from_joints(model: BodyModel, joints: torch.Tensor, iterations: int = 60,
+                     body_model: str = DEFAULT_MODEL) -> torch.Tensor:
+    """The full pose of the body ``body_model`` (``MODELS``: the paper's keeps the lumbar angles
+    at 0) whose joints best fit the given ones (damped Gauss-Newton, joint limits), the pelvis
+    taken between the hips (``model_pelvis``).
 
-    joints: (B, 17, 3) world metres, NaN where unknown -> pose (B, 29)"""
+    joints: (B, 17, 3) world metres, NaN where unknown -> pose (B, 32)"""
     check_shape(joints, ("B", 17, 3), "joints")
     joints = model_pelvis(joints.to(device=model.device, dtype=model.dtype))
     B = joints.shape[0]
@@ -85,14 +87,15 @@ def pose_from_joints(model: BodyModel, joints: torch.Tensor, iterations: int = 6
     for name in ("l_knee_flex", "r_knee_flex", "l_elbow_flex", "r_elbow_flex"):
         pose[:, DOF_INDEX[name]] = 0.2
     w = known.to(model.dtype)[:, :, None].expand(-1, -1, 3).reshape(B, -1)
+    free = DofSet.named("full", body_model).indices
     tol = 1e-7 if model.dtype == torch.float64 else 1e-5
     for _ in range(iterations):
         kin = forward_kinematics(model, pose)
-        J = point_jacobian(kin, model, kin.joints, model.joint_part).reshape(B, -1, NUM_DOFS)
+        J = point_jacobian(kin, model, kin.joints, model.joint_part, free).reshape(B, -1, len(free))
         d = (target - kin.joints).reshape(B, -1)
         H, g = normal_equations(J, d, w)
-        step = damped_step(H, g, pose, model.lower, model.upper, stiffness=10.0, damping=1e-3)
-        pose = pose + step
+        step = damped_step(H, g, pose[:, free], model.lower[free], model.upper[free], stiffness=10.0, damping=1e-3)
+        pose[:, free] += step
         if float(step.abs().max()) < tol:
             break
     pose = model.clamp_to_limits(pose)

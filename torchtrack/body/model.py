@@ -1,4 +1,4 @@
-"""The body model of the paper (§3): 14 rigid parts on a tree of revolute joints.
+"""The body model (after the paper's §3): 15 rigid parts on a tree of revolute joints.
 
 Frames and conventions (stated once; every other module refers here):
 
@@ -6,11 +6,17 @@ Frames and conventions (stated once; every other module refers here):
 * Rest pose: standing upright, facing +x, arms hanging, pelvis at the world origin. At rest
   every joint axis is a world axis through the joint's rest position, so each joint is a
   twist built from those two vectors (paper eq. 3).
-* Pose: a tensor ``(B, 29)`` of all degrees of freedom in ``DOF_NAMES`` order (angles in
+* Pose: a tensor ``(B, 32)`` of all degrees of freedom in ``DOF_NAMES`` order (angles in
   radians, translations in metres). A ``DofSet`` picks the columns that are optimized; the
   others keep their values.
 * Root: ``tx ty tz`` are prismatic along world x, y, z; ``rz ry rx`` rotate about axes
   through the pelvis (product order T(tx) T(ty) T(tz) R_z R_y R_x).
+* Trunk: the paper's one rigid torso is two frusta here, the pelvis (on the root) and the
+  chest (on the ``lumbar`` joint, ``LUMBAR_HEIGHT`` of the torso's length above the pelvis),
+  cut from the one frustum the paper's torso is: with the lumbar angles at 0 their union is
+  that torso. The neck and the shoulders hang from the chest. ``MODELS``: the paper's body
+  keeps the lumbar angles at 0 (no DOF set frees them), the bending body frees them in its
+  whole-body sets (``DofSet.named``).
 * Three-DOF joints are three revolute twists in the order flexion, abduction, rotation
   (the paper limits each of these Euler angles separately). Signs: flexion brings a limb
   forward (knee and elbow: bends them; ankle: toes up), abduction takes a limb away from
@@ -31,7 +37,7 @@ import torch
 from torchtrack.body.twists import exp_terms, prismatic_twist, revolute_twist
 
 PART_NAMES = [
-    "torso", "head",
+    "pelvis", "chest", "head",
     "l_upper_arm", "r_upper_arm", "l_lower_arm", "r_lower_arm", "l_hand", "r_hand",
     "l_thigh", "r_thigh", "l_calf", "r_calf", "l_foot", "r_foot",
 ]
@@ -52,6 +58,15 @@ _X, _Y, _Z = (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)
 _NX, _NY, _NZ = (-1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0)
 _INF = math.inf
 
+#: The bodies that can be tracked: ``paper``, the paper's rigid torso (the lumbar angles stay
+#: 0), and ``bending``, whose trunk bends at the lumbar joint.
+MODELS = ("paper", "bending")
+DEFAULT_MODEL = "paper"
+LUMBAR_DOFS = ("lumbar_flex", "lumbar_lat", "lumbar_rot")
+#: The lumbar joint's height above the pelvis, as a fraction of ``torso_length`` (pelvis to
+#: neck): about the fourth lumbar vertebra, where most of the trunk's flexion happens.
+LUMBAR_HEIGHT = 0.2
+
 
 @dataclass(frozen=True)
 class Joint:
@@ -70,17 +85,22 @@ def _side(s: str, left_axis, right_axis):
 
 def _build_joints() -> list[Joint]:
     joints = [
-        Joint("root", "torso", None, "pelvis", (
+        Joint("root", "pelvis", None, "pelvis", (
             ("tx", ("prismatic", _X), -_INF, _INF), ("ty", ("prismatic", _Y), -_INF, _INF),
             ("tz", ("prismatic", _Z), -_INF, _INF), ("rz", ("revolute", _Z), -_INF, _INF),
             ("ry", ("revolute", _Y), -_INF, _INF), ("rx", ("revolute", _X), -_INF, _INF))),
-        Joint("neck", "head", "root", "neck", (
+        # flexion bends the chest forward, lateral bend tilts it to the right (as the neck's),
+        # rotation turns it to the left
+        Joint("lumbar", "chest", "root", "lumbar", (
+            ("lumbar_flex", ("revolute", _Y), -0.5, 0.9), ("lumbar_lat", ("revolute", _X), -0.5, 0.5),
+            ("lumbar_rot", ("revolute", _Z), -0.5, 0.5))),
+        Joint("neck", "head", "lumbar", "neck", (
             ("neck_flex", ("revolute", _Y), -0.8, 0.8), ("neck_lat", ("revolute", _X), -0.6, 0.6),
             ("neck_rot", ("revolute", _Z), -1.2, 1.2))),
     ]
     for s in "lr":
         joints += [
-            Joint(f"{s}_shoulder", f"{s}_upper_arm", "root", f"{s}_shoulder", (
+            Joint(f"{s}_shoulder", f"{s}_upper_arm", "lumbar", f"{s}_shoulder", (
                 (f"{s}_shoulder_flex", ("revolute", _NY), -1.2, 3.0),
                 (f"{s}_shoulder_abd", ("revolute", _side(s, _X, _NX)), -0.3, 3.0),
                 (f"{s}_shoulder_rot", ("revolute", _side(s, _NZ, _Z)), -1.5, 1.5))),
@@ -91,8 +111,9 @@ def _build_joints() -> list[Joint]:
         ]
     for s in "lr":
         joints += [
-            # hip flexion up to 2.4 rad: the torso is rigid, so the angle between it and the thigh
-            # includes the lumbar spine's flexion (high knee raises reach past a tighter limit)
+            # hip flexion up to 2.4 rad: in the paper's body the torso is rigid, so the angle between
+            # it and the thigh includes the lumbar spine's flexion (high knee raises reach past a
+            # tighter limit)
             Joint(f"{s}_hip", f"{s}_thigh", "root", f"{s}_hip", (
                 (f"{s}_hip_flex", ("revolute", _NY), -0.7, 2.4),
                 (f"{s}_hip_abd", ("revolute", _side(s, _X, _NX)), -0.5, 0.8),
@@ -112,7 +133,7 @@ NUM_DOFS = len(DOF_NAMES)
 
 #: Which joint of ``JOINT_NAMES`` moves with which part.
 JOINT_PART = {
-    "pelvis": "torso", "l_hip": "l_thigh", "r_hip": "r_thigh", "l_knee": "l_calf",
+    "pelvis": "pelvis", "l_hip": "l_thigh", "r_hip": "r_thigh", "l_knee": "l_calf",
     "r_knee": "r_calf", "l_ankle": "l_foot", "r_ankle": "r_foot", "l_toe": "l_foot",
     "r_toe": "r_foot", "neck": "head", "head": "head", "l_shoulder": "l_upper_arm",
     "r_shoulder": "r_upper_arm", "l_elbow": "l_lower_arm", "r_elbow": "r_lower_arm",
@@ -137,19 +158,21 @@ class DofSet:
     """The degrees of freedom that are optimized, and the parts that are fitted.
 
     ``walk`` is the paper's 7-DOF model of §6 (translation, hip and knee flexion) with its six
-    components (torso, head, thighs, calves). ``gait`` adds hip ab/adduction, which walks that
-    place the feet off straight lines need (9 DOFs, the same six parts); ``gait_rot`` adds hip
-    rotation, which turned-out feet and raised knees need, but which two views do not
-    constrain (11 DOFs); ``gait_feet`` adds the ankles with the feet to ``gait`` (11 DOFs, 8
-    parts; the default with two views); ``legs`` adds the ankles with the feet to ``gait_rot``
-    (13 DOFs, 8 parts);
-    ``body`` tracks the whole visible body (26 DOFs, all 14 parts) in two ``stages`` solved one
-    after the other in each Gauss-Newton iteration (``torchtrack.fit.stages``): the trunk and legs
-    (translation, torso orientation, hips, knees, from the torso, head, thighs and calves),
+    components (torso: pelvis and chest, head, thighs, calves). ``gait`` adds hip ab/adduction,
+    which walks that place the feet off straight lines need (9 DOFs, the same parts);
+    ``gait_rot`` adds hip rotation, which turned-out feet and raised knees need, but which two
+    views do not constrain (11 DOFs); ``gait_feet`` adds the ankles with the feet to ``gait``
+    (11 DOFs, 9 parts; the default with two views); ``legs`` adds the ankles with the feet to
+    ``gait_rot`` (13 DOFs, 9 parts);
+    ``body`` tracks the whole visible body (26 DOFs, all 15 parts; 29 with the bending body's
+    lumbar angles) in two ``stages`` solved one after the other in each Gauss-Newton iteration
+    (``torchtrack.fit.stages``): the trunk and legs (translation, trunk orientation, the lumbar
+    angles of the bending body, hips, knees, from the pelvis, chest, head, thighs and calves),
     then, given them, the head, arms and feet (neck flexion and tilt, shoulders, elbows,
     ankles, from the head, arms, hands and feet); the neck's rotation and the wrists stay as
     initialized;
-    ``full`` frees every DOF and uses all 14 parts.
+    ``full`` frees every DOF the body ``model`` moves (the paper's: all but the lumbar angles)
+    and uses all 15 parts.
     """
     name: str
     dofs: tuple
@@ -165,9 +188,13 @@ class DofSet:
         return [PART_INDEX[p] for p in self.parts]
 
     @staticmethod
-    def named(name: str) -> "DofSet":
+    def named(name: str, model: str = DEFAULT_MODEL) -> "DofSet":
+        """The DOF set ``name`` of ``DOF_SETS`` for the body ``model`` of ``MODELS``."""
+        if model not in MODELS:
+            raise ValueError(f"unknown body model {model!r} (expected one of {', '.join(MODELS)})")
+        lumbar = LUMBAR_DOFS if model == "bending" else ()
         walk = ("tx", "ty", "tz", "l_hip_flex", "r_hip_flex", "l_knee_flex", "r_knee_flex")
-        six = ("torso", "head", "l_thigh", "r_thigh", "l_calf", "r_calf")
+        six = ("pelvis", "chest", "head", "l_thigh", "r_thigh", "l_calf", "r_calf")
         if name == "walk":
             return DofSet("walk", walk, six)
         if name == "gait":
@@ -181,7 +208,7 @@ class DofSet:
         if name == "legs":
             return DofSet("legs", gait_rot.dofs + ("l_ankle_flex", "r_ankle_flex"), six + ("l_foot", "r_foot"))
         if name == "body":
-            trunk = DofSet("body:trunk", ("tx", "ty", "tz", "rz", "ry", "rx") + gait_rot.dofs[3:], six)
+            trunk = DofSet("body:trunk", ("tx", "ty", "tz", "rz", "ry", "rx") + lumbar + gait_rot.dofs[3:], six)
             ends = DofSet("body:ends", ("neck_flex", "neck_lat") + tuple(
                 f"{s}_{d}" for d in ("shoulder_flex", "shoulder_abd", "shoulder_rot", "elbow_flex", "ankle_flex")
                 for s in "lr"),
@@ -190,7 +217,7 @@ class DofSet:
             dofs = [d for d in DOF_NAMES if d in trunk.dofs + ends.dofs]
             return DofSet("body", tuple(dofs), tuple(PART_NAMES), (trunk, ends))
         if name == "full":
-            return DofSet("full", tuple(DOF_NAMES), tuple(PART_NAMES))
+            return DofSet("full", tuple(d for d in DOF_NAMES if d in lumbar or d not in LUMBAR_DOFS), tuple(PART_NAMES))
         raise ValueError(f"unknown DOF set {name!r} (expected one of {', '.join(DOF_SETS)})")
 
 
@@ -212,6 +239,9 @@ _GIRTH_RATIOS = {  # (a: front-back, b: lateral, m: far-end magnification)
     "foot": (0.02, 0.025, 0.7),
 }
 _HEAD_RATIOS = (0.058, 0.05, 0.068)
+#: The kinds of part whose girths the shape dictionary holds (``<kind>_a`` ...): the trunk's two
+#: parts share ``torso``'s.
+GIRTH_KINDS = tuple(_GIRTH_RATIOS) + ("head",)
 #: The shape keys that scale with the body's height but are not segment lengths.
 GIRTH_KEYS = frozenset([f"{p}_{k}" for p in _GIRTH_RATIOS for k in "ab"] + ["head_a", "head_b", "head_c"])
 
@@ -248,9 +278,11 @@ def default_shape(height: float = 1.75) -> dict[str, float]:
 
 
 def _rest_joints(shape: dict[str, float]) -> dict[str, tuple[float, float, float]]:
-    """Rest positions (pelvis at the origin) of the 17 named joints."""
+    """Rest positions (pelvis at the origin) of the 17 named joints of ``JOINT_NAMES`` and of
+    ``lumbar``, the lumbar joint (not one of them: no skeleton's ground truth or export has it)."""
     s = shape
-    pts = {"pelvis": (0.0, 0.0, 0.0), "neck": (0.0, 0.0, s["torso_length"])}
+    pts = {"pelvis": (0.0, 0.0, 0.0), "neck": (0.0, 0.0, s["torso_length"]),
+           "lumbar": (0.0, 0.0, LUMBAR_HEIGHT * s["torso_length"])}
     pts["head"] = (0.0, 0.0, s["torso_length"] + s["neck_to_head"])
     # the sole (the foot's underside, foot_a below the toe tip) lies ankle_height below the ankle
     drop = _ankle_height(s) - s["foot_a"]
@@ -271,7 +303,7 @@ def _rest_joints(shape: dict[str, float]) -> dict[str, tuple[float, float, float
 
 def _frame(origin, z_axis, x_hint) -> list[list[float]]:
     """A rest shape frame (4 x 4, rows) with the given origin, z along ``z_axis``, x near
-    ``x_hint`` (in Python floats: as small tensor ops, the 14 frames dominated a model's construction)."""
+    ``x_hint`` (in Python floats: as small tensor ops, the frames dominated a model's construction)."""
     norm = lambda v: math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
     n = norm(z_axis)
     z = [c / n for c in z_axis]
@@ -290,17 +322,26 @@ def _shape_frames(shape: dict[str, float], pts) -> tuple[torch.Tensor, torch.Ten
     frames, params = [], []
     for name in PART_NAMES:
         kind = name[2:] if name[1] == "_" else name
-        if name == "torso":
-            # the pelvis and buttocks reach below the hip joints, the shoulders' tops above the neck
-            # joint (``torso_top``; bodies saved before it have none): the frustum runs from
-            # ``below`` under the pelvis to ``top`` over the neck, widening at the same rate as
-            # one ending at the neck, whose outline below the neck it keeps
+        if name in ("pelvis", "chest"):
+            # the trunk: one frustum (the paper's torso) cut at the lumbar joint. The pelvis and
+            # buttocks reach below the hip joints, the shoulders' tops above the neck joint
+            # (``torso_top``; bodies saved before it have none): the frustum runs from ``below``
+            # under the pelvis to ``top`` over the neck, widening at the same rate as one ending
+            # at the neck, whose outline below the neck it keeps
             below = 0.25 * s["torso_length"]
-            o, tip = (0.0, 0.0, -below), pts["neck"]
-            h = tip[2] - o[2]
+            h = pts["neck"][2] + below                                  # bottom to neck
             top = s.get("torso_top", 0.0)
-            frames.append(_frame(o, _Z, _X))
-        elif name == "head":
+            cut = pts["lumbar"][2] + below                              # bottom to the lumbar joint
+            widen = lambda z: 1 + (s["torso_m"] - 1) * z / h            # girth factor at z above the bottom
+            if name == "pelvis":
+                frames.append(_frame((0.0, 0.0, -below), _Z, _X))
+                params.append((cut, s["torso_a"], s["torso_b"], widen(cut)))
+            else:
+                frames.append(_frame(pts["lumbar"], _Z, _X))
+                params.append((h + top - cut, widen(cut) * s["torso_a"], widen(cut) * s["torso_b"],
+                               widen(h + top) / widen(cut)))
+            continue
+        if name == "head":
             o = pts["head"]
             h = s["head_c"]
             frames.append(_frame(o, _Z, _X))
@@ -318,8 +359,6 @@ def _shape_frames(shape: dict[str, float], pts) -> tuple[torch.Tensor, torch.Ten
             frames.append(_frame(o, _NZ, _X))
         if name == "head":
             params.append((s["head_c"], s["head_a"], s["head_b"], 1.0))
-        elif name == "torso":
-            params.append((h + top, s["torso_a"], s["torso_b"], 1 + (s["torso_m"] - 1) * (h + top) / h))
         else:
             params.append((h, s[f"{kind}_a"], s[f"{kind}_b"], s[f"{kind}_m"]))
     return torch.tensor(frames, dtype=torch.float64), torch.tensor(params, dtype=torch.float64)
@@ -327,9 +366,9 @@ def _shape_frames(shape: dict[str, float], pts) -> tuple[torch.Tensor, torch.Ten
 
 @dataclass(frozen=True)
 class _Tree:
-    """The shape-independent structure ``BodyModel`` compiles (lists over the 29 DOFs, in
+    """The shape-independent structure ``BodyModel`` compiles (lists over the 32 DOFs, in
     ``DOF_NAMES`` order): rest axis, the joint its axis passes through, kind, parent DOF (-1
-    for the first), limits, depth; the last DOF of each part; ancestors (P x 29) bool."""
+    for the first), limits, depth; the last DOF of each part; ancestors (P x 32) bool."""
     axes: list
     at: list
     prismatic: list
@@ -386,26 +425,27 @@ class BodyModel:
         frames, params = _shape_frames(self.shape, pts)
 
         f = dict(dtype=dtype, device=self.device)
-        self.axes = torch.tensor(axes, **f)                 # (29, 3) unit axes at rest
-        self.axis_points = torch.tensor(points, **f)        # (29, 3) a rest point on each axis
-        self.prismatic = torch.tensor(prismatic, device=self.device)   # (29,)
-        self.parent_dof = torch.tensor(parent_dof, device=self.device)  # (29,) -1 for the first
-        self.dof_depth = torch.tensor(depth, device=self.device)        # (29,)
-        self.lower = torch.tensor(lower, **f)               # (29,) joint-angle limits
+        self.axes = torch.tensor(axes, **f)                 # (32, 3) unit axes at rest
+        self.axis_points = torch.tensor(points, **f)        # (32, 3) a rest point on each axis
+        self.prismatic = torch.tensor(prismatic, device=self.device)   # (32,)
+        self.parent_dof = torch.tensor(parent_dof, device=self.device)  # (32,) -1 for the first
+        self.dof_depth = torch.tensor(depth, device=self.device)        # (32,)
+        self.lower = torch.tensor(lower, **f)               # (32,) joint-angle limits
         self.upper = torch.tensor(upper, **f)
         self.part_dof = torch.tensor(part_dof, device=self.device)      # (P,) last DOF of each part
-        self.ancestors = ancestors.to(self.device)          # (P, 29) DOF k moves part p
+        self.ancestors = ancestors.to(self.device)          # (P, 32) DOF k moves part p
         self.rest_frames = frames.to(**f)                   # (P, 4, 4) shape frames M_p at rest
         self.part_params = params.to(**f)                   # (P, 4) (h, a, b, m) / head (c, a, b, 1)
         self.is_ellipsoid = torch.tensor([p in ELLIPSOID_PARTS for p in PART_NAMES], device=self.device)
         self.joint_part = torch.tensor([PART_INDEX[JOINT_PART[n]] for n in JOINT_NAMES], device=self.device)
         self.rest_joints = torch.tensor([pts[n] for n in JOINT_NAMES], **f)   # (17, 3)
+        self.rest_points = pts                              # {name: (x, y, z)} the joints' and ``lumbar``'s
         self.levels = [torch.nonzero(self.dof_depth == d)[:, 0] for d in range(int(max(depth)) + 1)]
-        self.dof_order = torch.cat(self.levels)                 # (29,) every DOF after its parent
-        self.twists = torch.where(self.prismatic[:, None], prismatic_twist(self.axes),   # (29, 6) at rest
+        self.dof_order = torch.cat(self.levels)                 # (32,) every DOF after its parent
+        self.twists = torch.where(self.prismatic[:, None], prismatic_twist(self.axes),   # (32, 6) at rest
                                   revolute_twist(self.axes, self.axis_points))
-        self.exp_terms = exp_terms(self.twists)             # (3, 29, 4, 4), see twists.exp_terms
-        # parent DOF of each DOF into a list of the 29 motions followed by the identity (index 29)
+        self.exp_terms = exp_terms(self.twists)             # (3, 32, 4, 4), see twists.exp_terms
+        # parent DOF of each DOF into a list of the 32 motions followed by the identity (index 32)
         self.parent_slot = torch.where(self.parent_dof >= 0, self.parent_dof, NUM_DOFS)
         self.level_parents = [self.parent_slot[level] for level in self.levels]   # per level (n,)
 
@@ -413,13 +453,13 @@ class BodyModel:
         return BodyModel(self.shape, dtype or self.dtype, device or self.device)
 
     def rest_pose(self, batch: int = 1) -> torch.Tensor:
-        """The zero pose with the pelvis at its standing height: (batch, 29)."""
+        """The zero pose with the pelvis at its standing height: (batch, 32)."""
         pose = torch.zeros(batch, NUM_DOFS, dtype=self.dtype, device=self.device)
         pose[:, DOF_INDEX["tz"]] = self.shape["pelvis_height"]
         return pose
 
     def clamp_to_limits(self, pose: torch.Tensor, dofs: list[int] | None = None) -> torch.Tensor:
-        """pose: (B, 29) -> (B, 29) with every angle inside its limits; with ``dofs``, pose is
+        """pose: (B, 32) -> (B, 32) with every angle inside its limits; with ``dofs``, pose is
         (B, len(dofs)), values of those DOFs."""
         lower, upper = (self.lower, self.upper) if dofs is None else (self.lower[dofs], self.upper[dofs])
         return torch.maximum(torch.minimum(pose, upper), lower)

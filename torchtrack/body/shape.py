@@ -4,7 +4,7 @@ A shape vector ``s`` (S,) holds the natural logarithms of scale factors that mul
 of entries of a base shape dictionary (``default_shape``): ``s = 0`` is the base body, ``s_i =
 log 1.1`` makes that group 10 % larger. Lengths and girths of the left and right sides share
 one factor; a factor may also divide a key (the thigh/calf split). The girths are fitted only
-with a model that has arms (``search.init.fit_body`` fits all 14 parts): without them the
+with a model that has arms (``search.init.fit_body`` fits all parts): without them the
 torso's silhouette includes the arms, and the fitted girths come out too large. Girths that
 are not fitted follow the height the legs imply, as when the model is sized from joints.
 ``BOUND`` keeps every factor within -25 % .. +33 % of the base, and the fit pulls each towards
@@ -41,12 +41,12 @@ _ARMS = ("l_upper_arm", "r_upper_arm", "l_lower_arm", "r_lower_arm", "l_hand", "
 SHAPE_PARAMETERS = (
     ShapeParameter("leg_length", (("thigh_length", 1), ("calf_length", 1)), _LEGS, 0.08, True),
     ShapeParameter("thigh_calf_ratio", (("thigh_length", 1), ("calf_length", -1)), _LEGS, 0.02, True),
-    ShapeParameter("torso_length", (("torso_length", 1),), ("torso", "head") + _ARMS, 0.1, True),
+    ShapeParameter("torso_length", (("torso_length", 1),), ("pelvis", "chest", "head") + _ARMS, 0.1, True),
     ShapeParameter("foot_length", (("ankle_to_toe", 1),), ("l_foot", "r_foot"), 0.1, True),
     ShapeParameter("hip_width", (("hip_half_width", 1),), _LEGS, 0.1, True),
     ShapeParameter("arm_length", (("upper_arm_length", 1), ("lower_arm_length", 1)), _ARMS, 0.2, True),
     ShapeParameter("head_size", (("head_a", 1), ("head_b", 1), ("head_c", 1)), ("head",), 0.1),
-    ShapeParameter("torso_girth", (("torso_a", 1), ("torso_b", 1)), ("torso",), 0.15),
+    ShapeParameter("torso_girth", (("torso_a", 1), ("torso_b", 1)), ("pelvis", "chest"), 0.15),
     ShapeParameter("thigh_girth", (("thigh_a", 1), ("thigh_b", 1)), ("l_thigh", "r_thigh"), 0.15),
     ShapeParameter("calf_girth", (("calf_a", 1), ("calf_b", 1)), ("l_calf", "r_calf"), 0.15),
     ShapeParameter("arm_girth", (("upper_arm_a", 1), ("upper_arm_b", 1), ("lower_arm_a", 1), ("lower_arm_b", 1)),

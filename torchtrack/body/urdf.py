@@ -44,7 +44,7 @@ def _limit(x: float) -> float:
 def to_urdf(model: BodyModel, name: str = "torchtrack_body") -> str:
     """The model's kinematic tree as a URDF document (a string).
 
-    One URDF joint per DOF, named as in ``DOF_NAMES`` (so a pose ``(B, 29)`` maps to joint
+    One URDF joint per DOF, named as in ``DOF_NAMES`` (so a pose ``(B, 32)`` maps to joint
     values by name); part links are named as in ``PART_NAMES``; the root link is ``world``.
     """
     axes = model.axes.double().cpu().tolist()

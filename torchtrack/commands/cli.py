@@ -17,7 +17,7 @@ import sys
 import threading
 from pathlib import Path
 
-from torchtrack.body.model import DOF_SETS
+from torchtrack.body.model import DOF_SETS, MODELS
 from torchtrack.checks import InputError
 from torchtrack.fit.tracker import TrackerConfig
 from torchtrack.geometry.hull import DEFAULT_FRAMES
@@ -56,8 +56,11 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                    help="walk: the paper's 7 DOFs; gait: walk + hip ab/adduction; gait_feet: gait + ankles and "
                         "feet; gait_rot: gait + hip rotation; legs: gait_rot + ankles and feet; body: the whole body "
                         "(torso orientation, head, shoulders, elbows, ankles besides the legs; trunk and legs solved "
-                        "first, then the rest given them); full: 29 DOFs, 14 parts; auto (default): body, but "
-                        "gait_feet with two views and --tracks 1")
+                        "first, then the rest given them); full: every DOF the --model moves, 15 parts; auto "
+                        "(default): body, but gait_feet with two views and --tracks 1")
+    p.add_argument("--model", default=fit.body_model, choices=MODELS,
+                   help="the body: paper: the paper's rigid torso; bending: a trunk that bends at the lumbar joint "
+                        "(freed with the trunk in body and full) (default %(default)s)")
     p.add_argument("--residual", default=fit.residual, choices=["line", "point"],
                    help="line: distance along the normal (default); point: the paper's two rows per edgel")
     p.add_argument("--hypotheses", type=int, default=fit.hypotheses,
@@ -115,7 +118,7 @@ def _tracker_config(args) -> TrackerConfig:
     return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=args.finest, window=args.window,
                          ambiguity=not args.no_ambiguity, dof=args.dof, residual=args.residual,
                          hypotheses=args.hypotheses, spacing=args.spacing, end_spacing=args.end_spacing,
-                         shadows=False if args.keep_soles else None)
+                         shadows=False if args.keep_soles else None, body_model=args.model)
 
 
 COARSEST_PX = 16       # the coarsest pyramid level keeps at least this many pixels on the image's shorter side

@@ -87,7 +87,7 @@ def own_sizes(cams: Cameras, canvas: tuple[int, int]) -> np.ndarray:
 
 def render_silhouettes(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int],
                        size: tuple[int, int] | None = None) -> torch.Tensor:
-    """Binary model silhouettes. pose: (B, 29) -> (B, V, H, W) uint8 in {0, 1}.
+    """Binary model silhouettes. pose: (B, 32) -> (B, V, H, W) uint8 in {0, 1}.
 
     ``size`` (H, W) defaults to the largest image of the views (the canvas of
     ``Sequence.masks``); pixels past a view's own image are 0."""
@@ -184,7 +184,7 @@ def silhouette_error_at(model: BodyModel, pose: torch.Tensor, cams: Cameras, par
     On a canvas of views of different sizes (``Sequence.masks``) each view counts the pixels of
     its own image only, as it would alone.
 
-    pose: (B, 29);  cams: full-resolution;  observed: (V, H, W) or (S, V, H, W) full-size
+    pose: (B, 32);  cams: full-resolution;  observed: (V, H, W) or (S, V, H, W) full-size
     silhouettes (sequence-major, B = S * K);  outline: points per end ellipse of each part's
     outline (``contour.outline_points``; fewer for many poses on small images)  ->  (B, V) fractions"""
     cams, obs, area = _observed_at(cams, observed, factor)
@@ -212,7 +212,7 @@ def silhouette_error_product(model: BodyModel, base: torch.Tensor, groups: list[
     all. Equal to ``silhouette_error_at`` on the combined poses: the four half-pixel layers
     (``_fill_layers``) of the groups are OR-ed before their AND, as one pose's parts are.
 
-    base: (29,) the pose outside the groups;  groups: G pairs (DOF indices d_g, values (n_g, d_g)),
+    base: (32,) the pose outside the groups;  groups: G pairs (DOF indices d_g, values (n_g, d_g)),
     the DOFs of different groups moving different ``parts``;  observed: (V, H, W) full size
     ->  (n_1, ..., n_G, V) fractions"""
     cams, obs, area = _observed_at(cams, observed, factor)

@@ -6,12 +6,43 @@ penalty ``mu (theta + D - limit)^2`` (paper §4.5: proportional to the square of
 violation). Its normal equations ``(J^T W J + P + lambda diag + eps I) D = J^T W d - P v``
 are solved for all B hypotheses at once by Cholesky; a hypothesis whose factorization fails
 is retried with 100x the damping, and one with no data comes out with D = 0.
+
+A pose prior (``pose_prior``, ``with_prior``) pulls the bending body's lumbar angles towards 0,
+the upright trunk: ``p (theta + D)^2`` with ``p = LUMBAR_PRIOR (H_kk + 1)``, scaled to the data
+term like the limit penalty, so the trunk bends where its silhouettes ask and otherwise stays
+the paper's rigid torso (the bend and the root's orientation explain a stooped trunk alike).
 """
 from __future__ import annotations
 
 import torch
 
 from torchtrack import kernels
+from torchtrack.body.model import LUMBAR_DOFS
+
+#: The lumbar angles' pull towards 0 relative to the data term's stiffness on each (``pose_prior``).
+LUMBAR_PRIOR = 0.1
+
+
+def pose_prior(dofs: tuple, dtype=torch.float32, device="cpu") -> torch.Tensor | None:
+    """The prior's weight of each of the DOFs named ``dofs`` (``LUMBAR_PRIOR`` for the lumbar
+    angles, 0 for the others): (D,), or None when no DOF has one."""
+    if not set(dofs) & set(LUMBAR_DOFS):
+        return None
+    return torch.tensor([LUMBAR_PRIOR if d in LUMBAR_DOFS else 0.0 for d in dofs], dtype=dtype, device=device)
+
+
+def with_prior(F: torch.Tensor, theta: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
+    """Normal systems with the pull of ``prior`` towards 0 added (module docstring).
+
+    F: (B, St, D + 1, D + 1) each stage's ``J^T W J`` with the target as the last column;
+    theta: (B, D);  prior: (D,) weights  ->  a new F, (B, St, D + 1, D + 1)"""
+    D = theta.shape[1]
+    cols = prior.nonzero()[:, 0]
+    F = F.clone()
+    p = prior[cols] * (F[:, :, cols, cols] + 1)                          # (B, St, n)
+    F[:, :, cols, cols] += p
+    F[:, :, cols, D] -= p * theta[:, None, cols]
+    return F
 
 
 def normal_equations(J: torch.Tensor, d: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

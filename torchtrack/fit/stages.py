@@ -26,7 +26,7 @@ import torch
 
 from torchtrack import kernels
 from torchtrack.body.model import PART_NAMES, DofSet
-from torchtrack.fit.solver import damped_step
+from torchtrack.fit.solver import damped_step, with_prior
 
 
 def stage_blocks(dofset: DofSet, device) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -49,16 +49,20 @@ def stage_rows(blocks: list, part: torch.Tensor, repeats: int) -> list[torch.Ten
 
 
 def solve_stages(F: torch.Tensor, theta: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, columns: list,
-                 stiffness: float, damping: float) -> torch.Tensor:
+                 stiffness: float, damping: float, prior: torch.Tensor | None = None) -> torch.Tensor:
     """One Gauss-Newton iteration's step, stage after stage (module docstring; one stage of all
     columns for an unstaged set): each a damped step with limit penalties
     (``solver.damped_step``) on its own columns from its own system, its target moved by the
-    earlier stages' steps. What follows is the reference; the fused kernel runs instead where
-    ``kernels.usable`` says so of every tensor argument.
+    earlier stages' steps, the pose prior (``solver.with_prior``) added to every system first.
+    What follows is the reference; the fused kernel runs instead where ``kernels.usable`` says
+    so of every tensor argument.
 
     F: (B, St, D + 1, D + 1) each stage's normal equations over all D columns and the target
     (``Tracker.normal_systems``);  theta: (B, D);  lower, upper: (D,);  columns: St index
-    tensors (D_s,) into the D columns  ->  delta (B, D), 0 in no stage's columns"""
+    tensors (D_s,) into the D columns;  prior: (D,) the prior's weights (``solver.pose_prior``)
+    or None  ->  delta (B, D), 0 in no stage's columns"""
+    if prior is not None:
+        F = with_prior(F, theta, prior)
     if kernels.usable(F, theta, lower, upper, *columns):
         return kernels.solve_stages(F, theta, lower, upper, columns, stiffness, damping)
     D = theta.shape[1]

@@ -18,12 +18,14 @@ import torch
 
 from torchtrack import kernels
 from torchtrack.body.kinematics import Kinematics, directional_jacobian, forward_kinematics
-from torchtrack.body.model import DOF_INDEX, DOF_NAMES, LEG_JOINTS, PART_INDEX, BodyModel, DofSet, default_dof_set
+from torchtrack.body.model import (DEFAULT_MODEL, DOF_INDEX, DOF_NAMES, LEG_JOINTS, PART_INDEX, BodyModel, DofSet,
+                                   default_dof_set)
 from torchtrack.body.twists import adjoint_apply
 from torchtrack.fit.contour import Contours, ContourTemplate, ProjectedSamples, SamplePlan
 from torchtrack.fit.edges import ambiguity_weights, sample_chunks, search_edges
 from torchtrack.fit.render import own_sizes, silhouette_error_at
 from torchtrack.fit.shadows import FLOOR_REACH, floor_facing, shadowed
+from torchtrack.fit.solver import pose_prior
 from torchtrack.fit.stages import solve_stages, stage_blocks, stage_rows
 from torchtrack.geometry.camera import Cameras
 from torchtrack.geometry.pyramid import mask_pyramid
@@ -54,7 +56,9 @@ class TrackerConfig:
     samples that face the floor, where the feet's shadows are (``fit.shadows``); None: with three
     views or more, or when the DOF set fits the feet (with two views and no feet the calves'
     lower ends are what keeps the legs apart);  end_spacing: ``spacing`` at the finest level on
-    the parts of a staged set's last stage (``body``: head, arms, hands, feet).
+    the parts of a staged set's last stage (``body``: head, arms, hands, feet);  body_model:
+    the body of ``body.model.MODELS`` (``paper``: the rigid torso; ``bending``: the DOF set
+    frees the lumbar angles where it frees the trunk, ``DofSet.named``).
     """
     scales: int = 2
     iterations: int = 3
@@ -69,6 +73,7 @@ class TrackerConfig:
     limit_stiffness: float = 10.0
     shadows: bool | None = None
     end_spacing: float = 2.0
+    body_model: str = DEFAULT_MODEL
 
     def resolved(self, views: int) -> "TrackerConfig":
         """This config with ``dof`` "auto" replaced by the default set for ``views`` views, and
@@ -240,10 +245,11 @@ class Tracker:
         """reference: (3,) a world point near the subject; sets the sample spacing in pixels."""
         self.model, self.config = model, config.resolved(len(cams))
         self.cams = cams.to(dtype=model.dtype, device=model.device)
-        self.dofset = DofSet.named(self.config.dof)
+        self.dofset = DofSet.named(self.config.dof, self.config.body_model)
         self.dofs = torch.tensor(self.dofset.indices, device=model.device)
         self.parts = self.dofset.part_indices
         self.limits = self.model.lower[self.dofs], self.model.upper[self.dofs]   # (D,) each
+        self.prior = pose_prior(self.dofset.dofs, model.dtype, model.device)     # (D,) or None
         # the random hypotheses' spread per active DOF (``hypotheses``): 3 cm, 0.15 rad
         self.perturbation = torch.tensor([0.03 if d in ("tx", "ty", "tz") else 0.15 for d in self.dofset.dofs],
                                          dtype=model.dtype, device=model.device)   # (D,)
@@ -427,7 +433,7 @@ class Tracker:
         F, used = self.normal_systems(pose, masks, level, origin)
         theta = pose[:, self.dofs]
         delta = solve_stages(F, theta, *self.limits, self.stage_columns, self.config.limit_stiffness,
-                             self.config.damping)
+                             self.config.damping, self.prior)
         pose = pose.clone()
         pose[:, self.dofs] = theta + delta
         return pose, used

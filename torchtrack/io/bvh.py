@@ -464,8 +464,9 @@ def _file_axes(up: str) -> np.ndarray:
 def write_bvh(path: str | Path, model: BodyModel, poses: torch.Tensor, fps: float = 30.0, up: str = "y") -> Path:
     """Write poses of torchtrack's body model as a BVH file (degrees, metres).
 
-    poses: (F, 29) in ``DOF_NAMES`` order. Every model joint becomes a BVH joint named after
-    its rest position (``pelvis`` the root, ``l_hip``, ``l_knee`` ...) with rotation channels
+    poses: (F, 32) in ``DOF_NAMES`` order. Every model joint becomes a BVH joint named after
+    its rest position (``pelvis`` the root, ``lumbar`` under the neck and shoulders, ``l_hip``,
+    ``l_knee`` ...) with rotation channels
     in the model's DOF order, so their product is the model's product of exponentials (all
     rest frames are world-aligned, so each DOF is a rotation about a signed world axis: the
     channel of that axis, the angle negated for a negative axis). End sites: the head centre
@@ -476,8 +477,7 @@ def write_bvh(path: str | Path, model: BodyModel, poses: torch.Tensor, fps: floa
     if poses.shape[0] == 0:
         raise ValueError("poses: no frames to write")
     P = _file_axes(up)
-    rest = model.rest_joints.detach().to("cpu", torch.float64).numpy()
-    pts = {n: rest[i] for i, n in enumerate(JOINT_NAMES)}
+    pts = {n: np.asarray(q, np.float64) for n, q in model.rest_points.items()}   # the joints and ``lumbar``
     pose = poses.detach().to("cpu", torch.float64).numpy()
     letters = "XYZ"
     children: dict[str | None, list] = {}

@@ -10,7 +10,7 @@ namespace {
 // r_d = a . v_d + (x x a) . w_d of DOF d's twist (v, w) in the sample's camera frame (zero where
 // d does not move the sample's part), a = J^T n and x the camera-frame point, t the displacement.
 // points, jtn (3, B, V, N) of which samples n0 .. n0 + Ni are the residual's; disp, weight
-// (B, V, Ni); twists (B, 29, 6) world; R (V, 3, 3), Tr (V, 3); dofs (D,); moves (P, D) 0/1;
+// (B, V, Ni); twists (B, 32, 6) world; R (V, 3, 3), Tr (V, 3); dofs (D,); moves (P, D) 0/1;
 // part (Ni,); member (P, St) 0/1. Sums in double. Out F (B, St, D + 1, D + 1).
 template <typename T>
 void normal_systems(const T* points, const T* jtn, int64_t N, int64_t n0, int64_t Ni, const T* disp, const T* weight,

@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 import torch
 
-from torchtrack.body.model import DOF_INDEX, PART_INDEX, PART_NAMES, BodyModel, DofSet
+from torchtrack.body.model import DOF_INDEX, GIRTH_KINDS, PART_INDEX, BodyModel, DofSet
 from torchtrack.fit.render import silhouette_error_at
 from torchtrack.fit.tracker import Tracker, TrackerConfig
 from torchtrack.geometry.camera import Cameras
@@ -55,7 +55,7 @@ FINE = tuple(itertools.product((-0.15, 0.0, 0.15), repeat=3))    # the fine grid
 LEG_DOFS = {s: [DOF_INDEX[f"{s}_hip_flex"], DOF_INDEX[f"{s}_hip_abd"], DOF_INDEX[f"{s}_knee_flex"]] for s in "lr"}
 ARM_DOFS = {s: [DOF_INDEX[f"{s}_shoulder_flex"], DOF_INDEX[f"{s}_shoulder_abd"], DOF_INDEX[f"{s}_elbow_flex"]]
             for s in "lr"}
-TRUNK_PARTS = [PART_INDEX["torso"], PART_INDEX["head"]]
+TRUNK_PARTS = [PART_INDEX["pelvis"], PART_INDEX["chest"], PART_INDEX["head"]]
 LEG_PARTS = {s: [PART_INDEX[f"{s}_{p}"] for p in ("thigh", "calf", "foot")] for s in "lr"}
 ARM_PARTS = {s: [PART_INDEX[f"{s}_{p}"] for p in ("upper_arm", "lower_arm", "hand")] for s in "lr"}
 
@@ -73,7 +73,7 @@ def inflated(shape: dict[str, float], margin: float) -> dict[str, float]:
     ends (its magnification adjusted so that its far end grows by the same margin) and the
     head's semi-axes; the lengths unchanged."""
     out = dict(shape)
-    for part in sorted({name.removeprefix("l_").removeprefix("r_") for name in PART_NAMES}):
+    for part in GIRTH_KINDS:
         a, b = f"{part}_a", f"{part}_b"
         if f"{part}_m" in shape:
             out[f"{part}_m"] = (shape[a] * shape[f"{part}_m"] + margin) / (shape[a] + margin)
