@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import NUM_DOFS, PART_NAMES, BodyModel
+from torchtrack.body.model import DOF_INDEX, LUMBAR_DOFS, NUM_DOFS, PART_NAMES, BodyModel
 from torchtrack.fit.contour import ELLIPSOID, GEN0, GEN1, RIM0, RIM1, ContourTemplate, occluding_contours
 from torchtrack.fit.render import render_silhouettes
 
@@ -73,6 +73,29 @@ def test_template_covers_the_parts(scene):
     B, V, N = c.valid.shape
     assert (B, V, N) == (2, 3, len(tpl.part)) and c.uv.shape == (2, 3, N, 2) and c.jac.shape == (2, 3, N, 2, 3)
     assert float(c.valid.double().mean()) > 0.9
+
+
+def test_the_trunk_is_sampled_as_one_torso(scene):
+    """With the lumbar angles 0 the pelvis and the chest are one frustum: each generator's samples
+    run along one straight line, evenly spaced across the cut (one curve, cut between the parts),
+    and the ambiguity test sees one part there (``surface``); alone, each part is its own curve."""
+    model, cams, pose, tpl, _ = scene
+    pelvis, chest = PART_NAMES.index("pelvis"), PART_NAMES.index("chest")
+    straight = pose[:1].clone()
+    straight[:, [DOF_INDEX[n] for n in LUMBAR_DOFS]] = 0.0
+    c = occluding_contours(model, forward_kinematics(model, straight), cams, tpl)
+    for k in (GEN0, GEN1):
+        on = ((tpl.part == pelvis) | (tpl.part == chest)) & (tpl.kind == k)
+        assert tpl.part[on].tolist() == sorted(tpl.part[on].tolist())   # the pelvis's samples, then the chest's
+        x = c.points[0, 0][on]                                          # (n, 3) world, view 0
+        steps = (x[1:] - x[:-1]).norm(dim=-1)
+        assert float(steps.max() - steps.min()) < 1e-9                  # evenly spaced, across the cut too
+        ends = (x[-1] - x[0]) / (x[-1] - x[0]).norm()
+        assert float(((x - x[0]) - ((x - x[0]) @ ends)[:, None] * ends).norm(dim=-1).max()) < 1e-9   # one line
+    assert set(tpl.surface[(tpl.part == pelvis) | (tpl.part == chest)].tolist()) == {pelvis}
+    alone = ContourTemplate.build(model, [chest], samples_per_metre=200)
+    h = float(model.part_params[chest, 0])
+    assert int((alone.kind == GEN0).sum()) == math.ceil(h * 200)
     torch.testing.assert_close(c.normals.norm(dim=-1)[c.valid], torch.ones(int(c.valid.sum()), dtype=torch.float64))
 
 

@@ -115,11 +115,13 @@ def _reference_step(tracker, model, masks, start, ambiguity: bool):
     if ambiguity:
         e = occluding_contours(model, kin, cams, tracker.edges, normals=False)
         segs = tracker.edges.segments.numpy()
-        seg_part = tracker.edges.part.numpy()[segs[:, 0]]
+        # the trunk's two parts are one surface: neither's edges are "another part's" for the other
+        one = lambda p: np.where(p == PART_INDEX["chest"], PART_INDEX["pelvis"], p)
+        seg_part = one(tracker.edges.part.numpy()[segs[:, 0]])
         edgels = (c.uv + disp[..., None] * c.normals)[0].numpy()
         for v in range(len(cams)):
             uv, ok = e.uv[0, v].numpy(), e.valid[0, v].numpy()
-            amb = _ambiguity_by_loops(edgels[v], disp[0, v].numpy(), part.numpy(), uv[segs[:, 0]], uv[segs[:, 1]],
+            amb = _ambiguity_by_loops(edgels[v], disp[0, v].numpy(), one(part.numpy()), uv[segs[:, 0]], uv[segs[:, 1]],
                                       seg_part, ok[segs[:, 0]] & ok[segs[:, 1]], float(tracker.config.window))
             w[v] *= amb
     rows = _fd_rows(model, cams, start, c.points[0], part, c.normals[0], tracker.dofs.tolist())

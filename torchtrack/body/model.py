@@ -42,6 +42,8 @@ PART_NAMES = [
     "l_thigh", "r_thigh", "l_calf", "r_calf", "l_foot", "r_foot",
 ]
 PART_INDEX = {n: i for i, n in enumerate(PART_NAMES)}
+#: The trunk's parts, bottom to top: one frustum cut at the lumbar joint (module docstring).
+TRUNK_PARTS = ("pelvis", "chest")
 ELLIPSOID_PARTS = ("head",)
 
 JOINT_NAMES = [

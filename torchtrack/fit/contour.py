@@ -13,6 +13,9 @@ The two contour generators (the "curved sides", always tracked) are the rulings 
 where its cap and the side disagree in facing: the back-facing arc of a front-facing cap or
 the front-facing arc of a back-facing cap. The head's contour is the ellipsoid cut by the
 polar plane of the camera centre. Rims are sampled only for parts flagged in ``END_FLAGS``.
+The trunk's two parts (``TRUNK_PARTS``) are one frustum cut in two: their generators are
+sampled as one curve, so that with the lumbar angles 0 the samples are those of one torso,
+and the ambiguity test takes neither's edges for another part's (``ContourTemplate.surface``).
 
 Image normals point out of the part: perpendicular to the projected tangent, on the side of
 the projected radial direction (from the part's axis to the sample).
@@ -35,7 +38,7 @@ import torch
 
 from torchtrack import kernels
 from torchtrack.body.kinematics import Kinematics
-from torchtrack.body.model import PART_INDEX, BodyModel
+from torchtrack.body.model import PART_INDEX, TRUNK_PARTS, BodyModel
 from torchtrack.geometry.camera import Cameras, PixelJacobian, matvec
 
 GEN0, GEN1, RIM0, RIM1, ELLIPSOID = range(5)
@@ -51,7 +54,8 @@ class ContourTemplate:
 
     part: (N,) part index;  kind: (N,) one of GEN0, GEN1, RIM0, RIM1, ELLIPSOID;
     u: (N,) position in [0, 1] along its curve;  segments: (S, 2) sample pairs joined into
-    polyline segments (``polylines`` templates; empty for ``build``)
+    polyline segments (``polylines`` templates; empty for ``build``);  surface: (N,) the part
+    index with the trunk's parts as one (the ambiguity test's idea of "another part")
     """
     part: torch.Tensor
     kind: torch.Tensor
@@ -59,9 +63,12 @@ class ContourTemplate:
     segments: torch.Tensor
 
     num_frusta: int = field(init=False)  # samples on frusta; they come first, the ellipsoids' after
+    surface: torch.Tensor = field(init=False)
 
     def __post_init__(self):
         self.num_frusta = int((self.kind != ELLIPSOID).sum())
+        bottom, top = (PART_INDEX[n] for n in TRUNK_PARTS)
+        self.surface = torch.where(self.part == top, bottom, self.part)
 
     def to(self, device, dtype=None) -> "ContourTemplate":
         """The template on ``device``, ``u`` in ``dtype`` (done once, not per evaluation)."""
@@ -113,8 +120,27 @@ class ContourTemplate:
             if polyline:
                 segs.extend([(start + i, start + i + 1) for i in range(len(t) - 1)])
 
+        trunk = [PART_INDEX[n] for n in TRUNK_PARTS]
+        one_trunk = not polyline and all(p in parts for p in trunk)   # polylines: two collinear segments
+
+        def add_trunk():
+            """The trunk's generators as one curve each (module docstring), cut between its parts."""
+            (bottom, top), (h0, h1) = trunk, (float(model.part_params[p, 0]) for p in trunk)
+            for k in (GEN0, GEN1):
+                n = count(bottom, k, h0 + h1)
+                t = ((torch.arange(n, dtype=torch.float64) + 0.5) / n * (h0 + h1)).tolist()
+                below = [x / h0 for x in t if x < h0]
+                above = [(x - h0) / h1 for x in t if x >= h0]
+                part.extend([bottom] * len(below) + [top] * len(above))
+                kind.extend([k] * len(t))
+                u.extend(below + above)
+
         for p in parts:
             if bool(model.is_ellipsoid[p]):
+                continue
+            if one_trunk and p in trunk:
+                if p == trunk[0]:
+                    add_trunk()
                 continue
             h, a, b, m = model.part_params[p].tolist()
             add(p, GEN0, h)

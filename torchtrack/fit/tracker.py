@@ -257,7 +257,7 @@ class Tracker:
         self.pixels_per_metre = self.cams.pixels_per_metre(reference)
         # the predicted edges of every part, for the ambiguity test (the same at every level)
         self.edges = ContourTemplate.polylines(model, self.parts).to(model.device, model.dtype)
-        self.edge_part = self.edges.part[self.edges.segments[:, 0]]
+        self.edge_part = self.edges.surface[self.edges.segments[:, 0]]   # the trunk one part (contour)
         self.moves = model.ancestors[:, self.dofs]              # which active DOFs move each part (P, D)
         self._stages_from_blocks()
         # the rigid motions world -> camera, to move the DOF twists into each camera's frame
@@ -342,7 +342,7 @@ class Tracker:
         inner = level.inner if cfg.ambiguity else slice(None)
         aos = lambda x: x[..., inner].movedim(0, -1)                      # -> (B, V, N, k)
         c = Contours(None, aos(cs.uv), aos(cs.normals), None, cs.valid[..., inner])
-        parts = level.samples.part
+        parts = level.samples.surface                                    # for the ambiguity test
         shadows = (level.cams.R, level.cams.T, level.shadowed, FLOOR_REACH) if cfg.shadows else None
         ambiguity = ((level.both.segments, self.edge_part, parts, level.chunks, float(cfg.window))
                      if cfg.ambiguity else None)
