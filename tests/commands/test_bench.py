@@ -50,16 +50,17 @@ def test_frame_row_times_the_tracking_default(bench, monkeypatch):
 
 
 def test_frame_rows_alternate_and_take_medians(bench, monkeypatch):
-    """Rounds alternate gait and the default set; ms are medians over rounds, ratios are taken
-    within a round and their median reported with their range."""
-    times = iter([4.0, 6.0, 5.0, 8.0, 6.0, 7.0])                        # gait, body, gait, body, ...
+    """Rounds alternate gait, the default set and the default set of the bending body; ms are
+    medians over rounds, ratios are taken within a round and their median reported with their range."""
+    times = iter([4.0, 6.0, 7.0, 5.0, 8.0, 9.0, 6.0, 7.0, 8.0])         # gait, body, bending body, gait, ...
     calls = []
-    monkeypatch.setattr(bench, "frame_row", lambda dof: calls.append(dof) or dict(dof=dof, end_hypotheses=1,
-                                                                                    ms_per_frame=next(times)))
-    gait, body = frame_rows(bench, rounds=3)
-    assert calls == ["gait", "auto"] * 3
+    monkeypatch.setattr(bench, "frame_row", lambda dof, model: calls.append((dof, model)) or dict(
+        dof=dof, model=model, end_hypotheses=1, ms_per_frame=next(times)))
+    gait, body, bending = frame_rows(bench, rounds=3)
+    assert calls == [("gait", "paper"), ("auto", "paper"), ("auto", "bending")] * 3
     assert gait["ms_per_frame"] == 5.0 and body["ms_per_frame"] == 7.0 and gait["x_gait"] == 1.0
     assert body["x_gait"] == 1.5 and body["x_gait_range"] == (1.17, 1.6)     # 6/4, 8/5, 7/6
+    assert bending["ms_per_frame"] == 8.0 and bending["x_gait_range"] == (1.33, 1.8)   # 8/6, 9/5, 7/4
 
 
 def test_bench_needs_ground_truth_and_the_four_views(tmp_path):

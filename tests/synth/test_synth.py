@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_NAMES, JOINT_INDEX, JOINT_NAMES, PART_NAMES, BodyModel, default_shape
+from torchtrack.body.model import DOF_NAMES, JOINT_INDEX, JOINT_NAMES, LUMBAR_DOFS, PART_NAMES, BodyModel, default_shape
 from torchtrack.checks import InputError
 from torchtrack.fit.render import render_silhouettes
 from torchtrack.io.sequence import Sequence
@@ -115,3 +115,17 @@ def test_bvh_motion(tmp_path):
     assert seq.masks(0).float().mean() > 0.01
     with pytest.raises(InputError, match="walk1.bvh"):
         synthesize(tmp_path / "late", motion=path, frames=3, start=100000)
+
+
+def test_bvh_motion_with_a_bending_trunk(tmp_path):
+    """``body_model="bending"``: the trunk bends as the BVH's spine (the lumbar angles fitted to
+    its neck and shoulders); the paper's body keeps them 0."""
+    path = SHARED / "motions" / "cmu_131_01.bvh"
+    if not path.is_file():
+        pytest.skip(f"{path} not available")
+    lumbar = [DOF_NAMES.index(n) for n in LUMBAR_DOFS]
+    poses = {}
+    for model in ("paper", "bending"):
+        out = synthesize(tmp_path / model, motion=path, views=["vr05"], frames=3, noise=0, start=90, body_model=model)
+        poses[model] = np.array(json.loads((out / "groundtruth.json").read_text())["poses"])[:, lumbar]
+    assert np.abs(poses["paper"]).max() == 0 and np.abs(poses["bending"]).max() > 0.02

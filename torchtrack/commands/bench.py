@@ -14,8 +14,9 @@ are checked equal to the loop's (the reference path) within ``TOLERANCE``.
   ``FEW`` at full size (``Tracker.best(few=FEW)``) against full-size E_S of all K.
 - frame: a whole tracking frame as ``torchtrack track`` runs it (``pipeline.track_frame``:
   hypotheses, fit, E_S, frame health, the folded-limb searches and the end-stage refit), 4
-  views, the tracking defaults, for ``gait`` and the default DOF set (``auto``), each against
-  ``gait``, in ``FRAME_ROUNDS`` alternated rounds (``frame_rows``).
+  views, the tracking defaults, for ``gait`` and the default DOF set (``auto``) of the paper's
+  body and of the bending one (``--model``), each against ``gait``, in ``FRAME_ROUNDS``
+  alternated rounds (``frame_rows``).
 
 DOF set: ``gait`` unless asked (``--dof``), the legs' model. The whole body's (``body``)
 batched and looped poses can differ by more than ``TOLERANCE``: a random
@@ -165,11 +166,12 @@ class Bench:
                     ratio=round(dt_full / dt, 2), same_choice=best == int(full.argmin()),
                     es_gap_percent=round(100 * float(full[best] - full.min()), 4))
 
-    def frame_row(self, dof: str) -> dict:
-        """``pipeline.track_frame`` with the tracking defaults and DOF set ``dof``, 4 views, each
-        frame from the pose of the one before (as ``torchtrack track``), the first untimed."""
+    def frame_row(self, dof: str, body_model: str = "paper") -> dict:
+        """``pipeline.track_frame`` with the tracking defaults, DOF set ``dof`` and the body
+        ``body_model``, 4 views, each frame from the pose of the one before (as ``torchtrack
+        track``), the first untimed."""
         cams = self.seq.cameras.select(list(VIEW_ORDER))
-        config = TrackerConfig(dof=dof).resolved(len(cams))
+        config = TrackerConfig(dof=dof, body_model=body_model).resolved(len(cams))
         tracker = Tracker(self.model, cams, config, self.start[0, :3].cpu())
         cams = cams.to(dtype=self.model.dtype, device=self.device)
         settings = pipeline.PipelineConfig()
@@ -178,18 +180,22 @@ class Bench:
         for f in range(self.frames):
             (pose, *_), dt = _timed(lambda: pipeline.track_frame(tracker, cams, pose, self.masks[f], states))
             times.append(dt)
-        return dict(dof=config.dof, end_hypotheses=settings.end_hypotheses, frames=self.frames - 1,
-                    ms_per_frame=round(1000 * statistics.median(times[1:]), 2))
+        return dict(dof=config.dof, model=body_model, end_hypotheses=settings.end_hypotheses,
+                    frames=self.frames - 1, ms_per_frame=round(1000 * statistics.median(times[1:]), 2))
+
+
+#: The frame table's rows: (DOF set, body model).
+FRAME_CONFIGS = (("gait", "paper"), ("auto", "paper"), ("auto", "bending"))
 
 
 def frame_rows(bench: Bench, rounds: int = FRAME_ROUNDS) -> list[dict]:
-    """The frame table: ``Bench.frame_row`` of ``gait`` and the default set, alternated for
+    """The frame table: ``Bench.frame_row`` of each of ``FRAME_CONFIGS``, alternated for
     ``rounds`` rounds (on a shared machine one round's ratio varies between runs); each
     row's ms/frame is the median of its rounds', ``x_gait`` the median of the rounds' ratios to
     ``gait``'s of the same round, ``x_gait_range`` their (min, max)."""
-    runs = [[bench.frame_row(d) for d in ("gait", "auto")] for _ in range(rounds)]      # (rounds, 2)
+    runs = [[bench.frame_row(*c) for c in FRAME_CONFIGS] for _ in range(rounds)]      # (rounds, 3)
     rows = []
-    for i in range(2):
+    for i in range(len(FRAME_CONFIGS)):
         mine = [run[i] for run in runs]
         ratios = [run[i]["ms_per_frame"] / run[0]["ms_per_frame"] for run in runs]
         rows.append(dict(mine[0], rounds=rounds,
@@ -236,8 +242,8 @@ def run_bench(seq_path: str | Path | None = None, frames: int = 8, quick: bool =
             result["select"].append(bench.select_row(K))
     result["frame"] = frame_rows(bench)
     for row in result["frame"]:
-        log.info("frame: %s: %.1f ms, x%.2f gait's (rounds %.2f-%.2f)", row["dof"], row["ms_per_frame"],
-                 row["x_gait"], *row["x_gait_range"])
+        log.info("frame: %s (%s body): %.1f ms, x%.2f gait's (rounds %.2f-%.2f)", row["dof"], row["model"],
+                 row["ms_per_frame"], row["x_gait"], *row["x_gait_range"])
     result["all_equal"] = all(r["equal"] for k in ("fit", "sequences", "init") for r in result[k])
     return result
 
@@ -264,8 +270,8 @@ def format_tables(r: dict) -> str:
             "|---|---|---|---|---|---|"]
     out += [f"| {x['hypotheses']} | {x['ms']:.1f} | {x['all_full_size_ms']:.1f} | {x['ratio']:.1f} | "
             f"{'yes' if x['same_choice'] else 'no'} | {x['es_gap_percent']:.3f} |" for x in r["select"]]
-    out += ["", "| frame (track_frame, 4 views, defaults; medians of alternated rounds) | end-stage starts | "
-            "ms/frame | x gait | x gait, rounds |", "|---|---|---|---|---|"]
-    out += [f"| {x['dof']} | {x['end_hypotheses']} | {x['ms_per_frame']:.1f} | {x['x_gait']:.2f} | "
-            f"{x['x_gait_range'][0]:.2f}-{x['x_gait_range'][1]:.2f} |" for x in r.get("frame", [])]
+    out += ["", "| frame (track_frame, 4 views, defaults; medians of alternated rounds) | body | end-stage starts | "
+            "ms/frame | x gait | x gait, rounds |", "|---|---|---|---|---|---|"]
+    out += [f"| {x['dof']} | {x.get('model', 'paper')} | {x['end_hypotheses']} | {x['ms_per_frame']:.1f} | "
+            f"{x['x_gait']:.2f} | {x['x_gait_range'][0]:.2f}-{x['x_gait_range'][1]:.2f} |" for x in r.get("frame", [])]
     return "\n".join(out) + "\n"

@@ -305,7 +305,7 @@ def cmd_synth(args) -> int:
     with claim_folder(args.out) as out:
         path = synthesize(out, motion=args.motion, views=views, frames=args.frames, noise=args.noise,
                           seed=args.seed, layout=args.layout, gait=args.gait, unit=args.unit, start=args.start,
-                          distortion=not args.no_distortion, build=args.build)
+                          distortion=not args.no_distortion, build=args.build, body_model=args.model)
     log.info("wrote %s", path)
     print(path)
     return 0
@@ -444,6 +444,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--layout", default="native", choices=["native", "mobo"])
     p.add_argument("--unit", choices=["m", "cm", "mm", "in", "cmu"], help="length unit of the BVH (default: detect)")
     p.add_argument("--no-distortion", action="store_true")
+    p.add_argument("--model", default="paper", choices=MODELS,
+                   help="with a BVH --motion: bending bends the trunk as the BVH's spine; paper (default) keeps it "
+                        "rigid")
     p.set_defaults(func=cmd_synth)
 
     p = add("demo", help="synthesize a walk, track it (automatic init), write track, overlays, plots, metrics")

@@ -192,8 +192,10 @@ def _fill_missing(joints: np.ndarray, source: str) -> np.ndarray:
     return j
 
 
-def _bvh_motion(path: Path, frames: int, start: int, fps: float, rng, unit: str | None, build: str):
-    """Poses (F, 29) and the rendered body (the BVH's lengths, of ``build``) of a BVH motion."""
+def _bvh_motion(path: Path, frames: int, start: int, fps: float, rng, unit: str | None, build: str,
+                body_model: str = "paper"):
+    """Poses (F, 32) of the body ``body_model`` (``body.model.MODELS``: the bending one's trunk
+    bends as the BVH's spine) and the rendered body (the BVH's lengths, of ``build``) of a BVH motion."""
     motion = read_bvh(path, unit=unit)
     joints = motion_joints(motion, fps=fps)
     available = joints.shape[0] - start
@@ -205,7 +207,7 @@ def _bvh_motion(path: Path, frames: int, start: int, fps: float, rng, unit: str 
     joints = _fill_missing(treadmill(joints, fps), str(path))[start:start + frames]
     fit_model = BodyModel(shape_from_joints(torch.tensor(joints)), dtype=torch.float64)
     t0 = time.perf_counter()
-    poses = pose_from_joints(fit_model, torch.tensor(joints, dtype=torch.float64))
+    poses = pose_from_joints(fit_model, torch.tensor(joints, dtype=torch.float64), body_model=body_model)
     fitted = forward_kinematics(fit_model, poses).joints.numpy()
     err = np.nanmean(np.linalg.norm(fitted - joints, axis=-1))
     logger.info("%s: fitted %d poses in %.2f s (mean joint residual %.1f mm)", path, frames,
@@ -305,13 +307,14 @@ def add_noise(mask: np.ndarray, level: float, rng: np.random.Generator, shadows=
 def synthesize(out_dir: str | Path, motion: str | Path = "gait", views: list[str] | str | None = None,
                frames: int = 120, noise: float = 1.0, seed: int = 0, layout: str = "native",
                fps: float = 30.0, distortion: bool = True, gait: str = "slow", start: int = 0,
-               unit: str | None = None, build: str = "average") -> Path:
+               unit: str | None = None, build: str = "average", body_model: str = "paper") -> Path:
     """Write a synthetic multi-view silhouette sequence with ground truth; returns the folder
     that ``Sequence.open`` takes.
 
     motion: 'gait' (the built-in gait of preset ``gait``: 'slow', 'normal' or 'fast') or a BVH
     file (``start``: first frame after resampling to ``fps``; ``unit``: its length unit, None
-    to detect); views: names of ``VIEWS`` (None: all six); noise: artefact level (0 clean,
+    to detect; ``body_model``: "bending" bends the trunk as the BVH's spine, "paper" keeps it
+    rigid); views: names of ``VIEWS`` (None: all six); noise: artefact level (0 clean,
     1 realistic); build: a key of ``BUILDS``; layout: 'native' (OUT/masks/<view>/000000.png) or
     'mobo' (OUT/moboBgSub/synth01/<slowWalk|fastWalk>/<view>_7/sil1NNNN.pbm, calibration in
     OUT); both as ``io.sequence`` reads them. Deterministic given the arguments."""
@@ -337,7 +340,7 @@ def synthesize(out_dir: str | Path, motion: str | Path = "gait", views: list[str
         poses = gait_poses(frames, fps, gait, model=body, phase0=float(rng.uniform(0, 1)), dtype=torch.float64)
         source = f"built-in gait '{gait}'"
     else:
-        poses, body, source = _bvh_motion(Path(motion), frames, start, fps, rng, unit, build)
+        poses, body, source = _bvh_motion(Path(motion), frames, start, fps, rng, unit, build, body_model)
     n = poses.shape[0]
     joints = forward_kinematics(body, poses).joints
     logger.info("synthesizing %d frames x %d views (%s, noise %g, seed %d)", n, len(cams), source, noise, seed)
