@@ -146,4 +146,5 @@ def test_drawn_samples_are_the_trackers_finest_level(tracked):
     used = tracker.levels[-1].samples
     assert (np.array_equal(drawn.part.numpy(), used.part.numpy())
             and np.array_equal(drawn.kind.numpy(), used.kind.numpy()))
-    assert np.allclose(drawn.u.numpy(), used.u.double().numpy(), atol=1e-6)
+    # the trunk's samples are placed by its parts' heights, which track.json's body rounds to 10 um
+    assert np.allclose(drawn.u.numpy(), used.u.double().numpy(), atol=1e-4)
