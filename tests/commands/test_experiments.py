@@ -98,6 +98,15 @@ def test_track_experiment_lockstep_equals_one_after_another(rig_root, tmp_path, 
     assert "| slow |" in (tmp_path / "lock" / "summary.md").read_text()
 
 
+def test_track_experiment_tracks_the_body_asked_for_and_table1_the_papers(rig_root, tmp_path):
+    experiments.run_experiment("track", rig_root, tmp_path / "bend", body_model="bending", batch=3)
+    for name in ("fast", "short", "slow"):
+        config = json.loads((tmp_path / "bend" / "runs" / name / "track.json").read_text())["config"]
+        assert config["body_model"] == "bending"
+    with pytest.raises(InputError, match="paper's experiment"):
+        experiments.run_experiment("table1", rig_root, tmp_path / "t1", body_model="bending")
+
+
 def test_track_experiment_on_ray_matches_processes(rig_root, tmp_path):
     ray = pytest.importorskip("ray")
     with pytest.raises(InputError, match="no Ray cluster"):                # nothing running yet

@@ -376,7 +376,7 @@ def cmd_experiment(args) -> int:
     if args.batch < 1:
         raise InputError(f"--batch: must be at least 1, got {args.batch}")
     with claim_folder(args.out) as out:
-        print(run_experiment(args.name, args.data, out, workers, args.ray, args.batch), end="")
+        print(run_experiment(args.name, args.data, out, workers, args.ray, args.batch, args.model), end="")
     return 0
 
 
@@ -496,6 +496,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                     "local (start one here), or host:port (needs torchtrack[ray])")
     p.add_argument("--batch", type=int, default=16, help="track: most sequences of one rig tracked in lockstep "
                                                          "(default 16; 1 = one after another)")
+    p.add_argument("--model", default="paper", choices=MODELS,
+                   help="track: the body (paper, default; bending: a trunk that bends); table1 is the paper's body's")
     p.set_defaults(func=cmd_experiment)
     _add_recording_commands(add, common)
     return parser

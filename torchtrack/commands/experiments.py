@@ -194,11 +194,14 @@ def _spread(fn, jobs: list, workers: int = 1, ray_address: str | None = None):
 
 
 def run_experiment(name: str, data: str | Path, out: str | Path, workers: int = 1,
-                   ray_address: str | None = None, batch: int = 16) -> str:
+                   ray_address: str | None = None, batch: int = 16, body_model: str = "paper") -> str:
     """Run every configuration of experiment ``name`` on every sequence under ``data``
-    (``track``: see ``run_track``)."""
+    (``track``: see ``run_track``, with the body ``body_model``; the tables are the paper's
+    experiments, of the paper's body)."""
     if name != "track" and name not in EXPERIMENTS:
         raise InputError(f"unknown experiment {name!r} (known: track, {', '.join(EXPERIMENTS)})")
+    if name != "track" and body_model != "paper":
+        raise InputError(f"--model {body_model}: {name} is the paper's experiment, of the paper's body (--model paper)")
     data, out = Path(data), Path(out)
     if not data.is_dir():
         raise InputError(f"{data}: data folder not found")
@@ -206,7 +209,7 @@ def run_experiment(name: str, data: str | Path, out: str | Path, workers: int = 
     if not seqs:
         raise InputError(f"{data}: no sequences found (native folders with masks/ or MoBo <view>_7/ folders)")
     if name == "track":
-        return run_track(data, seqs, out, workers, ray_address, batch)
+        return run_track(data, seqs, out, workers, ray_address, batch, body_model)
     runs = EXPERIMENTS[name]()
     jobs = [(str(s), r, str(out / "runs" / _folder(data, s) / r.name)) for s in seqs for r in runs]
     log.info("%s: %d sequences x %d configurations = %d runs, %d worker(s)", name, len(seqs), len(runs), len(jobs),
@@ -253,8 +256,8 @@ def lockstep_batches(rigs: list[list], batch: int, workers: int = 1) -> list[lis
 
 
 def run_track(data: Path, seqs: list[Path], out: Path, workers: int = 1, ray_address: str | None = None,
-              batch: int = 16) -> str:
-    """``experiment track``: every sequence with the default settings, tracked and evaluated;
+              batch: int = 16, body_model: str = "paper") -> str:
+    """``experiment track``: every sequence with the default settings (the body ``body_model``), tracked and evaluated;
     sequences sharing a rig in lockstep batches of at most ``batch`` (``lockstep``), the
     batches spread over ``workers`` processes or Ray tasks (``lockstep_batches``: at least
     ``workers`` batches where the sequences allow, with Ray too). Results in ``out/runs/<sequence>/``
@@ -276,7 +279,8 @@ def run_track(data: Path, seqs: list[Path], out: Path, workers: int = 1, ray_add
                                                       f"read; the first: {first}")
     for e in unread.values():
         log.warning("skipping a sequence (its row stays empty): %s", e)
-    jobs = [([str(s) for s in chunk], [str(out / "runs" / _folder(data, s)) for s in chunk])
+    config = TrackerConfig(body_model=body_model)
+    jobs = [([str(s) for s in chunk], [str(out / "runs" / _folder(data, s)) for s in chunk], config)
             for chunk in lockstep_batches(list(rigs.values()), batch, workers)]
     log.info("track: %d sequences, %d rig(s), %d batch(es) of at most %d, %s", len(seqs), len(rigs), len(jobs), batch,
              f"Ray at {ray_address}" if ray_address else f"{workers} worker(s)")
@@ -284,7 +288,7 @@ def run_track(data: Path, seqs: list[Path], out: Path, workers: int = 1, ray_add
     t0 = time.perf_counter()
     outs = _spread(_track_job, jobs, workers, ray_address)
     try:
-        for (paths, _), metrics in zip(jobs, outs):
+        for (paths, *_), metrics in zip(jobs, outs):
             rows += [dict(m, sequence=_folder(data, Path(p))) for p, m in zip(paths, metrics)]
     finally:
         outs.close()
