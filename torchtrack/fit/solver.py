@@ -20,6 +20,8 @@ from torchtrack import kernels
 from torchtrack.body.model import LUMBAR_DOFS
 
 #: The lumbar angles' pull towards 0 relative to the data term's stiffness on each (``pose_prior``).
+#: Measured (experiments/bending_trunk.md): 0.001 follows bent synthetic trunks but lets rigid and real
+#: ones drift (the bend is nearly degenerate with the root's pitch and the hips); 0.1 keeps those.
 LUMBAR_PRIOR = 0.1
 
 
