@@ -1,4 +1,5 @@
 """Model silhouettes and the silhouette error E_S."""
+import numpy as np
 import pytest
 import torch
 
@@ -205,3 +206,29 @@ def test_shoulders_and_hands_explain_dev_walk1_better(dev_seq):
         es.append(torch.stack([silhouette_error(render_silhouettes(model, pose[i:i + 1], cams, ALL),
                                                 dev_seq.masks(f))[0] for i, f in enumerate(frames)]).mean(0))
     assert bool((es[0] < es[1]).all()) and bool((es[0] < es[2]).all()), es
+
+
+def test_the_trunk_is_drawn_as_the_papers_torso_straight_and_as_its_parts_bent(cams):
+    """Lumbar angles 0: the trunk is the one hull of the pelvis's lower and the chest's upper end
+    (the paper's torso, pixel for pixel). Bent: it holds both parts' own outlines, and that hull
+    besides (the bend's inner wedge)."""
+    from torchtrack.fit import render
+    from torchtrack.fit.contour import outline_points
+    model = BodyModel(dtype=torch.float64)
+    cams = cams.to(dtype=torch.float64)
+    pelvis, chest = PART_NAMES.index("pelvis"), PART_NAMES.index("chest")
+    pose = _pose(model)
+    pose[0, DOF_INDEX["ry"]] = 0.3
+    uv = outline_points(model, forward_kinematics(model, pose), cams, [pelvis, chest])       # (1, V, 2, 48, 2)
+    whole = torch.cat([uv[0, :, 0, :24], uv[0, :, 1, 24:]], -2)                              # (V, 48, 2)
+    pts = np.round(whole.numpy() * 16).astype(np.int32)[:, None]                             # (V, 1, 48, 2)
+    H, W = (int(x) for x in cams.sizes[0])
+    layers = np.zeros((len(cams), 1 if render._exact() else 4, H, W), np.uint8)
+    render._draw(layers, pts, (0, 0))
+    straight = render_silhouettes(model, pose, cams, [pelvis, chest])[0].numpy()
+    assert straight.sum() > 1000 and np.array_equal(straight, np.bitwise_and.reduce(layers, axis=1))
+    pose[0, DOF_INDEX["lumbar_flex"]] = 0.6
+    bent = render_silhouettes(model, pose, cams, [pelvis, chest])[0].numpy()
+    own = [render_silhouettes(model, pose, cams, [p])[0].numpy() for p in (pelvis, chest)]
+    assert all(bool((o <= bent).all()) for o in own)
+    assert int((bent & ~(own[0] | own[1])).sum()) > 20                                      # the inner wedge

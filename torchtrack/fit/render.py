@@ -23,7 +23,7 @@ import torch
 
 from torchtrack import kernels
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import BodyModel
+from torchtrack.body.model import DOF_INDEX, LUMBAR_DOFS, PART_INDEX, TRUNK_PARTS, BodyModel
 from torchtrack.fit.contour import outline_points
 from torchtrack.geometry.camera import Cameras
 from torchtrack.geometry.pyramid import mask_pyramid
@@ -34,10 +34,31 @@ _HALF_PIXEL = np.array([(1, 0), (-1, 0), (0, 1), (0, -1)], np.int32) << (_SHIFT 
 
 def _outline_pixels(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int],
                     outline: int = 24) -> np.ndarray:
-    """Outline vertices in cv2's fixed point (1/16 px): (B, V, P, M, 2) int32, M = 2 ``outline``
-    (``contour.outline_points``' n)."""
+    """Outline vertices in cv2's fixed point (1/16 px): (B, V, P', M, 2) int32, M = 2 ``outline``
+    (``contour.outline_points``' n); P' = P, or P + 1 where both trunk parts are drawn and a pose bends
+    the trunk (``_with_trunk``)."""
     uv = outline_points(model, forward_kinematics(model, pose), cams, parts, outline).detach().cpu().double().numpy()
+    uv = _with_trunk(uv, pose, parts, outline)
     return np.round(np.nan_to_num(uv, nan=-1e4).clip(-1e5, 1e5) * (1 << _SHIFT)).astype(np.int32)
+
+
+def _with_trunk(uv: np.ndarray, pose: torch.Tensor, parts: list[int], n: int) -> np.ndarray:
+    """The trunk's outlines where both its parts are drawn. The hull of the pelvis's lower end and the
+    chest's upper end is the paper's torso exactly; the two parts' own hulls poke out of it by single
+    pixels along the cut (polygonal end ellipses, lens distortion). So a straight trunk (lumbar angles
+    exactly 0: always, for the paper's body) is drawn as that one hull (the chest's slot a point on
+    it), and a bent one as the parts' own hulls plus that hull, which fills the bend's inner wedge.
+    uv: (B, V, P, 2n, 2), each frustum's near end first;  pose: (B, 32) -> (B, V, P or P + 1, 2n, 2)"""
+    bottom, top = (PART_INDEX[name] for name in TRUNK_PARTS)
+    if bottom not in parts or top not in parts:
+        return uv
+    i, j = parts.index(bottom), parts.index(top)
+    whole = np.concatenate([uv[:, :, i, :n], uv[:, :, j, n:]], -2)                 # (B, V, 2n, 2)
+    straight = (pose[:, [DOF_INDEX[d] for d in LUMBAR_DOFS]] == 0).all(-1).cpu().numpy()   # (B,)
+    out = uv.copy() if straight.all() else np.concatenate([uv, whole[:, :, None]], 2)
+    out[straight, :, i] = whole[straight]
+    out[straight, :, j] = whole[straight][:, :, :1]
+    return out
 
 
 def _fill_layers(layers: np.ndarray, hulls: list, origin: tuple[int, int] = (0, 0)) -> None:
