@@ -1,10 +1,11 @@
 """Model silhouettes and the silhouette error E_S."""
+import numpy as np
 import pytest
 import torch
 
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, PART_NAMES, BodyModel, default_shape
+from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, PART_NAMES, BodyModel, default_shape, NUM_DOFS
 from torchtrack.fit.render import render_silhouettes, silhouette_error
 
 ALL = list(range(len(PART_NAMES)))
@@ -130,7 +131,7 @@ def test_error_at_equals_rendered_masks_xor(cams, dtype):
     g = torch.Generator().manual_seed(1)
     pose = model.rest_pose(6)
     pose[:, :3] += torch.randn(6, 3, generator=g, dtype=dtype) * 0.3
-    pose[:, 3:] += torch.randn(6, 26, generator=g, dtype=dtype) * 0.2
+    pose[:, 3:] += torch.randn(6, NUM_DOFS - 3, generator=g, dtype=dtype) * 0.2
     pose[5, 0] = 50.0                                                       # out of every view
     observed = render_silhouettes(model, pose[:2] + 0.02, cams, ALL)          # (2, V, H, W): two sequences
     ref = torch.cat([silhouette_error(render_silhouettes(model, pose[3 * s:3 * s + 3], cams, ALL), observed[s])
@@ -150,7 +151,7 @@ def test_product_of_leg_alternatives_equals_scoring_every_pose(cams, dtype):
     model = BodyModel(dtype=dtype)
     g = torch.Generator().manual_seed(2)
     base = model.rest_pose(1)[0]
-    base[3:] += torch.randn(26, generator=g, dtype=dtype) * 0.1
+    base[3:] += torch.randn(NUM_DOFS - 3, generator=g, dtype=dtype) * 0.1
     observed = render_silhouettes(model, (base + 0.03)[None], cams, ALL)[0]
     left = [DOF_INDEX["l_hip_flex"], DOF_INDEX["l_knee_flex"]]
     right = [DOF_INDEX["r_hip_flex"], DOF_INDEX["r_knee_flex"], DOF_INDEX["r_ankle_flex"]]
@@ -171,16 +172,16 @@ def test_product_of_leg_alternatives_equals_scoring_every_pose(cams, dtype):
 
 
 def test_torso_reaches_above_the_neck_and_keeps_its_outline_below():
-    """``torso_top``: the torso's frustum ends that far above the neck joint, widening at the
-    rate of one ending at the neck (same outline below it); a body saved without the key
-    (older tracks) ends at the neck as before."""
+    """``torso_top``: the trunk's upper frustum (the chest) ends that far above the neck joint,
+    widening at the rate of one ending at the neck (same outline below it); a body saved
+    without the key (older tracks) ends at the neck as before."""
     shape = default_shape(1.75)
     old = {k: v for k, v in shape.items() if k != "torso_top"}
     new, before = BodyModel(shape, dtype=torch.float64), BodyModel(old, dtype=torch.float64)
-    t = PART_NAMES.index("torso")
+    t = PART_NAMES.index("chest")
     (h, a, b, m), (h0, a0, b0, m0) = new.part_params[t].tolist(), before.part_params[t].tolist()
     assert shape["torso_top"] > 0.03 and h == pytest.approx(h0 + shape["torso_top"])
-    assert (a, b) == (a0, b0) and m0 == pytest.approx(shape["torso_m"])
+    assert (a, b) == (a0, b0) and b0 * m0 == pytest.approx(shape["torso_b"] * shape["torso_m"])
     assert b * (1 + (m - 1) * h0 / h) == pytest.approx(b0 * m0)             # the same width at the neck
     kin = forward_kinematics(new, new.rest_pose(1))
     neck = kin.joints[0, JOINT_INDEX["neck"], 2]
@@ -205,3 +206,29 @@ def test_shoulders_and_hands_explain_dev_walk1_better(dev_seq):
         es.append(torch.stack([silhouette_error(render_silhouettes(model, pose[i:i + 1], cams, ALL),
                                                 dev_seq.masks(f))[0] for i, f in enumerate(frames)]).mean(0))
     assert bool((es[0] < es[1]).all()) and bool((es[0] < es[2]).all()), es
+
+
+def test_the_trunk_is_drawn_as_the_papers_torso_straight_and_as_its_parts_bent(cams):
+    """Lumbar angles 0: the trunk is the one hull of the pelvis's lower and the chest's upper end
+    (the paper's torso, pixel for pixel). Bent: it holds both parts' own outlines, and that hull
+    besides (the bend's inner wedge)."""
+    from torchtrack.fit import render
+    from torchtrack.fit.contour import outline_points
+    model = BodyModel(dtype=torch.float64)
+    cams = cams.to(dtype=torch.float64)
+    pelvis, chest = PART_NAMES.index("pelvis"), PART_NAMES.index("chest")
+    pose = _pose(model)
+    pose[0, DOF_INDEX["ry"]] = 0.3
+    uv = outline_points(model, forward_kinematics(model, pose), cams, [pelvis, chest])       # (1, V, 2, 48, 2)
+    whole = torch.cat([uv[0, :, 0, :24], uv[0, :, 1, 24:]], -2)                              # (V, 48, 2)
+    pts = np.round(whole.numpy() * 16).astype(np.int32)[:, None]                             # (V, 1, 48, 2)
+    H, W = (int(x) for x in cams.sizes[0])
+    layers = np.zeros((len(cams), 1 if render._exact() else 4, H, W), np.uint8)
+    render._draw(layers, pts, (0, 0))
+    straight = render_silhouettes(model, pose, cams, [pelvis, chest])[0].numpy()
+    assert straight.sum() > 1000 and np.array_equal(straight, np.bitwise_and.reduce(layers, axis=1))
+    pose[0, DOF_INDEX["lumbar_flex"]] = 0.6
+    bent = render_silhouettes(model, pose, cams, [pelvis, chest])[0].numpy()
+    own = [render_silhouettes(model, pose, cams, [p])[0].numpy() for p in (pelvis, chest)]
+    assert all(bool((o <= bent).all()) for o in own)
+    assert int((bent & ~(own[0] | own[1])).sum()) > 20                                      # the inner wedge

@@ -17,7 +17,7 @@ import sys
 import threading
 from pathlib import Path
 
-from torchtrack.body.model import DOF_SETS
+from torchtrack.body.model import DOF_SETS, MODELS
 from torchtrack.checks import InputError
 from torchtrack.fit.tracker import TrackerConfig
 from torchtrack.geometry.hull import DEFAULT_FRAMES
@@ -56,8 +56,11 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                    help="walk: the paper's 7 DOFs; gait: walk + hip ab/adduction; gait_feet: gait + ankles and "
                         "feet; gait_rot: gait + hip rotation; legs: gait_rot + ankles and feet; body: the whole body "
                         "(torso orientation, head, shoulders, elbows, ankles besides the legs; trunk and legs solved "
-                        "first, then the rest given them); full: 29 DOFs, 14 parts; auto (default): body, but "
-                        "gait_feet with two views and --tracks 1")
+                        "first, then the rest given them); full: every DOF the --model moves, 15 parts; auto "
+                        "(default): body, but gait_feet with two views and --tracks 1")
+    p.add_argument("--model", default=fit.body_model, choices=MODELS,
+                   help="the body: paper: the paper's rigid torso; bending: a trunk that bends at the lumbar joint "
+                        "(freed with the trunk in body and full) (default %(default)s)")
     p.add_argument("--residual", default=fit.residual, choices=["line", "point"],
                    help="line: distance along the normal (default); point: the paper's two rows per edgel")
     p.add_argument("--hypotheses", type=int, default=fit.hypotheses,
@@ -115,7 +118,7 @@ def _tracker_config(args) -> TrackerConfig:
     return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=args.finest, window=args.window,
                          ambiguity=not args.no_ambiguity, dof=args.dof, residual=args.residual,
                          hypotheses=args.hypotheses, spacing=args.spacing, end_spacing=args.end_spacing,
-                         shadows=False if args.keep_soles else None)
+                         shadows=False if args.keep_soles else None, body_model=args.model)
 
 
 COARSEST_PX = 16       # the coarsest pyramid level keeps at least this many pixels on the image's shorter side
@@ -302,7 +305,7 @@ def cmd_synth(args) -> int:
     with claim_folder(args.out) as out:
         path = synthesize(out, motion=args.motion, views=views, frames=args.frames, noise=args.noise,
                           seed=args.seed, layout=args.layout, gait=args.gait, unit=args.unit, start=args.start,
-                          distortion=not args.no_distortion, build=args.build)
+                          distortion=not args.no_distortion, build=args.build, body_model=args.model)
     log.info("wrote %s", path)
     print(path)
     return 0
@@ -373,7 +376,7 @@ def cmd_experiment(args) -> int:
     if args.batch < 1:
         raise InputError(f"--batch: must be at least 1, got {args.batch}")
     with claim_folder(args.out) as out:
-        print(run_experiment(args.name, args.data, out, workers, args.ray, args.batch), end="")
+        print(run_experiment(args.name, args.data, out, workers, args.ray, args.batch, args.model), end="")
     return 0
 
 
@@ -441,6 +444,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--layout", default="native", choices=["native", "mobo"])
     p.add_argument("--unit", choices=["m", "cm", "mm", "in", "cmu"], help="length unit of the BVH (default: detect)")
     p.add_argument("--no-distortion", action="store_true")
+    p.add_argument("--model", default="paper", choices=MODELS,
+                   help="with a BVH --motion: bending bends the trunk as the BVH's spine; paper (default) keeps it "
+                        "rigid")
     p.set_defaults(func=cmd_synth)
 
     p = add("demo", help="synthesize a walk, track it (automatic init), write track, overlays, plots, metrics")
@@ -490,6 +496,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                     "local (start one here), or host:port (needs torchtrack[ray])")
     p.add_argument("--batch", type=int, default=16, help="track: most sequences of one rig tracked in lockstep "
                                                          "(default 16; 1 = one after another)")
+    p.add_argument("--model", default="paper", choices=MODELS,
+                   help="track: the body (paper, default; bending: a trunk that bends); table1 is the paper's body's")
     p.set_defaults(func=cmd_experiment)
     _add_recording_commands(add, common)
     return parser
