@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, BodyModel
+from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, NUM_DOFS, BodyModel
 from torchtrack.fit.tracker import TrackerConfig
 from torchtrack.io.sequence import Sequence
 from torchtrack.pipeline import initialize, legs_at_rest
@@ -13,7 +13,7 @@ from torchtrack.synth.synthesize import synthesize
 
 def _start() -> torch.Tensor:
     """A first frame with the left leg rotated and abducted (a swing leg's moment)."""
-    pose = torch.zeros(1, 29)
+    pose = torch.zeros(1, NUM_DOFS)
     pose[0, DOF_INDEX["tz"]] = 0.9
     for name, value in (("l_hip_rot", -0.3), ("l_hip_abd", 0.1), ("l_ankle_flex", 0.2), ("r_hip_rot", 0.2)):
         pose[0, DOF_INDEX[name]] = value

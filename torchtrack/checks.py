@@ -1,6 +1,6 @@
 """Shape checks for public entry points and the one error type users see.
 
-``check_shape(pose, ("B", 29), "pose")`` raises a ``ValueError`` that names the argument,
+``check_shape(pose, ("B", 32), "pose")`` raises a ``ValueError`` that names the argument,
 the expected and the actual shape (cf. kornia ``core/check.py``); symbolic sizes are only
 checked for the number of dimensions.
 """

@@ -98,7 +98,7 @@ def _lockstep(seqs, starts, inits, out_dirs, views, config, settings, device, sa
     tracker = Tracker(model, cams, config, rig_centre(cams).to(model.dtype))
     cams_full = cams.to(dtype=model.dtype, device=device)
     S = len(seqs)
-    pose = torch.cat([s.pose for s in starts])                              # (S, 29)
+    pose = torch.cat([s.pose for s in starts])                              # (S, 32)
     states = [TrackState(torch.Generator().manual_seed(settings.seed), fps=seq.fps) for seq in seqs]
     for o in out_dirs:
         Path(o).mkdir(parents=True, exist_ok=True)

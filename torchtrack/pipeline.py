@@ -148,7 +148,7 @@ def legs_at_rest(pose: torch.Tensor, dof: str) -> torch.Tensor:
     start's values would be one moment's: a swing leg's rotation at the first frame turns every
     later knee bend sideways, which views from the front see (the paper's 7-DOF ``walk`` flexes
     legs in their sagittal planes). Sets that track every leg DOF keep the start as it is.
-    pose: (B, 29) -> (B, 29)"""
+    pose: (B, 32) -> (B, 32)"""
     tracked = set(DofSet.named(dof).indices)
     held = [i for i in LEG_DOFS if i not in tracked]
     if not held:
@@ -162,8 +162,8 @@ def legs_at_rest(pose: torch.Tensor, dof: str) -> torch.Tensor:
 class TrackState:
     """What the loop keeps of one sequence between frames: its frame-health reference, the pose
     before the current one (for the constant-velocity prediction) and, carrying several
-    hypotheses (``PipelineConfig.tracks``), the M <= K kept ones (M, 29), the kept poses of the
-    frame before they were fitted from (M, 29) and the undecided frames
+    hypotheses (``PipelineConfig.tracks``), the M <= K kept ones (M, 32), the kept poses of the
+    frame before they were fitted from (M, 32) and the undecided frames
     (``search.hypotheses.PathWindow``);  decided: the frames decided and not yet taken
     (``take``), in order;  fps: the sequence's frame rate."""
     generator: torch.Generator
@@ -202,9 +202,9 @@ def _checked(tracker: Tracker, cams: Cameras, start: torch.Tensor, previous: tor
     limbs searched again (``search.posture.replaced_limbs``, at most every ``LIMB_SEARCH_EVERY``
     frames); another pose is kept where its full-size E_S is lower. A blank frame keeps ``start``.
 
-    start, previous: (1, 29) the pose the fit started from and the one before;  fitted: (1, 29);
+    start, previous: (1, 32) the pose the fit started from and the one before;  fitted: (1, 32);
     es: (V,) its E_S;  masks: (V, H, W);  crops: the frame fit's (``Tracker.crops``), sequence
-    ``s``'s rows  ->  pose (29,), E_S (V,), judged lost, blank"""
+    ``s``'s rows  ->  pose (32,), E_S (V,), judged lost, blank"""
     views_seen = seen(masks)
     if sum(views_seen) < 2:                                              # blank: no one to fit
         return start[0], silhouette_error_at(tracker.model, start, cams, tracker.parts, masks)[0], True, True
@@ -212,7 +212,7 @@ def _checked(tracker: Tracker, cams: Cameras, start: torch.Tensor, previous: tor
     health = monitor.judge(float(es.mean()))
 
     def take(candidate: torch.Tensor) -> None:
-        """``candidate`` (1, 29) for the frame where its full-size E_S is lower (health judged again)."""
+        """``candidate`` (1, 32) for the frame where its full-size E_S is lower (health judged again)."""
         nonlocal pose, es, health
         candidate_es = silhouette_error_at(tracker.model, candidate, cams, tracker.parts, masks)[0]
         log.debug("another pose for the frame: E_S %.1f -> %.1f %%", 100 * float(es.mean()),
@@ -252,8 +252,8 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     time (``settings.tracks_for(V)`` > 1) the frame goes to ``track_paths``. The frames decided
     are appended to each state's ``decided`` (here: this frame, at once).
 
-    pose: (S, 29) predictions;  masks: (S, V, H, W), or (V, H, W) when S = 1;  cams: the
-    tracking views at full size  ->  poses (S, 29), E_S (S, V) at full size, joints (S, 17, 3),
+    pose: (S, 32) predictions;  masks: (S, V, H, W), or (V, H, W) when S = 1;  cams: the
+    tracking views at full size  ->  poses (S, 32), E_S (S, V) at full size, joints (S, 17, 3),
     lost (S,) whether each frame was judged lost"""
     if settings.tracks_for(len(cams)) > 1:
         return track_paths(tracker, cams, pose, masks, states, settings)
@@ -289,7 +289,7 @@ def track_paths(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     which appends the frames it decides to ``decided``. A blank frame keeps the hypotheses.
 
     The arguments as ``track_frame`` (``pose`` starts a sequence's hypotheses on its first
-    frame)  ->  per sequence its cheapest kept hypothesis now: poses (S, 29), E_S (S, V),
+    frame)  ->  per sequence its cheapest kept hypothesis now: poses (S, 32), E_S (S, V),
     joints (S, 17, 3), lost (S,)"""
     K = settings.tracks_for(len(cams))
     N = 2 * K
@@ -298,7 +298,7 @@ def track_paths(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
         if st.kept is None:
             st.kept, st.parents, st.window = pose[s:s + 1], pose[s:s + 1], PathWindow(settings.delay, st.fps)
     starts, origins = zip(*(proposals(tracker, st.kept, st.parents, N, st.generator) for st in states))
-    starts = torch.cat(starts)                                                     # (S N, 29)
+    starts = torch.cat(starts)                                                     # (S N, 32)
     crops = tracker.crops(masks)
     fitted, _ = tracker.fit(starts, masks, crops)
     es = silhouette_error_at(tracker.model, fitted, cams, tracker.parts, masks)    # (S N, V)
@@ -351,7 +351,7 @@ class TrackLog:
 
     def add(self, pose: torch.Tensor, es: torch.Tensor, joints: torch.Tensor, seconds: float,
             lost: bool = False) -> None:
-        """pose: (29,);  es: (V,);  joints: (17, 3) of the next frame; ``lost``: judged lost."""
+        """pose: (32,);  es: (V,);  joints: (17, 3) of the next frame; ``lost``: judged lost."""
         if lost:
             self.lost.append(self.first_frame + len(self.poses))
         self.poses.append(pose.detach().cpu())
@@ -365,7 +365,7 @@ class TrackLog:
     def track(self) -> Track:
         sec = statistics.mean(self.times) if self.times else 0.0
         stack = lambda xs, shape: torch.stack(xs).double() if xs else torch.zeros(0, *shape)
-        return Track(self.seq.name, self.views, self.seq.fps, self.model.shape, stack(self.poses, (29,)),
+        return Track(self.seq.name, self.views, self.seq.fps, self.model.shape, stack(self.poses, (32,)),
                      stack(self.joints, (17, 3)), stack(self.es, (len(self.views),)), self.first_frame, sec,
                      self.config, list(self.lost), self.kernels)
 

@@ -86,7 +86,7 @@ class Bench:
         for f in range(frames):
             preds.append(pose)
             pose, _ = tracker.fit(pose, self.masks[f])
-        self.preds = torch.cat(preds)                                      # (F, 29)
+        self.preds = torch.cat(preds)                                      # (F, 32)
 
     def tracker(self, views: int, iterations: int, hypotheses: int = 1) -> Tracker:
         cams = self.seq.cameras.select(list(VIEW_ORDER[:views]))

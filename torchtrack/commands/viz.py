@@ -129,7 +129,7 @@ class TrackContours:
         return TrackContours(model, cams, config.template(model, track.parts, float(px_per_m), config.levels()[-1]))
 
     def contours(self, poses: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        """Contour samples of F poses in every view. poses: (F, 29)
+        """Contour samples of F poses in every view. poses: (F, 32)
         -> uv (F, V, N, 2) float64 pixels, valid (F, V, N) bool."""
         kin = forward_kinematics(self.model, poses.double())
         c = occluding_contours(self.model, kin, self.cams, self.template)

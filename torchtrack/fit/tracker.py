@@ -311,11 +311,11 @@ class Tracker:
 
     def fit(self, pose: torch.Tensor, masks: torch.Tensor,
             crops: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> tuple[torch.Tensor, FitInfo]:
-        """Coarse-to-fine fit. pose: (B, 29) prediction;  masks: (V, H, W) full-size silhouettes,
+        """Coarse-to-fine fit. pose: (B, 32) prediction;  masks: (V, H, W) full-size silhouettes,
         or (S, V, H, W) for S sequences of this rig and body fitted in lockstep (B = S * K,
         sequence-major);  crops: ``crops(masks)`` when the caller has them (a tracker whose
         levels are the first of another's, ``last_stage``, takes that one's first)
-        ->  fitted pose (B, 29) and FitInfo."""
+        ->  fitted pose (B, 32) and FitInfo."""
         lead = masks.shape[:-2]
         pyramid = self.crops(masks) if crops is None else crops
         info = FitInfo()
@@ -333,7 +333,7 @@ class Tracker:
     def edgels(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level,
                origin: torch.Tensor | None = None) -> Edgels:
         """The samples and their found edges for one Gauss-Newton iteration at one level.
-        pose: (B, 29);  masks: (V, h, w) or (S, V, h, w), the level's images or crops of them
+        pose: (B, 32);  masks: (V, h, w) or (S, V, h, w), the level's images or crops of them
         (``cropped_pyramid``) whose pixel [0, 0] is level pixel ``origin`` (B or 1, V, 1, 2) (x, y)."""
         cfg = self.config
         kin = forward_kinematics(self.model, pose)
@@ -380,7 +380,7 @@ class Tracker:
     def _rows(self, e: Edgels, level: _Level) -> Linearization:
         cfg, model, cs, B = self.config, self.model, e.samples, e.disp.shape[0]
         # rows in each camera's frame: a . (w x x + v) is the same in any frame once the twists are moved there
-        twists = adjoint_apply(self.extrinsics[None, :, None], e.kin.twists[:, None])   # (B, V, 29, 6)
+        twists = adjoint_apply(self.extrinsics[None, :, None], e.kin.twists[:, None])   # (B, V, 32, 6)
         cam_kin = Kinematics(None, None, None, twists.flatten(0, 1))
         flat = lambda x: x[..., e.inner].permute(1, 2, 3, 0).flatten(0, 1)     # (3, B, V, N) -> (B V, N, 3)
         points = flat(cs.points)
@@ -427,8 +427,8 @@ class Tracker:
     def step(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level,
              origin: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """One Gauss-Newton iteration at one level, stage by stage (``torchtrack.fit.stages``; an
-        unstaged set is one stage). pose: (B, 29);  masks: (V, h, w) or (S, V, h, w) (crops at
-        ``origin``: see ``edgels``) -> new pose (B, 29) and the number of edgels used per
+        unstaged set is one stage). pose: (B, 32);  masks: (V, h, w) or (S, V, h, w) (crops at
+        ``origin``: see ``edgels``) -> new pose (B, 32) and the number of edgels used per
         hypothesis and view (B, V)."""
         F, used = self.normal_systems(pose, masks, level, origin)
         theta = pose[:, self.dofs]
@@ -448,7 +448,7 @@ class Tracker:
         translation (3 cm) filling the rest. ``count`` defaults to ``config.hypotheses``; with
         "random" in ``kinds`` exactly ``count`` poses come out (at least one), else one of each kind.
 
-        pose, previous: (1, 29) -> (K, 29)"""
+        pose, previous: (1, 32) -> (K, 32)"""
         K = self.config.hypotheses if count is None else count
         fill = "random" in kinds                                         # exactly K: none built beyond
         hyps = [pose]
@@ -474,7 +474,7 @@ class Tracker:
     def score(self, pose: torch.Tensor, masks: torch.Tensor, few: int | None = None) -> torch.Tensor:
         """E_S at the finest tracking level, averaged over views.
 
-        pose: (B, 29);  masks: (V, H, W) or (S, V, H, W) full-size silhouettes (B = S * K)
+        pose: (B, 32);  masks: (V, H, W) or (S, V, H, W) full-size silhouettes (B = S * K)
         ->  (B,). With ``few``, each sequence's K hypotheses are ranked by E_S at the coarsest
         level first and only its ``few`` best are rendered at the finest; the others score inf."""
         S = masks.shape[0] if masks.dim() == 4 else 1
@@ -490,7 +490,7 @@ class Tracker:
         return out
 
     def best(self, pose: torch.Tensor, masks: torch.Tensor, few: int | None = None) -> torch.Tensor:
-        """Index into ``pose`` (B, 29) of each sequence's lowest-E_S hypothesis: (S,) (see
+        """Index into ``pose`` (B, 32) of each sequence's lowest-E_S hypothesis: (S,) (see
         ``score``). By default all are compared at the finest level: since E_S is drawn box by
         box that is as fast as the coarse ranking (``few``), which chose slightly worse (bench)."""
         S = masks.shape[0] if masks.dim() == 4 else 1

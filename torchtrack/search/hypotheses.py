@@ -100,8 +100,8 @@ def proposals(tracker: Tracker, kept: torch.Tensor, previous: torch.Tensor, coun
               generator: torch.Generator | None) -> tuple[torch.Tensor, list[int]]:
     """The ``count`` starts fitted for one sequence's M kept hypotheses: each one and it with its
     legs swapped, then, filling up, the first one's constant-velocity prediction and random
-    perturbations of it (``Tracker.hypotheses``). kept, previous: (M, 29) the kept poses and
-    each one's pose the frame before (2 M <= count)  ->  (count, 29) and, per start,
+    perturbations of it (``Tracker.hypotheses``). kept, previous: (M, 32) the kept poses and
+    each one's pose the frame before (2 M <= count)  ->  (count, 32) and, per start,
     the kept hypothesis it comes from"""
     starts = [tracker.hypotheses(p[None], None, kinds=("swap",)) for p in kept]
     fill = count - 2 * len(kept)
@@ -113,7 +113,7 @@ def proposals(tracker: Tracker, kept: torch.Tensor, previous: torch.Tensor, coun
 
 @dataclass
 class Decided:
-    """One frame as written: pose (29,), E_S per tracking view (V,), joints (17, 3), judged lost."""
+    """One frame as written: pose (32,), E_S per tracking view (V,), joints (17, 3), judged lost."""
     pose: torch.Tensor
     es: torch.Tensor
     joints: torch.Tensor

@@ -48,7 +48,7 @@ POSTURE_GAIN = 0.05       # E_S fraction by which another posture must explain f
 
 @dataclass
 class Initialization:
-    """A sized model and its first pose (1, 29), with the E_S (mean over views) it scored and,
+    """A sized model and its first pose (1, 32), with the E_S (mean over views) it scored and,
     when the body was fitted to the silhouettes, the factors applied ({name: factor})."""
     model: BodyModel
     pose: torch.Tensor

@@ -96,7 +96,7 @@ def folded_candidate(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor, 
     to its best grid pose (the near grid, else the whole limb's when ``whole``), when that
     explains the silhouettes better by more than ``MARGIN`` at the coarsest level; else None.
 
-    pose: (1, 29) the tracked pose;  masks: (V, H, W) full size  ->  (1, 29) or None"""
+    pose: (1, 32) the tracked pose;  masks: (V, H, W) full size  ->  (1, 32) or None"""
     model = tracker.model
     folded = [(side, limb) for limb in map(LIMBS.get, limbs) for side in "lr"
               if float(pose[0, DOF_INDEX[f"{side}_{limb.joint}"]]) >= limb.folded]
@@ -141,14 +141,14 @@ def refit_ends(tracker: Tracker, pose: torch.Tensor, es: torch.Tensor, masks: to
     whose edgels the ambiguity test took (in front of the torso) or that swung beyond the
     search window stays where the fit left it; a start 0.15 rad away sees other edges.
 
-    pose: (S, 29) the frame's fits;  es: (S, V) their E_S;  masks: (S, V, H, W) full size
+    pose: (S, 32) the frame's fits;  es: (S, V) their E_S;  masks: (S, V, H, W) full size
     crops: the masks' crops at the coarsest level (``tracker.crops(masks)[:1]``) when the caller
-    has them  ->  pose (S, 29), es (S, V), each either kept or a better refit"""
+    has them  ->  pose (S, 32), es (S, V), each either kept or a better refit"""
     S = pose.shape[0]
     columns = tracker.stage_columns[-1]
     dofs = tracker.dofs[columns]
     noise = torch.stack([torch.randn(K - 1, len(dofs), generator=g, dtype=pose.dtype) for g in generators])
-    starts = pose[:, None].repeat(1, K - 1, 1)                                      # (S, K - 1, 29)
+    starts = pose[:, None].repeat(1, K - 1, 1)                                      # (S, K - 1, 32)
     starts[..., dofs] += noise.to(pose.device) * tracker.perturbation[columns]
     starts = tracker.model.clamp_to_limits(starts.flatten(0, 1))
     fitted, _ = tracker.last_stage.fit(starts, masks, crops)

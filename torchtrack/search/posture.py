@@ -112,12 +112,12 @@ class PostureSearch:
         return model, torch.from_numpy(np.stack(masks)).to(self.small.device)
 
     def _at(self, poses: torch.Tensor, parts: list[int]) -> torch.Tensor:
-        """E_S of poses (B, 29) with ``parts`` drawn, mean over views -> (B,)"""
+        """E_S of poses (B, 32) with ``parts`` drawn, mean over views -> (B,)"""
         return silhouette_error_at(self.model, poses, self.small_cams, parts, self.small, outline=OUTLINE).mean(-1)
 
     def trunks(self, start: torch.Tensor, flip: float) -> torch.Tensor:
-        """The ``BEAM`` best distinct trunk placements around ``start``'s place and heading (1, 29),
-        turned by ``flip`` (0 or pi), limbs at rest: (BEAM, 29), best first."""
+        """The ``BEAM`` best distinct trunk placements around ``start``'s place and heading (1, 32),
+        turned by ``flip`` (0 or pi), limbs at rest: (BEAM, 32), best first."""
         heading = float(start[0, DOF_INDEX["rz"]])
         grid = list(itertools.product((flip,), TURN, LEAN, SIDE_LEAN, DROP, SHIFT))
         g = torch.tensor(grid, dtype=start.dtype, device=start.device)
@@ -145,10 +145,10 @@ class PostureSearch:
 
     def _stage(self, poses: torch.Tensor, dofs: list[int], grid: tuple, parts: list[int], margin: float,
                around: bool) -> torch.Tensor:
-        """Every pose (M, 29) with the limb's DOFs set to each alternative of ``grid`` (offsets
+        """Every pose (M, 32) with the limb's DOFs set to each alternative of ``grid`` (offsets
         from its own values when ``around``, else the grid and its own values), scored with the
         ``margin``'s widened body and silhouettes, the rest drawn as it is; the ``BEAM`` best of
-        all: (BEAM, 29), best first."""
+        all: (BEAM, 32), best first."""
         model, masks = self.widened[margin]
         g = torch.tensor(grid, dtype=poses.dtype, device=poses.device)
         # a pose's own values are among its alternatives: the beam keeps a limb the grid does not beat
@@ -161,7 +161,7 @@ class PostureSearch:
 
     def limbs(self, poses: torch.Tensor) -> torch.Tensor:
         """Each tracked leg then each tracked arm placed in turn (module docstring), coarse grid
-        then fine: (M, 29) -> (BEAM, 29), best first."""
+        then fine: (M, 32) -> (BEAM, 32), best first."""
         legs = [s for s in "lr" if LEG_PARTS[s][0] in self.parts]
         arms = [s for s in "lr" if ARM_PARTS[s][0] in self.parts]
         drawn = TRUNK_PARTS + [p for s in legs for p in LEG_PARTS[s] if p in self.parts]
@@ -173,7 +173,7 @@ class PostureSearch:
         return poses
 
     def place(self, start: torch.Tensor, keep: bool = False) -> torch.Tensor:
-        """The beams' bodies facing ``start``'s way (1, 29) and the opposite: (2 BEAM, 29), each
+        """The beams' bodies facing ``start``'s way (1, 32) and the opposite: (2 BEAM, 32), each
         facing's best first. The two facings are searched apart: a body
         facing backwards with its limbs exchanged outlines much the same, and only the fit
         tells them apart. ``keep``: ``start`` itself joins its facing's trunk placements (limbs
@@ -183,7 +183,7 @@ class PostureSearch:
         return torch.cat([self.limbs(first), self.limbs(self.trunks(start, math.pi))])
 
     def fit(self, placed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Bodies (B, 29) fitted by the tracker at its levels -> poses (B, 29) and their E_S at
+        """Bodies (B, 32) fitted by the tracker at its levels -> poses (B, 32) and their E_S at
         the finest level (B,), best first."""
         start = placed[:1]
         tracker = Tracker(self.model, self.cams, self.config, start[0, :3].detach().cpu())
@@ -196,9 +196,9 @@ class PostureSearch:
 def replaced_limbs(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
     """A frame the body cannot explain (``search.recovery.unexplained``) searched again with
     this module's limb steps (2 and 3) from the tracked pose, its trunk kept, and fitted: the
-    best of the beam (1, 29). A limb the tracking lost (an arm taken into the torso's outline,
+    best of the beam (1, 32). A limb the tracking lost (an arm taken into the torso's outline,
     a leg on the wrong side) has no edges left to pull it back; the recovery's hypotheses move
-    the legs only. pose: (1, 29);  masks: (V, H, W) full size"""
+    the legs only. pose: (1, 32);  masks: (V, H, W) full size"""
     search = PostureSearch(tracker.model, tracker.cams, masks, tracker.config, pose[0, :3].detach().cpu())
     poses, _ = search.fit(search.limbs(pose))
     return poses[:1]

@@ -169,8 +169,8 @@ def recovery_hypotheses(tracker: Tracker, pose: torch.Tensor, previous: torch.Te
     within the joint limits, and their E_S at the coarsest level; each leg's grid is scored
     as that leg drawn once per (hip, knee) pair (``CoarseScorer.product``, equal to scoring each pose).
 
-    pose, previous: (1, 29) last healthy pose and the one before it;  masks: (V, H, W)
-    -> (K, 29), (K,)"""
+    pose, previous: (1, 32) last healthy pose and the one before it;  masks: (V, H, W)
+    -> (K, 32), (K,)"""
     model = tracker.model
     scorer = CoarseScorer(tracker.cams, masks, tracker.config, model.dtype, model.device)
     first = model.clamp_to_limits(tracker.hypotheses(pose, None, previous, kinds=("swap", "velocity")))
@@ -198,7 +198,7 @@ def recovery_hypotheses(tracker: Tracker, pose: torch.Tensor, previous: torch.Te
 def recover(tracker: Tracker, pose: torch.Tensor, previous: torch.Tensor | None,
             masks: torch.Tensor) -> tuple[torch.Tensor, float]:
     """The best recovery hypothesis after refinement and its E_S at the finest level.
-    pose, previous: (1, 29);  masks: (V, H, W) full size -> (1, 29), E_S"""
+    pose, previous: (1, 32);  masks: (V, H, W) full size -> (1, 32), E_S"""
     hyps, scores = recovery_hypotheses(tracker, pose, previous, masks)
     order = torch.argsort(scores)[:REFINE]
     fitted, _ = tracker.fit(hyps[order], masks)

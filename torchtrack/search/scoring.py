@@ -20,7 +20,7 @@ LEG_DOFS = tuple([DOF_INDEX[f"{side}_hip_flex"], DOF_INDEX[f"{side}_knee_flex"]]
 def leg_hypotheses(model: BodyModel, centre: torch.Tensor, heading: float = 0.0,
                    hips=HIP_FLEX, knees=KNEE_FLEX) -> torch.Tensor:
     """Poses standing at ``centre`` (x, y), facing ``heading`` (rad about z from +x), with every
-    combination of the hip and knee grid of both legs: (len(hips)^2 * len(knees)^2, 29),
+    combination of the hip and knee grid of both legs: (len(hips)^2 * len(knees)^2, 32),
     ordered (left hip, right hip, left knee, right knee) as ``itertools.product``."""
     combos = torch.tensor(list(itertools.product(hips, hips, knees, knees)), dtype=model.dtype)
     pose = model.rest_pose(len(combos))
@@ -44,13 +44,13 @@ class CoarseScorer:
         self.parts = DofSet.named(config.resolved(len(cams)).dof).part_indices
 
     def __call__(self, model: BodyModel, poses: torch.Tensor) -> torch.Tensor:
-        """poses: (B, 29) -> (B,)"""
+        """poses: (B, 32) -> (B,)"""
         return silhouette_error_at(model, poses, self.cams, self.parts, self.masks, self.factor).mean(-1)
 
     def product(self, model: BodyModel, base: torch.Tensor,
                 groups: list[tuple[list[int], torch.Tensor]]) -> torch.Tensor:
         """Scores of every combination of the groups' alternatives (``silhouette_error_product``):
-        base (29,) -> (n_1, ..., n_G)"""
+        base (32,) -> (n_1, ..., n_G)"""
         return silhouette_error_product(model, base, groups, self.cams, self.parts, self.masks, self.factor).mean(-1)
 
     def legs(self, model: BodyModel, centre: torch.Tensor, heading: float, hips=HIP_FLEX,

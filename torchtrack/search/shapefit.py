@@ -47,7 +47,7 @@ FLOOR_WEIGHT = 1e6    # per m^2: a sole 1 cm under the floor costs like 100 edge
 @dataclass
 class ShapeFit:
     """Result of ``fit_shape``: the fitted shape dictionary, its factors ``{name: factor}`` and
-    the refined poses (K, 29) of the frames used."""
+    the refined poses (K, 32) of the frames used."""
     shape: dict
     factors: dict
     poses: torch.Tensor
@@ -64,7 +64,7 @@ def select_frames(num_frames: int, k: int) -> list[int]:
 def moved_parts(a: BodyModel, b: BodyModel) -> torch.Tensor:
     """Which parts two bodies place or shape differently in some pose: (P,) bool (a part
     moves with any DOF above it whose twist differs)."""
-    dof = (a.twists != b.twists).any(-1)                                  # (29,)
+    dof = (a.twists != b.twists).any(-1)                                  # (32,)
     return ((a.rest_frames != b.rest_frames).flatten(1).any(1) | (a.part_params != b.part_params).any(1)
             | (a.ancestors & dof).any(1))
 
@@ -72,7 +72,7 @@ def moved_parts(a: BodyModel, b: BodyModel) -> torch.Tensor:
 def _shape_rows(base: dict, s: torch.Tensor, indices: list[int], model: BodyModel, poses: torch.Tensor, level,
                 normals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Forward differences per shape factor of the samples' displacement along their normals
-    and of the soles' heights. poses: (K, 29);  normals: (K, V, N, 2) -> (K, V*N, S), (K, 4, S).
+    and of the soles' heights. poses: (K, 32);  normals: (K, V, N, 2) -> (K, V*N, S), (K, 4, S).
     Only the samples of the parts a factor changes are evaluated again (the others' rows are 0:
     a factor of the head moves no leg)."""
     kin = forward_kinematics(model, poses)
@@ -97,7 +97,7 @@ def _shape_rows(base: dict, s: torch.Tensor, indices: list[int], model: BodyMode
 
 def _floor_rows(model: BodyModel, poses: torch.Tensor, dofs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Sole heights below ``-FLOOR_MARGIN`` and their pose rows: the floor (z = 0) is not entered.
-    poses: (K, 29) -> heights to remove (K, 4) (0 where above), rows (K, 4, D)"""
+    poses: (K, 32) -> heights to remove (K, 4) (0 where above), rows (K, 4, D)"""
     kin = forward_kinematics(model, poses)
     soles = sole_points(model, kin)
     parts = torch.tensor([PART_INDEX[p] for p in SOLE_PARTS], device=poses.device)
@@ -112,7 +112,7 @@ def fit_shape(base: dict, cams: Cameras, masks: list[torch.Tensor], poses: torch
     """Fit the shape factors ``indices`` (into ``SHAPE_PARAMETERS``) and the poses of K frames.
 
     base: shape dictionary at s = 0;  cams: the tracking views;  masks: K tensors (V, H, W);
-    poses: (K, 29) starting poses;  reference: (3,) a world point near the subject."""
+    poses: (K, 32) starting poses;  reference: (3,) a world point near the subject."""
     K = len(masks)
     s = torch.zeros(len(indices), dtype=torch.float64)
     sigma = prior_sigma(indices)

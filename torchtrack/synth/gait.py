@@ -141,7 +141,7 @@ def _sole_points(model: BodyModel) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def foot_heights(model: BodyModel, poses: torch.Tensor) -> torch.Tensor:
-    """Height of the lowest surface point of each foot: poses (F, 29) -> (F, 2) metres (l, r)."""
+    """Height of the lowest surface point of each foot: poses (F, 32) -> (F, 2) metres (l, r)."""
     kin = forward_kinematics(model, poses)
     local, parts = _sole_points(model)
     fr = kin.frames[:, parts].to(torch.float64)                                  # (F, 2, 4, 4)
@@ -152,7 +152,7 @@ def foot_heights(model: BodyModel, poses: torch.Tensor) -> torch.Tensor:
 def gait_poses(frames: int, fps: float = 30.0, preset: str | None = "slow", speed: float | None = None,
                cadence: float | None = None, model: BodyModel | None = None, phase0: float = 0.0,
                dtype=torch.float32) -> torch.Tensor:
-    """Full poses of a treadmill walk: (frames, 29) in ``DOF_NAMES`` order.
+    """Full poses of a treadmill walk: (frames, 32) in ``DOF_NAMES`` order.
 
     ``preset`` ('slow' ~1.0 m/s, 'normal' ~1.3, 'fast' ~1.5; 'crouch' 0.9 m/s with the knees
     30 deg more bent, ``crouch_offsets``) gives speed, cadence and crouch; ``speed``
