@@ -22,7 +22,6 @@ lower than ``calib check``'s.
 from __future__ import annotations
 
 import logging
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -74,11 +73,11 @@ class Alignment:
                          if np.hypot(dx, dy) >= MIN_PX)
 
     def apply(self, cams: Cameras) -> Cameras:
-        """The cameras (of ``views``, in that order) with the offsets added to their principal points."""
-        cams = cams.select(self.views)
+        """``cams`` (holding at least ``views``) with the offsets added to those views' principal points."""
         K = cams.K.clone()
-        K[:, 0, 2] += K.new_tensor(self.offsets[:, 0])
-        K[:, 1, 2] += K.new_tensor(self.offsets[:, 1])
+        for v, (dx, dy) in zip(self.views, self.offsets):
+            K[cams.names.index(v), 0, 2] += dx
+            K[cams.names.index(v), 1, 2] += dy
         return Cameras(list(cams.names), K, cams.dist, cams.R, cams.T, cams.sizes)
 
 
@@ -143,11 +142,6 @@ class _Frame:
         flat = (ijk[..., 0] * self.outer[1] + ijk[..., 1]) * self.outer[2] + ijk[..., 2]
         self.ray_hits[k] = self.lookup[flat]
 
-    def centre(self) -> np.ndarray:
-        """(3,) the centre of the voxels inside all views' silhouettes but at most one."""
-        held = self.inside[:, :-1].sum(0) >= len(self.inside) - 1
-        return self.points[held].mean(0) if held.any() else self.points.mean(0)
-
     def agreement(self) -> np.ndarray:
         """(V,) fraction of each view's rays through the hull of the others."""
         count = self.inside.sum(0, dtype=np.int8)
@@ -165,14 +159,6 @@ def _band(mask: np.ndarray) -> np.ndarray:
     m = mask.astype(np.uint8)
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * BAND_PX + 1, 2 * BAND_PX + 1))
     return (m > 0) & (cv2.erode(m, kernel) == 0)
-
-
-def _jacobian(cams: Cameras, point: np.ndarray) -> np.ndarray:
-    """d(image points)/d(point) (V, 2, 3), numerically, at a point (3,)."""
-    h = 1e-3
-    at = np.stack([project_points(cams, k, point[None])[0] for k in range(len(cams))])
-    return np.stack([(np.stack([project_points(cams, k, (point + h * e)[None])[0] for k in range(len(cams))]) - at) / h
-                     for e in np.eye(3)], -1)
 
 
 def _held_in_place(offsets: np.ndarray, J: np.ndarray) -> np.ndarray:
@@ -235,7 +221,9 @@ def align_views(cams: Cameras, frames: list[np.ndarray], seed: int = 0) -> Align
     place(zero)
     before = agreement()
     offsets, _ = descend(zero, range(V))
-    offsets = _held_in_place(offsets, _jacobian(cams, np.mean([s.points.mean(0) for s in states], 0)))
+    centre = torch.as_tensor(np.mean([s.points.mean(0) for s in states], 0), dtype=cams.K.dtype)
+    J = cams.project_with_jacobian(centre[None, None])[1][:, 0].cpu().numpy()            # (V, 2, 3)
+    offsets = _held_in_place(offsets, J)
     place(offsets)
     after = agreement()
     log.debug("views aligned: offsets %s px, agreement %s -> %s", offsets.round(1).tolist(),
@@ -259,16 +247,11 @@ def write_aligned(seq, alignment: Alignment) -> Path:
     aligned kept as they are), the calibration as it was kept once as ``intri.given.yml`` /
     ``extri.given.yml``; returns the intri.yml written."""
     from torchtrack.io.easymocap import write_easymocap
+    from torchtrack.io.outputs import write_bytes
     folder = Path(seq.path)
     for name in ("intri", "extri"):
         given = folder / f"{name}.given.yml"
         if not given.exists():
-            shutil.copyfile(folder / f"{name}.yml", given)
-    cams = seq.cameras.to(dtype=torch.float64)
-    aligned = alignment.apply(cams)
-    K = cams.K.clone()
-    for k, v in enumerate(alignment.views):
-        K[cams.names.index(v)] = aligned.K[k]
-    write_easymocap(Cameras(list(cams.names), K, cams.dist, cams.R, cams.T, cams.sizes),
-                    folder / "intri.yml", folder / "extri.yml")
+            write_bytes(given, (folder / f"{name}.yml").read_bytes())
+    write_easymocap(alignment.apply(seq.cameras.to(dtype=torch.float64)), folder / "intri.yml", folder / "extri.yml")
     return folder / "intri.yml"

@@ -103,7 +103,13 @@ def carve(cams: Cameras, masks: np.ndarray, points: np.ndarray, off_image: bool 
     misses = np.zeros(len(points), np.int8)
     for k in range(V):
         alive = np.flatnonzero(misses < 2)
-        hit = inside_view(cams, k, fat[k], project_points(cams, k, points[alive]), off_image)
+        uv = project_points(cams, k, points[alive])
+        u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+        H, W = (int(x) for x in cams.sizes[k])                # the view's own image within the canvas
+        H, W = (H, W) if H and W else fat.shape[1:]
+        seen = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        hit = np.full(len(alive), off_image)
+        hit[seen] = fat[k, v[seen], u[seen]]
         out[k, alive] = hit
         misses[alive] += ~hit
     return out
@@ -127,18 +133,6 @@ def project_points(cams: Cameras, view: int, points: np.ndarray) -> np.ndarray:
                              cams.dist[view].double().cpu().numpy())[0][:, 0]
 
 
-def inside_view(cams: Cameras, view: int, fat: np.ndarray, uv: np.ndarray, off_image: bool) -> np.ndarray:
-    """Whether projections uv (N, 2) fall in one view's silhouette fat (H, W) bool (on the canvas;
-    the view's own image size in ``cams.sizes``), or off its image with ``off_image``: (N,) bool."""
-    u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
-    H, W = (int(x) for x in cams.sizes[view])                 # the view's own image within the canvas
-    H, W = (H, W) if H and W else fat.shape
-    seen = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    hit = np.full(len(u), off_image)
-    hit[seen] = fat[v[seen], u[seen]]
-    return hit
-
-
 def person_grid(cams: Cameras, masks: np.ndarray) -> Grid:
     """A fine grid (``VOXEL``) over the box of the voxels inside the silhouettes of all views but
     at most one, found on a coarse grid (a cube of half-size ``HALF`` around the
@@ -160,7 +154,20 @@ def person_grid(cams: Cameras, masks: np.ndarray) -> Grid:
 def ray_voxels(cams: Cameras, view: int, mask: np.ndarray, grid: Grid, rng: np.random.Generator) -> np.ndarray:
     """Voxel indices along the rays of up to RAYS silhouette pixels of one view: (P, S), -1
     outside the grid."""
-    return pixel_ray_voxels(cams, view, silhouette_pixels(mask, rng), grid)
+    px = silhouette_pixels(mask, rng)
+    if len(px) == 0:
+        return np.full((0, 1), -1)
+    K, dist = cams.K[view].double().numpy(), cams.dist[view].double().numpy()
+    xy = cv2.undistortPoints(px[:, None], K, dist)[:, 0]                                  # (P, 2)
+    R = cams.R[view].double().numpy()
+    d = np.concatenate([xy, np.ones((len(xy), 1))], 1) @ R                              # rows R^T [x y 1]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    c = cams.centers[view].double().numpy()
+    box = np.stack([grid.corner, grid.corner + np.asarray(grid.shape) * grid.voxel])    # (2, 3)
+    near = float(np.linalg.norm(box.mean(0) - c))
+    reach = float(np.linalg.norm(box[1] - box[0])) / 2
+    t = np.arange(max(0.0, near - reach), near + reach, grid.voxel / 2)
+    return grid.index(c + d[:, None, :] * t[None, :, None])                              # (P, S)
 
 
 def silhouette_pixels(mask: np.ndarray, rng: np.random.Generator, count: int = RAYS) -> np.ndarray:
@@ -170,24 +177,6 @@ def silhouette_pixels(mask: np.ndarray, rng: np.random.Generator, count: int = R
         return np.zeros((0, 2))
     pick = rng.choice(len(xs), size=min(count, len(xs)), replace=False)
     return np.stack([xs[pick], ys[pick]], -1).astype(np.float64)
-
-
-def pixel_ray_voxels(cams: Cameras, view: int, px: np.ndarray, grid: Grid, step: float = 0.5) -> np.ndarray:
-    """Voxel indices along the viewing rays of pixels (P, 2) (x, y) of one view, sampled every
-    ``step`` voxels: (P, S), -1 outside the grid."""
-    if len(px) == 0:
-        return np.full((0, 1), -1)
-    K, dist = cams.K[view].double().numpy(), cams.dist[view].double().numpy()
-    xy = cv2.undistortPoints(px[:, None], K, dist)[:, 0]                                 # (P, 2)
-    R = cams.R[view].double().numpy()
-    d = np.concatenate([xy, np.ones((len(xy), 1))], 1) @ R                              # rows R^T [x y 1]
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    c = cams.centers[view].double().numpy()
-    box = np.stack([grid.corner, grid.corner + np.asarray(grid.shape) * grid.voxel])    # (2, 3)
-    near = float(np.linalg.norm(box.mean(0) - c))
-    reach = float(np.linalg.norm(box[1] - box[0])) / 2
-    t = np.arange(max(0.0, near - reach), near + reach, grid.voxel * step)
-    return grid.index(c + d[:, None, :] * t[None, :, None])                              # (P, S)
 
 
 def _coverage(rays: np.ndarray, occupied: np.ndarray) -> float:
