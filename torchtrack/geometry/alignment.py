@@ -132,15 +132,21 @@ class _Frame:
 
     def move(self, k: int, offset: np.ndarray) -> None:
         """View k's voxels inside its silhouette and its rays' voxels with its principal point moved
-        by ``offset`` (2,) integer pixels."""
-        dx, dy = (int(round(x)) for x in offset)
+        by ``offset`` (2,) pixels (the voxels' lookup rounded to integers)."""
         n = self.inside.shape[1] - 1
-        self.inside[k, :n] = self.flat[k][self.index[k] + dy * self.width[k] + dx]
+        self.inside[k, :n] = self.flat[k][self.index[k] + self._shift(k, offset)]
+        self.ray_hits[k] = self._ray_hits(k, offset)
+
+    def _shift(self, k: int, offset: np.ndarray) -> int:
+        dx, dy = (int(round(x)) for x in offset)
+        return dy * self.width[k] + dx
+
+    def _ray_hits(self, k: int, offset: np.ndarray) -> np.ndarray:
+        """The voxels (P, S) (column n: outside the grid) along view k's rays at ``offset`` (2,)."""
         base, z, per_px = self.rays[k]
         ijk = np.floor(base + z[None, :, None] * (offset @ per_px).astype(np.float32)).astype(np.int32) + 1
         np.clip(ijk, 0, self.outer - 1, out=ijk)
-        flat = (ijk[..., 0] * self.outer[1] + ijk[..., 1]) * self.outer[2] + ijk[..., 2]
-        self.ray_hits[k] = self.lookup[flat]
+        return self.lookup[(ijk[..., 0] * self.outer[1] + ijk[..., 1]) * self.outer[2] + ijk[..., 2]]
 
     def agreement(self) -> np.ndarray:
         """(V,) fraction of each view's rays through the hull of the others."""
@@ -150,6 +156,39 @@ class _Frame:
             hull = (count - self.inside[k]) == len(out) - 1
             rays = self.ray_hits[k]
             out[k] = hull[rays].any(1).mean() if len(rays) else np.nan
+        return out
+
+    def hold(self, k: int) -> None:
+        """Prepare ``trial`` for moves of view k alone. While only k moves, its own rays meet the
+        fixed hull of the others, and another view j's rays meet k's voxels only where they pass
+        through the hull of the views but j and k: those voxels (few; never the column "outside the
+        grid", which no view holds, for V >= 3) are all ``trial`` looks up."""
+        V = len(self.inside)
+        rest = self.inside.sum(0, dtype=np.int8) - self.inside[k]
+        self.held_hull = rest == V - 1
+        rays, voxels = [], []
+        for j in range(V):
+            if j == k:
+                continue
+            hits = self.ray_hits[j]
+            r, c = np.nonzero((rest - self.inside[j] == V - 2)[hits])
+            rays.append((j, r, len(hits)))
+            voxels.append(hits[r, c])
+        self.held_voxels, where = np.unique(np.concatenate(voxels), return_inverse=True)
+        cuts = np.cumsum([len(v) for v in voxels])[:-1]
+        self.held_rays = [(j, r, P, w) for (j, r, P), w in zip(rays, np.split(where, cuts))]
+        self.held = k
+
+    def trial(self, offset: np.ndarray) -> np.ndarray:
+        """``agreement`` with the view of ``hold`` moved by ``offset`` (2,) pixels, the others as
+        they are: (V,), nothing changed."""
+        k = self.held
+        out = np.zeros(len(self.inside))
+        inside = self.flat[k][self.index[k][self.held_voxels] + self._shift(k, offset)]
+        for j, r, P, w in self.held_rays:
+            out[j] = np.bincount(r[inside[w]], minlength=P).astype(bool).mean() if P else np.nan
+        hits = self._ray_hits(k, offset)
+        out[k] = self.held_hull[hits].any(1).mean() if len(hits) else np.nan
         return out
 
 
@@ -198,6 +237,8 @@ def align_views(cams: Cameras, frames: list[np.ndarray], seed: int = 0) -> Align
         place(offsets)
         best = float(agreement().mean())
         for k, steps in [(k, STEPS) for k in movable] + [(k, STEPS[1:]) for k in movable]:
+            for s in states:
+                s.hold(k)
             for axis in (0, 1):
                 span = SPAN_PX if steps is STEPS else 1.5 * STEPS[0]
                 for step in steps:
@@ -207,9 +248,7 @@ def align_views(cams: Cameras, frames: list[np.ndarray], seed: int = 0) -> Align
                         trial[axis] = centre + d
                         if d == 0 or abs(trial[axis]) > LIMIT_PX:
                             continue
-                        for s in states:
-                            s.move(k, trial)
-                        value = float(agreement().mean())
+                        value = float(np.nanmean([s.trial(trial) for s in states], 0).mean())
                         if value > best + 1e-9:
                             best, offsets[k] = value, trial
                     span = 1.5 * step

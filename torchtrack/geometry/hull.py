@@ -124,13 +124,12 @@ def fattened(masks: np.ndarray) -> np.ndarray:
 
 
 def project_points(cams: Cameras, view: int, points: np.ndarray) -> np.ndarray:
-    """Points (N, 3) in view ``view`` by cv2.projectPoints (OpenCV's own model, as
-    ``Cameras.project``): (N, 2) float64 (x, y)."""
+    """Points (N, 3) in view ``view`` (``Cameras.project`` in float64, OpenCV's model; a few
+    times faster than cv2.projectPoints on the hull's 10^5 voxels): (N, 2) float64 (x, y)."""
     if len(points) == 0:
         return np.zeros((0, 2))
-    return cv2.projectPoints(points, cv2.Rodrigues(cams.R[view].double().cpu().numpy())[0],
-                             cams.T[view].double().cpu().numpy(), cams.K[view].double().cpu().numpy(),
-                             cams.dist[view].double().cpu().numpy())[0][:, 0]
+    one = cams.select([cams.names[view]]).to(dtype=torch.float64, device="cpu")
+    return one.project(torch.from_numpy(np.asarray(points, np.float64))[None])[0].numpy()
 
 
 def person_grid(cams: Cameras, masks: np.ndarray) -> Grid:

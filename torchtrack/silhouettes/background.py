@@ -230,14 +230,10 @@ class Background:
             floor = max(18.0, 4.0 * float(np.median(sparse)))             # above the sensor noise
             above = sparse[sparse > floor]
             threshold = max(floor, 0.35 * float(np.median(above))) if above.size else floor
-        if self.shadows:                           # brightness ratio over the box, chromaticity where dark
-            sf = cv2.transform(f.astype(np.float32), ONES[None]) + 1e-3
-            sb = cv2.transform(b.astype(np.float32), ONES[None]) + 1e-3
-            ratio = sf / sb
-            at = np.flatnonzero((sq > threshold ** 2) & (ratio > 0.3) & (ratio < 0.92))
-            d = (f.reshape(-1, 3)[at].astype(np.float32) / sf.reshape(-1)[at, None]
-                 - b.reshape(-1, 3)[at].astype(np.float32) / sb.reshape(-1)[at, None])
-            sq.reshape(-1)[at[np.einsum("ij,ij->i", d, d) < CHROMA ** 2]] = 0.0
+        if self.shadows:                           # tested where the distance would make foreground
+            at = np.flatnonzero(sq > threshold ** 2)
+            dark = _shadows(f.reshape(-1, 3)[at].astype(np.float32), b.reshape(-1, 3)[at].astype(np.float32))
+            sq.reshape(-1)[at[dark]] = 0.0
         return sq, threshold, gain
 
     def at(self, frame: np.ndarray, index: np.ndarray, gain: float, threshold: float) -> np.ndarray:

@@ -467,7 +467,10 @@ def _write_sequence(src: Path, out: Path, options: MaskOptions, unit: str | None
                          + ", ".join(f"{v}={n}" for v, n in counts.items()) + " (dropped frames?)")
     total = max(counts.values())
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    with ThreadPoolExecutor(max(1, min(options.threads or cpus, len(views)))) as pool:
+    workers = max(1, min(options.threads or cpus, len(views)))
+    for f in sources.values():              # the cores shared by the views' decoders
+        f.decoder_threads = max(1, cpus // workers)
+    with ThreadPoolExecutor(workers) as pool:
         plates = {v: background_frames(src, v) for v in views}
         samples = dict(zip(views, pool.map(lambda v: sources[v].sample(options.samples), views)))
         for v in views:

@@ -18,10 +18,14 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".pp
 class Frames:
     """The colour frames of one view: a video file (any container OpenCV reads), an image, or a
     folder of images (sorted by name). ``count`` is the number of frames (-1 if the container
-    does not say); iterating yields (H, W, 3) uint8 BGR arrays."""
+    does not say); iterating yields (H, W, 3) uint8 BGR arrays. ``decoder_threads``: the threads
+    a video's decoder may use (0: the backend's choice, one per CPU); where several videos are
+    decoded in parallel threads of their own, 1 each avoids oversubscribing the cores (with
+    FFmpeg's default, four 1080p videos decoded two at a time on two cores took twice as long)."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
+        self.decoder_threads = 0
         if self.path.is_dir():
             self.files = sorted(p for p in self.path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
             if not self.files:
@@ -38,7 +42,8 @@ class Frames:
             cap.release()
 
     def _capture(self) -> cv2.VideoCapture:
-        cap = cv2.VideoCapture(str(self.path))
+        params = [cv2.CAP_PROP_N_THREADS, self.decoder_threads] if self.decoder_threads else []
+        cap = cv2.VideoCapture(str(self.path), cv2.CAP_ANY, params)
         if not cap.isOpened():
             raise InputError(f"{self.path}: OpenCV cannot open this video")
         return cap

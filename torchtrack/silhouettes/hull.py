@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from torchtrack.geometry.camera import Cameras
+from torchtrack.geometry.hull import project_points
 
 SCALE = 4             # the hull works at 1/SCALE of each image's size
 MAX_VOXELS = 400_000  # the grid's voxel size grows until the capture volume holds no more
@@ -96,14 +97,14 @@ class CaptureGrid:
         return (points @ R[2] + T[2] > 0.3) & (pu > -W / 2) & (pu < 1.5 * W) & (pv > -H / 2) & (pv < 1.5 * H)
 
     def _lookup(self, k: int, points: np.ndarray) -> ViewLookup:
-        K, dist, R, T = self._camera(k)
+        K, _, R, T = self._camera(k)
         H, W = (int(s) for s in self.cams.sizes[k])
         h, w = H // SCALE, W // SCALE
         z = points @ R[2] + T[2]
         near = np.flatnonzero(self._near(k, points))
         uv = np.full((len(points), 2), -1.0)
         if len(near):
-            uv[near] = cv2.projectPoints(points[near], cv2.Rodrigues(R)[0], T, K, dist)[0][:, 0] / SCALE
+            uv[near] = project_points(self.cams, k, points[near]) / SCALE
         uv = np.clip(np.nan_to_num(uv, nan=-1.0, posinf=-1.0, neginf=-1.0), -1.0, 1e6)
         u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
         seen = (z > 0.3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
