@@ -22,6 +22,8 @@ lower than ``calib check``'s.
 from __future__ import annotations
 
 import logging
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -217,18 +219,23 @@ def _held_in_place(offsets: np.ndarray, J: np.ndarray) -> np.ndarray:
 def align_views(cams: Cameras, frames: list[np.ndarray], seed: int = 0) -> Alignment:
     """The principal-point offsets that align the views with their silhouettes.
     cams: V cameras (each view's image size in ``cams.sizes``);  frames: a few (V, H, W) {0, 1}
-    masks on one canvas (``FRAMES`` spread over a sequence are plenty)."""
+    masks on one canvas (``FRAMES`` spread over a sequence are plenty). The frames' searches
+    run in parallel threads (NumPy's lookups release the GIL)."""
     rng = np.random.default_rng(seed)
-    V = len(cams)
     states = [_Frame(cams, m, rng) for m in frames]
+    with ThreadPoolExecutor(max(1, min(len(states), os.cpu_count() or 1))) as pool:
+        return _align(cams, states, lambda f: list(pool.map(f, states)))
+
+
+def _align(cams: Cameras, states: list[_Frame], each) -> Alignment:
+    """``align_views`` on the frames' search states; ``each(f)``: [f(s) for s in states]."""
+    V = len(cams)
 
     def place(offsets: np.ndarray) -> None:
-        for s in states:
-            for k in range(V):
-                s.move(k, offsets[k])
+        each(lambda s: [s.move(k, offsets[k]) for k in range(V)])
 
     def agreement() -> np.ndarray:
-        return np.nanmean([s.agreement() for s in states], 0)
+        return np.nanmean(each(_Frame.agreement), 0)
 
     def descend(offsets: np.ndarray, movable) -> tuple[np.ndarray, float]:
         """Line searches view by view and axis by axis, coarse to fine (``STEPS``), then a round of
@@ -237,8 +244,7 @@ def align_views(cams: Cameras, frames: list[np.ndarray], seed: int = 0) -> Align
         place(offsets)
         best = float(agreement().mean())
         for k, steps in [(k, STEPS) for k in movable] + [(k, STEPS[1:]) for k in movable]:
-            for s in states:
-                s.hold(k)
+            each(lambda s: s.hold(k))
             for axis in (0, 1):
                 span = SPAN_PX if steps is STEPS else 1.5 * STEPS[0]
                 for step in steps:
@@ -248,12 +254,11 @@ def align_views(cams: Cameras, frames: list[np.ndarray], seed: int = 0) -> Align
                         trial[axis] = centre + d
                         if d == 0 or abs(trial[axis]) > LIMIT_PX:
                             continue
-                        value = float(np.nanmean([s.trial(trial) for s in states], 0).mean())
+                        value = float(np.nanmean(each(lambda s: s.trial(trial)), 0).mean())
                         if value > best + 1e-9:
                             best, offsets[k] = value, trial
                     span = 1.5 * step
-                for s in states:
-                    s.move(k, offsets[k])
+                each(lambda s: s.move(k, offsets[k]))
         return offsets, best
 
     zero = np.zeros((V, 2))
