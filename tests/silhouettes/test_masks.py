@@ -18,7 +18,8 @@ H, W = 60, 80
 
 
 def _scene(rng, gain=1.0, person=True, shadow=False):
-    """A textured background, a 'person' rectangle with a head, an optional floor shadow."""
+    """A textured background, a 'person' rectangle with a head, an optional floor shadow, all
+    times ``gain`` (a scalar or per channel (3,))."""
     yy, xx = np.mgrid[:H, :W]
     bg = np.stack([90 + 40 * np.sin(xx / 5.0), 120 + 30 * np.cos(yy / 4.0), 100 + 20 * np.sin((xx + yy) / 7.0)], -1)
     img = bg.copy()
@@ -56,6 +57,21 @@ def test_subtraction_under_flicker_with_shadow():
         assert es < 0.08, f"at gain {gain}: E_S {100 * es:.1f}%"
         assert mask[50:56, 45:70].sum() == 0                                   # the shadow is not foreground
         assert mask[9, 36] == 1                                                # the head is kept
+
+
+def test_subtraction_under_a_white_balance_shift():
+    """Auto white balance scales the channels apart: matched per channel, the background stays
+    background, with the automatic threshold and a fixed one (a single brightness gain leaves a
+    colour cast of ~20 grey levels over the whole image, above a threshold of 25)."""
+    rng = np.random.default_rng(2)
+    plate = _scene(rng, person=False)[0]
+    for threshold in (0.0, 25.0):
+        view = ViewMasks(Background(plate, threshold), plate.shape[:2], MaskOptions())
+        for gains in ((0.8, 1.0, 1.2), (1.2, 0.95, 0.8)):
+            frame, truth = _scene(rng, gain=np.array(gains))
+            mask = _silhouette(view, frame)
+            es = (mask ^ truth).sum() / truth.sum()
+            assert es < 0.08, f"threshold {threshold}, gains {gains}: E_S {100 * es:.1f}%"
 
 
 def test_without_shadow_suppression_the_shadow_stays():

@@ -7,8 +7,8 @@ exposure and drifting light, and fast where they were foreground that no other c
 (a ghost of the person left in the background where they stood, a bystander who left).
 
 The foreground of a frame (``Background.distance`` at a reduced size, ``Background.at`` at full
-size along the outline): its global brightness is
-matched to the background's (the median luminance ratio over a sparse grid of pixels), the colour
+size along the outline): its global colour balance is matched to the background's (per channel
+the median ratio over a sparse grid of pixels: auto exposure and auto white balance), the colour
 distance is the Euclidean distance of the BGR values, and the threshold is ``threshold`` or
 automatically 0.35 times the median distance of the pixels above the noise floor (4 times the
 median distance, at least 18 grey levels), so that an edge pixel less than a third covered by the
@@ -125,7 +125,7 @@ def _edges(image: np.ndarray) -> np.ndarray:
 
 def plate_evidence(plate: np.ndarray, samples: list[np.ndarray]) -> PlateEvidence:
     """``PlateEvidence`` of a plate (H, W, 3) uint8 from samples spread over the recording."""
-    samples = [cv2.convertScaleAbs(s, alpha=1 / max(brightness_gain(s, plate), 1e-3)) for s in samples]
+    samples = [scaled(s, 1 / np.maximum(colour_gains(s, plate), 1e-3)) for s in samples]
     agree = agreement(samples, plate)
     seldom = (agree < PLATE_WRONG).astype(np.uint8)
     grown = cv2.dilate(seldom, np.ones((9, 9), np.uint8))
@@ -144,18 +144,23 @@ def plate_evidence(plate: np.ndarray, samples: list[np.ndarray]) -> PlateEvidenc
     return PlateEvidence(plate, wrong, moving, grown, median, (agree < RARELY).astype(np.uint8))
 
 
-def luminance(img: np.ndarray) -> np.ndarray:
-    """(H, W, 3) BGR -> (H, W) float32 luminance (ITU-R BT.601 weights)."""
-    return img.astype(np.float32) @ np.array([0.114, 0.587, 0.299], np.float32)
+def colour_gains(frame: np.ndarray, reference: np.ndarray, step: int = SPARSE) -> np.ndarray:
+    """The global gains of ``frame`` relative to ``reference`` (both (H, W, 3) BGR), per channel:
+    the median ratio over the pixels on every ``step``-th row and column bright enough to measure
+    in that channel (the person is a minority of them) -> (3,) float32 (1 where none is)."""
+    f = frame[::step, ::step].reshape(-1, 3).astype(np.float32)
+    r = reference[::step, ::step].reshape(-1, 3).astype(np.float32)
+    out = np.ones(3, np.float32)
+    for c in range(3):
+        ok = r[:, c] > 12
+        if ok.any():
+            out[c] = np.median(f[ok, c] / r[ok, c])
+    return out
 
 
-def brightness_gain(frame: np.ndarray, reference: np.ndarray, step: int = SPARSE) -> float:
-    """The global gain of ``frame`` relative to ``reference`` (both (H, W, 3)): the median
-    luminance ratio over the pixels on every ``step``-th row and column bright enough to measure
-    (the person is a minority of them)."""
-    lf, lr = luminance(frame[::step, ::step]), luminance(reference[::step, ::step])
-    ok = lr > 12
-    return float(np.median(lf[ok] / lr[ok])) if ok.any() else 1.0
+def scaled(image: np.ndarray, gains: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 with each channel multiplied by its gain (3,), rounded and saturated."""
+    return cv2.multiply(image, (float(gains[0]), float(gains[1]), float(gains[2]), 0.0), dtype=cv2.CV_8U)
 
 
 def shrink(image: np.ndarray, c: int) -> np.ndarray:
@@ -211,21 +216,21 @@ class Background:
         self.sparse = np.ascontiguousarray(self.image[::SPARSE, ::SPARSE])   # where gain and threshold are read
         self.threshold, self.shadows = threshold, shadows
 
-    def distance(self, frame: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, float, float]:
+    def distance(self, frame: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, float, np.ndarray]:
         """The squared colour distance of ``frame`` (H, W, 3) uint8 to the background within
-        ``box`` (x, y, w, h, multiples of ``coarse``) at 1/``coarse``, brightness matched,
+        ``box`` (x, y, w, h, multiples of ``coarse``) at 1/``coarse``, colour balance matched,
         shadows at 0 -> ((h // coarse, w // coarse) float32, the threshold of the (unsquared)
-        distance, the gain). Gain and threshold are read on a sparse grid of the whole image."""
+        distance, the gains (3,)). Gains and threshold are read on a sparse grid of the whole image."""
         c = self.coarse
         fs, bs = np.ascontiguousarray(frame[::SPARSE, ::SPARSE]), self.sparse
-        gain = brightness_gain(fs, bs, 1)
+        gain = colour_gains(fs, bs, 1)
         x, y, w, h = box
         f = shrink(frame[y:y + h, x:x + w], c)
-        b = cv2.convertScaleAbs(self.small[y // c:(y + h) // c, x // c:(x + w) // c], alpha=gain)
+        b = scaled(self.small[y // c:(y + h) // c, x // c:(x + w) // c], gain)
         sq = cv2.transform(cv2.LUT(cv2.absdiff(f, b), SQUARES), np.ones((1, 3), np.float32))
         threshold = self.threshold
         if not threshold:                          # from the whole image, whatever the box
-            d = cv2.absdiff(fs, cv2.convertScaleAbs(bs, alpha=gain))
+            d = cv2.absdiff(fs, scaled(bs, gain))
             sparse = np.sqrt(cv2.transform(cv2.LUT(d, SQUARES), np.ones((1, 3), np.float32)))
             floor = max(18.0, 4.0 * float(np.median(sparse)))             # above the sensor noise
             above = sparse[sparse > floor]
@@ -236,12 +241,12 @@ class Background:
             sq.reshape(-1)[at[dark]] = 0.0
         return sq, threshold, gain
 
-    def at(self, frame: np.ndarray, index: np.ndarray, gain: float, threshold: float) -> np.ndarray:
+    def at(self, frame: np.ndarray, index: np.ndarray, gain: np.ndarray, threshold: float) -> np.ndarray:
         """Whether the full-size pixels ``index`` (N,) int (flat, row-major) of ``frame`` (H, W, 3)
-        uint8 are foreground (``distance``'s rule at full size, with its gain and threshold)
+        uint8 are foreground (``distance``'s rule at full size, with its gains (3,) and threshold)
         -> (N,) uint8 {0, 1}."""
         fp = frame.reshape(-1, 3)[index].astype(np.float32)
-        bp = np.minimum(np.rint(self.image.reshape(-1, 3)[index] * np.float32(gain)), 255)
+        bp = np.minimum(np.rint(self.image.reshape(-1, 3)[index] * gain.astype(np.float32)), 255)
         d = fp - bp
         out = np.einsum("ij,ij->i", d, d) > threshold ** 2
         if self.shadows and out.any():

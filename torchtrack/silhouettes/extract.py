@@ -144,7 +144,7 @@ class ViewMasks:
         self.raw = np.zeros((0, 0), np.uint8)
         self.inside = self.raw
         self.frame = np.zeros((0, 0, 3), np.uint8)
-        self.threshold, self.gain = 0.0, 1.0
+        self.threshold, self.gain = 0.0, np.ones(3, np.float32)
         self.used = self.box                      # the box the last frame was searched in (``raw``'s)
 
     def foreground(self, frame: np.ndarray) -> np.ndarray:
