@@ -6,7 +6,8 @@ full size and at half size refined at full size (issue 24's check that nothing i
 Scenes (`torchtrack.synth.recording.write_recording` from a `torchtrack synth` walk): clean
 plates, 4 views; plates with another person in them and a bystander in one view's recording,
 3 views; no plates at all, 2 views (the held-back 2-camera walk, synthesized: the treadmill walk
-as `synth` makes it, and moved across the scene). `torchtrack masks`
+as `synth` makes it, and moved across the scene); clean plates, 4 views, with the white balance
+drifting (red and blue 15 % apart by the last frame, as auto white balance). `torchtrack masks`
 runs with the default settings (`coarse` automatic: full size for these 640x486 images) and with
 `coarse=2`. Scored against the true masks: E_S; *inside*, the share of the true silhouette within
 5 px of the mask; *stray*, the share of the mask farther than 10 px from the true silhouette.
@@ -40,6 +41,8 @@ SCENES = {
                                                            kw=dict(plate_person=(1.5, -1.0), bystander="vr05")),
     "no plates, 2 views (treadmill: the person never leaves)": dict(views=["vr03", "vr13"], kw=dict(plates=False)),
     "no plates, 2 views, walking 1.6 m across": dict(views=["vr03", "vr13"], kw=dict(plates=False), across=1.6),
+    "clean plates, 4 views, white balance drifting 15 %": dict(views=["vr03", "vr05", "vr07", "vr13"],
+                                                              kw=dict(white_balance=0.15)),
 }
 
 

@@ -4,7 +4,8 @@ From a sequence written by ``synthesize`` (whose masks are the truth), each view
 colour video: a textured background (smooth colour noise and a floor-tile pattern, fixed per
 view), the person in textured clothing with anti-aliased edges, soft foot shadows on the floor
 (the outlines ``synthesize`` uses for its shadow artefacts), a global lighting flicker per
-frame and Gaussian sensor noise, MJPG-compressed. An empty-scene video per view and the
+frame, optionally a white balance drifting over the recording, and Gaussian sensor noise,
+MJPG-compressed. An empty-scene video per view and the
 calibration as Pose2Sim TOML (``calib.toml``) complete the recording folder that ``torchtrack masks`` reads.
 """
 from __future__ import annotations
@@ -37,7 +38,7 @@ def _texture(rng: np.random.Generator, shape, colours: np.ndarray, scale: float)
 def write_recording(seq_dir: str | Path, out: str | Path, seed: int = 0, flicker: float = 0.08,
                     sensor_noise: float = 4.0, shadow: float = 0.55, background_frames: int = 10,
                     fps: float = 30.0, plate_person: tuple[float, float] | None = None, bystander: str | None = None,
-                    plates: bool = True) -> Path:
+                    plates: bool = True, white_balance: float = 0.0) -> Path:
     """Write ``out/videos/<view>.avi``, ``out/background/<view>.avi`` and ``out/calib.toml``.
 
     flicker: amplitude of the per-frame brightness gain; sensor_noise: std in grey levels;
@@ -45,7 +46,9 @@ def write_recording(seq_dir: str | Path, out: str | Path, seed: int = 0, flicker
     standing in the empty-scene videos (as when plates are taken at calibration), (dx, dy) metres
     from the first frame's pose, in every view;  bystander: a view in whose recording (only) a
     second figure, larger than the person, walks in at the image's left;  plates: write the
-    empty-scene videos at all. Returns ``out``."""
+    empty-scene videos at all;  white_balance: the recording's red and blue gains drift apart
+    linearly to 1 -/+ this by its last frame (as auto white balance does; the plates keep 1).
+    Returns ``out``."""
     seq = Sequence.open(seq_dir, dtype=torch.float64)
     gt = json.loads((Path(seq_dir) / "groundtruth.json").read_text())
     body = BodyModel(gt["body"], dtype=torch.float64)
@@ -100,7 +103,8 @@ def write_recording(seq_dir: str | Path, out: str | Path, seed: int = 0, flicker
                 x = int(W * (0.02 + 0.1 * f / max(seq.num_frames - 1, 1)))
                 cv2.rectangle(img, (x, H // 4), (x + W // 7, H - H // 10), (60, 90, 160), -1)
                 cv2.circle(img, (x + W // 14, H // 4 - W // 28), W // 24, (80, 120, 190), -1)
-            emit("videos", img, gains[f])
+            t = white_balance * f / max(seq.num_frames - 1, 1)
+            emit("videos", img, gains[f] * np.array([1 + t, 1.0, 1 - t]) if white_balance else gains[f])   # BGR
         for w in writers.values():
             w.release()
     return out
