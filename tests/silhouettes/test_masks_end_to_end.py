@@ -1,11 +1,12 @@
 """Done-when of issue 10: a synthetic sequence rendered as colour videos (textured background,
 lighting flicker, sensor noise, foot shadows, MJPG) -> ``torchtrack masks`` -> ``track``: the
 ankle error is within 2 px of tracking the true masks; the masks' E_S against the truth is
-reported (and bounded). The recording's calibration is given as the held-back recording's is:
-one OpenCV XML per camera, millimetres, a z-down floor frame, no image size; the rig passes
-``calib check``."""
+reported (and bounded), also with the white balance drifting. The recording's calibration is
+given as the held-back recording's is: one OpenCV XML per camera, millimetres, a z-down floor
+frame, no image size; the rig passes ``calib check``."""
 import shutil
 
+import cv2
 import pytest
 import torch
 
@@ -63,3 +64,18 @@ def test_a_plate_with_a_person_and_a_bystander_in_one_view(tmp_path):
     subject = Sequence.open(tmp_path / "subject")
     H, W = subject.mask(0, "vr05").shape
     assert all(subject.mask(f, "vr05")[H // 3:, : W // 10].sum() == 0 for f in range(8))   # where it walks
+
+
+@pytest.mark.slow
+def test_a_recording_whose_white_balance_drifts(tmp_path):
+    """Red and blue drift 15 % apart over the recording (auto white balance), the plates as
+    taken: the colour balance is matched per channel, and the masks stay as a clean scene's."""
+    views = ["vr03", "vr05", "vr13"]
+    true_dir = synthesize(tmp_path / "true", frames=8, views=views, noise=0, seed=4)
+    rec = write_recording(true_dir, tmp_path / "rec", seed=4, white_balance=0.15)
+    cap = cv2.VideoCapture(str(rec / "videos" / "vr03.avi"))
+    first, *_, last = [cap.read()[1].reshape(-1, 3).mean(0) for _ in range(8)]
+    assert last[0] / last[2] > 1.25 * first[0] / first[2]          # blue over red, BGR: the drift is there
+    assert main(["masks", str(rec), "--out", str(tmp_path / "seq"), "--quiet"]) == 0
+    es = mask_errors(Sequence.open(true_dir), Sequence.open(tmp_path / "seq")).numpy()
+    assert es.mean() < 0.08, es.mean(0)
