@@ -144,18 +144,16 @@ def plate_evidence(plate: np.ndarray, samples: list[np.ndarray]) -> PlateEvidenc
     return PlateEvidence(plate, wrong, moving, grown, median, (agree < RARELY).astype(np.uint8))
 
 
-def colour_gains(frame: np.ndarray, reference: np.ndarray, step: int = SPARSE) -> np.ndarray:
+def colour_gains(frame: np.ndarray, reference: np.ndarray, step: int = 2 * SPARSE) -> np.ndarray:
     """The global gains of ``frame`` relative to ``reference`` (both (H, W, 3) BGR), per channel:
-    the median ratio over the pixels on every ``step``-th row and column bright enough to measure
-    in that channel (the person is a minority of them) -> (3,) float32 (1 where none is)."""
-    f = frame[::step, ::step].reshape(-1, 3).astype(np.float32)
-    r = reference[::step, ::step].reshape(-1, 3).astype(np.float32)
-    out = np.ones(3, np.float32)
-    for c in range(3):
-        ok = r[:, c] > 12
-        if ok.any():
-            out[c] = np.median(f[ok, c] / r[ok, c])
-    return out
+    the median ratio over the pixels on every ``step``-th row and column bright enough in every
+    channel to measure (the person is a minority of them) -> (3,) float32 (1 where none is)."""
+    f, r = frame[::step, ::step], reference[::step, ::step]
+    ok = cv2.min(cv2.min(r[..., 0], r[..., 1]), r[..., 2]).reshape(-1) > 12
+    if not ok.any():
+        return np.ones(3, np.float32)
+    ratios = f.reshape(-1, 3)[ok].astype(np.float32) / r.reshape(-1, 3)[ok].astype(np.float32)
+    return np.median(np.ascontiguousarray(ratios.T), axis=1).astype(np.float32)
 
 
 def scaled(image: np.ndarray, gains: np.ndarray) -> np.ndarray:
@@ -223,7 +221,7 @@ class Background:
         distance, the gains (3,)). Gains and threshold are read on a sparse grid of the whole image."""
         c = self.coarse
         fs, bs = np.ascontiguousarray(frame[::SPARSE, ::SPARSE]), self.sparse
-        gain = colour_gains(fs, bs, 1)
+        gain = colour_gains(fs, bs, 2)             # every 16th pixel: 8000 of a 2-megapixel image
         x, y, w, h = box
         f = shrink(frame[y:y + h, x:x + w], c)
         b = scaled(self.small[y // c:(y + h) // c, x // c:(x + w) // c], gain)
