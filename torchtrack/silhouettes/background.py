@@ -264,7 +264,8 @@ class Background:
         model = self.model[y:y + h, x:x + w]                   # a view: learnt in place
         f = frame[y:y + h, x:x + w]
         for m, rate in ((free & (rejected == 0), SLOW), (free & (rejected > 0), FAST)):
-            cv2.accumulateWeighted(f, model, rate, mask=expand(m.astype(np.uint8), (h, w), c))
+            if m.any():                                        # (most frames reject nothing)
+                cv2.accumulateWeighted(f, model, rate, mask=expand(m.astype(np.uint8), (h, w), c))
         self.image[y:y + h, x:x + w] = cv2.convertScaleAbs(model)
         self.sparse = np.ascontiguousarray(self.image[::SPARSE, ::SPARSE])
         if c > 1:
