@@ -45,6 +45,7 @@ SPAN_PX = 48        # offsets searched: +-SPAN_PX pixels around the current ones
 LIMIT_PX = 2 * SPAN_PX + 8   # no offset beyond this
 PAD = LIMIT_PX + 8
 STEPS = (8, 2, 1)   # the line search's steps, coarse to fine (each searches +-1.5 of the previous)
+TIE = 0.001         # agreements this close are a line search's flat top (``_plateau_middle``)
 GAIN = 0.01         # the mean agreement must rise this much ...
 MIN_PX = 3.0        # ... and some view move this far for the calibration to change
 
@@ -194,6 +195,22 @@ class _Frame:
         return out
 
 
+def _plateau_middle(tried: dict) -> float:
+    """Of a line search's offsets -> agreement, the middle of the run of offsets around the best
+    that agree within ``TIE`` of it: the agreement is flat over a few pixels (the hull's voxels
+    and the silhouettes' dilation tolerate that much), and its first maximum would follow the
+    noise of the sampled rays to either end of the flat top."""
+    ds = sorted(tried)
+    values = [tried[d] for d in ds]
+    top = int(np.argmax(values))
+    lo = hi = top
+    while lo > 0 and values[lo - 1] >= values[top] - TIE:
+        lo -= 1
+    while hi < len(ds) - 1 and values[hi + 1] >= values[top] - TIE:
+        hi += 1
+    return ds[(lo + hi) // 2]
+
+
 def _band(mask: np.ndarray) -> np.ndarray:
     """The silhouette's pixels within ``BAND_PX`` of its outline (H, W) bool: the rays that can
     miss the others' hull when a view moves (those further in pass through its middle)."""
@@ -248,15 +265,15 @@ def _align(cams: Cameras, states: list[_Frame], each) -> Alignment:
             for axis in (0, 1):
                 span = SPAN_PX if steps is STEPS else 1.5 * STEPS[0]
                 for step in steps:
-                    centre = offsets[k, axis]
+                    centre, tried = offsets[k, axis], {0.0: best}
                     for d in np.arange(-span, span + 1e-9, step):
                         trial = offsets[k].copy()
                         trial[axis] = centre + d
                         if d == 0 or abs(trial[axis]) > LIMIT_PX:
                             continue
-                        value = float(np.nanmean(each(lambda s: s.trial(trial)), 0).mean())
-                        if value > best + 1e-9:
-                            best, offsets[k] = value, trial
+                        tried[float(d)] = float(np.nanmean(each(lambda s: s.trial(trial)), 0).mean())
+                    d = _plateau_middle(tried)
+                    best, offsets[k, axis] = tried[d], centre + d
                     span = 1.5 * step
                 each(lambda s: s.move(k, offsets[k]))
         return offsets, best
