@@ -5,7 +5,8 @@ import torch
 
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, LIMB_JOINTS, LUMBAR_DOFS, NUM_DOFS, BodyModel, default_shape
+from torchtrack.body.model import (DOF_INDEX, GIRDLE_DOFS, JOINT_INDEX, LIMB_JOINTS, LUMBAR_DOFS, NUM_DOFS, BodyModel,
+                                   default_shape)
 
 LIMB = [JOINT_INDEX[n] for n in LIMB_JOINTS]
 LENGTHS = ["thigh_length", "calf_length", "upper_arm_length", "lower_arm_length", "ankle_to_toe",
@@ -19,10 +20,10 @@ def _subject():
     return shape
 
 
-def _poses(model, B, seed, bend=False):
+def _poses(model, B, seed, bend=False, girdle=False):
     """B poses inside the limits: every angle within 0.5 rad of rest, knees and elbows clearly
     bent (0.2..1.2 rad), any heading, tilts within 0.3 rad; the trunk rigid (the lumbar angles
-    0) unless ``bend``."""
+    0) unless ``bend``, the clavicles at rest unless ``girdle``."""
     gen = torch.Generator().manual_seed(seed)
     lo = model.lower.double().clamp(min=-0.5)
     hi = model.upper.double().clamp(max=0.5)
@@ -30,9 +31,8 @@ def _poses(model, B, seed, bend=False):
         lo[DOF_INDEX[n]], hi[DOF_INDEX[n]] = 0.2, 1.2
     lo[:6] = torch.tensor([-1.0, -1.0, 0.8, -math.pi, -0.3, -0.3], dtype=torch.float64)
     hi[:6] = torch.tensor([1.0, 1.0, 1.0, math.pi, 0.3, 0.3], dtype=torch.float64)
-    if not bend:
-        for n in LUMBAR_DOFS:
-            lo[DOF_INDEX[n]] = hi[DOF_INDEX[n]] = 0.0
+    for n in (() if bend else LUMBAR_DOFS) + (() if girdle else GIRDLE_DOFS):
+        lo[DOF_INDEX[n]] = hi[DOF_INDEX[n]] = 0.0
     pose = lo + (hi - lo) * torch.rand(B, NUM_DOFS, generator=gen, dtype=torch.float64)
     assert bool((pose >= model.lower.double()).all() and (pose <= model.upper.double()).all())
     return pose.to(model.dtype)
@@ -78,8 +78,11 @@ def test_pose_from_joints_with_unknown_joints():
 
 
 def test_pose_from_joints_bends_the_trunk_only_for_the_bending_body():
-    """A trunk bent at the lumbar joint: the bending body's fit finds the lumbar angles (the
-    neck and shoulders place the chest), the paper's keeps them at 0 and misses the shoulders."""
+    """A trunk bent at the lumbar joint: the bending body's fit finds the lumbar bend and twist
+    with the clavicles near rest, but not the flexion: the chest's pitch about the shoulders'
+    line moves the 17 joints hardly at all (the neck lies 2 cm above it, and the clavicles take
+    up that), and the pelvis's pitch none (its hips lie on the axis); the paper's keeps the
+    lumbar angles at 0 and misses the shoulders."""
     model = BodyModel(_subject(), dtype=torch.float64)
     pose = _poses(model, 6, seed=3, bend=True)
     lumbar = [DOF_INDEX[n] for n in LUMBAR_DOFS]
@@ -88,7 +91,10 @@ def test_pose_from_joints_bends_the_trunk_only_for_the_bending_body():
     bending = pose_from_joints(model, joints, body_model="bending")
     err = (forward_kinematics(model, bending).joints - joints).norm(dim=-1)
     assert float(err.max()) < 5e-3
-    torch.testing.assert_close(bending[:, lumbar], pose[:, lumbar], atol=0.06, rtol=0)   # measured 0.044
+    lat_rot = [DOF_INDEX[n] for n in ("lumbar_lat", "lumbar_rot")]
+    torch.testing.assert_close(bending[:, lat_rot], pose[:, lat_rot], atol=0.03, rtol=0)      # measured 0.005
+    girdle = [DOF_INDEX[n] for n in GIRDLE_DOFS]
+    assert float(bending[:, girdle].abs().max()) < 0.03                                        # measured 0.009
     paper = pose_from_joints(model, joints)
     assert bool((paper[:, lumbar] == 0).all())
     shoulders = [JOINT_INDEX["l_shoulder"], JOINT_INDEX["r_shoulder"]]

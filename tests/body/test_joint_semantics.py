@@ -3,7 +3,7 @@ the subject walks towards +x, its left is +y).
 
 Two independent checks of ``torchtrack.body.model.JOINTS``:
 
-* for every one of the 32 DOFs, that its positive direction moves the named part the
+* for every one of the 36 DOFs, that its positive direction moves the named part the
   anatomical way in world coordinates, from a pose where that motion is visible;
 * a pytorch-kinematics chain built here by hand from those anatomical conventions (the axes
   below are written out, not read from the model; only the rest positions of the joints,
@@ -55,6 +55,8 @@ _LEFT_CASES = [
     ("knee_flex", {}, "l_ankle", X, -1, "knee flexion bends the shank backward"),
     ("knee_flex", {}, "l_ankle", Z, +1, "... and lifts the ankle"),
     ("ankle_flex", {}, "l_toe", Z, +1, "ankle flexion (dorsiflexion) lifts the toes"),
+    ("clavicle_elev", {}, "l_shoulder", Z, +1, "clavicle elevation raises the shoulder (a shrug)"),
+    ("clavicle_prot", {}, "l_shoulder", X, +1, "protraction brings the shoulder forwards"),
     ("shoulder_flex", {}, "l_wrist", X, +1, "shoulder flexion raises the arm forward"),
     ("shoulder_abd", {}, "l_wrist", Y, +1, "abduction raises the arm sideways, away from the body"),
     ("shoulder_rot", {"elbow_flex": 1.5}, "l_wrist", Y, -1,
@@ -138,7 +140,9 @@ def test_elbow_flexion_brings_the_wrist_towards_the_shoulder():
 # (front -> midline) of the left limbs is about -z, of the right ones about +z. The trunk:
 # rz, ry, rx about +z, +y, +x through the pelvis, after the translations along x, y, z; the
 # chest on the lumbar joint bends forward about +y, sideways about +x, turns about +z, and
-# carries the neck and shoulders; the neck nods about +y (head forward), tilts about +x,
+# carries the neck and the clavicles (the sternoclavicular joints), which raise the shoulder
+# about the limb's abduction axis and bring it forwards about its internal-rotation axis and
+# carry the shoulders; the neck nods about +y (head forward), tilts about +x,
 # turns about +z.
 _MY, _PY, _PX, _MX, _PZ, _MZ = (0, -1, 0), (0, 1, 0), (1, 0, 0), (-1, 0, 0), (0, 0, 1), (0, 0, -1)
 
@@ -155,7 +159,9 @@ def _hand_written_tree():
          ("neck_rot", "revolute", _PZ, "neck_lat", "neck")]
     carrier = {"pelvis": "rx", "neck": "neck_rot", "head": "neck_rot"}
     for s, out, internal in (("l", _PX, _MZ), ("r", _MX, _PZ)):
-        t += [(f"{s}_shoulder_flex", "revolute", _MY, "lumbar_rot", f"{s}_shoulder"),
+        t += [(f"{s}_clavicle_elev", "revolute", out, "lumbar_rot", f"{s}_clavicle"),
+              (f"{s}_clavicle_prot", "revolute", internal, f"{s}_clavicle_elev", f"{s}_clavicle"),
+              (f"{s}_shoulder_flex", "revolute", _MY, f"{s}_clavicle_prot", f"{s}_shoulder"),
               (f"{s}_shoulder_abd", "revolute", out, f"{s}_shoulder_flex", f"{s}_shoulder"),
               (f"{s}_shoulder_rot", "revolute", internal, f"{s}_shoulder_abd", f"{s}_shoulder"),
               (f"{s}_elbow_flex", "revolute", _MY, f"{s}_shoulder_rot", f"{s}_elbow"),
@@ -190,7 +196,7 @@ def _pk_chain(rest: dict[str, torch.Tensor]) -> tuple[pk.Chain, dict]:
 
 def test_fk_matches_a_hand_written_pytorch_kinematics_chain():
     model = _model()
-    rest = {n: torch.tensor(q, dtype=torch.float64) for n, q in model.rest_points.items()}   # joints and lumbar
+    rest = {n: torch.tensor(q, dtype=torch.float64) for n, q in model.rest_points.items()}   # joints, lumbar, clavicles
     chain, at = _pk_chain(rest)
     tree, carrier = _hand_written_tree()
     assert sorted(chain.get_joint_parameter_names()) == sorted(DOF_NAMES)

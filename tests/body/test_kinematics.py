@@ -7,8 +7,8 @@ import pytorch_kinematics as pk
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics, point_jacobian
-from torchtrack.body.model import (DOF_INDEX, DOF_NAMES, DOF_SETS, JOINT_INDEX, JOINTS, LUMBAR_DOFS, NUM_DOFS,
-                                   PART_INDEX, PART_NAMES, BodyModel, DofSet, default_shape)
+from torchtrack.body.model import (DOF_INDEX, DOF_NAMES, DOF_SETS, GIRDLE_DOFS, JOINT_INDEX, JOINTS, LUMBAR_DOFS,
+                                   NUM_DOFS, PART_INDEX, PART_NAMES, BodyModel, DofSet, default_shape)
 from torchtrack.body.urdf import to_urdf
 
 
@@ -108,9 +108,9 @@ def test_point_jacobian_matches_autograd(dtype):
     model = BodyModel(_odd_shape(), dtype=dtype)
     pose = random_poses(model, 3, seed=2)
     kin = forward_kinematics(model, pose)
-    J = point_jacobian(kin, model, kin.joints, model.joint_part)         # (B, 17, 3, 32)
+    J = point_jacobian(kin, model, kin.joints, model.joint_part)         # (B, 17, 3, 36)
     full = torch.autograd.functional.jacobian(lambda p: forward_kinematics(model, p).joints, pose)
-    ref = torch.stack([full[b, :, :, b] for b in range(3)])              # (B, 17, 3, 32)
+    ref = torch.stack([full[b, :, :, b] for b in range(3)])              # (B, 17, 3, 36)
     tol = dict(atol=1e-4, rtol=1e-4) if dtype == torch.float32 else dict(atol=1e-10, rtol=1e-10)
     torch.testing.assert_close(J, ref, **tol)
     # a DOF subset selects columns; per-batch part indices give the same as shared ones
@@ -153,18 +153,21 @@ def test_dof_sets_and_limits():
         DofSet.named("body", "stiff")
 
 
-def test_only_the_bending_body_frees_the_lumbar_angles():
-    """The paper's body: no DOF set frees the lumbar angles (its torso stays rigid); the bending
-    body frees them with the trunk, in ``body``'s first stage and in ``full``, and nowhere else."""
-    lumbar = set(LUMBAR_DOFS)
+def test_only_the_bending_body_frees_the_lumbar_and_clavicle_angles():
+    """The paper's body: no DOF set frees the lumbar or clavicle angles (its torso and shoulders
+    stay rigid); the bending body frees the lumbar angles with the trunk (``body``'s first
+    stage) and the clavicles with the arms (its second), both in ``full``, and nowhere else."""
+    lumbar, girdle = set(LUMBAR_DOFS), set(GIRDLE_DOFS)
     for name in DOF_SETS:
         paper, bending = DofSet.named(name, "paper"), DofSet.named(name, "bending")
-        assert not lumbar & set(paper.dofs) and not any(lumbar & set(s.dofs) for s in paper.stages), name
-        assert (lumbar <= set(bending.dofs)) == (name in ("body", "full")), name
-        assert set(bending.dofs) - lumbar == set(paper.dofs) and bending.parts == paper.parts, name
+        for dofs in (lumbar, girdle):
+            assert not dofs & set(paper.dofs) and not any(dofs & set(s.dofs) for s in paper.stages), name
+            assert (dofs <= set(bending.dofs)) == (name in ("body", "full")), name
+        assert set(bending.dofs) - lumbar - girdle == set(paper.dofs) and bending.parts == paper.parts, name
     trunk, ends = DofSet.named("body", "bending").stages
     assert lumbar <= set(trunk.dofs) and not lumbar & set(ends.dofs)
-    assert DofSet.named("full").indices == [i for i, n in enumerate(DOF_NAMES) if n not in lumbar]
+    assert girdle <= set(ends.dofs) and not girdle & set(trunk.dofs)
+    assert DofSet.named("full").indices == [i for i, n in enumerate(DOF_NAMES) if n not in lumbar | girdle]
 
 
 def test_the_two_trunk_parts_are_the_paper_torso_cut_in_two():
@@ -203,7 +206,7 @@ def test_directional_jacobian_matches_autograd(dtype):
     kin = forward_kinematics(model, pose)
     dofs = DofSet.named("full").indices[::2]                               # a subset, out of the identity order
     rows = directional_jacobian(kin, model, world(pose), dirs, parts, dofs)   # (B, N, D)
-    full = torch.autograd.functional.jacobian(world, pose)                 # (B, N, 3, B, 32)
+    full = torch.autograd.functional.jacobian(world, pose)                 # (B, N, 3, B, 36)
     ref = torch.stack([torch.einsum("nc,ncd->nd", dirs[b], full[b, :, :, b][..., dofs]) for b in range(2)])
     tol = dict(atol=1e-4, rtol=1e-4) if dtype == torch.float32 else dict(atol=1e-10, rtol=1e-10)
     torch.testing.assert_close(rows, ref, **tol)
@@ -211,5 +214,5 @@ def test_directional_jacobian_matches_autograd(dtype):
 
 
 def test_forward_kinematics_names_a_badly_shaped_pose():
-    with pytest.raises(ValueError, match=r"^pose: expected shape \('B', 32\), got \(2, 5\)$"):
+    with pytest.raises(ValueError, match=r"^pose: expected shape \('B', 36\), got \(2, 5\)$"):
         forward_kinematics(BodyModel(), torch.zeros(2, 5))

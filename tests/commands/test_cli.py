@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from torchtrack.body.model import DOF_INDEX, LUMBAR_DOFS
+from torchtrack.body.model import DOF_INDEX, LUMBAR_DOFS, NUM_DOFS
 from torchtrack.commands.cli import main
 from torchtrack.io.sequence import Sequence
 from torchtrack.io.track import read_track
@@ -51,7 +51,7 @@ def test_track_writes_spec_outputs(tracked):
     assert data["first_frame"] == 1 and data["seconds_per_frame"] > 0
     assert (tracked / "track.bvh").read_text().startswith("HIERARCHY")
     track = read_track(tracked)
-    assert track.poses.shape == (4, 32)
+    assert track.poses.shape == (4, NUM_DOFS)
 
 
 def test_evaluate_prints_and_writes_metrics(seq_dir, tracked, capsys):

@@ -67,7 +67,7 @@ def test_padded_view_tracks_as_unpadded(pair):
 
 def _crossing(seq):
     """The ground truth's frame-0 model and poses moved sideways so that vr03's outline crosses the
-    right or bottom edge of its image in some of them: (model, (K, 32))."""
+    right or bottom edge of its image in some of them: (model, (K, 36))."""
     start = from_groundtruth(seq.groundtruth[0], torch.float64)
     shifts = torch.linspace(-1.5, 1.5, 13, dtype=torch.float64)
     poses = start.pose.repeat(len(shifts) ** 2, 1)

@@ -12,7 +12,7 @@ import torch
 import trc  # the trc-data-reader package
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_INDEX, JOINT_NAMES, LUMBAR_DOFS, BodyModel, default_shape
+from torchtrack.body.model import DOF_INDEX, GIRDLE_DOFS, JOINT_NAMES, LUMBAR_DOFS, BodyModel, default_shape
 from torchtrack.checks import InputError
 from torchtrack.commands.cli import main
 from torchtrack.io.bvh import motion_joints, read_bvh
@@ -103,26 +103,30 @@ def test_bvh_export_reads_back(track, tmp_path):
 
 def test_a_bent_trunk_exports_to_bvh_and_reads_back(track, tmp_path):
     """The bending body's lumbar joint is a BVH joint of its own (between the pelvis and the
-    neck and shoulders): a trunk bent forward, sideways and turned reads back to its joints."""
+    neck and shoulders), and so is each clavicle (between the chest and the shoulder): a trunk
+    bent forward, sideways and turned, shoulders raised and brought forward or back, reads
+    back to its joints."""
     model = track.model()
     poses = track.poses.clone()
-    for name, value in zip(LUMBAR_DOFS, (0.6, -0.3, 0.4)):
+    for name, value in zip(LUMBAR_DOFS + GIRDLE_DOFS, (0.6, -0.3, 0.4, 0.4, 0.3, -0.1, -0.35)):
         poses[:, DOF_INDEX[name]] = value
     joints = forward_kinematics(model, poses).joints
     assert float((joints - track.joints).norm(dim=-1).max()) > 0.1                # really bent
     bent = Track("walk", ["vr03"], FPS, model.shape, poses, joints, torch.zeros(F, 1), first_frame=FIRST)
     path = export_track(bent, "bvh", tmp_path / "bent.bvh")
-    assert "JOINT lumbar" in path.read_text()
+    assert "JOINT lumbar" in path.read_text() and "JOINT l_clavicle" in path.read_text()
     back = torch.tensor(motion_joints(read_bvh(path)))
     assert float((back - joints).norm(dim=-1).max()) < 1e-3
 
 
-def test_a_track_of_the_rigid_torso_reads_with_the_lumbar_angles_0(track, tmp_path):
-    """A track.json written before the trunk could bend lists no lumbar DOFs: it reads back
-    with them 0, the other DOFs where they were."""
+@pytest.mark.parametrize("older", [GIRDLE_DOFS, GIRDLE_DOFS + LUMBAR_DOFS], ids=["rigid shoulders", "rigid torso"])
+def test_a_track_of_an_older_body_reads_with_its_missing_angles_0(track, tmp_path, older):
+    """A track.json written before the shoulder girdle lists no clavicle DOFs, one written before
+    the trunk could bend no lumbar DOFs either: it reads back with them 0, the other DOFs where
+    they were."""
     write_track(tmp_path, track, bvh=False)
     data = json.loads((tmp_path / "track.json").read_text())
-    keep = [i for i, n in enumerate(data["dof_names"]) if n not in LUMBAR_DOFS]
+    keep = [i for i, n in enumerate(data["dof_names"]) if n not in older]
     data["dof_names"] = [data["dof_names"][i] for i in keep]
     data["poses"] = [[row[i] for i in keep] for row in data["poses"]]
     (tmp_path / "track.json").write_text(json.dumps(data))

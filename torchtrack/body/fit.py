@@ -5,10 +5,16 @@ from __future__ import annotations
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics, point_jacobian
-from torchtrack.body.model import (DEFAULT_MODEL, DOF_INDEX, JOINT_INDEX, BodyModel, DofSet, default_shape,
-                                   height_from_legs, standing_pelvis_height)
+from torchtrack.body.model import (DEFAULT_MODEL, DOF_INDEX, DOF_NAMES, GIRDLE_DOFS, JOINT_INDEX, BodyModel, DofSet,
+                                   default_shape, height_from_legs, standing_pelvis_height)
 from torchtrack.checks import check_shape
 from torchtrack.fit.solver import damped_step, normal_equations
+
+#: A weak pull of the clavicle angles towards 0 when posing from joints (m^2 of squared joint
+#: error per rad^2): a twist of the chest (lumbar rotation) and the two shoulders' opposite
+#: protraction place the 17 joints alike; the pull gives the twist to the chest, and costs a
+#: shoulder left 1 mm off about as much as 0.3 rad of clavicle angle.
+GIRDLE_JOINT_PRIOR = 1e-3
 
 
 def _dist(j: torch.Tensor, a: str, b: str) -> torch.Tensor:
@@ -67,11 +73,12 @@ def shape_from_joints(joints: torch.Tensor) -> dict[str, float]:
 
 def pose_from_joints(model: BodyModel, joints: torch.Tensor, iterations: int = 60,
                      body_model: str = DEFAULT_MODEL) -> torch.Tensor:
-    """The full pose of the body ``body_model`` (``MODELS``: the paper's keeps the lumbar angles
-    at 0) whose joints best fit the given ones (damped Gauss-Newton, joint limits), the pelvis
-    taken between the hips (``model_pelvis``).
+    """The full pose of the body ``body_model`` (``MODELS``: the paper's keeps the lumbar and
+    clavicle angles at 0) whose joints best fit the given ones (damped Gauss-Newton, joint
+    limits, the clavicles pulled weakly towards 0: ``GIRDLE_JOINT_PRIOR``), the pelvis taken
+    between the hips (``model_pelvis``).
 
-    joints: (B, 17, 3) world metres, NaN where unknown -> pose (B, 32)"""
+    joints: (B, 17, 3) world metres, NaN where unknown -> pose (B, 36)"""
     check_shape(joints, ("B", 17, 3), "joints")
     joints = model_pelvis(joints.to(device=model.device, dtype=model.dtype))
     B = joints.shape[0]
@@ -88,12 +95,15 @@ def pose_from_joints(model: BodyModel, joints: torch.Tensor, iterations: int = 6
         pose[:, DOF_INDEX[name]] = 0.2
     w = known.to(model.dtype)[:, :, None].expand(-1, -1, 3).reshape(B, -1)
     free = DofSet.named("full", body_model).indices
+    girdle = torch.tensor([i for i, d in enumerate(free) if DOF_NAMES[d] in GIRDLE_DOFS], dtype=torch.long)
     tol = 1e-7 if model.dtype == torch.float64 else 1e-5
     for _ in range(iterations):
         kin = forward_kinematics(model, pose)
         J = point_jacobian(kin, model, kin.joints, model.joint_part, free).reshape(B, -1, len(free))
         d = (target - kin.joints).reshape(B, -1)
         H, g = normal_equations(J, d, w)
+        H[:, girdle, girdle] += GIRDLE_JOINT_PRIOR
+        g[:, girdle] -= GIRDLE_JOINT_PRIOR * pose[:, free][:, girdle]
         step = damped_step(H, g, pose[:, free], model.lower[free], model.upper[free], stiffness=10.0, damping=1e-3)
         pose[:, free] += step
         if float(step.abs().max()) < tol:

@@ -25,7 +25,7 @@ class Kinematics:
     motions: (B, P, 4, 4) rest-to-current rigid motion of each part
     frames:  (B, P, 4, 4) current shape frame of each part (``motions @ rest_frames``)
     joints:  (B, 17, 3) the named joints of ``JOINT_NAMES``
-    twists:  (B, 32, 6) world twist of every DOF, (v, w)
+    twists:  (B, 36, 6) world twist of every DOF, (v, w)
     """
     motions: torch.Tensor
     frames: torch.Tensor
@@ -34,7 +34,7 @@ class Kinematics:
 
 
 def forward_kinematics(model: BodyModel, pose: torch.Tensor) -> Kinematics:
-    """pose: (B, 32) -> Kinematics. Level by level over the DOF tree, one batched matmul each.
+    """pose: (B, 36) -> Kinematics. Level by level over the DOF tree, one batched matmul each.
 
     This is the reference of the fused CPU kernel ``forward_kinematics`` (``torchtrack.kernels``),
     which runs instead where ``kernels.usable`` says so of the pose and every model tensor it reads."""
@@ -43,14 +43,14 @@ def forward_kinematics(model: BodyModel, pose: torch.Tensor) -> Kinematics:
                       model.rest_frames, model.joint_part, model.rest_joints):
         return Kinematics(*kernels.forward_kinematics(model, pose))         # one loop on the CPU (torchtrack.kernels)
     B = pose.shape[0]
-    xi = model.twists                                         # (32, 6) rest twists
-    E = exp_from_terms(model.exp_terms, pose)                 # (B, 32, 4, 4)
+    xi = model.twists                                         # (36, 6) rest twists
+    E = exp_from_terms(model.exp_terms, pose)                 # (B, 36, 4, 4)
     G = torch.empty(B, NUM_DOFS + 1, 4, 4, dtype=pose.dtype, device=pose.device)
     G[:, NUM_DOFS] = torch.eye(4, dtype=pose.dtype, device=pose.device)   # the roots' parent
     for level, up in zip(model.levels, model.level_parents):   # index_select/_copy_: a few ops a level
         prev = G.index_select(1, up).flatten(0, 1)
         G.index_copy_(1, level, torch.bmm(prev, E.index_select(1, level).flatten(0, 1)).view(B, -1, 4, 4))
-    parent = G.index_select(1, model.parent_slot)                          # (B, 32, 4, 4)
+    parent = G.index_select(1, model.parent_slot)                          # (B, 36, 4, 4)
     G = G[:, :NUM_DOFS]
     motions = G[:, model.part_dof]                                         # (B, P, 4, 4)
     frames = motions @ model.rest_frames
@@ -65,7 +65,7 @@ def point_jacobian(kin: Kinematics, model: BodyModel, points: torch.Tensor, part
     """Velocity of world points per unit change of each DOF (paper eq. 6).
 
     points: (B, N, 3) current world positions;  parts: (N,) or (B, N) part index of each point;
-    dofs: D DOF indices (default all 32)  ->  (B, N, 3, D)
+    dofs: D DOF indices (default all 36)  ->  (B, N, 3, D)
     """
     tw = kin.twists if dofs is None else kin.twists[:, dofs]              # (B, D, 6)
     anc = model.ancestors if dofs is None else model.ancestors[:, dofs]   # (P, D)

@@ -6,7 +6,7 @@ Frames and conventions (stated once; every other module refers here):
 * Rest pose: standing upright, facing +x, arms hanging, pelvis at the world origin. At rest
   every joint axis is a world axis through the joint's rest position, so each joint is a
   twist built from those two vectors (paper eq. 3).
-* Pose: a tensor ``(B, 32)`` of all degrees of freedom in ``DOF_NAMES`` order (angles in
+* Pose: a tensor ``(B, 36)`` of all degrees of freedom in ``DOF_NAMES`` order (angles in
   radians, translations in metres). A ``DofSet`` picks the columns that are optimized; the
   others keep their values.
 * Root: ``tx ty tz`` are prismatic along world x, y, z; ``rz ry rx`` rotate about axes
@@ -17,6 +17,12 @@ Frames and conventions (stated once; every other module refers here):
   that torso. The neck and the shoulders hang from the chest. ``MODELS``: the paper's body
   keeps the lumbar angles at 0 (no DOF set frees them), the bending body frees them in its
   whole-body sets (``DofSet.named``).
+* Shoulder girdle: each shoulder joint hangs from a ``clavicle`` joint on the chest (the
+  sternoclavicular joint, ``CLAVICLE_INSET`` of the shoulders' half width from the midline at
+  the shoulders' height), whose elevation raises the shoulder and protraction brings it
+  forwards, rotating it about that joint. The clavicle moves no part of its own (no link
+  geometry); like the lumbar angles, the paper's body keeps it at 0 and the bending body frees
+  it with the arms.
 * Three-DOF joints are three revolute twists in the order flexion, abduction, rotation
   (the paper limits each of these Euler angles separately). Signs: flexion brings a limb
   forward (knee and elbow: bends them; ankle: toes up), abduction takes a limb away from
@@ -60,22 +66,29 @@ _X, _Y, _Z = (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)
 _NX, _NY, _NZ = (-1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0)
 _INF = math.inf
 
-#: The bodies that can be tracked: ``paper``, the paper's rigid torso (the lumbar angles stay
-#: 0), and ``bending``, whose trunk bends at the lumbar joint.
+#: The bodies that can be tracked: ``paper``, the paper's rigid torso (the lumbar and clavicle
+#: angles stay 0), and ``bending``, whose trunk bends at the lumbar joint and whose shoulders
+#: move with the shoulder girdle.
 MODELS = ("paper", "bending")
 DEFAULT_MODEL = "paper"
 LUMBAR_DOFS = ("lumbar_flex", "lumbar_lat", "lumbar_rot")
 #: The lumbar joint's height above the pelvis, as a fraction of ``torso_length`` (pelvis to
 #: neck): about the fourth lumbar vertebra, where most of the trunk's flexion happens.
 LUMBAR_HEIGHT = 0.2
+GIRDLE_DOFS = ("l_clavicle_elev", "l_clavicle_prot", "r_clavicle_elev", "r_clavicle_prot")
+#: The sternoclavicular joints' distance from the midline, as a fraction of ``shoulder_half_width``.
+CLAVICLE_INSET = 0.15
+#: The DOFs only the bending body frees.
+BENDING_DOFS = LUMBAR_DOFS + GIRDLE_DOFS
 
 
 @dataclass(frozen=True)
 class Joint:
-    """A joint of the tree: the part it moves, its parent joint, its rest position (given by
-    a joint name of ``JOINT_NAMES``) and its degrees of freedom (name, axis, lower, upper)."""
+    """A joint of the tree: the part it moves (None: a joint that moves only the joints below
+    it, the clavicle), its parent joint, its rest position (a point of ``_rest_joints``) and its
+    degrees of freedom (name, axis, lower, upper)."""
     name: str
-    part: str
+    part: str | None
     parent: str | None
     at: str
     dofs: tuple
@@ -102,7 +115,12 @@ def _build_joints() -> list[Joint]:
     ]
     for s in "lr":
         joints += [
-            Joint(f"{s}_shoulder", f"{s}_upper_arm", "lumbar", f"{s}_shoulder", (
+            # elevation raises the shoulder (7 cm at the limit), protraction brings it
+            # forwards (6 cm), retraction back
+            Joint(f"{s}_clavicle", None, "lumbar", f"{s}_clavicle", (
+                (f"{s}_clavicle_elev", ("revolute", _side(s, _X, _NX)), -0.2, 0.5),
+                (f"{s}_clavicle_prot", ("revolute", _side(s, _NZ, _Z)), -0.4, 0.4))),
+            Joint(f"{s}_shoulder", f"{s}_upper_arm", f"{s}_clavicle", f"{s}_shoulder", (
                 (f"{s}_shoulder_flex", ("revolute", _NY), -1.2, 3.0),
                 (f"{s}_shoulder_abd", ("revolute", _side(s, _X, _NX)), -0.3, 3.0),
                 (f"{s}_shoulder_rot", ("revolute", _side(s, _NZ, _Z)), -1.5, 1.5))),
@@ -166,14 +184,14 @@ class DofSet:
     views do not constrain (11 DOFs); ``gait_feet`` adds the ankles with the feet to ``gait``
     (11 DOFs, 9 parts; the default with two views); ``legs`` adds the ankles with the feet to
     ``gait_rot`` (13 DOFs, 9 parts);
-    ``body`` tracks the whole visible body (26 DOFs, all 15 parts; 29 with the bending body's
-    lumbar angles) in two ``stages`` solved one after the other in each Gauss-Newton iteration
+    ``body`` tracks the whole visible body (26 DOFs, all 15 parts; 33 with the bending body's
+    lumbar and clavicle angles) in two ``stages`` solved one after the other in each Gauss-Newton iteration
     (``torchtrack.fit.stages``): the trunk and legs (translation, trunk orientation, the lumbar
     angles of the bending body, hips, knees, from the pelvis, chest, head, thighs and calves),
-    then, given them, the head, arms and feet (neck flexion and tilt, shoulders, elbows,
-    ankles, from the head, arms, hands and feet); the neck's rotation and the wrists stay as
-    initialized;
-    ``full`` frees every DOF the body ``model`` moves (the paper's: all but the lumbar angles)
+    then, given them, the head, arms and feet (neck flexion and tilt, the bending body's
+    clavicles, shoulders, elbows, ankles, from the head, arms, hands and feet); the neck's
+    rotation and the wrists stay as initialized;
+    ``full`` frees every DOF the body ``model`` moves (the paper's: all but ``BENDING_DOFS``)
     and uses all 15 parts.
     """
     name: str
@@ -194,7 +212,7 @@ class DofSet:
         """The DOF set ``name`` of ``DOF_SETS`` for the body ``model`` of ``MODELS``."""
         if model not in MODELS:
             raise ValueError(f"unknown body model {model!r} (expected one of {', '.join(MODELS)})")
-        lumbar = LUMBAR_DOFS if model == "bending" else ()
+        lumbar, girdle = (LUMBAR_DOFS, GIRDLE_DOFS) if model == "bending" else ((), ())
         walk = ("tx", "ty", "tz", "l_hip_flex", "r_hip_flex", "l_knee_flex", "r_knee_flex")
         six = ("pelvis", "chest", "head", "l_thigh", "r_thigh", "l_calf", "r_calf")
         if name == "walk":
@@ -211,7 +229,7 @@ class DofSet:
             return DofSet("legs", gait_rot.dofs + ("l_ankle_flex", "r_ankle_flex"), six + ("l_foot", "r_foot"))
         if name == "body":
             trunk = DofSet("body:trunk", ("tx", "ty", "tz", "rz", "ry", "rx") + lumbar + gait_rot.dofs[3:], six)
-            ends = DofSet("body:ends", ("neck_flex", "neck_lat") + tuple(
+            ends = DofSet("body:ends", ("neck_flex", "neck_lat") + girdle + tuple(
                 f"{s}_{d}" for d in ("shoulder_flex", "shoulder_abd", "shoulder_rot", "elbow_flex", "ankle_flex")
                 for s in "lr"),
                 ("head", "l_upper_arm", "r_upper_arm", "l_lower_arm", "r_lower_arm", "l_hand", "r_hand",
@@ -219,7 +237,8 @@ class DofSet:
             dofs = [d for d in DOF_NAMES if d in trunk.dofs + ends.dofs]
             return DofSet("body", tuple(dofs), tuple(PART_NAMES), (trunk, ends))
         if name == "full":
-            return DofSet("full", tuple(d for d in DOF_NAMES if d in lumbar or d not in LUMBAR_DOFS), tuple(PART_NAMES))
+            free = lumbar + girdle
+            return DofSet("full", tuple(d for d in DOF_NAMES if d in free or d not in BENDING_DOFS), tuple(PART_NAMES))
         raise ValueError(f"unknown DOF set {name!r} (expected one of {', '.join(DOF_SETS)})")
 
 
@@ -281,7 +300,8 @@ def default_shape(height: float = 1.75) -> dict[str, float]:
 
 def _rest_joints(shape: dict[str, float]) -> dict[str, tuple[float, float, float]]:
     """Rest positions (pelvis at the origin) of the 17 named joints of ``JOINT_NAMES`` and of
-    ``lumbar``, the lumbar joint (not one of them: no skeleton's ground truth or export has it)."""
+    ``lumbar`` and ``l_clavicle`` / ``r_clavicle``, the lumbar and sternoclavicular joints (not
+    among them: no skeleton's ground truth or export has them)."""
     s = shape
     pts = {"pelvis": (0.0, 0.0, 0.0), "neck": (0.0, 0.0, s["torso_length"]),
            "lumbar": (0.0, 0.0, LUMBAR_HEIGHT * s["torso_length"])}
@@ -298,6 +318,7 @@ def _rest_joints(shape: dict[str, float]) -> dict[str, tuple[float, float, float
         pts[f"{side}_ankle"] = (0.0, y_hip, z_ankle)
         pts[f"{side}_toe"] = (toe_x, y_hip, z_ankle - drop)
         pts[f"{side}_shoulder"] = (0.0, y_sh, z_sh)
+        pts[f"{side}_clavicle"] = (0.0, CLAVICLE_INSET * y_sh, z_sh)
         pts[f"{side}_elbow"] = (0.0, y_sh, z_sh - s["upper_arm_length"])
         pts[f"{side}_wrist"] = (0.0, y_sh, z_sh - s["upper_arm_length"] - s["lower_arm_length"])
     return pts
@@ -368,9 +389,9 @@ def _shape_frames(shape: dict[str, float], pts) -> tuple[torch.Tensor, torch.Ten
 
 @dataclass(frozen=True)
 class _Tree:
-    """The shape-independent structure ``BodyModel`` compiles (lists over the 32 DOFs, in
+    """The shape-independent structure ``BodyModel`` compiles (lists over the 36 DOFs, in
     ``DOF_NAMES`` order): rest axis, the joint its axis passes through, kind, parent DOF (-1
-    for the first), limits, depth; the last DOF of each part; ancestors (P x 32) bool."""
+    for the first), limits, depth; the last DOF of each part; ancestors (P x 36) bool."""
     axes: list
     at: list
     prismatic: list
@@ -427,27 +448,27 @@ class BodyModel:
         frames, params = _shape_frames(self.shape, pts)
 
         f = dict(dtype=dtype, device=self.device)
-        self.axes = torch.tensor(axes, **f)                 # (32, 3) unit axes at rest
-        self.axis_points = torch.tensor(points, **f)        # (32, 3) a rest point on each axis
-        self.prismatic = torch.tensor(prismatic, device=self.device)   # (32,)
-        self.parent_dof = torch.tensor(parent_dof, device=self.device)  # (32,) -1 for the first
-        self.dof_depth = torch.tensor(depth, device=self.device)        # (32,)
-        self.lower = torch.tensor(lower, **f)               # (32,) joint-angle limits
+        self.axes = torch.tensor(axes, **f)                 # (36, 3) unit axes at rest
+        self.axis_points = torch.tensor(points, **f)        # (36, 3) a rest point on each axis
+        self.prismatic = torch.tensor(prismatic, device=self.device)   # (36,)
+        self.parent_dof = torch.tensor(parent_dof, device=self.device)  # (36,) -1 for the first
+        self.dof_depth = torch.tensor(depth, device=self.device)        # (36,)
+        self.lower = torch.tensor(lower, **f)               # (36,) joint-angle limits
         self.upper = torch.tensor(upper, **f)
         self.part_dof = torch.tensor(part_dof, device=self.device)      # (P,) last DOF of each part
-        self.ancestors = ancestors.to(self.device)          # (P, 32) DOF k moves part p
+        self.ancestors = ancestors.to(self.device)          # (P, 36) DOF k moves part p
         self.rest_frames = frames.to(**f)                   # (P, 4, 4) shape frames M_p at rest
         self.part_params = params.to(**f)                   # (P, 4) (h, a, b, m) / head (c, a, b, 1)
         self.is_ellipsoid = torch.tensor([p in ELLIPSOID_PARTS for p in PART_NAMES], device=self.device)
         self.joint_part = torch.tensor([PART_INDEX[JOINT_PART[n]] for n in JOINT_NAMES], device=self.device)
         self.rest_joints = torch.tensor([pts[n] for n in JOINT_NAMES], **f)   # (17, 3)
-        self.rest_points = pts                              # {name: (x, y, z)} the joints' and ``lumbar``'s
+        self.rest_points = pts                              # {name: (x, y, z)} joints, lumbar, clavicles
         self.levels = [torch.nonzero(self.dof_depth == d)[:, 0] for d in range(int(max(depth)) + 1)]
-        self.dof_order = torch.cat(self.levels)                 # (32,) every DOF after its parent
-        self.twists = torch.where(self.prismatic[:, None], prismatic_twist(self.axes),   # (32, 6) at rest
+        self.dof_order = torch.cat(self.levels)                 # (36,) every DOF after its parent
+        self.twists = torch.where(self.prismatic[:, None], prismatic_twist(self.axes),   # (36, 6) at rest
                                   revolute_twist(self.axes, self.axis_points))
-        self.exp_terms = exp_terms(self.twists)             # (3, 32, 4, 4), see twists.exp_terms
-        # parent DOF of each DOF into a list of the 32 motions followed by the identity (index 32)
+        self.exp_terms = exp_terms(self.twists)             # (3, 36, 4, 4), see twists.exp_terms
+        # parent DOF of each DOF into a list of the 36 motions followed by the identity (index 36)
         self.parent_slot = torch.where(self.parent_dof >= 0, self.parent_dof, NUM_DOFS)
         self.level_parents = [self.parent_slot[level] for level in self.levels]   # per level (n,)
 
@@ -455,13 +476,13 @@ class BodyModel:
         return BodyModel(self.shape, dtype or self.dtype, device or self.device)
 
     def rest_pose(self, batch: int = 1) -> torch.Tensor:
-        """The zero pose with the pelvis at its standing height: (batch, 32)."""
+        """The zero pose with the pelvis at its standing height: (batch, 36)."""
         pose = torch.zeros(batch, NUM_DOFS, dtype=self.dtype, device=self.device)
         pose[:, DOF_INDEX["tz"]] = self.shape["pelvis_height"]
         return pose
 
     def clamp_to_limits(self, pose: torch.Tensor, dofs: list[int] | None = None) -> torch.Tensor:
-        """pose: (B, 32) -> (B, 32) with every angle inside its limits; with ``dofs``, pose is
+        """pose: (B, 36) -> (B, 36) with every angle inside its limits; with ``dofs``, pose is
         (B, len(dofs)), values of those DOFs."""
         lower, upper = (self.lower, self.upper) if dofs is None else (self.lower[dofs], self.upper[dofs])
         return torch.maximum(torch.minimum(pose, upper), lower)

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import torch
 
-from torchtrack.body.model import GIRTH_KEYS, PART_INDEX, height_from_legs, standing_pelvis_height
+from torchtrack.body.model import GIRTH_KEYS, JOINT_INDEX, PART_INDEX, height_from_legs, standing_pelvis_height
+from torchtrack.geometry.camera import Cameras
 
 
 @dataclass(frozen=True)
@@ -51,8 +52,19 @@ SHAPE_PARAMETERS = (
     ShapeParameter("calf_girth", (("calf_a", 1), ("calf_b", 1)), ("l_calf", "r_calf"), 0.15),
     ShapeParameter("arm_girth", (("upper_arm_a", 1), ("upper_arm_b", 1), ("lower_arm_a", 1), ("lower_arm_b", 1)),
                    ("l_upper_arm", "r_upper_arm", "l_lower_arm", "r_lower_arm"), 0.15),
+    # the forearms and hands of their own (``ARM_DETAIL``): the split of the arm's length between
+    # upper arm and forearm (like the thigh/calf split, but people differ more there), the
+    # forearm's girth against the upper arm's, the hand's size
+    ShapeParameter("forearm_ratio", (("upper_arm_length", 1), ("lower_arm_length", -1)), _ARMS, 0.1, True),
+    ShapeParameter("forearm_girth", (("lower_arm_a", 1), ("lower_arm_b", 1)), ("l_lower_arm", "r_lower_arm"), 0.15),
+    ShapeParameter("hand_size", (("hand_length", 1), ("hand_a", 1), ("hand_b", 1)), ("l_hand", "r_hand"), 0.15),
 )
 SHAPE_NAMES = [p.name for p in SHAPE_PARAMETERS]
+#: The factors that give forearms and hands their own geometry: fitted only when asked for
+#: (``parameters_for``), with frames where the arms are clear of the body added to the fit's
+#: (``arm_clearance``, ``clearest_frames``); the body models (``body.model.MODELS``) that ask.
+ARM_DETAIL = frozenset({"forearm_ratio", "forearm_girth", "hand_size"})
+ARM_DETAIL_MODELS = frozenset({"bending"})
 BOUND = math.log(1.33)
 #: Not fitted, these follow the height the legs imply: the girths, and the dimensions that
 #: silhouettes do not separate from a fitted one (the ankle's height above the sole from the
@@ -61,11 +73,13 @@ BOUND = math.log(1.33)
 FOLLOW_HEIGHT = GIRTH_KEYS | {"ankle_height", "neck_to_head", "hand_length", "shoulder_half_width", "torso_top"}
 
 
-def parameters_for(parts: list[int], girths: bool = False) -> list[int]:
+def parameters_for(parts: list[int], girths: bool = False, arms: bool = False) -> list[int]:
     """Indices into ``SHAPE_PARAMETERS`` of the factors that change at least one of the parts
-    (part indices): the segment lengths, and the girths too if asked for."""
+    (part indices): the segment lengths, and the girths too if asked for; those of
+    ``ARM_DETAIL`` only with ``arms``."""
     names = {n for n, i in PART_INDEX.items() if i in set(parts)}
-    return [i for i, p in enumerate(SHAPE_PARAMETERS) if set(p.parts) & names and (p.length or girths)]
+    return [i for i, p in enumerate(SHAPE_PARAMETERS) if set(p.parts) & names and (p.length or girths)
+            and (arms or p.name not in ARM_DETAIL)]
 
 
 def prior_sigma(indices: list[int]) -> torch.Tensor:
@@ -89,3 +103,38 @@ def apply_shape(base: dict[str, float], s: torch.Tensor, indices: list[int]) -> 
     shape["height"] = height
     shape["pelvis_height"] = standing_pelvis_height(shape)
     return shape
+
+
+def arm_clearance(joints: torch.Tensor, cams: Cameras, half_width: float) -> torch.Tensor:
+    """How far the arms are clear of the trunk in the views, per frame: the mean over views and
+    over elbows and wrists of the image distance from the trunk's axis (the segment pelvis ->
+    neck) in excess of the trunk's half width, in half widths (0: on the trunk's outline or
+    over it). A frame of arms hanging at the sides scores little in the side views, where they
+    cover the trunk; one with the arms swung or raised scores high.
+
+    joints: (K, 17, 3) world metres (``JOINT_NAMES``);  half_width: the trunk's lateral
+    half width in metres (``torso_b``) -> (K,)"""
+    names = ("pelvis", "neck", "l_elbow", "r_elbow", "l_wrist", "r_wrist")
+    uv = cams.project(joints[:, None, [JOINT_INDEX[n] for n in names]].to(cams.R.dtype))    # (K, V, 6, 2)
+    a, b, arm = uv[..., 0, :], uv[..., 1, :], uv[..., 2:, :]
+    axis = b - a                                                                 # (K, V, 2)
+    length = axis.norm(dim=-1).clamp(min=1e-6)
+    t = (((arm - a[..., None, :]) * axis[..., None, :]).sum(-1) / length[..., None] ** 2).clamp(0, 1)
+    d = (arm - a[..., None, :] - t[..., None] * axis[..., None, :]).norm(dim=-1)   # (K, V, 4) px
+    # the trunk's half width in pixels: its projected length scaled by width / length (upright)
+    torso_length = (joints[:, JOINT_INDEX["neck"]] - joints[:, JOINT_INDEX["pelvis"]]).norm(dim=-1)   # (K,)
+    half = length * (half_width / torso_length.to(length.dtype)).clamp(min=1e-6)[:, None]
+    return (d / half[..., None] - 1).clamp(min=0).mean((1, 2))
+
+
+def clearest_frames(clearance: torch.Tensor, k: int, chosen: list[int], apart: int = 3) -> list[int]:
+    """``chosen`` and up to ``k`` more frames: those of the highest ``clearance`` (K,) that clear
+    the arms of the trunk at all, each at least ``apart`` frames from every other (neighbours
+    repeat one pose) -> sorted frame indices."""
+    out = list(chosen)
+    for f in torch.argsort(torch.nan_to_num(clearance, nan=0.0), descending=True).tolist():
+        if len(out) == len(chosen) + k or not float(clearance[f]) > 0:
+            break
+        if all(abs(f - g) >= apart for g in out):
+            out.append(f)
+    return sorted(out)

@@ -10,7 +10,8 @@ simulators. Conventions are those of ``torchtrack.body.model``:
   joined through massless dummy links.
 * Every other DOF of ``JOINTS`` is one revolute URDF joint named as in ``DOF_NAMES``, with
   dummy links between the Euler DOFs of one joint. The link after the last DOF of a joint is
-  named exactly as the part it moves (``PART_NAMES``).
+  named exactly as the part it moves (``PART_NAMES``), or as the joint where it moves none
+  (the clavicles).
 * At rest every joint frame is world-aligned and sits at the rest position of its joint, so
   a joint's ``origin`` is the difference of rest positions and its ``axis`` is the model's
   world axis. Hence, for a pose ``theta``, the URDF frame of part ``p`` equals
@@ -44,7 +45,7 @@ def _limit(x: float) -> float:
 def to_urdf(model: BodyModel, name: str = "torchtrack_body") -> str:
     """The model's kinematic tree as a URDF document (a string).
 
-    One URDF joint per DOF, named as in ``DOF_NAMES`` (so a pose ``(B, 32)`` maps to joint
+    One URDF joint per DOF, named as in ``DOF_NAMES`` (so a pose ``(B, 36)`` maps to joint
     values by name); part links are named as in ``PART_NAMES``; the root link is ``world``.
     """
     axes = model.axes.double().cpu().tolist()
@@ -57,7 +58,7 @@ def to_urdf(model: BodyModel, name: str = "torchtrack_body") -> str:
     for j in JOINTS:
         for i, (dof, *_rest) in enumerate(j.dofs):
             last = i == len(j.dofs) - 1
-            child_link[DOF_NAMES.index(dof)] = j.part if last else f"{j.name}__{dof}"
+            child_link[DOF_NAMES.index(dof)] = (j.part or j.name) if last else f"{j.name}__{dof}"
 
     lines = ['<?xml version="1.0"?>', f"<robot name={quoteattr(name)}>", f"  <link name={quoteattr(ROOT_LINK)}/>"]
     for k, dof in enumerate(DOF_NAMES):

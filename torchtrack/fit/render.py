@@ -48,7 +48,7 @@ def _with_trunk(uv: np.ndarray, pose: torch.Tensor, parts: list[int], n: int) ->
     pixels along the cut (polygonal end ellipses, lens distortion). So a straight trunk (lumbar angles
     exactly 0: always, for the paper's body) is drawn as that one hull (the chest's slot a point on
     it), and a bent one as the parts' own hulls plus that hull, which fills the bend's inner wedge.
-    uv: (B, V, P, 2n, 2), each frustum's near end first;  pose: (B, 32) -> (B, V, P or P + 1, 2n, 2)"""
+    uv: (B, V, P, 2n, 2), each frustum's near end first;  pose: (B, 36) -> (B, V, P or P + 1, 2n, 2)"""
     bottom, top = (PART_INDEX[name] for name in TRUNK_PARTS)
     if bottom not in parts or top not in parts:
         return uv
@@ -108,7 +108,7 @@ def own_sizes(cams: Cameras, canvas: tuple[int, int]) -> np.ndarray:
 
 def render_silhouettes(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: list[int],
                        size: tuple[int, int] | None = None) -> torch.Tensor:
-    """Binary model silhouettes. pose: (B, 32) -> (B, V, H, W) uint8 in {0, 1}.
+    """Binary model silhouettes. pose: (B, 36) -> (B, V, H, W) uint8 in {0, 1}.
 
     ``size`` (H, W) defaults to the largest image of the views (the canvas of
     ``Sequence.masks``); pixels past a view's own image are 0."""
@@ -205,7 +205,7 @@ def silhouette_error_at(model: BodyModel, pose: torch.Tensor, cams: Cameras, par
     On a canvas of views of different sizes (``Sequence.masks``) each view counts the pixels of
     its own image only, as it would alone.
 
-    pose: (B, 32);  cams: full-resolution;  observed: (V, H, W) or (S, V, H, W) full-size
+    pose: (B, 36);  cams: full-resolution;  observed: (V, H, W) or (S, V, H, W) full-size
     silhouettes (sequence-major, B = S * K);  outline: points per end ellipse of each part's
     outline (``contour.outline_points``; fewer for many poses on small images)  ->  (B, V) fractions"""
     cams, obs, area = _observed_at(cams, observed, factor)
@@ -233,7 +233,7 @@ def silhouette_error_product(model: BodyModel, base: torch.Tensor, groups: list[
     all. Equal to ``silhouette_error_at`` on the combined poses: the four half-pixel layers
     (``_fill_layers``) of the groups are OR-ed before their AND, as one pose's parts are.
 
-    base: (32,) the pose outside the groups;  groups: G pairs (DOF indices d_g, values (n_g, d_g)),
+    base: (36,) the pose outside the groups;  groups: G pairs (DOF indices d_g, values (n_g, d_g)),
     the DOFs of different groups moving different ``parts``;  observed: (V, H, W) full size
     ->  (n_1, ..., n_G, V) fractions"""
     cams, obs, area = _observed_at(cams, observed, factor)

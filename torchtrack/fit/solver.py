@@ -11,26 +11,32 @@ A pose prior (``pose_prior``, ``with_prior``) pulls the bending body's lumbar an
 the upright trunk: ``p (theta + D)^2`` with ``p = LUMBAR_PRIOR (H_kk + 1)``, scaled to the data
 term like the limit penalty, so the trunk bends where its silhouettes ask and otherwise stays
 the paper's rigid torso (the bend and the root's orientation explain a stooped trunk alike).
+Its clavicle angles are pulled the same way (``GIRDLE_PRIOR``): a shoulder's elevation and the
+arm's abduction explain a raised arm alike.
 """
 from __future__ import annotations
 
 import torch
 
 from torchtrack import kernels
-from torchtrack.body.model import LUMBAR_DOFS
+from torchtrack.body.model import GIRDLE_DOFS, LUMBAR_DOFS
 
 #: The lumbar angles' pull towards 0 relative to the data term's stiffness on each (``pose_prior``).
 #: Measured (experiments/bending_trunk.md): 0.001 follows bent synthetic trunks but lets rigid and real
 #: ones drift (the bend is nearly degenerate with the root's pitch and the hips); 0.1 keeps those.
 LUMBAR_PRIOR = 0.1
+#: The clavicle angles' pull towards 0, as ``LUMBAR_PRIOR``.
+GIRDLE_PRIOR = 0.1
 
 
 def pose_prior(dofs: tuple, dtype=torch.float32, device="cpu") -> torch.Tensor | None:
     """The prior's weight of each of the DOFs named ``dofs`` (``LUMBAR_PRIOR`` for the lumbar
-    angles, 0 for the others): (D,), or None when no DOF has one."""
-    if not set(dofs) & set(LUMBAR_DOFS):
+    angles, ``GIRDLE_PRIOR`` for the clavicles', 0 for the others): (D,), or None when no DOF
+    has one."""
+    weights = {**dict.fromkeys(LUMBAR_DOFS, LUMBAR_PRIOR), **dict.fromkeys(GIRDLE_DOFS, GIRDLE_PRIOR)}
+    if not set(dofs) & set(weights):
         return None
-    return torch.tensor([LUMBAR_PRIOR if d in LUMBAR_DOFS else 0.0 for d in dofs], dtype=dtype, device=device)
+    return torch.tensor([weights.get(d, 0.0) for d in dofs], dtype=dtype, device=device)
 
 
 def with_prior(F: torch.Tensor, theta: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:

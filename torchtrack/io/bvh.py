@@ -464,7 +464,7 @@ def _file_axes(up: str) -> np.ndarray:
 def write_bvh(path: str | Path, model: BodyModel, poses: torch.Tensor, fps: float = 30.0, up: str = "y") -> Path:
     """Write poses of torchtrack's body model as a BVH file (degrees, metres).
 
-    poses: (F, 32) in ``DOF_NAMES`` order. Every model joint becomes a BVH joint named after
+    poses: (F, 36) in ``DOF_NAMES`` order. Every model joint becomes a BVH joint named after
     its rest position (``pelvis`` the root, ``lumbar`` under the neck and shoulders, ``l_hip``,
     ``l_knee`` ...) with rotation channels
     in the model's DOF order, so their product is the model's product of exponentials (all

@@ -3,8 +3,9 @@ the formats of other tools (``export_track``; README, Export).
 
 ``track.json`` is always replaced atomically (written to a temporary file in the same folder,
 then renamed), so a crash or Ctrl-C leaves the last complete version. Poses are stored with
-all 32 DOFs in ``DOF_NAMES`` order (the ones a DOF set does not optimize keep their values);
-tracks written before the trunk could bend (no lumbar DOFs) read with the lumbar angles 0.
+all 36 DOFs in ``DOF_NAMES`` order (the ones a DOF set does not optimize keep their values);
+tracks written before the shoulder girdle (no clavicle DOFs) or before the trunk could bend (no
+lumbar DOFs either) read with those angles 0.
 """
 from __future__ import annotations
 
@@ -17,19 +18,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchtrack.body.model import (DEFAULT_DOF_SET, DOF_INDEX, DOF_NAMES, JOINT_NAMES, LUMBAR_DOFS, BodyModel, DofSet,
-                                   default_dof_set, default_shape)
+from torchtrack.body.model import (DEFAULT_DOF_SET, DOF_INDEX, DOF_NAMES, GIRDLE_DOFS, JOINT_NAMES, LUMBAR_DOFS,
+                                   BodyModel, DofSet, default_dof_set, default_shape)
 from torchtrack.checks import InputError
 from torchtrack.io.outputs import file_target, output_folder, write_bytes
 
 FORMAT = "torchtrack-track/1"
+#: The DOF lists a track may hold: this version's, and those of the models before the
+#: shoulder girdle (no clavicle DOFs) and before the trunk could bend (no lumbar DOFs either).
+_OLDER_DOF_NAMES = (DOF_NAMES, [n for n in DOF_NAMES if n not in GIRDLE_DOFS],
+                    [n for n in DOF_NAMES if n not in GIRDLE_DOFS + LUMBAR_DOFS])
 OPTIONAL_BODY_KEYS = {"ankle_height", "torso_top"}   # added later; older tracks' bodies derive them (body.model)
 _SIZES = ("_length", "_width", "_a", "_b", "_c", "_m", "height")   # body keys that are sizes (> 0)
 
 
 @dataclass
 class Track:
-    """A tracked sequence. poses: (F, 32);  joints: (F, 17, 3);  es: (F, V) fractions;
+    """A tracked sequence. poses: (F, 36);  joints: (F, 17, 3);  es: (F, V) fractions;
     first_frame: index in the sequence of the first tracked frame;  lost: sequence frames
     judged lost (the body does not explain the silhouettes, ``search.recovery.unexplained``, or
     there is no silhouette);
@@ -150,14 +155,13 @@ def read_track(path: str | Path) -> Track:
         missing = sorted(set(default_shape()) - set(d["body"]) - OPTIONAL_BODY_KEYS)
         if missing:
             raise InputError(f"{path}: its body lacks {', '.join(missing)}")
-        rigid = [n for n in DOF_NAMES if n not in LUMBAR_DOFS]                      # a track of the rigid torso
-        if d["dof_names"] not in (DOF_NAMES, rigid):
+        if d["dof_names"] not in _OLDER_DOF_NAMES:
             raise InputError(f"{path}: its dof_names differ from this version's model")
         numbers = lambda key: torch.from_numpy(np.array(d[key], dtype=np.float64))   # null (unknown): NaN
         poses = numbers("poses").reshape(-1, len(d["dof_names"]))
-        if d["dof_names"] == rigid:
+        if d["dof_names"] != DOF_NAMES:
             poses = torch.zeros(len(poses), len(DOF_NAMES), dtype=poses.dtype).index_copy_(
-                1, torch.tensor([DOF_INDEX[n] for n in rigid]), poses)
+                1, torch.tensor([DOF_INDEX[n] for n in d["dof_names"]]), poses)
         if not torch.isfinite(poses).all():
             raise InputError(f"{path}: its poses are not all numbers (null, NaN or inf)")
         body = {k: float(v) for k, v in d["body"].items()}

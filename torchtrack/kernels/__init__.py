@@ -267,7 +267,7 @@ def normal_systems(points: torch.Tensor, jtn: torch.Tensor, inner: slice, disp: 
                    part: torch.Tensor, member: torch.Tensor) -> torch.Tensor:
     """The line residual's normal equations per stage (``torchtrack.fit.tracker.Tracker.normal_systems``):
     points, jtn (3, B, V, N) camera frame, of which ``inner`` are the residual's Ni samples;
-    disp, weight (B, V, Ni);  twists (B, 32, 6) world;  R (V, 3, 3), T (V, 3) the views;  dofs (D,);
+    disp, weight (B, V, Ni);  twists (B, 36, 6) world;  R (V, 3, 3), T (V, 3) the views;  dofs (D,);
     moves (P, D) bool;  part (Ni,);  member (P, St) bool  ->  (B, St, D + 1, D + 1)."""
     _, B, V, N = _sizes("normal_systems", "points", points, 4)
     n0, n1, _ = inner.indices(N)

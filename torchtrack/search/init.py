@@ -23,7 +23,8 @@ import torch
 
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
 from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet, default_shape
-from torchtrack.body.shape import parameters_for
+from torchtrack.body.kinematics import forward_kinematics
+from torchtrack.body.shape import ARM_DETAIL_MODELS, arm_clearance, clearest_frames, parameters_for
 from torchtrack.checks import InputError
 from torchtrack.fit.tracker import Tracker, TrackerConfig
 from torchtrack.geometry.camera import Cameras
@@ -40,6 +41,7 @@ COARSE_HIP_FLEX, COARSE_KNEE_FLEX = (-0.3, 0.0, 0.3), (0.3,)   # the first, coar
 LEAN = (0.0, 0.08, 0.16)  # torso pitch forwards (rad) tried when refining
 FIT_DOF = "full"
 HEIGHT_SPREAD = 0.06      # heights searched around the one the silhouettes' top implies (m)
+ARM_FRAMES = 2            # frames of the arms clearest of the trunk added to the body fit's (ARM_DETAIL_MODELS)
 FIT_WORSE = 0.05          # E_S fraction by which a body fit may explain frame 0 worse before it is rejected
 KEEP = 3                  # (height, heading) pairs of the coarse stage searched in full
 POSTURE_HEIGHTS = (1.55, 1.70, 1.85)   # body heights (m) of the posture search
@@ -205,7 +207,9 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
     None ``shadows`` into False with two views);  girths: fit them too (else they follow the
     height the legs imply);  first, frames: the first ``first`` frames are tracked with the
     current body and shape and poses fitted jointly to ``frames`` of them (``select_frames``,
-    ``torchtrack.search.shapefit``; one round: a second barely changes the lengths).
+    ``torchtrack.search.shapefit``; one round: a second barely changes the lengths); a body
+    model that gives forearms and hands their own factors (``body.shape.ARM_DETAIL_MODELS``)
+    adds the ``ARM_FRAMES`` frames whose arms are clearest of the trunk (``clearest_frames``).
     -> Initialization with the fitted body, its pose of frame 0, that pose's E_S and the factors
     applied. Rejected: ``start`` itself, when frame 0's E_S with the fitted body (``config``'s
     tracking) exceeds ``start.es`` by more than ``FIT_WORSE`` (a NaN ``start.es`` never rejects).
@@ -224,7 +228,8 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
     config = replace(config, dof=FIT_DOF, hypotheses=1, shadows=config.shadows is not False)
     model, pose = start.model, start.pose
     reference = pose[0, :3].detach().cpu()
-    indices = parameters_for(DofSet.named(config.dof).part_indices, girths)
+    arms = config.body_model in ARM_DETAIL_MODELS
+    indices = parameters_for(DofSet.named(config.dof).part_indices, girths, arms)
     count = min(first, num_frames)
     tracker = Tracker(model, cams, config, reference)
     poses, p = [], pose
@@ -232,6 +237,9 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
         p, _ = tracker.fit(p, frame_masks(i).to(model.device))
         poses.append(p)
     chosen = select_frames(count, frames)
+    if arms:                              # forearms and hands of their own: and frames that show them
+        joints = forward_kinematics(model, torch.cat(poses)).joints
+        chosen = clearest_frames(arm_clearance(joints, cams, model.shape["torso_b"]), ARM_FRAMES, chosen)
     fit = fit_shape(model.shape, cams, [frame_masks(i) for i in chosen], torch.cat(poses)[chosen], config, indices,
                     reference, dtype=model.dtype, device=model.device)
     model = BodyModel(fit.shape, dtype=model.dtype, device=model.device)

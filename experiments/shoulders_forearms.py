@@ -1,0 +1,84 @@
+"""The measurements of ``shoulders_forearms.md`` that are not plain ``torchtrack`` commands.
+
+    .venv/bin/python experiments/shoulders_forearms.py true-fit SEQ [--frames 8] [--every 4]
+
+true-fit: the body's dimensions fitted to the silhouettes at the ground-truth poses, and the E_S they score
+there. The body starts from the anthropometric one of the height the true legs imply (as the automatic init's
+does); its pose is ``pose_from_joints`` of the true joints; ``search.shapefit.fit_shape`` (the body fit's
+own solver, every DOF and part, girths too) fits the shape factors with the poses of ``--frames`` frames,
+either spread evenly over the sequence or the ones whose arms are clearest of the trunk
+(``body.shape.arm_clearance`` of the true joints), with today's factors or with ``ARM_DETAIL`` too; then
+E_S of the fitted body at the true poses (re-posed from the joints) of every ``--every``-th frame, all
+parts drawn, views vr03, vr05, vr07, vr13, mean over frames and views.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+
+import torch
+
+from torchtrack.body.fit import pose_from_joints, shape_from_joints
+from torchtrack.body.model import PART_NAMES, BodyModel, DofSet, default_shape, height_from_legs
+from torchtrack.body.shape import arm_clearance, parameters_for
+from torchtrack.fit.render import render_silhouettes, silhouette_error
+from torchtrack.fit.tracker import TrackerConfig
+from torchtrack.io.sequence import Sequence
+from torchtrack.search.shapefit import fit_shape, select_frames
+
+VIEWS = ["vr03", "vr05", "vr07", "vr13"]
+
+
+def _es(model: BodyModel, joints: torch.Tensor, seq: Sequence, cams, frames: list[int]) -> float:
+    poses = pose_from_joints(model, joints[frames])
+    parts = list(range(len(PART_NAMES)))
+    es = []
+    for k, f in enumerate(frames):
+        masks = seq.masks(f, VIEWS)
+        drawn = render_silhouettes(model, poses[k:k + 1], cams, parts, masks.shape[-2:])
+        es.append(silhouette_error(drawn, (masks > 0).to(torch.uint8))[0])
+    return 100 * float(torch.stack(es).mean())
+
+
+def true_fit(seq_dir: str, count: int, every: int) -> None:
+    seq = Sequence.open(seq_dir, dtype=torch.float64)
+    joints = seq.groundtruth.double()
+    F = len(joints)
+    cams = seq.cameras.select(VIEWS).to(dtype=torch.float64)
+    true = shape_from_joints(joints)
+    base = default_shape(height_from_legs(true["thigh_length"], true["calf_length"]))
+    frames = list(range(0, F, every))
+    print(f"{seq_dir}: E_S at the true poses, {len(frames)} frames: the skeleton's lengths (girths from height) "
+          f"{_es(BodyModel(true, dtype=torch.float64), joints, seq, cams, frames):.3f} %, the anthropometric body "
+          f"{_es(BodyModel(base, dtype=torch.float64), joints, seq, cams, frames):.3f} %")
+    clear = arm_clearance(joints, cams, base["torso_b"])
+    by_clearance = sorted(torch.argsort(torch.nan_to_num(clear, nan=-1.0), descending=True)[:count].tolist())
+    config = TrackerConfig(dof="full", hypotheses=1, shadows=True)
+    parts = DofSet.named("full").part_indices
+    model0 = BodyModel(base, dtype=torch.float64)
+    poses = pose_from_joints(model0, joints)
+    reference = poses[0, :3].clone()
+    for choice, chosen in (("even", select_frames(F, count)), ("arms clear", by_clearance)):
+        for arms in (False, True):
+            indices = parameters_for(parts, girths=True, arms=arms)
+            fit = fit_shape(base, cams, [seq.masks(f, VIEWS) for f in chosen], poses[chosen], config, indices,
+                            reference, dtype=torch.float64)
+            es = _es(BodyModel(fit.shape, dtype=torch.float64), joints, seq, cams, frames)
+            lengths = ", ".join(f"{k} {100 * fit.shape[k]:.1f} (true {100 * true[k]:.1f})"
+                                for k in ("upper_arm_length", "lower_arm_length"))
+            print(f"  frames {choice} {chosen} (clearance {float(clear[chosen].mean()):.2f}), "
+                  f"{'with' if arms else 'without'} forearm/hand factors: E_S {es:.3f} %; {lengths} cm; "
+                  + ", ".join(f"{k} x{v:.3f}" for k, v in fit.factors.items()))
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.WARNING)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="what", required=True)
+    p = sub.add_parser("true-fit")
+    p.add_argument("seqs", nargs="+")
+    p.add_argument("--frames", type=int, default=8)
+    p.add_argument("--every", type=int, default=4)
+    args = parser.parse_args()
+    for s in args.seqs:
+        true_fit(s, args.frames, args.every)
