@@ -1,6 +1,8 @@
 """The measurements of ``shoulders_forearms.md`` that are not plain ``torchtrack`` commands.
 
     .venv/bin/python experiments/shoulders_forearms.py true-fit SEQ [--frames 8] [--every 4]
+    .venv/bin/python experiments/shoulders_forearms.py true-es SEQ TRACK_DIR... [--every 4]
+    .venv/bin/python experiments/shoulders_forearms.py frames SEQ [--frames 16] [--rounds 3]
 
 true-fit: the body's dimensions fitted to the silhouettes at the ground-truth poses, and the E_S they score
 there. The body starts from the anthropometric one of the height the true legs imply (as the automatic init's
@@ -10,6 +12,10 @@ either spread evenly over the sequence or the ones whose arms are clearest of th
 (``body.shape.arm_clearance`` of the true joints), with today's factors or with ``ARM_DETAIL`` too; then
 E_S of the fitted body at the true poses (re-posed from the joints) of every ``--every``-th frame, all
 parts drawn, views vr03, vr05, vr07, vr13, mean over frames and views.
+true-es: the same E_S for the body a track fitted (its track.json's), posed by ``pose_from_joints`` of the
+track's body model (the articulated one's clavicles and lumbar angles fitted to the joints too).
+frames: the bench's frame table (``commands.bench.Bench.frame_row``: ``pipeline.track_frame``, 4 views, the
+default DOF set) of the paper's and the articulated body, alternated rounds, one thread.
 """
 from __future__ import annotations
 
@@ -19,18 +25,21 @@ import logging
 import torch
 
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
+from torchtrack.commands.bench import Bench
 from torchtrack.body.model import PART_NAMES, BodyModel, DofSet, default_shape, height_from_legs
 from torchtrack.body.shape import arm_clearance, parameters_for
 from torchtrack.fit.render import render_silhouettes, silhouette_error
 from torchtrack.fit.tracker import TrackerConfig
 from torchtrack.io.sequence import Sequence
+from torchtrack.io.track import read_track
 from torchtrack.search.shapefit import fit_shape, select_frames
 
 VIEWS = ["vr03", "vr05", "vr07", "vr13"]
 
 
-def _es(model: BodyModel, joints: torch.Tensor, seq: Sequence, cams, frames: list[int]) -> float:
-    poses = pose_from_joints(model, joints[frames])
+def _es(model: BodyModel, joints: torch.Tensor, seq: Sequence, cams, frames: list[int],
+        body_model: str = "paper") -> float:
+    poses = pose_from_joints(model, joints[frames], body_model=body_model)
     parts = list(range(len(PART_NAMES)))
     es = []
     for k, f in enumerate(frames):
@@ -71,6 +80,31 @@ def true_fit(seq_dir: str, count: int, every: int) -> None:
                   + ", ".join(f"{k} x{v:.3f}" for k, v in fit.factors.items()))
 
 
+def true_es(seq_dir: str, tracks: list[str], every: int) -> None:
+    seq = Sequence.open(seq_dir, dtype=torch.float64)
+    joints = seq.groundtruth.double()
+    cams = seq.cameras.select(VIEWS).to(dtype=torch.float64)
+    frames = list(range(0, len(joints), every))
+    for t in tracks:
+        track = read_track(t)
+        body_model = track.config.get("body_model", "paper")
+        model = BodyModel(track.body, dtype=torch.float64)
+        es = _es(model, joints, seq, cams, frames, body_model)
+        print(f"{t} ({body_model} body): E_S at the true poses {es:.3f} % ({len(frames)} frames of {seq_dir})")
+
+
+def frames_cost(seq_dir: str, count: int, rounds: int) -> None:
+    torch.set_num_threads(1)
+    bench = Bench(Sequence.open(seq_dir), count)
+    times = {"paper": [], "articulated": []}
+    for _ in range(rounds):
+        for body_model in times:
+            times[body_model].append(bench.frame_row("auto", body_model)["ms_per_frame"])
+    for body_model, ms in times.items():
+        print(f"{body_model}: {', '.join(f'{x:.2f}' for x in ms)} ms/frame (rounds), x"
+              + ", ".join(f"{a / b:.2f}" for a, b in zip(ms, times["paper"])) + " the paper body's")
+
+
 if __name__ == "__main__":
     logging.basicConfig(level=logging.WARNING)
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -79,6 +113,19 @@ if __name__ == "__main__":
     p.add_argument("seqs", nargs="+")
     p.add_argument("--frames", type=int, default=8)
     p.add_argument("--every", type=int, default=4)
+    p = sub.add_parser("true-es")
+    p.add_argument("seq")
+    p.add_argument("tracks", nargs="+")
+    p.add_argument("--every", type=int, default=4)
+    p = sub.add_parser("frames")
+    p.add_argument("seq")
+    p.add_argument("--frames", type=int, default=16)
+    p.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args()
-    for s in args.seqs:
-        true_fit(s, args.frames, args.every)
+    if args.what == "true-fit":
+        for s in args.seqs:
+            true_fit(s, args.frames, args.every)
+    elif args.what == "true-es":
+        true_es(args.seq, args.tracks, args.every)
+    else:
+        frames_cost(args.seq, args.frames, args.rounds)

@@ -77,9 +77,9 @@ def test_pose_from_joints_with_unknown_joints():
     assert float(err[:, LIMB].max()) < 5e-3
 
 
-def test_pose_from_joints_bends_the_trunk_only_for_the_bending_body():
-    """A trunk bent at the lumbar joint: the bending body's fit finds the lumbar bend and twist
-    with the clavicles near rest, but not the flexion: the chest's pitch about the shoulders'
+def test_pose_from_joints_bends_the_trunk_only_for_the_bodies_that_bend():
+    """A trunk bent at the lumbar joint: the articulated body's fit finds the lumbar bend and
+    twist with its clavicles near rest, but not the flexion: the chest's pitch about the shoulders'
     line moves the 17 joints hardly at all (the neck lies 2 cm above it, and the clavicles take
     up that), and the pelvis's pitch none (its hips lie on the axis); the paper's keeps the
     lumbar angles at 0 and misses the shoulders."""
@@ -88,7 +88,7 @@ def test_pose_from_joints_bends_the_trunk_only_for_the_bending_body():
     lumbar = [DOF_INDEX[n] for n in LUMBAR_DOFS]
     assert float(pose[:, lumbar].abs().max()) > 0.3
     joints = forward_kinematics(model, pose).joints
-    bending = pose_from_joints(model, joints, body_model="bending")
+    bending = pose_from_joints(model, joints, body_model="articulated")
     err = (forward_kinematics(model, bending).joints - joints).norm(dim=-1)
     assert float(err.max()) < 5e-3
     lat_rot = [DOF_INDEX[n] for n in ("lumbar_lat", "lumbar_rot")]
@@ -99,6 +99,24 @@ def test_pose_from_joints_bends_the_trunk_only_for_the_bending_body():
     assert bool((paper[:, lumbar] == 0).all())
     shoulders = [JOINT_INDEX["l_shoulder"], JOINT_INDEX["r_shoulder"]]
     assert float((forward_kinematics(model, paper).joints - joints)[:, shoulders].norm(dim=-1).max()) > 0.02
+
+
+def test_pose_from_joints_raises_the_articulated_bodys_shoulders():
+    """Shoulders raised or lowered at the clavicles: the articulated body's fit finds their
+    elevation (no other DOF raises both shoulders under a fixed neck) and places the joints; the
+    bending body, its clavicles at rest, misses the shoulders."""
+    model = BodyModel(_subject(), dtype=torch.float64)
+    pose = _poses(model, 6, seed=4, girdle=True)
+    elevation = [DOF_INDEX[f"{s}_clavicle_elev"] for s in "lr"]
+    assert float(pose[:, elevation].abs().max()) > 0.2
+    joints = forward_kinematics(model, pose).joints
+    fitted = pose_from_joints(model, joints, body_model="articulated")
+    assert float((forward_kinematics(model, fitted).joints - joints).norm(dim=-1).max()) < 5e-3
+    torch.testing.assert_close(fitted[:, elevation], pose[:, elevation], atol=0.05, rtol=0)
+    bending = pose_from_joints(model, joints, body_model="bending")
+    assert bool((bending[:, [DOF_INDEX[n] for n in GIRDLE_DOFS]] == 0).all())
+    shoulders = [JOINT_INDEX["l_shoulder"], JOINT_INDEX["r_shoulder"]]
+    assert float((forward_kinematics(model, bending).joints - joints)[:, shoulders].norm(dim=-1).max()) > 0.02
 
 
 def test_a_knee_raised_to_a_bent_trunk_is_within_the_limits():

@@ -145,7 +145,7 @@ def test_dof_sets_and_limits():
     walk = DofSet.named("walk")
     assert len(walk.indices) == 7 and len(walk.part_indices) == 7                  # the trunk is two parts
     assert set(walk.dofs) == {"tx", "ty", "tz", "l_hip_flex", "r_hip_flex", "l_knee_flex", "r_knee_flex"}
-    full = DofSet.named("full", "bending")
+    full = DofSet.named("full", "articulated")
     assert full.indices == list(range(NUM_DOFS)) and full.part_indices == list(range(len(PART_NAMES)))
     with pytest.raises(ValueError):
         DofSet.named("dance")
@@ -153,20 +153,23 @@ def test_dof_sets_and_limits():
         DofSet.named("body", "stiff")
 
 
-def test_only_the_bending_body_frees_the_lumbar_and_clavicle_angles():
+def test_only_the_bodies_that_bend_free_the_lumbar_and_clavicle_angles():
     """The paper's body: no DOF set frees the lumbar or clavicle angles (its torso and shoulders
     stay rigid); the bending body frees the lumbar angles with the trunk (``body``'s first
-    stage) and the clavicles with the arms (its second), both in ``full``, and nowhere else."""
+    stage) and in ``full``, the articulated body those and the clavicles with the arms
+    (``body``'s second stage) and in ``full``, and nowhere else."""
     lumbar, girdle = set(LUMBAR_DOFS), set(GIRDLE_DOFS)
     for name in DOF_SETS:
-        paper, bending = DofSet.named(name, "paper"), DofSet.named(name, "bending")
-        for dofs in (lumbar, girdle):
-            assert not dofs & set(paper.dofs) and not any(dofs & set(s.dofs) for s in paper.stages), name
-            assert (dofs <= set(bending.dofs)) == (name in ("body", "full")), name
-        assert set(bending.dofs) - lumbar - girdle == set(paper.dofs) and bending.parts == paper.parts, name
-    trunk, ends = DofSet.named("body", "bending").stages
-    assert lumbar <= set(trunk.dofs) and not lumbar & set(ends.dofs)
-    assert girdle <= set(ends.dofs) and not girdle & set(trunk.dofs)
+        paper = DofSet.named(name, "paper")
+        for model, free in (("paper", set()), ("bending", lumbar), ("articulated", lumbar | girdle)):
+            dofs = DofSet.named(name, model)
+            assert not (lumbar | girdle) - free & set(dofs.dofs), (name, model)
+            assert (free <= set(dofs.dofs)) == (name in ("body", "full") or not free), (name, model)
+            assert set(dofs.dofs) - free == set(paper.dofs) and dofs.parts == paper.parts, (name, model)
+    for model in ("bending", "articulated"):
+        trunk, ends = DofSet.named("body", model).stages
+        assert lumbar <= set(trunk.dofs) and not lumbar & set(ends.dofs) and not girdle & set(trunk.dofs)
+    assert girdle <= set(DofSet.named("body", "articulated").stages[1].dofs)
     assert DofSet.named("full").indices == [i for i, n in enumerate(DOF_NAMES) if n not in lumbar | girdle]
 
 

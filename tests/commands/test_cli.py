@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from torchtrack.body.model import DOF_INDEX, LUMBAR_DOFS, NUM_DOFS
+from torchtrack.body.model import DOF_INDEX, GIRDLE_DOFS, LUMBAR_DOFS, NUM_DOFS
 from torchtrack.commands.cli import main
 from torchtrack.io.sequence import Sequence
 from torchtrack.io.track import read_track
@@ -29,16 +29,20 @@ def tracked(seq_dir, tmp_path_factory):
     return out
 
 
-def test_track_model_bending_frees_the_lumbar_angles(seq_dir, tracked, tmp_path):
-    """--model bending: the whole-body fit moves the lumbar angles (the default, the paper's
-    body, keeps them 0), and the track says which body it is."""
+@pytest.mark.parametrize("body_model", ["bending", "articulated"])
+def test_track_model_bending_frees_the_lumbar_angles(seq_dir, tracked, tmp_path, body_model):
+    """--model bending: the whole-body fit moves the lumbar angles, --model articulated the
+    clavicles' too (the default, the paper's body, keeps them 0), and the track says which body
+    it is."""
     lumbar = [DOF_INDEX[n] for n in LUMBAR_DOFS]
+    girdle = [DOF_INDEX[n] for n in GIRDLE_DOFS]
     paper = read_track(tracked)
-    assert paper.config["body_model"] == "paper" and bool((paper.poses[:, lumbar] == 0).all())
+    assert paper.config["body_model"] == "paper" and bool((paper.poses[:, lumbar + girdle] == 0).all())
     assert main(["track", str(seq_dir), "--out", str(tmp_path), "--init", "groundtruth", "--frames", "1:5",
-                 "--model", "bending", "--quiet"]) == 0
+                 "--model", body_model, "--quiet"]) == 0
     bent = read_track(tmp_path)
-    assert bent.config["body_model"] == "bending" and float(bent.poses[:, lumbar].abs().max()) > 1e-4
+    assert bent.config["body_model"] == body_model and float(bent.poses[:, lumbar].abs().max()) > 1e-4
+    assert (float(bent.poses[:, girdle].abs().max()) > 1e-4) == (body_model == "articulated")
 
 
 def test_track_writes_spec_outputs(tracked):

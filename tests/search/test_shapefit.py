@@ -9,11 +9,11 @@ import torchtrack.search.init as init_module
 from torchtrack.body.fit import shape_from_joints
 from torchtrack.body.kinematics import forward_kinematics, sole_points
 from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet, default_shape
-from torchtrack.body.shape import SHAPE_NAMES, apply_shape, parameters_for
+from torchtrack.body.shape import ARM_DETAIL, SHAPE_NAMES, apply_shape, parameters_for
 from torchtrack.fit.contour import occluding_contours
 from torchtrack.fit.tracker import Tracker, TrackerConfig
 from torchtrack.io.sequence import Sequence
-from torchtrack.search.init import FIT_WORSE, automatic, fit_body
+from torchtrack.search.init import FIT_WORSE, automatic, fit_body, from_groundtruth
 from torchtrack.search.shapefit import ShapeFit, _shape_rows, select_frames
 from torchtrack.synth.synthesize import synthesize
 
@@ -140,3 +140,24 @@ def test_a_body_fit_that_explains_frame_0_worse_is_rejected(long_legged, monkeyp
 
     monkeypatch.setattr(init_module, "fit_shape", tipped)
     assert fit_body(start, cams, lambda i: seq.masks(i, VIEWS), 5, cfg) is start
+
+
+def test_the_articulated_body_fit_adds_arm_factors_and_frames_that_show_the_arms(long_legged, monkeypatch):
+    """``--model articulated``: the body fit frees the forearm and hand factors and fits them
+    with the frames whose arms are clearest of the trunk besides the evenly spread ones; the
+    paper's body fits neither."""
+    seq = long_legged
+    cams = seq.cameras.select(VIEWS)
+    seen = {}
+
+    def recording(base, cams, masks, poses, config, indices, *args, **kwargs):
+        seen[config.body_model] = (len(masks), {SHAPE_NAMES[i] for i in indices})
+        return ShapeFit(dict(base), {}, poses)
+
+    monkeypatch.setattr(init_module, "fit_shape", recording)
+    for body_model in ("paper", "articulated"):
+        cfg = TrackerConfig(body_model=body_model)
+        start = from_groundtruth(seq.groundtruth[0])
+        fit_body(start, cams, lambda i: seq.masks(i, VIEWS), seq.num_frames, cfg, first=30, frames=4)
+    assert seen["paper"][0] == 4 and not seen["paper"][1] & ARM_DETAIL
+    assert seen["articulated"][0] == 4 + init_module.ARM_FRAMES and seen["articulated"][1] >= ARM_DETAIL

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_NAMES, JOINT_INDEX, JOINT_NAMES, LUMBAR_DOFS, PART_NAMES, BodyModel, default_shape
+from torchtrack.body.model import (DOF_NAMES, GIRDLE_DOFS, JOINT_INDEX, JOINT_NAMES, LUMBAR_DOFS, PART_NAMES, BodyModel,
+                                   default_shape)
 from torchtrack.checks import InputError
 from torchtrack.fit.render import render_silhouettes
 from torchtrack.io.sequence import Sequence
@@ -119,13 +120,17 @@ def test_bvh_motion(tmp_path):
 
 def test_bvh_motion_with_a_bending_trunk(tmp_path):
     """``body_model="bending"``: the trunk bends as the BVH's spine (the lumbar angles fitted to
-    its neck and shoulders); the paper's body keeps them 0."""
+    its neck and shoulders); ``"articulated"``: the shoulders move too (the clavicles); the
+    paper's body keeps both 0."""
     path = SHARED / "motions" / "cmu_131_01.bvh"
     if not path.is_file():
         pytest.skip(f"{path} not available")
     lumbar = [DOF_NAMES.index(n) for n in LUMBAR_DOFS]
+    girdle = [DOF_NAMES.index(n) for n in GIRDLE_DOFS]
     poses = {}
-    for model in ("paper", "bending"):
+    for model in ("paper", "bending", "articulated"):
         out = synthesize(tmp_path / model, motion=path, views=["vr05"], frames=3, noise=0, start=90, body_model=model)
-        poses[model] = np.array(json.loads((out / "groundtruth.json").read_text())["poses"])[:, lumbar]
-    assert np.abs(poses["paper"]).max() == 0 and np.abs(poses["bending"]).max() > 0.02
+        poses[model] = np.array(json.loads((out / "groundtruth.json").read_text())["poses"])
+    assert np.abs(poses["paper"][:, lumbar + girdle]).max() == 0 and np.abs(poses["bending"][:, lumbar]).max() > 0.02
+    assert np.abs(poses["bending"][:, girdle]).max() == 0
+    assert np.abs(poses["articulated"][:, girdle]).max() > 0.02       # the BVH's clavicles move its shoulders

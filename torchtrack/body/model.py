@@ -15,14 +15,14 @@ Frames and conventions (stated once; every other module refers here):
   chest (on the ``lumbar`` joint, ``LUMBAR_HEIGHT`` of the torso's length above the pelvis),
   cut from the one frustum the paper's torso is: with the lumbar angles at 0 their union is
   that torso. The neck and the shoulders hang from the chest. ``MODELS``: the paper's body
-  keeps the lumbar angles at 0 (no DOF set frees them), the bending body frees them in its
-  whole-body sets (``DofSet.named``).
+  keeps the lumbar angles at 0 (no DOF set frees them), the bending and the articulated body
+  free them in their whole-body sets (``DofSet.named``).
 * Shoulder girdle: each shoulder joint hangs from a ``clavicle`` joint on the chest (the
   sternoclavicular joint, ``CLAVICLE_INSET`` of the shoulders' half width from the midline at
   the shoulders' height), whose elevation raises the shoulder and protraction brings it
   forwards, rotating it about that joint. The clavicle moves no part of its own (no link
-  geometry); like the lumbar angles, the paper's body keeps it at 0 and the bending body frees
-  it with the arms.
+  geometry); the paper's and the bending body keep it at 0, the articulated body frees it with
+  the arms.
 * Three-DOF joints are three revolute twists in the order flexion, abduction, rotation
   (the paper limits each of these Euler angles separately). Signs: flexion brings a limb
   forward (knee and elbow: bends them; ankle: toes up), abduction takes a limb away from
@@ -67,9 +67,10 @@ _NX, _NY, _NZ = (-1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0)
 _INF = math.inf
 
 #: The bodies that can be tracked: ``paper``, the paper's rigid torso (the lumbar and clavicle
-#: angles stay 0), and ``bending``, whose trunk bends at the lumbar joint and whose shoulders
-#: move with the shoulder girdle.
-MODELS = ("paper", "bending")
+#: angles stay 0); ``bending``, whose trunk bends at the lumbar joint; ``articulated``, which
+#: bends so, moves its shoulders with the shoulder girdle, and whose shape fit gives forearms
+#: and hands their own factors (``body.shape.ARM_DETAIL_MODELS``).
+MODELS = ("paper", "bending", "articulated")
 DEFAULT_MODEL = "paper"
 LUMBAR_DOFS = ("lumbar_flex", "lumbar_lat", "lumbar_rot")
 #: The lumbar joint's height above the pelvis, as a fraction of ``torso_length`` (pelvis to
@@ -78,7 +79,7 @@ LUMBAR_HEIGHT = 0.2
 GIRDLE_DOFS = ("l_clavicle_elev", "l_clavicle_prot", "r_clavicle_elev", "r_clavicle_prot")
 #: The sternoclavicular joints' distance from the midline, as a fraction of ``shoulder_half_width``.
 CLAVICLE_INSET = 0.15
-#: The DOFs only the bending body frees.
+#: The DOFs the paper's body keeps at 0.
 BENDING_DOFS = LUMBAR_DOFS + GIRDLE_DOFS
 
 
@@ -184,13 +185,14 @@ class DofSet:
     views do not constrain (11 DOFs); ``gait_feet`` adds the ankles with the feet to ``gait``
     (11 DOFs, 9 parts; the default with two views); ``legs`` adds the ankles with the feet to
     ``gait_rot`` (13 DOFs, 9 parts);
-    ``body`` tracks the whole visible body (26 DOFs, all 15 parts; 33 with the bending body's
-    lumbar and clavicle angles) in two ``stages`` solved one after the other in each Gauss-Newton iteration
-    (``torchtrack.fit.stages``): the trunk and legs (translation, trunk orientation, the lumbar
-    angles of the bending body, hips, knees, from the pelvis, chest, head, thighs and calves),
-    then, given them, the head, arms and feet (neck flexion and tilt, the bending body's
-    clavicles, shoulders, elbows, ankles, from the head, arms, hands and feet); the neck's
-    rotation and the wrists stay as initialized;
+    ``body`` tracks the whole visible body (26 DOFs, all 15 parts; 29 with the bending body's
+    lumbar angles, 33 with the articulated body's clavicles too) in two ``stages`` solved one
+    after the other in each Gauss-Newton iteration (``torchtrack.fit.stages``): the trunk and
+    legs (translation, trunk orientation, the lumbar angles of a body that bends, hips, knees,
+    from the pelvis, chest, head, thighs and calves), then, given them, the head, arms and
+    feet (neck flexion and tilt, the articulated body's clavicles, shoulders, elbows, ankles,
+    from the head, arms, hands and feet); the neck's rotation and the wrists stay as
+    initialized;
     ``full`` frees every DOF the body ``model`` moves (the paper's: all but ``BENDING_DOFS``)
     and uses all 15 parts.
     """
@@ -212,7 +214,8 @@ class DofSet:
         """The DOF set ``name`` of ``DOF_SETS`` for the body ``model`` of ``MODELS``."""
         if model not in MODELS:
             raise ValueError(f"unknown body model {model!r} (expected one of {', '.join(MODELS)})")
-        lumbar, girdle = (LUMBAR_DOFS, GIRDLE_DOFS) if model == "bending" else ((), ())
+        lumbar = LUMBAR_DOFS if model in ("bending", "articulated") else ()
+        girdle = GIRDLE_DOFS if model == "articulated" else ()
         walk = ("tx", "ty", "tz", "l_hip_flex", "r_hip_flex", "l_knee_flex", "r_knee_flex")
         six = ("pelvis", "chest", "head", "l_thigh", "r_thigh", "l_calf", "r_calf")
         if name == "walk":

@@ -64,7 +64,7 @@ SHAPE_NAMES = [p.name for p in SHAPE_PARAMETERS]
 #: (``parameters_for``), with frames where the arms are clear of the body added to the fit's
 #: (``arm_clearance``, ``clearest_frames``); the body models (``body.model.MODELS``) that ask.
 ARM_DETAIL = frozenset({"forearm_ratio", "forearm_girth", "hand_size"})
-ARM_DETAIL_MODELS = frozenset({"bending"})
+ARM_DETAIL_MODELS = frozenset({"articulated"})
 BOUND = math.log(1.33)
 #: Not fitted, these follow the height the legs imply: the girths, and the dimensions that
 #: silhouettes do not separate from a fitted one (the ankle's height above the sole from the

@@ -60,7 +60,9 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                         "(default): body, but gait_feet with two views and --tracks 1")
     p.add_argument("--model", default=fit.body_model, choices=MODELS,
                    help="the body: paper: the paper's rigid torso; bending: a trunk that bends at the lumbar joint "
-                        "(freed with the trunk in body and full) (default %(default)s)")
+                        "(freed with the trunk in body and full); articulated: bending, with shoulders that move "
+                        "(clavicles, freed with the arms) and forearms and hands of their own in the body fit "
+                        "(default %(default)s)")
     p.add_argument("--residual", default=fit.residual, choices=["line", "point"],
                    help="line: distance along the normal (default); point: the paper's two rows per edgel")
     p.add_argument("--hypotheses", type=int, default=fit.hypotheses,
@@ -445,8 +447,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--unit", choices=["m", "cm", "mm", "in", "cmu"], help="length unit of the BVH (default: detect)")
     p.add_argument("--no-distortion", action="store_true")
     p.add_argument("--model", default="paper", choices=MODELS,
-                   help="with a BVH --motion: bending bends the trunk as the BVH's spine; paper (default) keeps it "
-                        "rigid")
+                   help="with a BVH --motion: bending bends the trunk as the BVH's spine; articulated also moves "
+                        "the shoulders as its clavicles; paper (default) keeps both rigid")
     p.set_defaults(func=cmd_synth)
 
     p = add("demo", help="synthesize a walk, track it (automatic init), write track, overlays, plots, metrics")
@@ -497,7 +499,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=16, help="track: most sequences of one rig tracked in lockstep "
                                                          "(default 16; 1 = one after another)")
     p.add_argument("--model", default="paper", choices=MODELS,
-                   help="track: the body (paper, default; bending: a trunk that bends); table1 is the paper's body's")
+                   help="track: the body (paper, default; bending: a trunk that bends; articulated: shoulders and "
+                        "forearms too); table1 is the paper's body's")
     p.set_defaults(func=cmd_experiment)
     _add_recording_commands(add, common)
     return parser

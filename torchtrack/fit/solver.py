@@ -11,8 +11,8 @@ A pose prior (``pose_prior``, ``with_prior``) pulls the bending body's lumbar an
 the upright trunk: ``p (theta + D)^2`` with ``p = LUMBAR_PRIOR (H_kk + 1)``, scaled to the data
 term like the limit penalty, so the trunk bends where its silhouettes ask and otherwise stays
 the paper's rigid torso (the bend and the root's orientation explain a stooped trunk alike).
-Its clavicle angles are pulled the same way (``GIRDLE_PRIOR``): a shoulder's elevation and the
-arm's abduction explain a raised arm alike.
+The articulated body's clavicle angles are pulled the same way (``GIRDLE_PRIOR``): a shoulder's
+elevation and the arm's abduction explain a raised arm alike.
 """
 from __future__ import annotations
 
