@@ -3,6 +3,8 @@
     .venv/bin/python experiments/shoulders_forearms.py true-fit SEQ [--frames 8] [--every 4]
     .venv/bin/python experiments/shoulders_forearms.py true-es SEQ TRACK_DIR... [--every 4]
     .venv/bin/python experiments/shoulders_forearms.py frames SEQ [--frames 16] [--rounds 3]
+    .venv/bin/python experiments/shoulders_forearms.py shoulders SEQ ...
+    .venv/bin/python experiments/shoulders_forearms.py es-parts SEQ [--every 8]
 
 true-fit: the body's dimensions fitted to the silhouettes at the ground-truth poses, and the E_S they score
 there. The body starts from the anthropometric one of the height the true legs imply (as the automatic init's
@@ -16,17 +18,26 @@ true-es: the same E_S for the body a track fitted (its track.json's), posed by `
 track's body model (the articulated one's clavicles and lumbar angles fitted to the joints too).
 frames: the bench's frame table (``commands.bench.Bench.frame_row``: ``pipeline.track_frame``, 4 views, the
 default DOF set) of the paper's and the articulated body, alternated rounds, one thread.
+shoulders: how far the skeleton's shoulders move against its trunk (the axis mid-hip -> neck, the facing
+direction from the hips): each shoulder's height above the neck along the axis and its forward offset, their
+range and spread, and the height's correlation with the arm's elevation (the upper arm's angle from hanging).
+es-parts: where E_S at the true poses comes from: the body fitted as in true-fit (even frames, the forearm and
+hand factors too) at the true poses of every ``--every``-th frame; each model-only pixel counted for every part
+drawn there, each mask-only pixel for the nearest part (OpenCV's distance transform of each part's silhouette),
+as percentages of the masks' area.
 """
 from __future__ import annotations
 
 import argparse
 import logging
 
+import cv2
+import numpy as np
 import torch
 
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
 from torchtrack.commands.bench import Bench
-from torchtrack.body.model import PART_NAMES, BodyModel, DofSet, default_shape, height_from_legs
+from torchtrack.body.model import JOINT_INDEX, PART_NAMES, BodyModel, DofSet, default_shape, height_from_legs
 from torchtrack.body.shape import arm_clearance, parameters_for
 from torchtrack.fit.render import render_silhouettes, silhouette_error
 from torchtrack.fit.tracker import TrackerConfig
@@ -105,6 +116,61 @@ def frames_cost(seq_dir: str, count: int, rounds: int) -> None:
               + ", ".join(f"{a / b:.2f}" for a, b in zip(ms, times["paper"])) + " the paper body's")
 
 
+def shoulders(seq_dir: str) -> None:
+    j = Sequence.open(seq_dir, dtype=torch.float64).groundtruth.double()
+    J = JOINT_INDEX
+    neck, hips = j[:, J["neck"]], 0.5 * (j[:, J["l_hip"]] + j[:, J["r_hip"]])
+    up = torch.nn.functional.normalize(neck - hips, dim=-1)
+    fwd = torch.nn.functional.normalize(torch.linalg.cross(j[:, J["l_hip"]] - j[:, J["r_hip"]], up), dim=-1)
+    for side in "lr":
+        d = j[:, J[f"{side}_shoulder"]] - neck
+        h, f = 100 * (d * up).sum(-1), 100 * (d * fwd).sum(-1)
+        arm = torch.nn.functional.normalize(j[:, J[f"{side}_elbow"]] - j[:, J[f"{side}_shoulder"]], dim=-1)
+        elevation = torch.rad2deg(torch.acos((-arm * up).sum(-1).clamp(-1, 1)))
+        corr = float(torch.corrcoef(torch.stack([h, elevation]))[0, 1])
+        print(f"{seq_dir} {side}: shoulder above the neck {float(h.min()):.1f}..{float(h.max()):.1f} cm (sd "
+              f"{float(h.std()):.2f}), forwards {float(f.min()):.1f}..{float(f.max()):.1f} cm "
+              f"(sd {float(f.std()):.2f}); "
+              f"arm elevation {float(elevation.min()):.0f}..{float(elevation.max()):.0f} deg, its correlation with "
+              f"the height {corr:.2f}")
+
+
+def es_parts(seq_dir: str, every: int) -> None:
+    seq = Sequence.open(seq_dir, dtype=torch.float64)
+    joints = seq.groundtruth.double()
+    cams = seq.cameras.select(VIEWS).to(dtype=torch.float64)
+    true = shape_from_joints(joints)
+    base = default_shape(height_from_legs(true["thigh_length"], true["calf_length"]))
+    poses = pose_from_joints(BodyModel(base, dtype=torch.float64), joints)
+    chosen = select_frames(len(joints), 8)
+    fit = fit_shape(base, cams, [seq.masks(f, VIEWS) for f in chosen], poses[chosen],
+                    TrackerConfig(dof="full", hypotheses=1, shadows=True),
+                    parameters_for(DofSet.named("full").part_indices, True, True), poses[0, :3].clone(),
+                    dtype=torch.float64)
+    model = BodyModel(fit.shape, dtype=torch.float64)
+    frames = list(range(0, len(joints), every))
+    P = pose_from_joints(model, joints[frames])
+    kinds = [n[2:] if n[1] == "_" else n for n in PART_NAMES]
+    extra, missing, area = dict.fromkeys(kinds, 0.0), dict.fromkeys(kinds, 0.0), 0.0
+    for k, f in enumerate(frames):
+        m = (seq.masks(f, VIEWS) > 0).numpy()
+        drawn = torch.stack([render_silhouettes(model, P[k:k + 1], cams, [i], m.shape[-2:])[0]
+                             for i in range(len(PART_NAMES))]).numpy().astype(bool)      # (P, V, H, W)
+        union = drawn.any(0)
+        for v in range(len(VIEWS)):
+            area += m[v].sum()
+            only, miss = union[v] & ~m[v], m[v] & ~union[v]
+            near = np.stack([cv2.distanceTransform((~drawn[i, v]).astype(np.uint8), cv2.DIST_L2, 3)
+                             for i in range(len(PART_NAMES))]).argmin(0)
+            for i, n in enumerate(kinds):
+                extra[n] += (only & drawn[i, v]).sum()
+                missing[n] += (miss & (near == i)).sum()
+    print(f"{seq_dir}: E_S at the true poses by part (% of the masks' area), model only / mask only:")
+    for n in sorted(extra):
+        print(f"  {n}: {100 * extra[n] / area:.2f} / {100 * missing[n] / area:.2f}")
+    print(f"  all: {100 * sum(extra.values()) / area:.2f} / {100 * sum(missing.values()) / area:.2f}")
+
+
 if __name__ == "__main__":
     logging.basicConfig(level=logging.WARNING)
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -121,8 +187,18 @@ if __name__ == "__main__":
     p.add_argument("seq")
     p.add_argument("--frames", type=int, default=16)
     p.add_argument("--rounds", type=int, default=3)
+    p = sub.add_parser("shoulders")
+    p.add_argument("seqs", nargs="+")
+    p = sub.add_parser("es-parts")
+    p.add_argument("seq")
+    p.add_argument("--every", type=int, default=8)
     args = parser.parse_args()
-    if args.what == "true-fit":
+    if args.what == "shoulders":
+        for s in args.seqs:
+            shoulders(s)
+    elif args.what == "es-parts":
+        es_parts(args.seq, args.every)
+    elif args.what == "true-fit":
         for s in args.seqs:
             true_fit(s, args.frames, args.every)
     elif args.what == "true-es":

@@ -13,7 +13,7 @@ from torchtrack.fit.solver import damped_step, normal_equations
 #: A weak pull of the clavicle angles towards 0 when posing from joints (m^2 of squared joint
 #: error per rad^2): a twist of the chest (lumbar rotation) and the two shoulders' opposite
 #: protraction place the 17 joints alike; the pull gives the twist to the chest, and costs a
-#: shoulder left 1 mm off about as much as 0.3 rad of clavicle angle.
+#: shoulder left 1 mm off about as much as 0.03 rad of clavicle angle (a raised shoulder keeps 96 %).
 GIRDLE_JOINT_PRIOR = 1e-3
 
 

@@ -76,6 +76,7 @@ LUMBAR_DOFS = ("lumbar_flex", "lumbar_lat", "lumbar_rot")
 #: The lumbar joint's height above the pelvis, as a fraction of ``torso_length`` (pelvis to
 #: neck): about the fourth lumbar vertebra, where most of the trunk's flexion happens.
 LUMBAR_HEIGHT = 0.2
+#: The shoulder girdle's DOFs (module docstring), freed by the articulated body only.
 GIRDLE_DOFS = ("l_clavicle_elev", "l_clavicle_prot", "r_clavicle_elev", "r_clavicle_prot")
 #: The sternoclavicular joints' distance from the midline, as a fraction of ``shoulder_half_width``.
 CLAVICLE_INSET = 0.15

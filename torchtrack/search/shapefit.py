@@ -9,8 +9,9 @@ differences of the contour samples: a template sample keeps its place on its par
 (curve parameter ``u``) while the part is rescaled, so the difference is how far that sample
 moves along its normal. The normal equations are block-arrow shaped (frames only couple
 through ``s``); they are assembled densely ((S + K D) unknowns, D the active DOFs) and
-solved with the tracker's solver, joint limits and a Gaussian prior on ``s`` included, and
-the floor: no sole below z = 0. Edgels are weighted robustly (Tukey, ``ROBUST_PX``): blobs
+solved with the tracker's solver, joint limits, its pose prior (the lumbar and clavicle angles of
+the bodies that move them) and a Gaussian prior on ``s`` included, and the floor: no sole
+below z = 0. Edgels are weighted robustly (Tukey, ``ROBUST_PX``): blobs
 of background subtraction otherwise stretch the legs; the rows come without the feet's
 undersides, where the shadows are (``torchtrack.fit.shadows``). ``iterations`` per level
 (default 10, more than the tracker's: with few the fit stops near where the first frames'
@@ -136,6 +137,7 @@ def fit_shape(base: dict, cams: Cameras, masks: list[torch.Tensor], poses: torch
             H[:S, :S] = torch.diag(PRIOR_WEIGHT / sigma ** 2)
             g[:S] = -PRIOR_WEIGHT * s / sigma ** 2
             lo, hi = model.lower[dofs].double().cpu(), model.upper[dofs].double().cpu()
+            prior = None if tracker.prior is None else tracker.prior.double().cpu()
             theta = poses[:, dofs].double().cpu()
             for k in range(K):
                 R, t, w = (x[k].double().cpu() for x in (lin.rows, lin.target, lin.weight))
@@ -146,6 +148,10 @@ def fit_shape(base: dict, cams: Cameras, masks: list[torch.Tensor], poses: torch
                 mu, gp = limit_penalty(theta[k:k + 1], lo, hi, Hpp[None], config.limit_stiffness)
                 Rzw, Jzw = Rz[k] * wz[k, :, None], Jz[k] * wz[k, :, None]
                 H[b, b] = Hpp + torch.diag(mu[0]) + Rzw.T @ Rz[k]
+                if prior is not None:            # the tracker's pose prior (fit.solver.pose_prior), as when tracking
+                    pull = prior * (Hpp.diagonal() + 1)
+                    H[b, b] += torch.diag(pull)
+                    g[b] -= pull * theta[k]
                 H[b, :S] = Jw.T @ Js[k] + Rzw.T @ Jz[k]
                 H[:S, b] = H[b, :S].T
                 H[:S, :S] += Jsw.T @ Js[k] + Jzw.T @ Jz[k]
