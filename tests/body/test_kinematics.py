@@ -8,7 +8,8 @@ import torch
 
 from torchtrack.body.kinematics import forward_kinematics, point_jacobian
 from torchtrack.body.model import (DOF_INDEX, DOF_NAMES, DOF_SETS, GIRDLE_DOFS, JOINT_INDEX, JOINTS, LUMBAR_DOFS,
-                                   NUM_DOFS, PART_INDEX, PART_NAMES, BodyModel, DofSet, default_shape)
+                                   NUM_DOFS, PART_INDEX, PART_NAMES, MODELS, BodyModel, DofSet, default_shape,
+                                   initialization_model)
 from torchtrack.body.urdf import to_urdf
 
 
@@ -170,6 +171,8 @@ def test_only_the_bodies_that_bend_free_the_lumbar_and_clavicle_angles():
         trunk, ends = DofSet.named("body", model).stages
         assert lumbar <= set(trunk.dofs) and not lumbar & set(ends.dofs) and not girdle & set(trunk.dofs)
     assert girdle <= set(DofSet.named("body", "articulated").stages[1].dofs)
+    # the articulated body is initialized with its clavicles at rest, as the bending body
+    assert [initialization_model(m) for m in MODELS] == ["paper", "bending", "bending"]
     assert DofSet.named("full").indices == [i for i, n in enumerate(DOF_NAMES) if n not in lumbar | girdle]
 
 

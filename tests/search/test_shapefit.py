@@ -144,14 +144,14 @@ def test_a_body_fit_that_explains_frame_0_worse_is_rejected(long_legged, monkeyp
 
 def test_the_articulated_body_fit_adds_arm_factors_and_frames_that_show_the_arms(long_legged, monkeypatch):
     """``--model articulated``: the body fit frees the forearm and hand factors and fits them
-    with the frames whose arms are clearest of the trunk besides the evenly spread ones; the
-    paper's body fits neither."""
+    with the frames whose arms are clearest of the trunk besides the evenly spread ones, its
+    clavicles at rest (it runs as the bending body); the paper's body fits neither."""
     seq = long_legged
     cams = seq.cameras.select(VIEWS)
     seen = {}
 
     def recording(base, cams, masks, poses, config, indices, *args, **kwargs):
-        seen[config.body_model] = (len(masks), {SHAPE_NAMES[i] for i in indices})
+        seen[body_model] = (len(masks), {SHAPE_NAMES[i] for i in indices}, config.body_model)
         return ShapeFit(dict(base), {}, poses)
 
     monkeypatch.setattr(init_module, "fit_shape", recording)
@@ -159,5 +159,6 @@ def test_the_articulated_body_fit_adds_arm_factors_and_frames_that_show_the_arms
         cfg = TrackerConfig(body_model=body_model)
         start = from_groundtruth(seq.groundtruth[0])
         fit_body(start, cams, lambda i: seq.masks(i, VIEWS), seq.num_frames, cfg, first=30, frames=4)
-    assert seen["paper"][0] == 4 and not seen["paper"][1] & ARM_DETAIL
+    assert seen["paper"][0] == 4 and not seen["paper"][1] & ARM_DETAIL and seen["paper"][2] == "paper"
     assert seen["articulated"][0] == 4 + init_module.ARM_FRAMES and seen["articulated"][1] >= ARM_DETAIL
+    assert seen["articulated"][2] == "bending"

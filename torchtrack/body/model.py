@@ -84,6 +84,14 @@ CLAVICLE_INSET = 0.15
 BENDING_DOFS = LUMBAR_DOFS + GIRDLE_DOFS
 
 
+def initialization_model(model: str) -> str:
+    """The body model of ``MODELS`` that initializes (the automatic search and the body fit) a
+    track of the body ``model``: the articulated body's clavicles stay at rest until tracking.
+    Free there, they let the searches and the body fit trade the shoulders against the legs
+    (dev_walk1's ankles 1.5 -> 2.1 px, experiments/shoulders_forearms.md)."""
+    return "bending" if model == "articulated" else model
+
+
 @dataclass(frozen=True)
 class Joint:
     """A joint of the tree: the part it moves (None: a joint that moves only the joints below

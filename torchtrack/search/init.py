@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
-from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet, default_shape
+from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet, default_shape, initialization_model
 from torchtrack.body.kinematics import forward_kinematics
 from torchtrack.body.shape import ARM_DETAIL_MODELS, arm_clearance, clearest_frames, parameters_for
 from torchtrack.checks import InputError
@@ -100,7 +100,10 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
     """Hypothesize and test (see the module docstring). masks: (V, H, W) of the first frame.
     With ``frame_masks(i)`` (masks of the i-th frame) the heading is checked against the
     opposite one over the first frames (``steadier``), and so is a posture other than standing
-    found by ``any_posture`` that explains the frame better."""
+    found by ``any_posture`` that explains the frame better. The search runs as the body
+    ``body.model.initialization_model`` of ``config.body_model`` (the articulated body's
+    clavicles at rest)."""
+    config = replace(config, body_model=initialization_model(config.body_model))
     centre = triangulate_centroid(cams, masks)
     score = CoarseScorer(cams, masks, config, dtype, device)
     # the silhouettes' top gives the height; E_S alone confuses height with girth (a body whose
@@ -209,7 +212,8 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
     current body and shape and poses fitted jointly to ``frames`` of them (``select_frames``,
     ``torchtrack.search.shapefit``; one round: a second barely changes the lengths); a body
     model that gives forearms and hands their own factors (``body.shape.ARM_DETAIL_MODELS``)
-    adds the ``ARM_FRAMES`` frames whose arms are clearest of the trunk (``clearest_frames``).
+    adds the ``ARM_FRAMES`` frames whose arms are clearest of the trunk (``clearest_frames``). The
+    fit runs as ``body.model.initialization_model`` of ``config``'s body (as ``automatic``).
     -> Initialization with the fitted body, its pose of frame 0, that pose's E_S and the factors
     applied. Rejected: ``start`` itself, when frame 0's E_S with the fitted body (``config``'s
     tracking) exceeds ``start.es`` by more than ``FIT_WORSE`` (a NaN ``start.es`` never rejects).
@@ -224,11 +228,11 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
     floor-facing edges are dropped here whatever the views (``torchtrack.fit.shadows``) unless
     ``config.shadows`` is False. The rejection catches a fit that tips the torso over with two
     views, which the tracking, keeping the torso's pitch there, would not recover from."""
-    tracking = config
+    arms = config.body_model in ARM_DETAIL_MODELS
+    tracking = config = replace(config, body_model=initialization_model(config.body_model))
     config = replace(config, dof=FIT_DOF, hypotheses=1, shadows=config.shadows is not False)
     model, pose = start.model, start.pose
     reference = pose[0, :3].detach().cpu()
-    arms = config.body_model in ARM_DETAIL_MODELS
     indices = parameters_for(DofSet.named(config.dof).part_indices, girths, arms)
     count = min(first, num_frames)
     tracker = Tracker(model, cams, config, reference)
