@@ -79,7 +79,7 @@ def track_together(paths: list[str], out_dirs: list[str], config: TrackerConfig 
         for i in todo:
             inits[i] = "groundtruth" if seqs[i].groundtruth is not None else "auto"
             starts[i] = initialize(seqs[i], views, asked, inits[i], range(seqs[i].num_frames),
-                                   seqs[i].masks(0, views), dtype, device, settings.body_fit)
+                                   seqs[i].masks(0, views), dtype, device, settings)
         groups: list[list[int]] = []
         for i in todo:
             g = next((g for g in groups if _same_body(starts[g[0]].model.shape, starts[i].model.shape)), None)

@@ -22,7 +22,7 @@ from torchtrack.geometry.camera import Cameras
 from torchtrack.io.sequence import Sequence
 from torchtrack.io.track import Autosave, Track, write_track
 from torchtrack.search.hypotheses import Decided, PathWindow, distinct, leg_points, proposals
-from torchtrack.search.init import Initialization, automatic, fit_body, from_groundtruth
+from torchtrack.search.init import Initialization, automatic, fit_bodies, from_groundtruth
 from torchtrack.search.limbs import folded_candidate, refit_ends, tracks
 from torchtrack.search.posture import replaced_limbs
 from torchtrack.search.recovery import HealthMonitor, bounds, recover, seen, unexplained
@@ -117,12 +117,15 @@ def parse_frames(text: str | None, num_frames: int) -> range:
 
 def initialize(seq: Sequence, views: list[str], config: TrackerConfig, init: str, frames: range,
                first_masks: torch.Tensor, dtype=torch.float32, device: str = "cpu",
-               body_fit: bool = True) -> Initialization:
+               settings: PipelineConfig | None = None) -> Initialization:
     """The sized model and first pose of a sequence tracked over ``frames``: ``init`` is
     "groundtruth" (the paper's protocol) or "auto", which also fits the body's segment lengths
-    to the first frames' silhouettes unless ``body_fit`` is off (``search.init.fit_body``); the
-    legs' DOFs that ``config``'s set does not track at rest (``legs_at_rest``).
-    first_masks: (V, H, W) of ``frames[0]``."""
+    to the first frames' silhouettes unless ``settings.body_fit`` is off (``search.init.fit_body``);
+    where hypotheses are carried (few views) those frames are tracked as the sequence will be
+    (``first_frames``) and the init's rival bodies fitted too (``fit_bodies``); the legs' DOFs that
+    ``config``'s set does not track at rest (``legs_at_rest``). first_masks: (V, H, W) of ``frames[0]``;
+    settings: the loop's (default ``PipelineConfig()``)."""
+    settings = settings or PipelineConfig()
     if init == "groundtruth":
         if seq.groundtruth is None:
             raise InputError(f"{seq.path}: --init groundtruth needs a groundtruth.json")
@@ -133,9 +136,27 @@ def initialize(seq: Sequence, views: list[str], config: TrackerConfig, init: str
         cams = seq.cameras.select(views)
         frame_masks = lambda i: first_masks if i == 0 else seq.masks(frames[i], views)
         start = automatic(cams, first_masks, config, dtype, device, frame_masks=frame_masks, num_frames=len(frames))
-        if body_fit:
-            start = fit_body(start, cams, frame_masks, len(frames), config)
+        if settings.body_fit:                # hypotheses carried: the first frames tracked so, rival bodies fitted
+            carried = settings.tracks_for(len(views)) > 1
+            track = first_frames(settings, seq.fps, config.resolved(len(views))) if carried else None
+            start = fit_bodies(start if carried else replace(start, rivals=[]), cams, frame_masks, len(frames),
+                               config, track)
     return replace(start, pose=legs_at_rest(start.pose, config.resolved(len(views)).dof))
+
+
+def first_frames(settings: PipelineConfig, fps: float, config: TrackerConfig):
+    """How the body fit tracks its first frames where hypotheses are carried (``fit_body``'s
+    ``track``): ``track_paths`` with the fit's tracker and a state of its own, ``settings.delay``
+    frames further where there are (so that the last ones are decided as the sequence's will
+    be, not as a path's undecided end), the best path's poses of the first ``count`` frames.
+    -> track(tracker, pose (1, 32), frame_masks, count, num_frames) -> (count, 32)"""
+    def track(tracker: Tracker, pose: torch.Tensor, frame_masks, count: int, num_frames: int) -> torch.Tensor:
+        states = [TrackState(torch.Generator().manual_seed(settings.seed), fps=fps)]
+        tracker = Tracker(tracker.model, tracker.cams, config, pose[0, :3].detach().cpu())
+        for i in range(min(count + settings.delay, num_frames)):
+            track_paths(tracker, tracker.cams, pose, frame_masks(i).to(pose.device), states, settings)
+        return torch.stack([d.pose for d in states[0].finish()[:count]])
+    return track
 
 
 #: The legs' DOFs (hips, knees, ankles of both sides)
@@ -384,7 +405,7 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
     dtype = torch.float32
     cams = seq.cameras.select(views)
     first = seq.masks(frames[0], views)
-    start = initialize(seq, views, asked, init, frames, first, dtype, device, settings.body_fit)
+    start = initialize(seq, views, asked, init, frames, first, dtype, device, settings)
     model, pose = start.model, start.pose
     tracker = Tracker(model, cams, config, pose[0, :3].detach().cpu())
     cams_full = cams.to(dtype=dtype, device=device)

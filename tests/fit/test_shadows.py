@@ -107,10 +107,10 @@ def test_the_body_fit_drops_the_shadows_with_two_views_too(tmp_path, monkeypatch
     monkeypatch.setattr(pipeline, "automatic", lambda cams, first, config, dtype, device, **kw:
                         from_groundtruth(seq.groundtruth[0], dtype, device))
 
-    def fit_body(start, cams, frame_masks, n, config):
+    def fit_bodies(start, cams, frame_masks, n, config, track=None):
         seen.append(config.shadows)
         return start
-    monkeypatch.setattr(pipeline, "fit_body", fit_body)
+    monkeypatch.setattr(pipeline, "fit_bodies", fit_bodies)
     for asked in (None, False):
         track = pipeline.track_sequence(seq, ["vr03", "vr13"], TrackerConfig(dof="gait", shadows=asked), init="auto",
                                         frames=range(1))

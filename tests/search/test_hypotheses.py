@@ -14,7 +14,7 @@ from torchtrack.fit.tracker import _LEFT_LEG, _RIGHT_LEG, Tracker, TrackerConfig
 from torchtrack.io.sequence import Sequence
 from torchtrack.io.track import read_track
 from torchtrack.metrics import ankle_errors, leg_swaps
-from torchtrack.pipeline import (CARRIED_DOF, FEW_VIEWS_TRACKS, PipelineConfig, TrackState, track_frame,
+from torchtrack.pipeline import (CARRIED_DOF, FEW_VIEWS_TRACKS, PipelineConfig, TrackState, first_frames, track_frame,
                                  track_sequence)
 from torchtrack.search import hypotheses
 from torchtrack.search.hypotheses import PathWindow, best_path, brute_force_path, distinct
@@ -202,3 +202,27 @@ def test_blank_frames_keep_the_hypotheses_and_are_listed_lost(walk, tmp_path):
     err = ankle_errors(seq.cameras.select(VIEWS).to(dtype=torch.float64), track.joints.double(),
                        seq.groundtruth[:30].double()).nanmean(dim=(1, 2))
     assert float(err[20:].max()) < 5, err.tolist()
+
+
+def test_the_body_fit_tracks_its_first_frames_through_time_and_beyond_them(walk):
+    """``first_frames`` (how the body fit tracks its first frames with two views), started with
+    the legs exchanged before they cross: its ``count`` poses have no frame swapped where the
+    body fit's one pose a frame swaps most, and it read ``delay`` frames further so that the last
+    ones were decided with the frames after them."""
+    model = BodyModel(shape_from_joints(walk.groundtruth[15]))
+    pose = pose_from_joints(model, walk.groundtruth[15:16])
+    pose[:, _LEFT_LEG], pose[:, _RIGHT_LEG] = pose[:, _RIGHT_LEG].clone(), pose[:, _LEFT_LEG].clone()
+    cams = walk.cameras.select(VIEWS)
+    settings = PipelineConfig(delay=8)
+    config = settings.asked(TrackerConfig(), 2).resolved(2)
+    read = []
+    frame_masks = lambda i: read.append(i) or walk.masks(15 + i, VIEWS)
+    track = first_frames(settings, walk.fps, config)
+    poses = track(Tracker(model, cams, TrackerConfig(dof="full"), pose[0, :3]), pose, frame_masks, 14, 25)
+    assert poses.shape == (14, 32) and read == list(range(22))
+    joints = forward_kinematics(model, poses).joints.double()
+    assert int(leg_swaps(joints, walk.groundtruth[15:29].double()).sum()) == 0
+    one, p = Tracker(model, cams, TrackerConfig(dof="full"), pose[0, :3]), pose
+    alone = torch.cat([p := one.fit(p, walk.masks(15 + i, VIEWS))[0] for i in range(14)])
+    assert int(leg_swaps(forward_kinematics(model, alone).joints.double(), walk.groundtruth[15:29].double()).sum()) >= 7
+    assert len(track(Tracker(model, cams, config, pose[0, :3]), pose, frame_masks, 3, 5)) == 3

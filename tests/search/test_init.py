@@ -1,11 +1,12 @@
 """Initialization: the paper's ground-truth protocol and automatic hypothesis testing."""
 import math
+from dataclasses import replace
 
 import pytest
 import torch
 
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, NUM_DOFS
+from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, NUM_DOFS, BodyModel, default_shape
 from torchtrack.fit.tracker import TrackerConfig
 from torchtrack.geometry.camera import Cameras
 from torchtrack.geometry.triangulation import triangulate_centroid
@@ -100,3 +101,46 @@ def test_steadier_keeps_the_initialization_the_next_frames_follow(seq):
         wrong = Initialization(model, bent, float("nan"))
         for a, b in ((right, wrong), (wrong, right)):
             assert steadier(a, b, seq.cameras, seq.masks, seq.num_frames, TrackerConfig()) is right
+
+
+def test_refined_starts_of_other_heights_that_tie_are_kept_as_rivals(seq, monkeypatch):
+    """The refined start that explains frame 0 best wins; those of other heights within ``RIVAL``
+    of it come along as its rivals (one each), the others and those of its own height do not."""
+    from torchtrack.search import init
+    calls = []
+
+    def standing_start(model, cams, masks, config, score, centre, heading, starts=8):
+        height = model.shape["height"]
+        es = 0.20 if not calls else 0.30 if height == calls[0] else 0.205 if abs(height - calls[0]) < 0.06 else 0.25
+        calls.append(height)
+        pose = torch.zeros(1, NUM_DOFS)
+        pose[0, DOF_INDEX["rz"]] = heading
+        return init.Initialization(model, pose, es)
+    monkeypatch.setattr(init, "standing_start", standing_start)
+    monkeypatch.setattr(init, "any_posture", lambda standing, *a: replace(standing, es=1.0))
+    start = automatic(seq.cameras, seq.masks(0), TrackerConfig())
+    assert start.es == 0.20 and start.model.shape["height"] == calls[0]
+    expected = {h for h in calls if h != calls[0] and abs(h - calls[0]) < 0.06}
+    assert expected and {r.model.shape["height"] for r in start.rivals} == expected
+    assert len(start.rivals) == len(expected) and all(r.es == 0.205 and not r.rivals for r in start.rivals)
+
+
+def test_of_rival_bodies_the_one_that_explains_the_fitted_frames_best_is_kept(monkeypatch):
+    """``fit_bodies`` fits the start and each rival; the lowest mean E_S over the fitted frames
+    wins whichever explained frame 0 better; a rejected fit (NaN) never wins, unless all are."""
+    from torchtrack.search import init
+    bodies = {h: BodyModel(default_shape(h)) for h in (1.60, 1.65, 1.70)}
+    made = lambda h, es: init.Initialization(bodies[h], torch.zeros(1, NUM_DOFS), es)
+    frames_es = {}
+
+    def fit_body(start, cams, frame_masks, num_frames, config, track=None):
+        assert not start.rivals and track == "tracked"
+        return replace(start, frames_es=frames_es[start.model.shape["height"]])
+    monkeypatch.setattr(init, "fit_body", fit_body)
+    start = replace(made(1.65, 0.20), rivals=[made(1.60, 0.205), made(1.70, 0.209)])
+    frames_es.update({1.65: 0.22, 1.60: 0.21, 1.70: 0.215})
+    assert init.fit_bodies(start, None, None, 30, None, "tracked").model is bodies[1.60]
+    frames_es.update({1.60: float("nan")})
+    assert init.fit_bodies(start, None, None, 30, None, "tracked").model is bodies[1.70]
+    frames_es.update({1.65: float("nan"), 1.70: float("nan")})
+    assert init.fit_bodies(start, None, None, 30, None, "tracked").model is bodies[1.65]

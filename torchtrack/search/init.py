@@ -16,7 +16,7 @@ The body's dimensions are then fitted to several frames (``fit_body``).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -44,16 +44,22 @@ FIT_WORSE = 0.05          # E_S fraction by which a body fit may explain frame 0
 KEEP = 3                  # (height, heading) pairs of the coarse stage searched in full
 POSTURE_HEIGHTS = (1.55, 1.70, 1.85)   # body heights (m) of the posture search
 POSTURE_GAIN = 0.05       # E_S fraction by which another posture must explain frame 0 better (any_posture)
+RIVAL = 0.01              # E_S fraction within which a refined start of another height rivals the best one
 
 
 @dataclass
 class Initialization:
     """A sized model and its first pose (1, 32), with the E_S (mean over views) it scored and,
-    when the body was fitted to the silhouettes, the factors applied ({name: factor})."""
+    when the body was fitted to the silhouettes, the factors applied ({name: factor}) and the
+    mean E_S of the fitted frames' poses with the fitted body (``frames_es``; NaN when not
+    fitted);  rivals: refined starts of the automatic search with bodies of other heights that
+    explain frame 0 within ``RIVAL`` as well (``automatic``), which one frame cannot tell apart."""
     model: BodyModel
     pose: torch.Tensor
     es: float
     body_factors: dict | None = None
+    frames_es: float = float("nan")
+    rivals: list[Initialization] = field(default_factory=list)
 
 
 def from_groundtruth(joints: torch.Tensor, dtype=torch.float32, device="cpu") -> Initialization:
@@ -112,14 +118,19 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
         model = BodyModel(default_shape(float(height)), dtype=dtype, device=device)
         es = [float(score.legs(model, centre, h, COARSE_HIP_FLEX, COARSE_KNEE_FLEX).min()) for h in HEADINGS]
         coarse += [(e, float(height), h) for e, h in zip(es, HEADINGS)]
-    best = None
+    refined = []
     for height, heading in _kept_axes(coarse):
         model = BodyModel(default_shape(height), dtype=dtype, device=device)
-        found = standing_start(model, cams, masks, config, score, centre, heading, starts)
+        refined.append(standing_start(model, cams, masks, config, score, centre, heading, starts))
         log.debug("init: height %.2f m, heading %.0f deg: E_S %.1f%% after refining", height,
-                  np.degrees(heading), 100 * found.es)
-        if best is None or found.es < best.es:
-            best = found
+                  np.degrees(heading), 100 * refined[-1].es)
+    best = min(refined, key=lambda found: found.es)                 # the first of equals
+    rivals = {}                                                     # height -> its best refined start
+    for found in sorted(refined, key=lambda found: found.es):
+        height = found.model.shape["height"]
+        if found.es <= best.es + RIVAL and height != best.model.shape["height"] and height not in rivals:
+            rivals[height] = found
+    standing = best
     if frame_masks is not None and num_frames > 1:
         heading = float(best.pose[0, DOF_INDEX["rz"]]) + np.pi
         opposite = standing_start(best.model, cams, masks, config, score, centre, heading, starts)
@@ -128,6 +139,10 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
     if posed.es < best.es - POSTURE_GAIN:
         best = posed if frame_masks is None or num_frames < 2 else steadier(
             best, posed, cams, frame_masks, num_frames, config)
+    if best is standing and rivals:
+        best = replace(best, rivals=list(rivals.values()))
+        log.info("init: bodies of %s m explain the frame within %.0f point(s) as well", ", ".join(
+            f"{h:.2f}" for h in rivals), 100 * RIVAL)
     log.info("automatic initialization: height %.2f m, heading %.0f deg, E_S %.1f%%", best.model.shape["height"],
              np.degrees(float(best.pose[0, DOF_INDEX["rz"]])), 100 * best.es)
     return best
@@ -195,7 +210,7 @@ def steadier(a: Initialization, b: Initialization, cams: Cameras, frame_masks, n
 
 
 def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int, config: TrackerConfig,
-             girths: bool = True, first: int = 30, frames: int = 6) -> Initialization:
+             girths: bool = True, first: int = 30, frames: int = 6, track=None) -> Initialization:
     """Fit the body's dimensions to the first frames; return the fitted body, or ``start`` when
     the fit explains frame 0 worse.
 
@@ -205,7 +220,11 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
     None ``shadows`` into False with two views);  girths: fit them too (else they follow the
     height the legs imply);  first, frames: the first ``first`` frames are tracked with the
     current body and shape and poses fitted jointly to ``frames`` of them (``select_frames``,
-    ``torchtrack.search.shapefit``; one round: a second barely changes the lengths).
+    ``torchtrack.search.shapefit``; one round: a second barely changes the lengths);  track:
+    how those frames are tracked, ``track(tracker, pose, frame_masks, count, num_frames)`` ->
+    (count, 32) poses (the pipeline's hypotheses carried through time where the views are few,
+    decided with the frames after them: one pose per frame swaps and strays with the legs there,
+    and a shape fitted to such poses loses the body later), None: one pose fitted frame to frame.
     -> Initialization with the fitted body, its pose of frame 0, that pose's E_S and the factors
     applied. Rejected: ``start`` itself, when frame 0's E_S with the fitted body (``config``'s
     tracking) exceeds ``start.es`` by more than ``FIT_WORSE`` (a NaN ``start.es`` never rejects).
@@ -227,17 +246,22 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
     indices = parameters_for(DofSet.named(config.dof).part_indices, girths)
     count = min(first, num_frames)
     tracker = Tracker(model, cams, config, reference)
-    poses, p = [], pose
-    for i in range(count):
-        p, _ = tracker.fit(p, frame_masks(i).to(model.device))
-        poses.append(p)
+    if track is not None:
+        poses = track(tracker, pose, frame_masks, count, num_frames)
+    else:
+        poses, p = [], pose
+        for i in range(count):
+            p, _ = tracker.fit(p, frame_masks(i).to(model.device))
+            poses.append(p)
+        poses = torch.cat(poses)
     chosen = select_frames(count, frames)
-    fit = fit_shape(model.shape, cams, [frame_masks(i) for i in chosen], torch.cat(poses)[chosen], config, indices,
+    fit = fit_shape(model.shape, cams, [frame_masks(i) for i in chosen], poses[chosen], config, indices,
                     reference, dtype=model.dtype, device=model.device)
     model = BodyModel(fit.shape, dtype=model.dtype, device=model.device)
     pose = fit.poses[:1]                                          # chosen[0] is frame 0
     log.info("body fitted to frames %s: %s", chosen, ", ".join(f"{k} x{v:.3f}" for k, v in fit.factors.items()))
     tracker = Tracker(model, cams, tracking, reference)
+    frames_es = float(tracker.score(fit.poses, torch.stack([frame_masks(i) for i in chosen])).mean())
     first_pose = fit.poses.mean(0, keepdim=True)
     if len(cams) < 3:                     # two views: the fitted heading drifts, keep the searched one
         first_pose[:, DOF_INDEX["rz"]] = start.pose[:, DOF_INDEX["rz"]]
@@ -250,4 +274,23 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
         log.warning("body fit rejected: it explains frame 0 worse than the body it started from (E_S %.1f%% "
                     "against %.1f%%); tracking with that one", 100 * es, 100 * start.es)
         return start
-    return Initialization(model, first_pose, es, fit.factors)
+    return Initialization(model, first_pose, es, fit.factors, frames_es)
+
+
+def fit_bodies(start: Initialization, cams: Cameras, frame_masks, num_frames: int, config: TrackerConfig,
+               track=None) -> Initialization:
+    """``fit_body`` of ``start`` and of each of its ``rivals``: the fitted body whose poses explain
+    the fitted frames best (the lowest ``frames_es``; ``start``'s where no fit was kept). Bodies a
+    few centimetres apart in height explain one frame alike; fitted to six frames of a gait cycle,
+    the one whose proportions the silhouettes hold tells itself apart by a point of E_S or so
+    where the first frame's tie was broken by float rounding. The arguments as ``fit_body``'s."""
+    fitted = [fit_body(replace(s, rivals=[]), cams, frame_masks, num_frames, config, track=track)
+              for s in [start] + start.rivals]
+    kept = [f for f in fitted if f.frames_es == f.frames_es] or fitted[:1]       # NaN: the fit rejected
+    best = min(kept, key=lambda f: f.frames_es)
+    if len(fitted) > 1:
+        heights = [s.model.shape["height"] for s in [start] + start.rivals]
+        log.info("bodies fitted from %s m: the fitted frames' mean E_S %s; kept the one from %.2f m",
+                 ", ".join(f"{h:.2f}" for h in heights), ", ".join(f"{100 * f.frames_es:.2f}%" for f in fitted),
+                 heights[fitted.index(best)])
+    return best
