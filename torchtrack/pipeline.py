@@ -10,6 +10,7 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from torchtrack import kernels
@@ -25,11 +26,14 @@ from torchtrack.search.hypotheses import Decided, PathWindow, distinct, leg_poin
 from torchtrack.search.init import Initialization, automatic, fit_bodies, from_groundtruth
 from torchtrack.search.limbs import folded_candidate, refit_ends, tracks
 from torchtrack.search.posture import replaced_limbs
-from torchtrack.search.recovery import HealthMonitor, bounds, recover, seen, unexplained
+from torchtrack.search.recovery import HealthMonitor, bounds, recover, replaced, seen, unexplained
 
 log = logging.getLogger(__name__)
 
-LIMB_SEARCH_EVERY = 10    # frames: a frame the body cannot explain has its limbs searched again at most this often
+LIMB_SEARCH_EVERY = 10    # frames: limbs (or, carrying hypotheses, the whole body) searched again at most this often
+#: E_S fraction by which the whole body searched again must explain a frame better to restart the path:
+#: bodies lost and found again gained 10-13 points on dev sequences, swapped legs at a crossing 2-3
+RESTART_GAIN = 0.05
 
 
 @dataclass(frozen=True)
@@ -196,6 +200,7 @@ class TrackState:
     window: PathWindow | None = None
     decided: list[Decided] = field(default_factory=list)
     since_limbs: int = 10 ** 9            # frames since its limbs were last searched again (``LIMB_SEARCH_EVERY``)
+    restarted: bool = False               # the frame's pose is the body searched anew (``recovery.replaced``)
 
     def take(self) -> list[Decided]:
         """The frames decided since the last call, oldest first."""
@@ -217,9 +222,12 @@ def _limbs(tracker: Tracker, settings: PipelineConfig) -> tuple[str, ...]:
 
 def _checked(tracker: Tracker, cams: Cameras, start: torch.Tensor, previous: torch.Tensor | None,
              fitted: torch.Tensor, es: torch.Tensor, masks: torch.Tensor, crops: list, s: int,
-             state: TrackState, limbs: tuple[str, ...]) -> tuple[torch.Tensor, torch.Tensor, bool, bool]:
+             state: TrackState, limbs: tuple[str, ...], anew: bool = False
+             ) -> tuple[torch.Tensor, torch.Tensor, bool, bool]:
     """One sequence's frame health on its fitted pose (``state.monitor``), and recovery where it
-    failed, else the folded limbs' re-search; then, for a frame the body cannot explain, its
+    failed (with ``anew``, where that fails too, the whole body searched again at most every
+    ``LIMB_SEARCH_EVERY`` frames: ``recovery.replaced``, a restart of the path), else the folded
+    limbs' re-search; then, for a frame the body cannot explain, its
     limbs searched again (``search.posture.replaced_limbs``, at most every ``LIMB_SEARCH_EVERY``
     frames); another pose is kept where its full-size E_S is lower. A blank frame keeps ``start``.
 
@@ -232,19 +240,30 @@ def _checked(tracker: Tracker, cams: Cameras, start: torch.Tensor, previous: tor
     pose, monitor, limits = fitted[0], state.monitor, bounds(tracker.parts)
     health = monitor.judge(float(es.mean()))
 
-    def take(candidate: torch.Tensor) -> None:
-        """``candidate`` (1, 32) for the frame where its full-size E_S is lower (health judged again)."""
+    def take(candidate: torch.Tensor, restart: bool = False) -> None:
+        """``candidate`` (1, 32) for the frame where its full-size E_S is lower (health judged again);
+        ``restart``: it is the body searched anew (``TrackState.restarted``), kept only where its
+        E_S is ``RESTART_GAIN`` lower."""
         nonlocal pose, es, health
         candidate_es = silhouette_error_at(tracker.model, candidate, cams, tracker.parts, masks)[0]
         log.debug("another pose for the frame: E_S %.1f -> %.1f %%", 100 * float(es.mean()),
                   100 * float(candidate_es.mean()))
-        if float(candidate_es.mean()) < float(es.mean()):
+        if float(candidate_es.mean()) < float(es.mean()) - (RESTART_GAIN if restart else 0.0):
             pose, es = candidate[0], candidate_es
             health = monitor.judge(float(candidate_es.mean()))
+            state.restarted = restart
+
+    state.restarted = False
 
     if not health.healthy:
         take(recover(tracker, start, previous, masks)[0])
         log.debug("E_S jumped x%.2f; recovery %s", health.ratio, "held" if health.healthy else "failed")
+        if anew and not health.healthy and state.since_limbs > LIMB_SEARCH_EVERY:
+            state.since_limbs = 0
+            before = float(es.mean())
+            take(replaced(tracker, pose[None], masks), restart=True)
+            log.debug("whole body searched again: E_S %.1f -> %.1f %% %s", 100 * before, 100 * float(es.mean()),
+                      "(a restart)" if state.restarted else "(not kept)")
     elif limbs:
         candidate = folded_candidate(tracker, fitted, masks, limbs)
         if candidate is not None:
@@ -305,9 +324,11 @@ def track_paths(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[bool]]:
     """``track_frame`` carrying K = ``settings.tracks_for(V)`` hypotheses per sequence
     (``search.hypotheses``): each kept one and it with its legs swapped, S x 2K starts fitted in
-    one batch; frame health, recovery and the limbs' searches on each sequence's lowest-E_S
-    fit; the K cheapest distinct by path cost kept and pushed to the sequence's ``PathWindow``,
-    which appends the frames it decides to ``decided``. A blank frame keeps the hypotheses.
+    one batch; frame health, recovery (and the whole body searched again where it fails) and
+    the limbs' searches on each sequence's lowest-E_S fit; the K cheapest distinct by path cost
+    kept (a body searched anew always, as a restart of the path) and pushed to the sequence's
+    ``PathWindow``, which appends the frames it decides to ``decided``. A blank frame keeps the
+    hypotheses.
 
     The arguments as ``track_frame`` (``pose`` starts a sequence's hypotheses on its first
     frame)  ->  per sequence its cheapest kept hypothesis now: poses (S, 32), E_S (S, V),
@@ -333,7 +354,7 @@ def track_paths(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
         k = origins[s][b - s * N]                                  # the kept hypothesis it was fitted from
         parent = st.parents[k:k + 1]
         fitted[b], es[b], lost[b], is_blank = _checked(tracker, cams, starts[b:b + 1], parent, fitted[b:b + 1],
-                                                       es[b], per_seq[s], crops, s, st, limbs)
+                                                       es[b], per_seq[s], crops, s, st, limbs, anew=True)
         blank.append(is_blank)
     joints = forward_kinematics(tracker.model, fitted).joints
     out = []
@@ -352,10 +373,14 @@ def track_paths(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
                 lost[n] = unexplained(es[n], seen_s, limits)
         points = leg_points(joints[rows])
         es_mean = es[rows].mean(-1).double().cpu().numpy()
-        keep = distinct(st.window.costs(es_mean, points), points, K)
+        restart = np.zeros(N, bool)
+        restart[best[s] - rows.start] = st.restarted
+        keep = distinct(st.window.costs(es_mean, points, restart), points, K)
+        if st.restarted and best[s] - rows.start not in keep:       # the body searched anew: kept
+            keep = keep[:K - 1] + [best[s] - rows.start]
         nodes = [Decided(fitted[rows.start + k], es[rows.start + k], joints[rows.start + k], lost[rows.start + k])
                  for k in keep]
-        st.decided += st.window.push(es_mean[keep], points[keep], nodes)
+        st.decided += st.window.push(es_mean[keep], points[keep], nodes, restart[keep])
         st.kept, st.parents = fitted[rows][keep].clone(), st.kept[[origins[s][k] for k in keep]]
         out.append(nodes[0])
     return (torch.stack([d.pose for d in out]), torch.stack([d.es for d in out]), torch.stack([d.joints for d in out]),

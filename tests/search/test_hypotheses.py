@@ -39,6 +39,42 @@ def test_the_path_is_the_cheapest_of_all_hypothesis_sequences(seed):
     assert len(end) == sizes[-1]
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_the_path_with_restarts_is_the_cheapest_of_all_hypothesis_sequences(seed):
+    """The same with restarting nodes, whose jumps cost no acceleration: Viterbi and trying
+    every sequence agree, and waiving the jumps makes some path cheaper than without."""
+    rng = np.random.default_rng(100 + seed)
+    T = 3 + seed % 3
+    sizes = rng.integers(1, 4, T)
+    unary = [rng.uniform(0, 5, n) for n in sizes]
+    points = [rng.normal(0, 0.05, (n, 4, 3)) for n in sizes]
+    restart = [rng.random(n) < 0.4 for n in sizes]
+    restart[1][0] = True
+    path, end = best_path(unary, points, 30.0, restart)
+    brute, cost = brute_force_path(unary, points, 30.0, restart)
+    assert path == brute and end.min() == pytest.approx(cost)
+    assert cost < brute_force_path(unary, points, 30.0)[1]
+
+
+def test_a_restart_is_followed_where_its_jump_alone_would_keep_the_lost_lineage():
+    """A lineage lost at frame 5 (its E_S 10 points worse from there on) and the body found again
+    at frame 6 by a jump of 0.4 m: pushed as restarting, the decided path takes the found one
+    from frame 6 on; pushed as an ordinary node, the jump costs more than the window's E_S gain
+    and the lost lineage is written throughout."""
+    pts = _crossing()
+    found = pts + np.array([0.4, 0.0, 0.0])
+    for restarting, expected in ((True, ["lost"] * 6 + ["found"] * 18), (False, ["lost"] * 24)):
+        window, decided = PathWindow(delay=8, fps=30.0), []
+        for f, p in enumerate(pts):
+            if f < 6:
+                decided += window.push(np.array([0.30]), p[None], ["lost"])
+                continue
+            restart = np.array([False, restarting and f == 6])
+            decided += window.push(np.array([0.40, 0.30]), np.stack([p, found[f]]), ["lost", "found"], restart)
+        decided += window.flush()
+        assert decided == expected
+
+
 def _crossing(frames: int = 24):
     """Two legs' knees and ankles swinging past each other along x (a leg crossing every 10
     frames, 30 fps): (F, 4, 3) as (l_knee, l_ankle, r_knee, r_ankle)."""

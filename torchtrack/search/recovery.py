@@ -26,11 +26,14 @@ constant-velocity prediction, each leg alone over a grid of hip and knee flexion
 raised to hip height included), and, when the silhouettes' triangulated centroid has moved
 away from the pose, the standing leg grid of the initialization at the new place. All are
 scored by E_S at the coarsest level; the best ``REFINE`` are fitted and the lowest E_S at
-the finest level wins if it beats the tracked pose.
+the finest level wins if it beats the tracked pose. Where hypotheses are carried through time
+and that fails too, the whole body is placed again (``replaced``: the posture search at every
+heading) at most every 10 frames, which the path takes as a restart (``search.hypotheses``).
 """
 from __future__ import annotations
 
 import itertools
+import math
 import logging
 import statistics
 from dataclasses import dataclass, field
@@ -43,6 +46,7 @@ from torchtrack.body.model import DOF_INDEX, PART_INDEX
 from torchtrack.checks import InputError
 from torchtrack.fit.tracker import Tracker
 from torchtrack.geometry.triangulation import triangulate_centroid
+from torchtrack.search.posture import PostureSearch
 from torchtrack.search.scoring import CoarseScorer, leg_hypotheses
 
 log = logging.getLogger(__name__)
@@ -205,3 +209,17 @@ def recover(tracker: Tracker, pose: torch.Tensor, previous: torch.Tensor | None,
     es = tracker.score(fitted, masks)
     i = int(torch.argmin(es))
     return fitted[i:i + 1], float(es[i])
+
+
+def replaced(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+    """The whole body placed again where recovery failed: the posture search's trunk and limb
+    steps (``search.posture``: the heading within a few tenths of a radian, either facing) at
+    the tracked pose's place, facing its way and turned by a quarter turn, so that every heading
+    is within reach (with two views a lost body turns freely while explaining the silhouettes
+    about as well, by up to 2 rad); the tracked pose among the starts; all fitted, the lowest
+    E_S kept. pose: (1, 32);  masks: (V, H, W) full size -> (1, 32)"""
+    search = PostureSearch(tracker.model, tracker.cams, masks, tracker.config, pose[0, :3].detach().cpu())
+    turned = pose.clone()
+    turned[0, DOF_INDEX["rz"]] += math.pi / 2
+    poses, _ = search.fit(torch.cat([search.place(pose, keep=True), search.place(turned)]))
+    return poses[:1]
