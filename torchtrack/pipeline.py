@@ -150,9 +150,10 @@ def initialize(seq: Sequence, views: list[str], config: TrackerConfig, init: str
 
 def first_frames(settings: PipelineConfig, fps: float, config: TrackerConfig):
     """How the body fit tracks its first frames where hypotheses are carried (``fit_body``'s
-    ``track``): ``track_paths`` with the fit's tracker and a state of its own, ``settings.delay``
-    frames further where there are (so that the last ones are decided as the sequence's will
-    be, not as a path's undecided end), the best path's poses of the first ``count`` frames.
+    ``track``): ``track_paths`` with the fit's body and cameras, the tracking's ``config`` and a
+    state of its own, ``settings.delay`` frames further where there are (so that the last ones
+    are decided as the sequence's will be, not as a path's undecided end), the best path's poses
+    of the first ``count`` frames.
     -> track(tracker, pose (1, 32), frame_masks, count, num_frames) -> (count, 32)"""
     def track(tracker: Tracker, pose: torch.Tensor, frame_masks, count: int, num_frames: int) -> torch.Tensor:
         states = [TrackState(torch.Generator().manual_seed(settings.seed), fps=fps)]
@@ -234,7 +235,7 @@ def _checked(tracker: Tracker, cams: Cameras, start: torch.Tensor, previous: tor
     start, previous: (1, 32) the pose the fit started from and the one before;  fitted: (1, 32);
     es: (V,) its E_S;  masks: (V, H, W);  crops: the frame fit's (``Tracker.crops``), sequence
     ``s``'s rows  ->  pose (32,), E_S (V,), judged lost, blank"""
-    views_seen = seen(masks)
+    views_seen, state.restarted = seen(masks), False
     if sum(views_seen) < 2:                                              # blank: no one to fit
         return start[0], silhouette_error_at(tracker.model, start, cams, tracker.parts, masks)[0], True, True
     pose, monitor, limits = fitted[0], state.monitor, bounds(tracker.parts)
@@ -252,8 +253,6 @@ def _checked(tracker: Tracker, cams: Cameras, start: torch.Tensor, previous: tor
             pose, es = candidate[0], candidate_es
             health = monitor.judge(float(candidate_es.mean()))
             state.restarted = restart
-
-    state.restarted = False
 
     if not health.healthy:
         take(recover(tracker, start, previous, masks)[0])
