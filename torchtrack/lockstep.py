@@ -79,7 +79,7 @@ def track_together(paths: list[str], out_dirs: list[str], config: TrackerConfig 
         for i in todo:
             inits[i] = "groundtruth" if seqs[i].groundtruth is not None else "auto"
             starts[i] = initialize(seqs[i], views, asked, inits[i], range(seqs[i].num_frames),
-                                   seqs[i].masks(0, views), dtype, device, settings.body_fit)
+                                   seqs[i].masks(0, views), dtype, device, settings)
         groups: list[list[int]] = []
         for i in todo:
             g = next((g for g in groups if _same_body(starts[g[0]].model.shape, starts[i].model.shape)), None)
@@ -98,7 +98,7 @@ def _lockstep(seqs, starts, inits, out_dirs, views, config, settings, device, sa
     tracker = Tracker(model, cams, config, rig_centre(cams).to(model.dtype))
     cams_full = cams.to(dtype=model.dtype, device=device)
     S = len(seqs)
-    pose = torch.cat([s.pose for s in starts])                              # (S, 32)
+    pose = torch.cat([s.pose for s in starts])                              # (S, 36)
     states = [TrackState(torch.Generator().manual_seed(settings.seed), fps=seq.fps) for seq in seqs]
     for o in out_dirs:
         Path(o).mkdir(parents=True, exist_ok=True)

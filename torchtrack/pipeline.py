@@ -10,6 +10,7 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from torchtrack import kernels
@@ -22,14 +23,17 @@ from torchtrack.geometry.camera import Cameras
 from torchtrack.io.sequence import Sequence
 from torchtrack.io.track import Autosave, Track, write_track
 from torchtrack.search.hypotheses import Decided, PathWindow, distinct, leg_points, proposals
-from torchtrack.search.init import Initialization, automatic, fit_body, from_groundtruth
+from torchtrack.search.init import Initialization, automatic, fit_bodies, from_groundtruth
 from torchtrack.search.limbs import folded_candidate, refit_ends, tracks
 from torchtrack.search.posture import replaced_limbs
-from torchtrack.search.recovery import HealthMonitor, bounds, recover, seen, unexplained
+from torchtrack.search.recovery import HealthMonitor, bounds, recover, replaced, seen, unexplained
 
 log = logging.getLogger(__name__)
 
-LIMB_SEARCH_EVERY = 10    # frames: a frame the body cannot explain has its limbs searched again at most this often
+LIMB_SEARCH_EVERY = 10    # frames: limbs (or, carrying hypotheses, the whole body) searched again at most this often
+#: E_S fraction by which the whole body searched again must explain a frame better to restart the path:
+#: bodies lost and found again gained 10-13 points on dev sequences, swapped legs at a crossing 2-3
+RESTART_GAIN = 0.05
 
 
 @dataclass(frozen=True)
@@ -117,12 +121,15 @@ def parse_frames(text: str | None, num_frames: int) -> range:
 
 def initialize(seq: Sequence, views: list[str], config: TrackerConfig, init: str, frames: range,
                first_masks: torch.Tensor, dtype=torch.float32, device: str = "cpu",
-               body_fit: bool = True) -> Initialization:
+               settings: PipelineConfig | None = None) -> Initialization:
     """The sized model and first pose of a sequence tracked over ``frames``: ``init`` is
     "groundtruth" (the paper's protocol) or "auto", which also fits the body's segment lengths
-    to the first frames' silhouettes unless ``body_fit`` is off (``search.init.fit_body``); the
-    legs' DOFs that ``config``'s set does not track at rest (``legs_at_rest``).
-    first_masks: (V, H, W) of ``frames[0]``."""
+    to the first frames' silhouettes unless ``settings.body_fit`` is off (``search.init.fit_body``);
+    where hypotheses are carried (few views) those frames are tracked as the sequence will be
+    (``first_frames``) and the init's rival bodies fitted too (``fit_bodies``); the legs' DOFs that
+    ``config``'s set does not track at rest (``legs_at_rest``). first_masks: (V, H, W) of ``frames[0]``;
+    settings: the loop's (default ``PipelineConfig()``)."""
+    settings = settings or PipelineConfig()
     if init == "groundtruth":
         if seq.groundtruth is None:
             raise InputError(f"{seq.path}: --init groundtruth needs a groundtruth.json")
@@ -133,9 +140,28 @@ def initialize(seq: Sequence, views: list[str], config: TrackerConfig, init: str
         cams = seq.cameras.select(views)
         frame_masks = lambda i: first_masks if i == 0 else seq.masks(frames[i], views)
         start = automatic(cams, first_masks, config, dtype, device, frame_masks=frame_masks, num_frames=len(frames))
-        if body_fit:
-            start = fit_body(start, cams, frame_masks, len(frames), config)
+        if settings.body_fit:                # hypotheses carried: the first frames tracked so, rival bodies fitted
+            carried = settings.tracks_for(len(views)) > 1
+            track = first_frames(settings, seq.fps, config.resolved(len(views))) if carried else None
+            start = fit_bodies(start if carried else replace(start, rivals=[]), cams, frame_masks, len(frames),
+                               config, track)
     return replace(start, pose=legs_at_rest(start.pose, config.resolved(len(views)).dof))
+
+
+def first_frames(settings: PipelineConfig, fps: float, config: TrackerConfig):
+    """How the body fit tracks its first frames where hypotheses are carried (``fit_body``'s
+    ``track``): ``track_paths`` with the fit's body and cameras, the tracking's ``config`` and a
+    state of its own, ``settings.delay`` frames further where there are (so that the last ones
+    are decided as the sequence's will be, not as a path's undecided end), the best path's poses
+    of the first ``count`` frames.
+    -> track(tracker, pose (1, 36), frame_masks, count, num_frames) -> (count, 36)"""
+    def track(tracker: Tracker, pose: torch.Tensor, frame_masks, count: int, num_frames: int) -> torch.Tensor:
+        states = [TrackState(torch.Generator().manual_seed(settings.seed), fps=fps)]
+        tracker = Tracker(tracker.model, tracker.cams, config, pose[0, :3].detach().cpu())
+        for i in range(min(count + settings.delay, num_frames)):
+            track_paths(tracker, tracker.cams, pose, frame_masks(i).to(pose.device), states, settings)
+        return torch.stack([d.pose for d in states[0].finish()[:count]])
+    return track
 
 
 #: The legs' DOFs (hips, knees, ankles of both sides)
@@ -148,7 +174,7 @@ def legs_at_rest(pose: torch.Tensor, dof: str) -> torch.Tensor:
     start's values would be one moment's: a swing leg's rotation at the first frame turns every
     later knee bend sideways, which views from the front see (the paper's 7-DOF ``walk`` flexes
     legs in their sagittal planes). Sets that track every leg DOF keep the start as it is.
-    pose: (B, 32) -> (B, 32)"""
+    pose: (B, 36) -> (B, 36)"""
     tracked = set(DofSet.named(dof).indices)
     held = [i for i in LEG_DOFS if i not in tracked]
     if not held:
@@ -162,8 +188,8 @@ def legs_at_rest(pose: torch.Tensor, dof: str) -> torch.Tensor:
 class TrackState:
     """What the loop keeps of one sequence between frames: its frame-health reference, the pose
     before the current one (for the constant-velocity prediction) and, carrying several
-    hypotheses (``PipelineConfig.tracks``), the M <= K kept ones (M, 32), the kept poses of the
-    frame before they were fitted from (M, 32) and the undecided frames
+    hypotheses (``PipelineConfig.tracks``), the M <= K kept ones (M, 36), the kept poses of the
+    frame before they were fitted from (M, 36) and the undecided frames
     (``search.hypotheses.PathWindow``);  decided: the frames decided and not yet taken
     (``take``), in order;  fps: the sequence's frame rate."""
     generator: torch.Generator
@@ -175,6 +201,7 @@ class TrackState:
     window: PathWindow | None = None
     decided: list[Decided] = field(default_factory=list)
     since_limbs: int = 10 ** 9            # frames since its limbs were last searched again (``LIMB_SEARCH_EVERY``)
+    restarted: bool = False               # the frame's pose is the body searched anew (``recovery.replaced``)
 
     def take(self) -> list[Decided]:
         """The frames decided since the last call, oldest first."""
@@ -196,34 +223,46 @@ def _limbs(tracker: Tracker, settings: PipelineConfig) -> tuple[str, ...]:
 
 def _checked(tracker: Tracker, cams: Cameras, start: torch.Tensor, previous: torch.Tensor | None,
              fitted: torch.Tensor, es: torch.Tensor, masks: torch.Tensor, crops: list, s: int,
-             state: TrackState, limbs: tuple[str, ...]) -> tuple[torch.Tensor, torch.Tensor, bool, bool]:
+             state: TrackState, limbs: tuple[str, ...], anew: bool = False
+             ) -> tuple[torch.Tensor, torch.Tensor, bool, bool]:
     """One sequence's frame health on its fitted pose (``state.monitor``), and recovery where it
-    failed, else the folded limbs' re-search; then, for a frame the body cannot explain, its
+    failed (with ``anew``, where that fails too, the whole body searched again at most every
+    ``LIMB_SEARCH_EVERY`` frames: ``recovery.replaced``, a restart of the path), else the folded
+    limbs' re-search; then, for a frame the body cannot explain, its
     limbs searched again (``search.posture.replaced_limbs``, at most every ``LIMB_SEARCH_EVERY``
     frames); another pose is kept where its full-size E_S is lower. A blank frame keeps ``start``.
 
-    start, previous: (1, 32) the pose the fit started from and the one before;  fitted: (1, 32);
+    start, previous: (1, 36) the pose the fit started from and the one before;  fitted: (1, 36);
     es: (V,) its E_S;  masks: (V, H, W);  crops: the frame fit's (``Tracker.crops``), sequence
-    ``s``'s rows  ->  pose (32,), E_S (V,), judged lost, blank"""
-    views_seen = seen(masks)
+    ``s``'s rows  ->  pose (36,), E_S (V,), judged lost, blank"""
+    views_seen, state.restarted = seen(masks), False
     if sum(views_seen) < 2:                                              # blank: no one to fit
         return start[0], silhouette_error_at(tracker.model, start, cams, tracker.parts, masks)[0], True, True
     pose, monitor, limits = fitted[0], state.monitor, bounds(tracker.parts)
     health = monitor.judge(float(es.mean()))
 
-    def take(candidate: torch.Tensor) -> None:
-        """``candidate`` (1, 32) for the frame where its full-size E_S is lower (health judged again)."""
+    def take(candidate: torch.Tensor, restart: bool = False) -> None:
+        """``candidate`` (1, 36) for the frame where its full-size E_S is lower (health judged again);
+        ``restart``: it is the body searched anew (``TrackState.restarted``), kept only where its
+        E_S is ``RESTART_GAIN`` lower."""
         nonlocal pose, es, health
         candidate_es = silhouette_error_at(tracker.model, candidate, cams, tracker.parts, masks)[0]
         log.debug("another pose for the frame: E_S %.1f -> %.1f %%", 100 * float(es.mean()),
                   100 * float(candidate_es.mean()))
-        if float(candidate_es.mean()) < float(es.mean()):
+        if float(candidate_es.mean()) < float(es.mean()) - (RESTART_GAIN if restart else 0.0):
             pose, es = candidate[0], candidate_es
             health = monitor.judge(float(candidate_es.mean()))
+            state.restarted = restart
 
     if not health.healthy:
         take(recover(tracker, start, previous, masks)[0])
         log.debug("E_S jumped x%.2f; recovery %s", health.ratio, "held" if health.healthy else "failed")
+        if anew and not health.healthy and state.since_limbs > LIMB_SEARCH_EVERY:
+            state.since_limbs = 0
+            before = float(es.mean())
+            take(replaced(tracker, pose[None], masks), restart=True)
+            log.debug("whole body searched again: E_S %.1f -> %.1f %% %s", 100 * before, 100 * float(es.mean()),
+                      "(a restart)" if state.restarted else "(not kept)")
     elif limbs:
         candidate = folded_candidate(tracker, fitted, masks, limbs)
         if candidate is not None:
@@ -252,8 +291,8 @@ def track_frame(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     time (``settings.tracks_for(V)`` > 1) the frame goes to ``track_paths``. The frames decided
     are appended to each state's ``decided`` (here: this frame, at once).
 
-    pose: (S, 32) predictions;  masks: (S, V, H, W), or (V, H, W) when S = 1;  cams: the
-    tracking views at full size  ->  poses (S, 32), E_S (S, V) at full size, joints (S, 17, 3),
+    pose: (S, 36) predictions;  masks: (S, V, H, W), or (V, H, W) when S = 1;  cams: the
+    tracking views at full size  ->  poses (S, 36), E_S (S, V) at full size, joints (S, 17, 3),
     lost (S,) whether each frame was judged lost"""
     if settings.tracks_for(len(cams)) > 1:
         return track_paths(tracker, cams, pose, masks, states, settings)
@@ -284,12 +323,14 @@ def track_paths(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[bool]]:
     """``track_frame`` carrying K = ``settings.tracks_for(V)`` hypotheses per sequence
     (``search.hypotheses``): each kept one and it with its legs swapped, S x 2K starts fitted in
-    one batch; frame health, recovery and the limbs' searches on each sequence's lowest-E_S
-    fit; the K cheapest distinct by path cost kept and pushed to the sequence's ``PathWindow``,
-    which appends the frames it decides to ``decided``. A blank frame keeps the hypotheses.
+    one batch; frame health, recovery (and the whole body searched again where it fails) and
+    the limbs' searches on each sequence's lowest-E_S fit; the K cheapest distinct by path cost
+    kept (a body searched anew always, as a restart of the path) and pushed to the sequence's
+    ``PathWindow``, which appends the frames it decides to ``decided``. A blank frame keeps the
+    hypotheses.
 
     The arguments as ``track_frame`` (``pose`` starts a sequence's hypotheses on its first
-    frame)  ->  per sequence its cheapest kept hypothesis now: poses (S, 32), E_S (S, V),
+    frame)  ->  per sequence its cheapest kept hypothesis now: poses (S, 36), E_S (S, V),
     joints (S, 17, 3), lost (S,)"""
     K = settings.tracks_for(len(cams))
     N = 2 * K
@@ -298,7 +339,7 @@ def track_paths(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
         if st.kept is None:
             st.kept, st.parents, st.window = pose[s:s + 1], pose[s:s + 1], PathWindow(settings.delay, st.fps)
     starts, origins = zip(*(proposals(tracker, st.kept, st.parents, N, st.generator) for st in states))
-    starts = torch.cat(starts)                                                     # (S N, 32)
+    starts = torch.cat(starts)                                                     # (S N, 36)
     crops = tracker.crops(masks)
     fitted, _ = tracker.fit(starts, masks, crops)
     es = silhouette_error_at(tracker.model, fitted, cams, tracker.parts, masks)    # (S N, V)
@@ -312,7 +353,7 @@ def track_paths(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
         k = origins[s][b - s * N]                                  # the kept hypothesis it was fitted from
         parent = st.parents[k:k + 1]
         fitted[b], es[b], lost[b], is_blank = _checked(tracker, cams, starts[b:b + 1], parent, fitted[b:b + 1],
-                                                       es[b], per_seq[s], crops, s, st, limbs)
+                                                       es[b], per_seq[s], crops, s, st, limbs, anew=True)
         blank.append(is_blank)
     joints = forward_kinematics(tracker.model, fitted).joints
     out = []
@@ -331,10 +372,14 @@ def track_paths(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
                 lost[n] = unexplained(es[n], seen_s, limits)
         points = leg_points(joints[rows])
         es_mean = es[rows].mean(-1).double().cpu().numpy()
-        keep = distinct(st.window.costs(es_mean, points), points, K)
+        restart = np.zeros(N, bool)
+        restart[best[s] - rows.start] = st.restarted
+        keep = distinct(st.window.costs(es_mean, points, restart), points, K)
+        if st.restarted and best[s] - rows.start not in keep:       # the body searched anew: kept
+            keep = keep[:K - 1] + [best[s] - rows.start]
         nodes = [Decided(fitted[rows.start + k], es[rows.start + k], joints[rows.start + k], lost[rows.start + k])
                  for k in keep]
-        st.decided += st.window.push(es_mean[keep], points[keep], nodes)
+        st.decided += st.window.push(es_mean[keep], points[keep], nodes, restart[keep])
         st.kept, st.parents = fitted[rows][keep].clone(), st.kept[[origins[s][k] for k in keep]]
         out.append(nodes[0])
     return (torch.stack([d.pose for d in out]), torch.stack([d.es for d in out]), torch.stack([d.joints for d in out]),
@@ -351,7 +396,7 @@ class TrackLog:
 
     def add(self, pose: torch.Tensor, es: torch.Tensor, joints: torch.Tensor, seconds: float,
             lost: bool = False) -> None:
-        """pose: (32,);  es: (V,);  joints: (17, 3) of the next frame; ``lost``: judged lost."""
+        """pose: (36,);  es: (V,);  joints: (17, 3) of the next frame; ``lost``: judged lost."""
         if lost:
             self.lost.append(self.first_frame + len(self.poses))
         self.poses.append(pose.detach().cpu())
@@ -365,7 +410,7 @@ class TrackLog:
     def track(self) -> Track:
         sec = statistics.mean(self.times) if self.times else 0.0
         stack = lambda xs, shape: torch.stack(xs).double() if xs else torch.zeros(0, *shape)
-        return Track(self.seq.name, self.views, self.seq.fps, self.model.shape, stack(self.poses, (32,)),
+        return Track(self.seq.name, self.views, self.seq.fps, self.model.shape, stack(self.poses, (36,)),
                      stack(self.joints, (17, 3)), stack(self.es, (len(self.views),)), self.first_frame, sec,
                      self.config, list(self.lost), self.kernels)
 
@@ -384,7 +429,7 @@ def track_sequence(seq: Sequence, views: list[str], config: TrackerConfig, init:
     dtype = torch.float32
     cams = seq.cameras.select(views)
     first = seq.masks(frames[0], views)
-    start = initialize(seq, views, asked, init, frames, first, dtype, device, settings.body_fit)
+    start = initialize(seq, views, asked, init, frames, first, dtype, device, settings)
     model, pose = start.model, start.pose
     tracker = Tracker(model, cams, config, pose[0, :3].detach().cpu())
     cams_full = cams.to(dtype=dtype, device=device)

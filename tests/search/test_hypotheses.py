@@ -14,7 +14,7 @@ from torchtrack.fit.tracker import _LEFT_LEG, _RIGHT_LEG, Tracker, TrackerConfig
 from torchtrack.io.sequence import Sequence
 from torchtrack.io.track import read_track
 from torchtrack.metrics import ankle_errors, leg_swaps
-from torchtrack.pipeline import (CARRIED_DOF, FEW_VIEWS_TRACKS, PipelineConfig, TrackState, track_frame,
+from torchtrack.pipeline import (CARRIED_DOF, FEW_VIEWS_TRACKS, PipelineConfig, TrackState, first_frames, track_frame,
                                  track_sequence)
 from torchtrack.search import hypotheses
 from torchtrack.search.hypotheses import PathWindow, best_path, brute_force_path, distinct
@@ -37,6 +37,42 @@ def test_the_path_is_the_cheapest_of_all_hypothesis_sequences(seed):
     assert path == brute
     assert end.min() == pytest.approx(cost)
     assert len(end) == sizes[-1]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_path_with_restarts_is_the_cheapest_of_all_hypothesis_sequences(seed):
+    """The same with restarting nodes, whose jumps cost no acceleration: Viterbi and trying
+    every sequence agree, and waiving the jumps makes some path cheaper than without."""
+    rng = np.random.default_rng(100 + seed)
+    T = 3 + seed % 3
+    sizes = rng.integers(1, 4, T)
+    unary = [rng.uniform(0, 5, n) for n in sizes]
+    points = [rng.normal(0, 0.05, (n, 4, 3)) for n in sizes]
+    restart = [rng.random(n) < 0.4 for n in sizes]
+    restart[1][0] = True
+    path, end = best_path(unary, points, 30.0, restart)
+    brute, cost = brute_force_path(unary, points, 30.0, restart)
+    assert path == brute and end.min() == pytest.approx(cost)
+    assert cost < brute_force_path(unary, points, 30.0)[1]
+
+
+def test_a_restart_is_followed_where_its_jump_alone_would_keep_the_lost_lineage():
+    """A lineage lost at frame 5 (its E_S 10 points worse from there on) and the body found again
+    at frame 6 by a jump of 0.4 m: pushed as restarting, the decided path takes the found one
+    from frame 6 on; pushed as an ordinary node, the jump costs more than the window's E_S gain
+    and the lost lineage is written throughout."""
+    pts = _crossing()
+    found = pts + np.array([0.4, 0.0, 0.0])
+    for restarting, expected in ((True, ["lost"] * 6 + ["found"] * 18), (False, ["lost"] * 24)):
+        window, decided = PathWindow(delay=8, fps=30.0), []
+        for f, p in enumerate(pts):
+            if f < 6:
+                decided += window.push(np.array([0.30]), p[None], ["lost"])
+                continue
+            restart = np.array([False, restarting and f == 6])
+            decided += window.push(np.array([0.40, 0.30]), np.stack([p, found[f]]), ["lost", "found"], restart)
+        decided += window.flush()
+        assert decided == expected
 
 
 def _crossing(frames: int = 24):
@@ -202,3 +238,27 @@ def test_blank_frames_keep_the_hypotheses_and_are_listed_lost(walk, tmp_path):
     err = ankle_errors(seq.cameras.select(VIEWS).to(dtype=torch.float64), track.joints.double(),
                        seq.groundtruth[:30].double()).nanmean(dim=(1, 2))
     assert float(err[20:].max()) < 5, err.tolist()
+
+
+def test_the_body_fit_tracks_its_first_frames_through_time_and_beyond_them(walk):
+    """``first_frames`` (how the body fit tracks its first frames with two views), started with
+    the legs exchanged before they cross: its ``count`` poses have no frame swapped where the
+    body fit's one pose a frame swaps most, and it read ``delay`` frames further so that the last
+    ones were decided with the frames after them."""
+    model = BodyModel(shape_from_joints(walk.groundtruth[15]))
+    pose = pose_from_joints(model, walk.groundtruth[15:16])
+    pose[:, _LEFT_LEG], pose[:, _RIGHT_LEG] = pose[:, _RIGHT_LEG].clone(), pose[:, _LEFT_LEG].clone()
+    cams = walk.cameras.select(VIEWS)
+    settings = PipelineConfig(delay=8)
+    config = settings.asked(TrackerConfig(), 2).resolved(2)
+    read = []
+    frame_masks = lambda i: read.append(i) or walk.masks(15 + i, VIEWS)
+    track = first_frames(settings, walk.fps, config)
+    poses = track(Tracker(model, cams, TrackerConfig(dof="full"), pose[0, :3]), pose, frame_masks, 14, 25)
+    assert poses.shape == (14, 32) and read == list(range(22))
+    joints = forward_kinematics(model, poses).joints.double()
+    assert int(leg_swaps(joints, walk.groundtruth[15:29].double()).sum()) == 0
+    one, p = Tracker(model, cams, TrackerConfig(dof="full"), pose[0, :3]), pose
+    alone = torch.cat([p := one.fit(p, walk.masks(15 + i, VIEWS))[0] for i in range(14)])
+    assert int(leg_swaps(forward_kinematics(model, alone).joints.double(), walk.groundtruth[15:29].double()).sum()) >= 7
+    assert len(track(Tracker(model, cams, config, pose[0, :3]), pose, frame_masks, 3, 5)) == 3

@@ -26,11 +26,14 @@ constant-velocity prediction, each leg alone over a grid of hip and knee flexion
 raised to hip height included), and, when the silhouettes' triangulated centroid has moved
 away from the pose, the standing leg grid of the initialization at the new place. All are
 scored by E_S at the coarsest level; the best ``REFINE`` are fitted and the lowest E_S at
-the finest level wins if it beats the tracked pose.
+the finest level wins if it beats the tracked pose. Where hypotheses are carried through time
+and that fails too, the whole body is placed again (``replaced``: the posture search at every
+heading) at most every 10 frames, which the path takes as a restart (``search.hypotheses``).
 """
 from __future__ import annotations
 
 import itertools
+import math
 import logging
 import statistics
 from dataclasses import dataclass, field
@@ -43,6 +46,7 @@ from torchtrack.body.model import DOF_INDEX, PART_INDEX
 from torchtrack.checks import InputError
 from torchtrack.fit.tracker import Tracker
 from torchtrack.geometry.triangulation import triangulate_centroid
+from torchtrack.search.posture import PostureSearch
 from torchtrack.search.scoring import CoarseScorer, leg_hypotheses
 
 log = logging.getLogger(__name__)
@@ -169,8 +173,8 @@ def recovery_hypotheses(tracker: Tracker, pose: torch.Tensor, previous: torch.Te
     within the joint limits, and their E_S at the coarsest level; each leg's grid is scored
     as that leg drawn once per (hip, knee) pair (``CoarseScorer.product``, equal to scoring each pose).
 
-    pose, previous: (1, 32) last healthy pose and the one before it;  masks: (V, H, W)
-    -> (K, 32), (K,)"""
+    pose, previous: (1, 36) last healthy pose and the one before it;  masks: (V, H, W)
+    -> (K, 36), (K,)"""
     model = tracker.model
     scorer = CoarseScorer(tracker.cams, masks, tracker.config, model.dtype, model.device)
     first = model.clamp_to_limits(tracker.hypotheses(pose, None, previous, kinds=("swap", "velocity")))
@@ -198,10 +202,24 @@ def recovery_hypotheses(tracker: Tracker, pose: torch.Tensor, previous: torch.Te
 def recover(tracker: Tracker, pose: torch.Tensor, previous: torch.Tensor | None,
             masks: torch.Tensor) -> tuple[torch.Tensor, float]:
     """The best recovery hypothesis after refinement and its E_S at the finest level.
-    pose, previous: (1, 32);  masks: (V, H, W) full size -> (1, 32), E_S"""
+    pose, previous: (1, 36);  masks: (V, H, W) full size -> (1, 36), E_S"""
     hyps, scores = recovery_hypotheses(tracker, pose, previous, masks)
     order = torch.argsort(scores)[:REFINE]
     fitted, _ = tracker.fit(hyps[order], masks)
     es = tracker.score(fitted, masks)
     i = int(torch.argmin(es))
     return fitted[i:i + 1], float(es[i])
+
+
+def replaced(tracker: Tracker, pose: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+    """The whole body placed again where recovery failed: the posture search's trunk and limb
+    steps (``search.posture``: the heading within a few tenths of a radian, either facing) at
+    the tracked pose's place, facing its way and turned by a quarter turn, so that every heading
+    is within reach (with two views a lost body turns freely while explaining the silhouettes
+    about as well, by up to 2 rad); the tracked pose among the starts; all fitted, the lowest
+    E_S kept. pose: (1, 36);  masks: (V, H, W) full size -> (1, 36)"""
+    search = PostureSearch(tracker.model, tracker.cams, masks, tracker.config, pose[0, :3].detach().cpu())
+    turned = pose.clone()
+    turned[0, DOF_INDEX["rz"]] += math.pi / 2
+    poses, _ = search.fit(torch.cat([search.place(pose, keep=True), search.place(turned)]))
+    return poses[:1]

@@ -194,7 +194,7 @@ def _fill_missing(joints: np.ndarray, source: str) -> np.ndarray:
 
 def _bvh_motion(path: Path, frames: int, start: int, fps: float, rng, unit: str | None, build: str,
                 body_model: str = "paper"):
-    """Poses (F, 32) of the body ``body_model`` (``body.model.MODELS``: the bending one's trunk
+    """Poses (F, 36) of the body ``body_model`` (``body.model.MODELS``: the bending one's trunk
     bends as the BVH's spine) and the rendered body (the BVH's lengths, of ``build``) of a BVH motion."""
     motion = read_bvh(path, unit=unit)
     joints = motion_joints(motion, fps=fps)
