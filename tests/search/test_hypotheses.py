@@ -8,7 +8,7 @@ import torch
 
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import BodyModel
+from torchtrack.body.model import DOF_NAMES, BodyModel
 from torchtrack.commands.cli import main
 from torchtrack.fit.tracker import _LEFT_LEG, _RIGHT_LEG, Tracker, TrackerConfig
 from torchtrack.io.sequence import Sequence
@@ -255,7 +255,7 @@ def test_the_body_fit_tracks_its_first_frames_through_time_and_beyond_them(walk)
     frame_masks = lambda i: read.append(i) or walk.masks(15 + i, VIEWS)
     track = first_frames(settings, walk.fps, config)
     poses = track(Tracker(model, cams, TrackerConfig(dof="full"), pose[0, :3]), pose, frame_masks, 14, 25)
-    assert poses.shape == (14, 32) and read == list(range(22))
+    assert poses.shape == (14, len(DOF_NAMES)) and read == list(range(22))
     joints = forward_kinematics(model, poses).joints.double()
     assert int(leg_swaps(joints, walk.groundtruth[15:29].double()).sum()) == 0
     one, p = Tracker(model, cams, TrackerConfig(dof="full"), pose[0, :3]), pose
