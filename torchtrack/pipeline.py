@@ -15,7 +15,7 @@ import torch
 
 from torchtrack import kernels
 from torchtrack.body.kinematics import forward_kinematics
-from torchtrack.body.model import DOF_NAMES, LEG_JOINTS, BodyModel, DofSet
+from torchtrack.body.model import DOF_NAMES, LEG_JOINTS, NUM_DOFS, BodyModel, DofSet
 from torchtrack.checks import InputError
 from torchtrack.fit.render import silhouette_error_at
 from torchtrack.fit.tracker import Tracker, TrackerConfig
@@ -410,7 +410,7 @@ class TrackLog:
     def track(self) -> Track:
         sec = statistics.mean(self.times) if self.times else 0.0
         stack = lambda xs, shape: torch.stack(xs).double() if xs else torch.zeros(0, *shape)
-        return Track(self.seq.name, self.views, self.seq.fps, self.model.shape, stack(self.poses, (36,)),
+        return Track(self.seq.name, self.views, self.seq.fps, self.model.shape, stack(self.poses, (NUM_DOFS,)),
                      stack(self.joints, (17, 3)), stack(self.es, (len(self.views),)), self.first_frame, sec,
                      self.config, list(self.lost), self.kernels)
 

@@ -42,6 +42,9 @@ def _outline_pixels(model: BodyModel, pose: torch.Tensor, cams: Cameras, parts: 
     return np.round(np.nan_to_num(uv, nan=-1e4).clip(-1e5, 1e5) * (1 << _SHIFT)).astype(np.int32)
 
 
+_LUMBAR = [DOF_INDEX[d] for d in LUMBAR_DOFS]
+
+
 def _with_trunk(uv: np.ndarray, pose: torch.Tensor, parts: list[int], n: int) -> np.ndarray:
     """The trunk's outlines where both its parts are drawn. The hull of the pelvis's lower end and the
     chest's upper end is the paper's torso exactly; the two parts' own hulls poke out of it by single
@@ -54,7 +57,7 @@ def _with_trunk(uv: np.ndarray, pose: torch.Tensor, parts: list[int], n: int) ->
         return uv
     i, j = parts.index(bottom), parts.index(top)
     whole = np.concatenate([uv[:, :, i, :n], uv[:, :, j, n:]], -2)                 # (B, V, 2n, 2)
-    straight = (pose[:, [DOF_INDEX[d] for d in LUMBAR_DOFS]] == 0).all(-1).cpu().numpy()   # (B,)
+    straight = (pose[:, _LUMBAR] == 0).all(-1).cpu().numpy()                     # (B,)
     out = uv.copy() if straight.all() else np.concatenate([uv, whole[:, :, None]], 2)
     out[straight, :, i] = whole[straight]
     out[straight, :, j] = whole[straight][:, :, :1]

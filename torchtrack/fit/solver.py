@@ -39,6 +39,13 @@ def pose_prior(dofs: tuple, dtype=torch.float32, device="cpu") -> torch.Tensor |
     return torch.tensor([weights.get(d, 0.0) for d in dofs], dtype=dtype, device=device)
 
 
+def prior_pull(prior: torch.Tensor, diagonal: torch.Tensor) -> torch.Tensor:
+    """The prior's stiffness on each of its DOFs, scaled to the data term's (module docstring):
+    ``prior (H_kk + 1)``. prior, diagonal: (..., n) the weights and the normal matrix's diagonal
+    on those DOFs -> (..., n)"""
+    return prior * (diagonal + 1)
+
+
 def with_prior(F: torch.Tensor, theta: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
     """Normal systems with the pull of ``prior`` towards 0 added (module docstring).
 
@@ -47,7 +54,7 @@ def with_prior(F: torch.Tensor, theta: torch.Tensor, prior: torch.Tensor) -> tor
     D = theta.shape[1]
     cols = prior.nonzero()[:, 0]
     F = F.clone()
-    p = prior[cols] * (F[:, :, cols, cols] + 1)                          # (B, St, n)
+    p = prior_pull(prior[cols], F[:, :, cols, cols])                    # (B, St, n)
     F[:, :, cols, cols] += p
     F[:, :, cols, D] -= p * theta[:, None, cols]
     return F

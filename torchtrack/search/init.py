@@ -16,14 +16,15 @@ The body's dimensions are then fitted to several frames (``fit_body``).
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
 
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
-from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet, default_shape, initialization_model
 from torchtrack.body.kinematics import forward_kinematics
+from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet, default_shape, initialization_model
 from torchtrack.body.shape import ARM_DETAIL_MODELS, arm_clearance, clearest_frames, parameters_for
 from torchtrack.checks import InputError
 from torchtrack.fit.tracker import Tracker, TrackerConfig
@@ -267,13 +268,14 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
     if arms:                              # forearms and hands of their own: and frames that show them
         joints = forward_kinematics(model, poses).joints
         chosen = clearest_frames(arm_clearance(joints, cams, model.shape["torso_b"]), ARM_FRAMES, chosen)
-    fit = fit_shape(model.shape, cams, [frame_masks(i) for i in chosen], poses[chosen], config, indices,
+    chosen_masks = [frame_masks(i) for i in chosen]
+    fit = fit_shape(model.shape, cams, chosen_masks, poses[chosen], config, indices,
                     reference, dtype=model.dtype, device=model.device)
     model = BodyModel(fit.shape, dtype=model.dtype, device=model.device)
     pose = fit.poses[:1]                                          # chosen[0] is frame 0
     log.info("body fitted to frames %s: %s", chosen, ", ".join(f"{k} x{v:.3f}" for k, v in fit.factors.items()))
     tracker = Tracker(model, cams, tracking, reference)
-    frames_es = float(tracker.score(fit.poses, torch.stack([frame_masks(i) for i in chosen])).mean())
+    frames_es = float(tracker.score(fit.poses, torch.stack(chosen_masks)).mean())
     first_pose = fit.poses.mean(0, keepdim=True)
     if len(cams) < 3:                     # two views: the fitted heading drifts, keep the searched one
         first_pose[:, DOF_INDEX["rz"]] = start.pose[:, DOF_INDEX["rz"]]
@@ -298,7 +300,7 @@ def fit_bodies(start: Initialization, cams: Cameras, frame_masks, num_frames: in
     where the first frame's tie was broken by float rounding. The arguments as ``fit_body``'s."""
     fitted = [fit_body(replace(s, rivals=[]), cams, frame_masks, num_frames, config, track=track)
               for s in [start] + start.rivals]
-    kept = [f for f in fitted if f.frames_es == f.frames_es] or fitted[:1]       # NaN: the fit rejected
+    kept = [f for f in fitted if not math.isnan(f.frames_es)] or fitted[:1]       # NaN: the fit rejected
     best = min(kept, key=lambda f: f.frames_es)
     if len(fitted) > 1:
         heights = [s.model.shape["height"] for s in [start] + start.rivals]

@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 import torch
 
-from torchtrack.body.model import DOF_INDEX, GIRTH_KINDS, PART_INDEX, BodyModel, DofSet
+from torchtrack.body.model import DOF_INDEX, GIRTH_KINDS, PART_INDEX, TRUNK_PARTS, BodyModel, DofSet
 from torchtrack.fit.render import silhouette_error_at
 from torchtrack.fit.tracker import Tracker, TrackerConfig
 from torchtrack.geometry.camera import Cameras
@@ -55,7 +55,7 @@ FINE = tuple(itertools.product((-0.15, 0.0, 0.15), repeat=3))    # the fine grid
 LEG_DOFS = {s: [DOF_INDEX[f"{s}_hip_flex"], DOF_INDEX[f"{s}_hip_abd"], DOF_INDEX[f"{s}_knee_flex"]] for s in "lr"}
 ARM_DOFS = {s: [DOF_INDEX[f"{s}_shoulder_flex"], DOF_INDEX[f"{s}_shoulder_abd"], DOF_INDEX[f"{s}_elbow_flex"]]
             for s in "lr"}
-TRUNK_PARTS = [PART_INDEX["pelvis"], PART_INDEX["chest"], PART_INDEX["head"]]
+TRUNK_AND_HEAD = [PART_INDEX[p] for p in TRUNK_PARTS + ("head",)]
 LEG_PARTS = {s: [PART_INDEX[f"{s}_{p}"] for p in ("thigh", "calf", "foot")] for s in "lr"}
 ARM_PARTS = {s: [PART_INDEX[f"{s}_{p}"] for p in ("upper_arm", "lower_arm", "hand")] for s in "lr"}
 
@@ -134,7 +134,7 @@ class PostureSearch:
             poses[:, LEG_DOFS[s][1]] = 0.0
             poses[:, LEG_DOFS[s][2]] = 0.0
         poses = self.model.clamp_to_limits(poses)
-        es = self._at(poses, TRUNK_PARTS)
+        es = self._at(poses, TRUNK_AND_HEAD)
         kept: list[int] = []
         for i in torch.argsort(es).tolist():
             if all(not _similar(g[i], g[j]) for j in kept):
@@ -164,7 +164,7 @@ class PostureSearch:
         then fine: (M, 36) -> (BEAM, 36), best first."""
         legs = [s for s in "lr" if LEG_PARTS[s][0] in self.parts]
         arms = [s for s in "lr" if ARM_PARTS[s][0] in self.parts]
-        drawn = TRUNK_PARTS + [p for s in legs for p in LEG_PARTS[s] if p in self.parts]
+        drawn = TRUNK_AND_HEAD + [p for s in legs for p in LEG_PARTS[s] if p in self.parts]
         for sides, dofs, grid, parts in ((legs, LEG_DOFS, LEG, drawn), (arms, ARM_DOFS, ARM, self.parts)):
             for s in sides:
                 poses = self._stage(poses, dofs[s], grid, parts, WIDEN, around=False)

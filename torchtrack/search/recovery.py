@@ -33,8 +33,8 @@ heading) at most every 10 frames, which the path takes as a restart (``search.hy
 from __future__ import annotations
 
 import itertools
-import math
 import logging
+import math
 import statistics
 from dataclasses import dataclass, field
 

@@ -31,7 +31,7 @@ from torchtrack.body.kinematics import SOLE_PARTS, forward_kinematics, point_jac
 from torchtrack.body.model import PART_INDEX, BodyModel
 from torchtrack.body.shape import BOUND, SHAPE_NAMES, apply_shape, prior_sigma
 from torchtrack.fit.contour import occluding_contours
-from torchtrack.fit.solver import compute_delta, limit_penalty
+from torchtrack.fit.solver import compute_delta, limit_penalty, prior_pull
 from torchtrack.fit.tracker import Tracker, TrackerConfig
 from torchtrack.geometry.camera import Cameras
 from torchtrack.geometry.pyramid import mask_pyramid
@@ -149,7 +149,7 @@ def fit_shape(base: dict, cams: Cameras, masks: list[torch.Tensor], poses: torch
                 Rzw, Jzw = Rz[k] * wz[k, :, None], Jz[k] * wz[k, :, None]
                 H[b, b] = Hpp + torch.diag(mu[0]) + Rzw.T @ Rz[k]
                 if prior is not None:            # the tracker's pose prior (fit.solver.pose_prior), as when tracking
-                    pull = prior * (Hpp.diagonal() + 1)
+                    pull = prior_pull(prior, Hpp.diagonal())
                     H[b, b] += torch.diag(pull)
                     g[b] -= pull * theta[k]
                 H[b, :S] = Jw.T @ Js[k] + Rzw.T @ Jz[k]
