@@ -3,7 +3,7 @@
 development sequences with automatic and ground-truth init), tracked in this process with the default
 settings otherwise (``torchtrack track SEQ --views vr03,vr13 ...``), one after another.
 
-    PYTHONPATH=. .venv/bin/python experiments/two_view_robustness.py --out /tmp/robust [--only cmu131]
+    PYTHONPATH=. .venv/bin/python experiments/two_view_robustness.py --out /tmp/robust [--only cmu131] [--delay N]
 
 Each run's metrics go to ``OUT/<run>.json`` as soon as it ends (a rerun skips the runs already there: an
 interrupted measurement resumes); ``OUT/table.md`` holds the table of all of them (ankle px mean, swapped
@@ -39,11 +39,11 @@ def runs() -> list[tuple[str, str, str, int, str | None]]:
             for init in ("auto", "groundtruth")]
 
 
-def measure(name: str, seq_name: str, init: str, seed: int, frames: str | None) -> dict:
+def measure(name: str, seq_name: str, init: str, seed: int, frames: str | None, delay: int) -> dict:
     seq = Sequence.open(SEQUENCES / seq_name)
     t0 = time.process_time()
     track = track_sequence(seq, VIEWS, TrackerConfig(), init, parse_frames(frames, seq.num_frames),
-                           settings=PipelineConfig(seed=seed))
+                           settings=PipelineConfig(seed=seed, delay=delay))
     cpu = time.process_time() - t0
     m = evaluate(seq, track, tracked=True)
     return {"run": name, "ankle_px_mean": m["ankle_px_mean"], "leg_swaps": m["leg_swaps"],
@@ -70,6 +70,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True, type=Path)
     parser.add_argument("--only", default="", help="run only those whose name contains this")
+    parser.add_argument("--delay", type=int, default=PipelineConfig.delay, help="frames before a pose is decided")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     logging.getLogger("torchtrack").setLevel(logging.WARNING)
@@ -81,7 +82,7 @@ def main() -> None:
     for i, run in enumerate(todo):
         path = args.out / f"{run[0]}.json"
         if not path.is_file():
-            result = measure(*run)
+            result = measure(*run, args.delay)
             path.write_text(json.dumps(result))
         results.append(json.loads(path.read_text()))
         r = results[-1]
