@@ -54,22 +54,24 @@ SHAPE_PARAMETERS = (
                    ("l_upper_arm", "r_upper_arm", "l_lower_arm", "r_lower_arm"), 0.15),
     # the forearms and hands of their own (``ARM_DETAIL``): the split of the arm's length between
     # upper arm and forearm (like the thigh/calf split, but people differ more there), the
-    # forearm's girth against the upper arm's, the hand's size
+    # forearm's girth against the upper arm's, the hand's girth (not its length: below)
     ShapeParameter("forearm_ratio", (("upper_arm_length", 1), ("lower_arm_length", -1)), _ARMS, 0.1, True),
     ShapeParameter("forearm_girth", (("lower_arm_a", 1), ("lower_arm_b", 1)), ("l_lower_arm", "r_lower_arm"), 0.15),
-    ShapeParameter("hand_size", (("hand_length", 1), ("hand_a", 1), ("hand_b", 1)), ("l_hand", "r_hand"), 0.15),
+    ShapeParameter("hand_girth", (("hand_a", 1), ("hand_b", 1)), ("l_hand", "r_hand"), 0.15),
 )
 SHAPE_NAMES = [p.name for p in SHAPE_PARAMETERS]
 #: The factors that give forearms and hands their own geometry: fitted only when asked for
 #: (``parameters_for``), with frames where the arms are clear of the body added to the fit's
 #: (``arm_clearance``, ``clearest_frames``); the body models (``body.model.MODELS``) that ask.
-ARM_DETAIL = frozenset({"forearm_ratio", "forearm_girth", "hand_size"})
+ARM_DETAIL = frozenset({"forearm_ratio", "forearm_girth", "hand_girth"})
 ARM_DETAIL_MODELS = frozenset({"articulated"})
 BOUND = math.log(1.33)
 #: Not fitted, these follow the height the legs imply: the girths, and the dimensions that
 #: silhouettes do not separate from a fitted one (the ankle's height above the sole from the
 #: calf, the head's distance above the torso from the torso's length: the neck is not modelled
-#: and a free torso grows into it; the torso's top above the neck, whose rim is not tracked).
+#: and a free torso grows into it; the hand's length from the forearm's: the two read as one
+#: limb, and a fitted hand shrinks while the forearm grows, the wrist sliding down the arm;
+#: the torso's top above the neck, whose rim is not tracked).
 FOLLOW_HEIGHT = GIRTH_KEYS | {"ankle_height", "neck_to_head", "hand_length", "shoulder_half_width", "torso_top"}
 
 
