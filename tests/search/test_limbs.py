@@ -231,3 +231,22 @@ def test_track_frame_refits_the_ends_only_when_configured(scene, monkeypatch):
                     PipelineConfig(end_hypotheses=k))
         assert len(calls) == refits
         calls.clear()
+
+
+
+def test_a_forearm_thrown_out_nearly_straight_is_found_by_a_long_forearm(cameras):
+    """The arm raised out above the shoulder, the elbow bent 0.3 rad; the tracked body's
+    forearm 30 % longer and its arm thicker than the subject's (a fitted body is not the
+    subject's) and folded. From the grid's step at 0.6 rad the refit stops 0.2 rad short of
+    straight; a step at 0.3 rad is where it unfolds to."""
+    scene = _scene(cameras, r_shoulder_flex=0.2, r_shoulder_abd=2.0, r_shoulder_rot=0.9, r_elbow_flex=0.3)
+    cams, truth, masks = scene
+    shape = dict(BodyModel().shape)
+    shape["lower_arm_length"] *= 1.3
+    for key, factor in (("lower_arm_a", 1.3), ("lower_arm_b", 1.3), ("upper_arm_a", 1.2), ("upper_arm_b", 1.2)):
+        shape[key] *= factor
+    tracker = Tracker(BodyModel(shape, dtype=torch.float32), cams, TrackerConfig(dof="body"), truth[0, :3])
+    fitted, _ = tracker.fit(_folded(truth), masks)
+    assert float(fitted[0, DOF_INDEX["r_elbow_flex"]]) > FOLDED
+    refitted, _ = tracker.fit(folded_candidate(tracker, fitted, masks, whole=False), masks)
+    assert abs(float(refitted[0, DOF_INDEX["r_elbow_flex"]]) - 0.3) < 0.1

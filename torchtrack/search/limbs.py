@@ -45,11 +45,13 @@ from torchtrack.search.scoring import CoarseScorer
 
 log = logging.getLogger(__name__)
 
-#: The forearm about the tracked upper arm (5 x 5); where that gains nothing, the whole arm
+#: The forearm about the tracked upper arm (5 x 7: the elbow in 0.3 rad steps up to 1.2, where
+#: a forearm thrown out lands; from a step 0.3 rad off a fitted forearm longer than the
+#: subject's stops short of straight); where that gains nothing, the whole arm
 #: (4 x 3 x 3 x 3: too coarse to beat a nearly right arm, it moves one whose upper arm was lost
 #: with the forearm; the tracking of the frames after refines its forearm)
 FOREARM = (("shoulder_rot", "elbow_flex"),
-           list(itertools.product((-1.2, -0.6, 0.0, 0.6, 1.2), (0.0, 0.6, 1.2, 1.8, 2.5))))
+           list(itertools.product((-1.2, -0.6, 0.0, 0.6, 1.2), (0.0, 0.3, 0.6, 0.9, 1.2, 1.8, 2.5))))
 WHOLE_ARM = (("shoulder_flex", "shoulder_abd", "shoulder_rot", "elbow_flex"),
              list(itertools.product((-0.6, 0.2, 1.0, 1.8), (0.2, 1.0, 1.8), (-0.8, 0.0, 0.8), (0.2, 1.2, 2.2))))
 #: The calf about the tracked thigh (5); where that gains nothing, hip x knee flexion (5 x 4)
