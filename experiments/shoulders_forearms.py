@@ -11,7 +11,8 @@ there. The body starts from the anthropometric one of the height the true legs i
 does); its pose is ``pose_from_joints`` of the true joints; ``search.shapefit.fit_shape`` (the body fit's
 own solver, every DOF and part, girths too) fits the shape factors with the poses of ``--frames`` frames,
 either spread evenly over the sequence or the ones whose arms are clearest of the trunk
-(``body.shape.arm_clearance`` of the true joints), with today's factors or with ``ARM_DETAIL`` too; then
+(``arm_clearance`` of the true joints; the body fit used such frames until the hand's length
+was tied to the height, see ``shoulders_forearms.md``), with today's factors or with ``ARM_DETAIL`` too; then
 E_S of the fitted body at the true poses (re-posed from the joints) of every ``--every``-th frame, all
 parts drawn, views vr03, vr05, vr07, vr13, mean over frames and views.
 true-es: the same E_S for the body a track fitted (its track.json's), posed by ``pose_from_joints`` of the
@@ -38,14 +39,37 @@ import torch
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
 from torchtrack.commands.bench import Bench
 from torchtrack.body.model import JOINT_INDEX, PART_NAMES, BodyModel, DofSet, default_shape, height_from_legs
-from torchtrack.body.shape import arm_clearance, parameters_for
+from torchtrack.body.shape import parameters_for
 from torchtrack.fit.render import render_silhouettes, silhouette_error
 from torchtrack.fit.tracker import TrackerConfig
+from torchtrack.geometry.camera import Cameras
 from torchtrack.io.sequence import Sequence
 from torchtrack.io.track import read_track
 from torchtrack.search.shapefit import fit_shape, select_frames
 
 VIEWS = ["vr03", "vr05", "vr07", "vr13"]
+
+
+def arm_clearance(joints: torch.Tensor, cams: Cameras, half_width: float) -> torch.Tensor:
+    """How far the arms are clear of the trunk in the views, per frame: the mean over views and
+    over elbows and wrists of the image distance from the trunk's axis (the segment pelvis ->
+    neck) in excess of the trunk's half width, in half widths (0: on the trunk's outline or
+    over it). A frame of arms hanging at the sides scores little in the side views, where they
+    cover the trunk; one with the arms swung or raised scores high.
+
+    joints: (K, 17, 3) world metres (``JOINT_NAMES``);  half_width: the trunk's lateral
+    half width in metres (``torso_b``) -> (K,)"""
+    names = ("pelvis", "neck", "l_elbow", "r_elbow", "l_wrist", "r_wrist")
+    uv = cams.project(joints[:, None, [JOINT_INDEX[n] for n in names]].to(cams.R.dtype))    # (K, V, 6, 2)
+    a, b, arm = uv[..., 0, :], uv[..., 1, :], uv[..., 2:, :]
+    axis = b - a                                                                 # (K, V, 2)
+    length = axis.norm(dim=-1).clamp(min=1e-6)
+    t = (((arm - a[..., None, :]) * axis[..., None, :]).sum(-1) / length[..., None] ** 2).clamp(0, 1)
+    d = (arm - a[..., None, :] - t[..., None] * axis[..., None, :]).norm(dim=-1)   # (K, V, 4) px
+    # the trunk's half width in pixels: its projected length scaled by width / length (upright)
+    torso_length = (joints[:, JOINT_INDEX["neck"]] - joints[:, JOINT_INDEX["pelvis"]]).norm(dim=-1)   # (K,)
+    half = length * (half_width / torso_length.to(length.dtype)).clamp(min=1e-6)[:, None]
+    return (d / half[..., None] - 1).clamp(min=0).mean((1, 2))
 
 
 def _es(model: BodyModel, joints: torch.Tensor, seq: Sequence, cams, frames: list[int],

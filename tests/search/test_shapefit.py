@@ -142,10 +142,10 @@ def test_a_body_fit_that_explains_frame_0_worse_is_rejected(long_legged, monkeyp
     assert fit_body(start, cams, lambda i: seq.masks(i, VIEWS), 5, cfg) is start
 
 
-def test_the_articulated_body_fit_adds_arm_factors_and_frames_that_show_the_arms(long_legged, monkeypatch):
+def test_the_articulated_body_fit_adds_arm_factors_on_the_same_frames(long_legged, monkeypatch):
     """``--model articulated``: the body fit frees the forearm and hand factors and fits them
-    with the frames whose arms are clearest of the trunk besides the evenly spread ones, its
-    clavicles at rest (it runs as the bending body); the paper's body fits neither."""
+    with the same evenly spread frames, its clavicles at rest (it runs as the bending body);
+    the paper's body fits no arm factors."""
     seq = long_legged
     cams = seq.cameras.select(VIEWS)
     seen = {}
@@ -160,5 +160,5 @@ def test_the_articulated_body_fit_adds_arm_factors_and_frames_that_show_the_arms
         start = from_groundtruth(seq.groundtruth[0])
         fit_body(start, cams, lambda i: seq.masks(i, VIEWS), seq.num_frames, cfg, first=30, frames=4)
     assert seen["paper"][0] == 4 and not seen["paper"][1] & ARM_DETAIL and seen["paper"][2] == "paper"
-    assert seen["articulated"][0] == 4 + init_module.ARM_FRAMES and seen["articulated"][1] >= ARM_DETAIL
+    assert seen["articulated"][0] == 4 and seen["articulated"][1] >= ARM_DETAIL
     assert seen["articulated"][2] == "bending"

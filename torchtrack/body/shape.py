@@ -17,8 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
-from torchtrack.body.model import GIRTH_KEYS, JOINT_INDEX, PART_INDEX, height_from_legs, standing_pelvis_height
-from torchtrack.geometry.camera import Cameras
+from torchtrack.body.model import GIRTH_KEYS, PART_INDEX, height_from_legs, standing_pelvis_height
 
 
 @dataclass(frozen=True)
@@ -61,8 +60,7 @@ SHAPE_PARAMETERS = (
 )
 SHAPE_NAMES = [p.name for p in SHAPE_PARAMETERS]
 #: The factors that give forearms and hands their own geometry: fitted only when asked for
-#: (``parameters_for``), with frames where the arms are clear of the body added to the fit's
-#: (``arm_clearance``, ``clearest_frames``); the body models (``body.model.MODELS``) that ask.
+#: (``parameters_for``); the body models (``body.model.MODELS``) that ask.
 ARM_DETAIL = frozenset({"forearm_ratio", "forearm_girth", "hand_girth"})
 ARM_DETAIL_MODELS = frozenset({"articulated"})
 BOUND = math.log(1.33)
@@ -105,38 +103,3 @@ def apply_shape(base: dict[str, float], s: torch.Tensor, indices: list[int]) -> 
     shape["height"] = height
     shape["pelvis_height"] = standing_pelvis_height(shape)
     return shape
-
-
-def arm_clearance(joints: torch.Tensor, cams: Cameras, half_width: float) -> torch.Tensor:
-    """How far the arms are clear of the trunk in the views, per frame: the mean over views and
-    over elbows and wrists of the image distance from the trunk's axis (the segment pelvis ->
-    neck) in excess of the trunk's half width, in half widths (0: on the trunk's outline or
-    over it). A frame of arms hanging at the sides scores little in the side views, where they
-    cover the trunk; one with the arms swung or raised scores high.
-
-    joints: (K, 17, 3) world metres (``JOINT_NAMES``);  half_width: the trunk's lateral
-    half width in metres (``torso_b``) -> (K,)"""
-    names = ("pelvis", "neck", "l_elbow", "r_elbow", "l_wrist", "r_wrist")
-    uv = cams.project(joints[:, None, [JOINT_INDEX[n] for n in names]].to(cams.R.dtype))    # (K, V, 6, 2)
-    a, b, arm = uv[..., 0, :], uv[..., 1, :], uv[..., 2:, :]
-    axis = b - a                                                                 # (K, V, 2)
-    length = axis.norm(dim=-1).clamp(min=1e-6)
-    t = (((arm - a[..., None, :]) * axis[..., None, :]).sum(-1) / length[..., None] ** 2).clamp(0, 1)
-    d = (arm - a[..., None, :] - t[..., None] * axis[..., None, :]).norm(dim=-1)   # (K, V, 4) px
-    # the trunk's half width in pixels: its projected length scaled by width / length (upright)
-    torso_length = (joints[:, JOINT_INDEX["neck"]] - joints[:, JOINT_INDEX["pelvis"]]).norm(dim=-1)   # (K,)
-    half = length * (half_width / torso_length.to(length.dtype)).clamp(min=1e-6)[:, None]
-    return (d / half[..., None] - 1).clamp(min=0).mean((1, 2))
-
-
-def clearest_frames(clearance: torch.Tensor, k: int, chosen: list[int], apart: int = 3) -> list[int]:
-    """``chosen`` and up to ``k`` more frames: those of the highest ``clearance`` (K,) that clear
-    the arms of the trunk at all, each at least ``apart`` frames from every other (neighbours
-    repeat one pose) -> sorted frame indices."""
-    out = list(chosen)
-    for f in torch.argsort(torch.nan_to_num(clearance, nan=0.0), descending=True).tolist():
-        if len(out) == len(chosen) + k or not float(clearance[f]) > 0:
-            break
-        if all(abs(f - g) >= apart for g in out):
-            out.append(f)
-    return sorted(out)

@@ -23,9 +23,8 @@ import numpy as np
 import torch
 
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
-from torchtrack.body.kinematics import forward_kinematics
 from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet, default_shape, initialization_model
-from torchtrack.body.shape import ARM_DETAIL_MODELS, arm_clearance, clearest_frames, parameters_for
+from torchtrack.body.shape import ARM_DETAIL_MODELS, parameters_for
 from torchtrack.checks import InputError
 from torchtrack.fit.tracker import Tracker, TrackerConfig
 from torchtrack.geometry.camera import Cameras
@@ -42,7 +41,6 @@ COARSE_HIP_FLEX, COARSE_KNEE_FLEX = (-0.3, 0.0, 0.3), (0.3,)   # the first, coar
 LEAN = (0.0, 0.08, 0.16)  # torso pitch forwards (rad) tried when refining
 FIT_DOF = "full"
 HEIGHT_SPREAD = 0.06      # heights searched around the one the silhouettes' top implies (m)
-ARM_FRAMES = 2            # frames of the arms clearest of the trunk added to the body fit's (ARM_DETAIL_MODELS)
 FIT_WORSE = 0.05          # E_S fraction by which a body fit may explain frame 0 worse before it is rejected
 KEEP = 3                  # (height, heading) pairs of the coarse stage searched in full
 POSTURE_HEIGHTS = (1.55, 1.70, 1.85)   # body heights (m) of the posture search
@@ -228,8 +226,9 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
     current body and shape and poses fitted jointly to ``frames`` of them (``select_frames``,
     ``torchtrack.search.shapefit``; one round: a second barely changes the lengths); a body
     model that gives forearms and hands their own factors (``body.shape.ARM_DETAIL_MODELS``)
-    adds the ``ARM_FRAMES`` frames whose arms are clearest of the trunk (``clearest_frames``). The
-    fit runs as ``body.model.initialization_model`` of ``config``'s body (as ``automatic``);  track:
+    fits them too, on the same frames (frames added where the arms were clearest of the trunk
+    moved the legs' fit and cost the ankles: experiments/shoulders_forearms.md). The fit runs as
+    ``body.model.initialization_model`` of ``config``'s body (as ``automatic``);  track:
     how those frames are tracked, ``track(tracker, pose, frame_masks, count, num_frames)`` ->
     (count, 36) poses (the pipeline's hypotheses carried through time where the views are few,
     decided with the frames after them: one pose per frame swaps and strays with the legs there,
@@ -265,9 +264,6 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
             poses.append(p)
         poses = torch.cat(poses)
     chosen = select_frames(count, frames)
-    if arms:                              # forearms and hands of their own: and frames that show them
-        joints = forward_kinematics(model, poses).joints
-        chosen = clearest_frames(arm_clearance(joints, cams, model.shape["torso_b"]), ARM_FRAMES, chosen)
     chosen_masks = [frame_masks(i) for i in chosen]
     fit = fit_shape(model.shape, cams, chosen_masks, poses[chosen], config, indices,
                     reference, dtype=model.dtype, device=model.device)
