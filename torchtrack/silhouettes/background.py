@@ -156,9 +156,14 @@ def colour_gains(frame: np.ndarray, reference: np.ndarray, step: int = 2 * SPARS
     return np.median(np.ascontiguousarray(ratios.T), axis=1).astype(np.float32)
 
 
+LEVELS = np.arange(256, dtype=np.float64)[:, None]
+
+
 def scaled(image: np.ndarray, gains: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8 with each channel multiplied by its gain (3,), rounded and saturated."""
-    return cv2.multiply(image, (float(gains[0]), float(gains[1]), float(gains[2]), 0.0), dtype=cv2.CV_8U)
+    """(H, W, 3) uint8 with each channel multiplied by its gain (3,), rounded and saturated (by
+    a table of the 256 levels per channel: ``cv2.multiply``'s values, a quarter of its time)."""
+    table = np.clip(np.rint(LEVELS * np.asarray(gains, np.float64)), 0, 255).astype(np.uint8)
+    return cv2.LUT(image, table[None])
 
 
 def shrink(image: np.ndarray, c: int) -> np.ndarray:
@@ -202,15 +207,18 @@ class Background:
     """The background of one view, at full size and at 1/``coarse`` (where most of a frame's
     foreground is decided; full size only along its outline, ``at``).
 
-    image (H, W, 3) uint8 BGR (kept as float32 ``model`` for ``update``);  small (H // coarse,
-    W // coarse, 3) uint8, its block means;  threshold: the colour distance (0-441) above which
-    a pixel is foreground, 0 = automatic;  shadows: whether shadow pixels are excluded."""
+    image (H, W, 3) uint8 BGR (read only until the first ``update``, which copies it and keeps
+    a float32 ``model`` of it: a background that never learns costs no full-size copies);  small
+    (H // coarse, W // coarse, 3) uint8, its block means (given, or made by ``shrink``);  threshold:
+    the colour distance (0-441) above which a pixel is foreground, 0 = automatic;  shadows:
+    whether shadow pixels are excluded."""
 
-    def __init__(self, image: np.ndarray, threshold: float = 0.0, shadows: bool = True, coarse: int = 1):
+    def __init__(self, image: np.ndarray, threshold: float = 0.0, shadows: bool = True, coarse: int = 1,
+                 small: np.ndarray | None = None):
         self.coarse = coarse
-        self.image = image.copy()
-        self.model = self.image.astype(np.float32)
-        self.small = shrink(self.image, coarse)
+        self.image = image
+        self.model: np.ndarray | None = None
+        self.small = shrink(self.image, coarse) if small is None else small
         self.sparse = np.ascontiguousarray(self.image[::SPARSE, ::SPARSE])   # where gain and threshold are read
         self.threshold, self.shadows = threshold, shadows
 
@@ -261,6 +269,11 @@ class Background:
         c = self.coarse
         x, y, w, h = box
         free = cv2.dilate(subject, np.ones((15 // c | 1,) * 2, np.uint8)) == 0
+        if self.model is None:
+            self.model = self.image.astype(np.float32)
+            self.image = self.image.copy()
+            if c == 1:
+                self.small = self.image                        # ``shrink`` by 1 is the image itself
         model = self.model[y:y + h, x:x + w]                   # a view: learnt in place
         f = frame[y:y + h, x:x + w]
         for m, rate in ((free & (rejected == 0), SLOW), (free & (rejected > 0), FAST)):

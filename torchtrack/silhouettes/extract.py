@@ -133,14 +133,16 @@ def match_names(videos: list[str], cameras: list[str], source: Path) -> dict[str
 
 class ViewMasks:
     """One view's silhouettes frame by frame, within a box around where its subject was: the box
-    (x, y, w, h at full size, multiples of ``hull.SCALE``). A frame's foreground is decided at
+    (x, y, w, h in the frames' pixels, multiples of ``scale``). A frame's foreground is decided at
     1/``MaskOptions.coarse`` (``raw``: the box's, opened and closed), its subject chosen there
-    (``select``), and its outline decided again at full size (``refine``)."""
+    (``select``), and its outline decided again at full size (``refine``). ``size`` (H, W) is the
+    frames' size and ``scale`` the hull's reduction of them: ``hull.SCALE`` for full-size frames,
+    ``SCALE // c`` for frames given at 1/c."""
 
-    def __init__(self, background: Background, size: tuple[int, int], options: MaskOptions):
-        self.background, self.size, self.options = background, size, options
+    def __init__(self, background: Background, size: tuple[int, int], options: MaskOptions, scale: int = SCALE):
+        self.background, self.size, self.options, self.scale = background, size, options, scale
         self.c = background.coarse
-        self.box = self.whole = (0, 0, size[1] // SCALE * SCALE, size[0] // SCALE * SCALE)
+        self.box = self.whole = (0, 0, size[1] // scale * scale, size[0] // scale * scale)
         self.raw = np.zeros((0, 0), np.uint8)
         self.inside = self.raw
         self.frame = np.zeros((0, 0, 3), np.uint8)
@@ -149,9 +151,9 @@ class ViewMasks:
 
     def foreground(self, frame: np.ndarray) -> np.ndarray:
         """The opened and closed raw foreground of ``frame`` (H, W, 3) in the box, at
-        1/``coarse`` (``raw``), and at 1/``SCALE`` over the whole image for the hull
-        -> (H // SCALE, W // SCALE) uint8 {0, 1}."""
-        c = self.c
+        1/``coarse`` (``raw``), and at 1/``scale`` over the whole image for the hull
+        -> (H // scale, W // scale) uint8 {0, 1}."""
+        c, S = self.c, self.scale
         self.frame = frame
         x, y, w, h = self.box
         sq, self.threshold, self.gain = self.background.distance(frame, self.box)
@@ -159,14 +161,14 @@ class ViewMasks:
         o = self.options
         m = _opened_closed(m, int(o.open_px / c + 0.5), int(o.close_px / c + 0.5))
         self.raw = m
-        small = np.zeros((self.size[0] // SCALE, self.size[1] // SCALE), np.uint8)
-        small[y // SCALE:(y + h) // SCALE, x // SCALE:(x + w) // SCALE] = cv2.resize(
-            m, (w // SCALE, h // SCALE), interpolation=cv2.INTER_AREA) > 0
+        small = np.zeros((self.size[0] // S, self.size[1] // S), np.uint8)
+        small[y // S:(y + h) // S, x // S:(x + w) // S] = cv2.resize(
+            m, (w // S, h // S), interpolation=cv2.INTER_AREA) > 0
         return small
 
     def select(self, support_small: np.ndarray | None) -> np.ndarray:
         """The subject's silhouette in the box from the raw foreground, at 1/``coarse``: with the
-        hull's support (at 1/``SCALE``, whole image), the supported components but small ones away
+        hull's support (at 1/``scale``, whole image), the supported components but small ones away
         from the largest (``_large_or_near``), within the support;
         without (None or empty), the largest component and those near it; small holes filled
         -> (h // coarse, w // coarse) uint8 {0, 1}."""
@@ -179,9 +181,10 @@ class ViewMasks:
         if support_small is None or not support_small.any() or self.options.keep == "largest":
             return _filled(_largest_and_near(labels, stats))
         x, y, w, h = self.box
-        support = cv2.resize(support_small[y // SCALE:(y + h) // SCALE, x // SCALE:(x + w) // SCALE], m.shape[::-1],
+        S = self.scale
+        support = cv2.resize(support_small[y // S:(y + h) // S, x // S:(x + w) // S], m.shape[::-1],
                              interpolation=cv2.INTER_NEAREST)
-        keep = _fraction(labels, support, n, SCALE // self.c) >= SUPPORTED
+        keep = _fraction(labels, support, n, S // self.c) >= SUPPORTED
         keep[0] = False
         if not keep.any():
             return np.zeros_like(m)
@@ -218,7 +221,7 @@ class ViewMasks:
         """The box the next frame is searched in: around the subject (``mask`` of this box at
         1/``coarse``) and its support, widened by ``MARGIN``; the whole image where there is neither."""
         x, y, w, h = self.box
-        c = self.c
+        c, S = self.c, self.scale
         boxes = []
         pts = cv2.findNonZero(mask)
         if pts is not None:
@@ -226,7 +229,7 @@ class ViewMasks:
             boxes.append((bx * c + x, by * c + y, bw * c, bh * c))
         if support_small is not None and support_small.any():
             bx, by, bw, bh = cv2.boundingRect(cv2.findNonZero(support_small))
-            boxes.append((bx * SCALE, by * SCALE, bw * SCALE, bh * SCALE))
+            boxes.append((bx * S, by * S, bw * S, bh * S))
         if not boxes:
             self.box = self.whole
             return
@@ -234,8 +237,8 @@ class ViewMasks:
         x1, y1 = max(b[0] + b[2] for b in boxes), max(b[1] + b[3] for b in boxes)
         mx, my = int(MARGIN * (x1 - x0)) + 40, int(MARGIN * (y1 - y0)) + 40
         W, H = self.whole[2], self.whole[3]
-        x0, y0 = max(0, x0 - mx) // SCALE * SCALE, max(0, y0 - my) // SCALE * SCALE
-        x1, y1 = min(W, -(-(x1 + mx) // SCALE) * SCALE), min(H, -(-(y1 + my) // SCALE) * SCALE)
+        x0, y0 = max(0, x0 - mx) // S * S, max(0, y0 - my) // S * S
+        x1, y1 = min(W, -(-(x1 + mx) // S) * S), min(H, -(-(y1 + my) // S) * S)
         self.box = (x0, y0, x1 - x0, y1 - y0)
 
 
@@ -353,33 +356,49 @@ class Extractor:
 
 def _free_background(first: np.ndarray, samples: list[np.ndarray], masks: list[np.ndarray],
                      plate: np.ndarray | None, repaired: np.ndarray, seen: list[np.ndarray],
-                     c: int) -> np.ndarray:
-    """Per pixel the mean of the samples (H, W, 3) uint8 in which it is free of the person
-    (``FREE_PX`` from their masks, (H // c, W // c) uint8 at 1/c), where there are at least 3
-    such samples; elsewhere ``first``. With a plate (H, W, 3) uint8, the plate is kept where it
-    agrees with that mean, and where ``first`` repaired it (``repaired`` (H, W) bool) from the
-    samples' median at 1/c, the mean is taken; where the person seldom leaves and, as the other
-    views see it (``seen``: per sample (H // c, W // c) uint8), stands in most samples (their
-    median shows the person, and this view's masks may have missed it), the plate again."""
-    total = np.zeros(first.shape, np.float32)
-    count = np.zeros(first.shape[:2], np.float32)
+                     c: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel the mean of the samples (H // c, W // c, 3) uint8 (at 1/c) in which it is free
+    of the person (``FREE_PX`` from their masks, (H // SCALE, W // SCALE) uint8 at the hull's
+    1/SCALE), where there are at least 3 such samples; elsewhere ``first`` (H, W, 3) uint8. With
+    a plate (H, W, 3) uint8, the plate is kept where it agrees with that mean, and where
+    ``first`` repaired it (``repaired`` (H // c, W // c) bool) from the samples' median, the
+    mean is taken; where the person seldom leaves and, as the other views see it (``seen``: per
+    sample (H // SCALE, W // SCALE) uint8), stands in most samples (their median shows the
+    person, and this view's masks may have missed it), the plate again. -> the background at
+    full size (H, W, 3) uint8 (the mean brought to full size bilinearly) and at 1/c
+    (H // c, W // c, 3) uint8 (the mean itself)."""
+    h, w = samples[0].shape[:2]
+    m = SCALE // c                                   # the masks' reduction of the samples
+    total = np.zeros((h, w, 3), np.float32)
+    count = np.zeros((h, w), np.float32)
     covered = np.zeros(masks[0].shape, np.float32)
-    for img, m, s in zip(samples, masks, seen):
+    for img, mask, s in zip(samples, masks, seen):
         covered += s
-        free = expand((cv2.dilate(m, np.ones((FREE_PX // c | 1,) * 2, np.uint8)) == 0).astype(np.uint8),
-                      first.shape[:2], c)
+        free = expand((cv2.dilate(mask, np.ones((FREE_PX // SCALE | 1,) * 2, np.uint8)) == 0).astype(np.uint8),
+                      (h, w), m)
         cv2.accumulate(img, total, mask=free)
         cv2.accumulate(free, count)
     ok = count >= 3
     mean = cv2.convertScaleAbs(total / np.maximum(count, 1)[..., None])
-    out = first.copy()
+    small = shrink(first, c).copy()
+    back = np.zeros((h, w), bool)
     if plate is not None:
-        d = cv2.absdiff(mean, plate)
-        back = repaired & ~ok & (expand((covered > len(masks) / 2).astype(np.uint8), first.shape[:2], c) > 0)
-        out[back] = plate[back]
+        plate_small = shrink(plate, c)
+        d = cv2.absdiff(mean, plate_small)
+        back = repaired & ~ok & (expand((covered > len(masks) / 2).astype(np.uint8), (h, w), m) > 0)
+        small[back] = plate_small[back]
         ok &= (cv2.max(cv2.max(d[..., 0], d[..., 1]), d[..., 2]) >= AGREE) | repaired
-    out[ok] = mean[ok]
-    return out
+    small[ok] = mean[ok]
+    if c == 1:
+        return small, small
+    H, W = first.shape[:2]
+    out = first.copy()
+    if back.any():
+        where = expand(back.astype(np.uint8), (H, W), c) > 0
+        out[where] = plate[where]
+    where = expand(ok.astype(np.uint8), (H, W), c) > 0
+    out[where] = cv2.resize(mean, (W, H), interpolation=cv2.INTER_LINEAR)[where]
+    return out, small
 
 
 SOURCE = "recording.json"    # in a sequence written by ``write_sequence``: where its masks came from
@@ -406,18 +425,18 @@ def source_videos(seq_dir: Path) -> dict[str, Path]:
     return {v: Path(p) for v, p in videos.items() if Path(p).exists()}
 
 
-def _first_backgrounds(views, samples, smalls, plates, sizes, pool, src, repair: bool,
+def _first_backgrounds(views, smalls, plates, sizes, pool, src, repair: bool,
                        c: int) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
     """Per view its first background (H, W, 3) uint8: the samples' median without a plate; with
     one, the plate repaired where it shows what has left (``background.PlateEvidence.left``).
     Both are worked out on the samples at 1/c (``smalls``) and brought to full size bilinearly,
-    and returned with the pixels so made, (H, W) bool (``_free_background`` puts the samples'
-    full-size pixels there wherever the person leaves them), and the plate (or None)."""
+    and returned with the pixels so made, (H // c, W // c) bool (``_free_background`` puts the
+    samples' mean there wherever the person leaves them), and the plate (or None)."""
     def first(v: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         H, W = sizes[v]
         if plates[v] is None:
             return (cv2.resize(temporal_median(smalls[v]), (W, H), interpolation=cv2.INTER_LINEAR),
-                    np.ones((H, W), bool), None)
+                    np.ones(smalls[v][0].shape[:2], bool), None)
         plate = next(iter(plates[v]))
         if plate.shape[:2] != sizes[v]:
             raise InputError(f"{plates[v].path}: the plate is {plate.shape[1]}x{plate.shape[0]}, "
@@ -426,12 +445,12 @@ def _first_backgrounds(views, samples, smalls, plates, sizes, pool, src, repair:
         image, repaired = evidence.repaired(evidence.left() if repair else np.zeros_like(evidence.wrong))
         log.info("%s: %.1f %% of the plate of %s shows what has left: taken from the recording", src,
                  100 * float(repaired.mean()), v)
-        take = expand(repaired, (H, W), c) > 0
         if not repaired.any():
-            return plate, take, plate
+            return plate, repaired > 0, plate
+        take = expand(repaired, (H, W), c) > 0
         out = plate.copy()
         out[take] = cv2.resize(image, (W, H), interpolation=cv2.INTER_LINEAR)[take]
-        return out, take, plate
+        return out, repaired > 0, plate
     return dict(zip(views, pool.map(first, views)))
 
 
@@ -472,14 +491,11 @@ def _write_sequence(src: Path, out: Path, options: MaskOptions, unit: str | None
         f.decoder_threads = max(1, cpus // workers)
     with ThreadPoolExecutor(workers) as pool:
         plates = {v: background_frames(src, v) for v in views}
-        samples = dict(zip(views, pool.map(lambda v: sources[v].sample(options.samples), views)))
+        sizes = dict(zip(views, pool.map(lambda v: sources[v].size, views)))
         for v in views:
-            if not samples[v]:
-                raise InputError(f"{sources[v].path}: no frames")
             if plates[v] is None:
                 log.warning("%s: no background/%s.<ext>: the background is estimated from the recording itself",
                             src, v)
-        sizes = {v: samples[v][0].shape[:2] for v in views}
         cams = calib.cameras
         for v in views:
             H, W = (int(s) for s in cams.sizes[cams.names.index(v)])
@@ -492,15 +508,16 @@ def _write_sequence(src: Path, out: Path, options: MaskOptions, unit: str | None
         c = options.coarse or max(k for k in (1, 2, 4) if k == 1 or side // k >= COARSE_SIDE)
         log.info("%s: foreground decided at 1/%d of the image size, outlines at full size", src, c)
         grid = pool.submit(CaptureGrid, cams) if options.keep == "subject" and len(views) >= 2 else None
-        smalls = dict(zip(views, pool.map(lambda v: [shrink(f, c) for f in samples[v]], views)))
-        firsts = _first_backgrounds(views, samples, smalls, plates, sizes, pool, src, options.repair, c)
-        smalls.clear()
+        # the samples are kept at 1/c only: all that the first backgrounds, the samples' masks and
+        # the free background need (a full-size background is made from them where it is needed)
+        samples = dict(zip(views, pool.map(lambda v: sources[v].sample(options.samples, c), views)))
+        firsts = _first_backgrounds(views, samples, plates, sizes, pool, src, options.repair, c)
         if grid is not None:
             grid = grid.result()
             log.info("%s: the capture volume's hull: %d voxels of %.0f mm", src, len(grid.points), 1000 * grid.voxel)
         # where the person is in each sample: at the hull's 1/SCALE, which is all that "free" needs
-        vm = [ViewMasks(Background(firsts[v][0], options.threshold, options.shadows, SCALE), sizes[v], options)
-              for v in views]
+        vm = [ViewMasks(Background(shrink(firsts[v][0], c), options.threshold, options.shadows, SCALE // c),
+                        samples[v][0].shape[:2], options, SCALE // c) for v in views]
         extractor = Extractor(vm, grid, pool)
         n_samples = min(len(samples[v]) for v in views)
         masks_of_samples, seen = [], []
@@ -511,13 +528,13 @@ def _write_sequence(src: Path, out: Path, options: MaskOptions, unit: str | None
             masks_of_samples.append([extractor.coarse(k) for k in range(len(views))])
             seen.append(list(pool.map(extractor.seen_by_others, range(len(views)))))
 
-        def repaired(k: int) -> np.ndarray:
+        def free(k: int) -> Background:
             v = views[k]
             first, made, plate = firsts[v]
-            return _free_background(first, samples[v][:n_samples], [m[k] for m in masks_of_samples], plate,
-                                    made, [s[k] for s in seen], SCALE)
-        vm = [ViewMasks(Background(bg, options.threshold, options.shadows, c), sizes[v], options)
-              for v, bg in zip(views, pool.map(repaired, range(len(views))))]
+            image, small = _free_background(first, samples[v][:n_samples], [m[k] for m in masks_of_samples],
+                                            plate, made, [s[k] for s in seen], c)
+            return Background(image, options.threshold, options.shadows, c, small)
+        vm = [ViewMasks(bg, sizes[v], options) for v, bg in zip(views, pool.map(free, range(len(views))))]
         extractor = Extractor(vm, grid, pool)
         samples.clear()
         masks_of_samples.clear()

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from torchtrack.checks import InputError
+from torchtrack.silhouettes.background import shrink
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".mpg", ".mpeg", ".m4v", ".wmv", ".webm", ".mts", ".mjpeg")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".pbm")
@@ -26,6 +27,7 @@ class Frames:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.decoder_threads = 0
+        self._size: tuple[int, int] | None = None
         if self.path.is_dir():
             self.files = sorted(p for p in self.path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
             if not self.files:
@@ -66,20 +68,34 @@ class Frames:
         finally:
             cap.release()
 
-    def sample(self, n: int) -> list[np.ndarray]:
-        """Up to ``n`` frames spread evenly over the source (a video's others are grabbed, not
-        decoded into images)."""
+    @property
+    def size(self) -> tuple[int, int]:
+        """(H, W) of the frames, read from the first one (decoded once); InputError if there is none."""
+        if self._size is None:
+            frames = iter(self)
+            first = next(frames, None)
+            frames.close()
+            if first is None:
+                raise InputError(f"{self.path}: no frames")
+            self._size = first.shape[:2]
+        return self._size
+
+    def sample(self, n: int, c: int = 1) -> list[np.ndarray]:
+        """Up to ``n`` frames spread evenly over the source, at 1/c of their size (``shrink``):
+        (H // c, W // c, 3) uint8 each. A video's others are grabbed, not converted into images,
+        and at c > 1 the full-size images are decoded into one buffer, not kept."""
         step = max(1, self.count // n) if self.count > 0 else 1
         if self.files is not None:
-            out = [img for i, img in enumerate(self) if i % step == 0]
+            out = [shrink(img, c) for i, img in enumerate(self) if i % step == 0]
         else:
-            out, cap, i = [], self._capture(), 0
+            out, cap, i, buffer = [], self._capture(), 0, None
             try:
                 while cap.grab():
                     if i % step == 0:
-                        ok, img = cap.retrieve()
+                        ok, img = cap.retrieve(buffer)
                         if ok:
-                            out.append(img)
+                            out.append(shrink(img, c))
+                            buffer = img if c > 1 else None
                     i += 1
             finally:
                 cap.release()
