@@ -6,7 +6,7 @@ the pixels that the subject does not cover: slowly where they are background, wh
 exposure and drifting light, and fast where they were foreground that no other camera supports
 (a ghost of the person left in the background where they stood, a bystander who left).
 
-The foreground of a frame (``Background.distance`` at a reduced size, ``Background.at`` at full
+The foreground of a frame (``Background.foreground`` at a reduced size, ``Background.at`` at full
 size along the outline): its global colour balance is matched to the background's (per channel
 the median ratio over a sparse grid of pixels: auto exposure and auto white balance), the colour
 distance is the Euclidean distance of the BGR values, and the threshold is ``threshold`` or
@@ -222,11 +222,12 @@ class Background:
         self.sparse = np.ascontiguousarray(self.image[::SPARSE, ::SPARSE])   # where gain and threshold are read
         self.threshold, self.shadows = threshold, shadows
 
-    def distance(self, frame: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, float, np.ndarray]:
-        """The squared colour distance of ``frame`` (H, W, 3) uint8 to the background within
-        ``box`` (x, y, w, h, multiples of ``coarse``) at 1/``coarse``, colour balance matched,
-        shadows at 0 -> ((h // coarse, w // coarse) float32, the threshold of the (unsquared)
-        distance, the gains (3,)). Gains and threshold are read on a sparse grid of the whole image."""
+    def foreground(self, frame: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, float, np.ndarray]:
+        """Where ``frame`` (H, W, 3) uint8 differs from the background by more than the threshold
+        (colour balance matched, shadows excluded) within ``box`` (x, y, w, h, multiples of
+        ``coarse``) at 1/``coarse`` -> ((h // coarse, w // coarse) uint8 {0, 1}, the threshold of
+        the colour distance, the gains (3,)). Gains and threshold are read on a sparse grid of the
+        whole image."""
         c = self.coarse
         fs, bs = np.ascontiguousarray(frame[::SPARSE, ::SPARSE]), self.sparse
         gain = colour_gains(fs, bs, 2)             # every 16th pixel: 8000 of a 2-megapixel image
@@ -241,15 +242,16 @@ class Background:
             floor = max(18.0, 4.0 * float(np.median(sparse)))             # above the sensor noise
             above = sparse[sparse > floor]
             threshold = max(floor, 0.35 * float(np.median(above))) if above.size else floor
-        if self.shadows:                           # tested where the distance would make foreground
-            at = np.flatnonzero(sq > threshold ** 2)
+        mask = (sq > threshold ** 2).view(np.uint8)
+        if self.shadows:                           # tested where the distance makes foreground
+            at = np.flatnonzero(mask)
             dark = _shadows(f.reshape(-1, 3)[at].astype(np.float32), b.reshape(-1, 3)[at].astype(np.float32))
-            sq.reshape(-1)[at[dark]] = 0.0
-        return sq, threshold, gain
+            mask.reshape(-1)[at[dark]] = 0
+        return mask, threshold, gain
 
     def at(self, frame: np.ndarray, index: np.ndarray, gain: np.ndarray, threshold: float) -> np.ndarray:
         """Whether the full-size pixels ``index`` (N,) int (flat, row-major) of ``frame`` (H, W, 3)
-        uint8 are foreground (``distance``'s rule at full size, with its gains (3,) and threshold)
+        uint8 are foreground (``foreground``'s rule at full size, with its gains (3,) and threshold)
         -> (N,) uint8 {0, 1}."""
         fp = frame.reshape(-1, 3)[index].astype(np.float32)
         bp = np.minimum(np.rint(self.image.reshape(-1, 3)[index] * gain.astype(np.float32)), 255)

@@ -156,8 +156,7 @@ class ViewMasks:
         c, S = self.c, self.scale
         self.frame = frame
         x, y, w, h = self.box
-        sq, self.threshold, self.gain = self.background.distance(frame, self.box)
-        m = (sq > self.threshold ** 2).astype(np.uint8)
+        m, self.threshold, self.gain = self.background.foreground(frame, self.box)
         o = self.options
         m = _opened_closed(m, int(o.open_px / c + 0.5), int(o.close_px / c + 0.5))
         self.raw = m
@@ -190,7 +189,7 @@ class ViewMasks:
             return np.zeros_like(m)
         keep &= _large_or_near(stats, keep)       # one person: no small blobs away from the rest
         # a bystander merged with the subject is cut where no view agrees
-        return _filled(keep.astype(np.uint8)[labels] & support)
+        return _filled(_labelled(labels, keep) & support)
 
     def refine(self, mask: np.ndarray) -> np.ndarray:
         """The silhouette ``mask`` (h // coarse, w // coarse) of the box at full size: each pixel
@@ -256,7 +255,7 @@ def _largest_and_near(labels: np.ndarray, stats: np.ndarray) -> np.ndarray:
         gap_x = max(0, kx - (x + w), x - (kx + kw))
         gap_y = max(0, ky - (y + h), y - (ky + kh))
         keep[k] = np.hypot(gap_x, gap_y) <= NEAR * h
-    return keep[labels]
+    return _labelled(labels, keep)
 
 
 def _large_or_near(stats: np.ndarray, among: np.ndarray) -> np.ndarray:
@@ -269,6 +268,17 @@ def _large_or_near(stats: np.ndarray, among: np.ndarray) -> np.ndarray:
     gap = np.hypot(np.maximum(0, np.maximum(kx - (x + w), x - (kx + kw))),
                    np.maximum(0, np.maximum(ky - (y + h), y - (ky + kh))))
     return among & ((areas >= PART * areas[largest]) | (gap <= NEAR * h))
+
+
+def _labelled(labels: np.ndarray, chosen: np.ndarray) -> np.ndarray:
+    """Where ``labels`` (h, w) int32 is one of the ``chosen`` (n,) bool (or {0, 1}) labels -> (h, w)
+    uint8 {0, 1}: by OpenCV's table lookup where the labels fit in a byte (5x NumPy's gather)."""
+    chosen = chosen.astype(np.uint8)
+    if len(chosen) > 256:
+        return chosen[labels]
+    table = np.zeros(256, np.uint8)
+    table[:len(chosen)] = chosen
+    return cv2.LUT(labels.astype(np.uint8), table)
 
 
 def _fraction(labels: np.ndarray, support: np.ndarray, n: int, step: int = SCALE) -> np.ndarray:
@@ -297,7 +307,7 @@ def _filled(m: np.ndarray) -> np.ndarray:
     if not fill.any():
         return m
     out = m.copy()
-    out[y0:y1, x0:x1] |= fill.astype(np.uint8)[labels]
+    out[y0:y1, x0:x1] |= _labelled(labels, fill)
     return out
 
 

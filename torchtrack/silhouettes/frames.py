@@ -41,6 +41,8 @@ class Frames:
             self.count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
             self.count = self.count if self.count > 0 else -1
             self.fps = cap.get(cv2.CAP_PROP_FPS)
+            H, W = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)), int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+            self._size = (H, W) if H > 0 and W > 0 else None     # as decoded (turned by its rotation)
             cap.release()
 
     def _capture(self) -> cv2.VideoCapture:
@@ -70,7 +72,8 @@ class Frames:
 
     @property
     def size(self) -> tuple[int, int]:
-        """(H, W) of the frames, read from the first one (decoded once); InputError if there is none."""
+        """(H, W) of the frames: as the video's container says, else read from the first frame
+        (decoded once); InputError if there is none."""
         if self._size is None:
             frames = iter(self)
             first = next(frames, None)
@@ -85,8 +88,14 @@ class Frames:
         (H // c, W // c, 3) uint8 each. A video's others are grabbed, not converted into images,
         and at c > 1 the full-size images are decoded into one buffer, not kept."""
         step = max(1, self.count // n) if self.count > 0 else 1
+        size = self.size
+
+        def small(img: np.ndarray, i: int) -> np.ndarray:
+            if img.shape[:2] != size:
+                raise InputError(f"{self.path}: frame {i} is {img.shape[1]}x{img.shape[0]}, not {size[1]}x{size[0]}")
+            return shrink(img, c)
         if self.files is not None:
-            out = [shrink(img, c) for i, img in enumerate(self) if i % step == 0]
+            out = [small(img, i) for i, img in enumerate(self) if i % step == 0]
         else:
             out, cap, i, buffer = [], self._capture(), 0, None
             try:
@@ -94,7 +103,7 @@ class Frames:
                     if i % step == 0:
                         ok, img = cap.retrieve(buffer)
                         if ok:
-                            out.append(shrink(img, c))
+                            out.append(small(img, i))
                             buffer = img if c > 1 else None
                     i += 1
             finally:
