@@ -131,10 +131,13 @@ def plate_evidence(plate: np.ndarray, samples: list[np.ndarray]) -> PlateEvidenc
     grown = cv2.dilate(seldom, np.ones((9, 9), np.uint8))
     ys, xs = np.nonzero(grown)
     median = np.zeros_like(plate)
-    median[ys, xs] = np.median(np.stack([s[ys, xs] for s in samples]), axis=0).astype(np.uint8)
-    near = [np.abs(s[ys, xs].astype(np.int16) - median[ys, xs]).max(-1) < AGREE for s in samples]
+    there = np.stack([s[ys, xs] for s in samples])                    # (S, N, 3): the samples there
+    middle = np.median(there, axis=0).astype(np.uint8)
+    median[ys, xs] = middle
+    near = cv2.absdiff(there.reshape(len(samples), -1), np.tile(middle.reshape(1, -1), (len(samples), 1)))
+    near = near.reshape(there.shape).max(-1) < AGREE
     wrong = np.zeros(plate.shape[:2], np.uint8)
-    wrong[ys, xs] = np.mean(near, axis=0) >= SAMPLES_STABLE
+    wrong[ys, xs] = near.mean(0) >= SAMPLES_STABLE
     wrong &= seldom
     changes = np.zeros(plate.shape[:2], np.float32)
     for a, b in zip(samples[:-1], samples[1:]):
