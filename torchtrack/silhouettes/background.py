@@ -256,8 +256,9 @@ class Background:
         """Whether the full-size pixels ``index`` (N,) int (flat, row-major) of ``frame`` (H, W, 3)
         uint8 are foreground (``foreground``'s rule at full size, with its gains (3,) and threshold)
         -> (N,) uint8 {0, 1}."""
-        fp = frame.reshape(-1, 3)[index].astype(np.float32)
-        bp = np.minimum(np.rint(self.image.reshape(-1, 3)[index] * gain.astype(np.float32)), 255)
+        fp = np.take(frame.reshape(-1, 3), index, axis=0).astype(np.float32)     # (take: 2.5x [index])
+        table = np.minimum(np.rint(LEVELS.astype(np.float32) * gain.astype(np.float32)), 255).astype(np.uint8)
+        bp = cv2.LUT(np.take(self.image.reshape(-1, 3), index, axis=0)[None], table[None])[0].astype(np.float32)
         d = fp - bp
         out = np.einsum("ij,ij->i", d, d) > threshold ** 2
         if self.shadows and out.any():
