@@ -7,8 +7,8 @@ import pytest
 
 from torchtrack.checks import InputError
 from torchtrack.commands.cli import main
-from torchtrack.silhouettes.background import Background, plate_evidence, temporal_median
-from torchtrack.silhouettes.extract import MaskOptions, ViewMasks, match_names
+from torchtrack.silhouettes.background import Background, plate_evidence, shrink, temporal_median
+from torchtrack.silhouettes.extract import MaskOptions, ViewMasks, _labelled, match_names
 from torchtrack.silhouettes.frames import Frames
 from torchtrack.io.pose2sim import write_toml
 from torchtrack.io.sequence import Sequence
@@ -235,3 +235,27 @@ def test_with_a_hull_small_supported_blobs_away_from_the_subject_are_dropped():
     m = view.select(support)
     assert m[80, 50] == 1 and m[48, 62] == 1                                   # legs and hand kept
     assert m[6, 91] == 0                                                       # the far blob dropped
+
+
+@pytest.mark.parametrize("coarse", [1, 2])
+def test_a_background_copies_its_image_when_it_first_learns(coarse):
+    """A background reads its image until it first learns (``update``): then it learns on a copy,
+    and its reduced image (at coarse 1 the image itself) follows what it learnt."""
+    rng = np.random.default_rng(4)
+    image, _ = _scene(rng, person=False)
+    given = image.copy()
+    bg = Background(image, coarse=coarse)
+    brighter = np.clip(image.astype(np.int16) + 60, 0, 255).astype(np.uint8)
+    empty = np.zeros((H // coarse, W // coarse), np.uint8)
+    bg.update(brighter, empty, empty, (0, 0, W, H))
+    assert np.array_equal(image, given)                        # the caller's image untouched
+    assert bg.image.mean() > image.mean() + 0.5                # learnt (SLOW of 60 grey levels)
+    assert np.array_equal(bg.small, bg.image if coarse == 1 else shrink(bg.image, coarse))
+
+
+def test_chosen_components_by_table_equal_numpy_gather():
+    rng = np.random.default_rng(5)
+    for n in (3, 256, 300):
+        labels = rng.integers(0, n, (40, 50)).astype(np.int32)
+        chosen = rng.random(n) < 0.5
+        assert np.array_equal(_labelled(labels, chosen), chosen.astype(np.uint8)[labels])
