@@ -248,7 +248,8 @@ class Background:
         mask = (sq > threshold ** 2).view(np.uint8)
         if self.shadows:                           # tested where the distance makes foreground
             at = np.flatnonzero(mask)
-            dark = _shadows(f.reshape(-1, 3)[at].astype(np.float32), b.reshape(-1, 3)[at].astype(np.float32))
+            dark = _shadows(np.take(f.reshape(-1, 3), at, axis=0).astype(np.float32),
+                            np.take(b.reshape(-1, 3), at, axis=0).astype(np.float32))
             mask.reshape(-1)[at[dark]] = 0
         return mask, threshold, gain
 
