@@ -185,8 +185,11 @@ def expand(mask: np.ndarray, size: tuple[int, int], c: int) -> np.ndarray:
     if c == 1 and mask.shape == tuple(size):
         return mask
     h, w = mask.shape
+    big = cv2.resize(mask, (w * c, h * c), interpolation=cv2.INTER_NEAREST)
+    if big.shape == tuple(size):
+        return big
     out = np.zeros(size, mask.dtype)
-    out[:h * c, :w * c] = cv2.resize(mask, (w * c, h * c), interpolation=cv2.INTER_NEAREST)
+    out[:h * c, :w * c] = big
     return out
 
 
@@ -201,7 +204,7 @@ def _shadows(fp: np.ndarray, bp: np.ndarray) -> np.ndarray:
     ratio = sf / sb
     out = (ratio > 0.3) & (ratio < 0.92)
     dark = np.flatnonzero(out)
-    d = fp[dark] / sf[dark, None] - bp[dark] / sb[dark, None]
+    d = np.take(fp, dark, axis=0) / sf[dark, None] - np.take(bp, dark, axis=0) / sb[dark, None]
     out[dark] = np.einsum("ij,ij->i", d, d) < CHROMA ** 2
     return out
 
