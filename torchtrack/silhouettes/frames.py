@@ -41,8 +41,6 @@ class Frames:
             self.count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
             self.count = self.count if self.count > 0 else -1
             self.fps = cap.get(cv2.CAP_PROP_FPS)
-            H, W = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)), int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
-            self._size = (H, W) if H > 0 and W > 0 else None     # as decoded (turned by its rotation)
             cap.release()
 
     def _capture(self) -> cv2.VideoCapture:
@@ -72,8 +70,8 @@ class Frames:
 
     @property
     def size(self) -> tuple[int, int]:
-        """(H, W) of the frames: as the video's container says, else read from the first frame
-        (decoded once); InputError if there is none."""
+        """(H, W) of the frames, read from the first one, decoded once (a container's stated size
+        may precede a rotation); InputError if there is none."""
         if self._size is None:
             frames = iter(self)
             first = next(frames, None)
