@@ -2,16 +2,17 @@
 
 Two passes over the videos, the views of a frame in parallel threads (OpenCV releases the GIL):
 
-1. **Background.** ``MaskOptions.samples`` frames spread over each video are kept. The first
-   background is the plate (``background/<view>.<ext>``), repaired where it shows what has left
-   (``background.PlateEvidence``: people who stood there when it was taken, moved objects), or,
-   without a plate, the samples' median (both worked out at the reduced size below). The
-   samples' silhouettes under it, at the hull's 1/4 and chosen by the cameras together
-   (``hull``), say where the person is in each sample; the background becomes, per pixel, the
-   mean of the samples in which that pixel is free of the person (with a plate: where the plate
-   disagrees with that mean), and stays the first one where the person never leaves -- except a
-   repaired pixel where the other views see the person stand in most samples, which gets the
-   plate back (the samples' median there is the person).
+1. **Background.** ``MaskOptions.samples`` frames spread over each video are kept, at the
+   reduced size below only (all that is worked out from them; a 1080p view's full-size samples
+   would be 150 MB). The first background is the plate (``background/<view>.<ext>``), repaired
+   where it shows what has left (``background.PlateEvidence``: people who stood there when it
+   was taken, moved objects), or, without a plate, the samples' median. The samples'
+   silhouettes under it, at the hull's 1/4 and chosen by the cameras together (``hull``), say
+   where the person is in each sample; the background becomes, per pixel, the mean of the
+   samples in which that pixel is free of the person (with a plate: where the plate disagrees
+   with that mean; at full size that mean brought up bilinearly), and stays the first one where
+   the person never leaves -- except a repaired pixel where the other views see the person
+   stand in most samples, which gets the plate back (the samples' median there is the person).
 2. **Masks.** Each frame's raw foreground (``background.Background``) within a box around where
    the subject was in the frame before, opened and closed; the components that the visual hull
    of all views supports are kept, cut to that support, small holes filled; every few frames the
