@@ -6,7 +6,7 @@ the pixels that the subject does not cover: slowly where they are background, wh
 exposure and drifting light, and fast where they were foreground that no other camera supports
 (a ghost of the person left in the background where they stood, a bystander who left).
 
-The foreground of a frame (``Background.distance`` at a reduced size, ``Background.at`` at full
+The foreground of a frame (``Background.foreground`` at a reduced size, ``Background.at`` at full
 size along the outline): its global colour balance is matched to the background's (per channel
 the median ratio over a sparse grid of pixels: auto exposure and auto white balance), the colour
 distance is the Euclidean distance of the BGR values, and the threshold is ``threshold`` or
@@ -131,10 +131,13 @@ def plate_evidence(plate: np.ndarray, samples: list[np.ndarray]) -> PlateEvidenc
     grown = cv2.dilate(seldom, np.ones((9, 9), np.uint8))
     ys, xs = np.nonzero(grown)
     median = np.zeros_like(plate)
-    median[ys, xs] = np.median(np.stack([s[ys, xs] for s in samples]), axis=0).astype(np.uint8)
-    near = [np.abs(s[ys, xs].astype(np.int16) - median[ys, xs]).max(-1) < AGREE for s in samples]
+    there = np.stack([s[ys, xs] for s in samples])                    # (S, N, 3): the samples there
+    middle = np.median(there, axis=0).astype(np.uint8)
+    median[ys, xs] = middle
+    near = cv2.absdiff(there.reshape(len(samples), -1), np.tile(middle.reshape(1, -1), (len(samples), 1)))
+    near = near.reshape(there.shape).max(-1) < AGREE
     wrong = np.zeros(plate.shape[:2], np.uint8)
-    wrong[ys, xs] = np.mean(near, axis=0) >= SAMPLES_STABLE
+    wrong[ys, xs] = near.mean(0) >= SAMPLES_STABLE
     wrong &= seldom
     changes = np.zeros(plate.shape[:2], np.float32)
     for a, b in zip(samples[:-1], samples[1:]):
@@ -156,9 +159,14 @@ def colour_gains(frame: np.ndarray, reference: np.ndarray, step: int = 2 * SPARS
     return np.median(np.ascontiguousarray(ratios.T), axis=1).astype(np.float32)
 
 
+LEVELS = np.arange(256, dtype=np.float64)[:, None]
+
+
 def scaled(image: np.ndarray, gains: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8 with each channel multiplied by its gain (3,), rounded and saturated."""
-    return cv2.multiply(image, (float(gains[0]), float(gains[1]), float(gains[2]), 0.0), dtype=cv2.CV_8U)
+    """(H, W, 3) uint8 with each channel multiplied by its gain (3,), rounded and saturated (by
+    a table of the 256 levels per channel: ``cv2.multiply``'s values, a quarter of its time)."""
+    table = np.clip(np.rint(LEVELS * np.asarray(gains, np.float64)), 0, 255).astype(np.uint8)
+    return cv2.LUT(image, table[None])
 
 
 def shrink(image: np.ndarray, c: int) -> np.ndarray:
@@ -177,8 +185,11 @@ def expand(mask: np.ndarray, size: tuple[int, int], c: int) -> np.ndarray:
     if c == 1 and mask.shape == tuple(size):
         return mask
     h, w = mask.shape
+    big = cv2.resize(mask, (w * c, h * c), interpolation=cv2.INTER_NEAREST)
+    if big.shape == tuple(size):
+        return big
     out = np.zeros(size, mask.dtype)
-    out[:h * c, :w * c] = cv2.resize(mask, (w * c, h * c), interpolation=cv2.INTER_NEAREST)
+    out[:h * c, :w * c] = big
     return out
 
 
@@ -193,7 +204,7 @@ def _shadows(fp: np.ndarray, bp: np.ndarray) -> np.ndarray:
     ratio = sf / sb
     out = (ratio > 0.3) & (ratio < 0.92)
     dark = np.flatnonzero(out)
-    d = fp[dark] / sf[dark, None] - bp[dark] / sb[dark, None]
+    d = np.take(fp, dark, axis=0) / sf[dark, None] - np.take(bp, dark, axis=0) / sb[dark, None]
     out[dark] = np.einsum("ij,ij->i", d, d) < CHROMA ** 2
     return out
 
@@ -202,23 +213,27 @@ class Background:
     """The background of one view, at full size and at 1/``coarse`` (where most of a frame's
     foreground is decided; full size only along its outline, ``at``).
 
-    image (H, W, 3) uint8 BGR (kept as float32 ``model`` for ``update``);  small (H // coarse,
-    W // coarse, 3) uint8, its block means;  threshold: the colour distance (0-441) above which
-    a pixel is foreground, 0 = automatic;  shadows: whether shadow pixels are excluded."""
+    image (H, W, 3) uint8 BGR (read only until the first ``update``, which copies it and keeps
+    a float32 ``model`` of it: a background that never learns costs no full-size copies);  small
+    (H // coarse, W // coarse, 3) uint8, its block means (given, or made by ``shrink``);  threshold:
+    the colour distance (0-441) above which a pixel is foreground, 0 = automatic;  shadows:
+    whether shadow pixels are excluded."""
 
-    def __init__(self, image: np.ndarray, threshold: float = 0.0, shadows: bool = True, coarse: int = 1):
+    def __init__(self, image: np.ndarray, threshold: float = 0.0, shadows: bool = True, coarse: int = 1,
+                 small: np.ndarray | None = None):
         self.coarse = coarse
-        self.image = image.copy()
-        self.model = self.image.astype(np.float32)
-        self.small = shrink(self.image, coarse)
+        self.image = image
+        self.model: np.ndarray | None = None
+        self.small = shrink(self.image, coarse) if small is None else small
         self.sparse = np.ascontiguousarray(self.image[::SPARSE, ::SPARSE])   # where gain and threshold are read
         self.threshold, self.shadows = threshold, shadows
 
-    def distance(self, frame: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, float, np.ndarray]:
-        """The squared colour distance of ``frame`` (H, W, 3) uint8 to the background within
-        ``box`` (x, y, w, h, multiples of ``coarse``) at 1/``coarse``, colour balance matched,
-        shadows at 0 -> ((h // coarse, w // coarse) float32, the threshold of the (unsquared)
-        distance, the gains (3,)). Gains and threshold are read on a sparse grid of the whole image."""
+    def foreground(self, frame: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, float, np.ndarray]:
+        """Where ``frame`` (H, W, 3) uint8 differs from the background by more than the threshold
+        (colour balance matched, shadows excluded) within ``box`` (x, y, w, h, multiples of
+        ``coarse``) at 1/``coarse`` -> ((h // coarse, w // coarse) uint8 {0, 1}, the threshold of
+        the colour distance, the gains (3,)). Gains and threshold are read on a sparse grid of the
+        whole image."""
         c = self.coarse
         fs, bs = np.ascontiguousarray(frame[::SPARSE, ::SPARSE]), self.sparse
         gain = colour_gains(fs, bs, 2)             # every 16th pixel: 8000 of a 2-megapixel image
@@ -233,18 +248,21 @@ class Background:
             floor = max(18.0, 4.0 * float(np.median(sparse)))             # above the sensor noise
             above = sparse[sparse > floor]
             threshold = max(floor, 0.35 * float(np.median(above))) if above.size else floor
-        if self.shadows:                           # tested where the distance would make foreground
-            at = np.flatnonzero(sq > threshold ** 2)
-            dark = _shadows(f.reshape(-1, 3)[at].astype(np.float32), b.reshape(-1, 3)[at].astype(np.float32))
-            sq.reshape(-1)[at[dark]] = 0.0
-        return sq, threshold, gain
+        mask = (sq > threshold ** 2).view(np.uint8)
+        if self.shadows:                           # tested where the distance makes foreground
+            at = np.flatnonzero(mask)
+            dark = _shadows(np.take(f.reshape(-1, 3), at, axis=0).astype(np.float32),
+                            np.take(b.reshape(-1, 3), at, axis=0).astype(np.float32))
+            mask.reshape(-1)[at[dark]] = 0
+        return mask, threshold, gain
 
     def at(self, frame: np.ndarray, index: np.ndarray, gain: np.ndarray, threshold: float) -> np.ndarray:
         """Whether the full-size pixels ``index`` (N,) int (flat, row-major) of ``frame`` (H, W, 3)
-        uint8 are foreground (``distance``'s rule at full size, with its gains (3,) and threshold)
+        uint8 are foreground (``foreground``'s rule at full size, with its gains (3,) and threshold)
         -> (N,) uint8 {0, 1}."""
-        fp = frame.reshape(-1, 3)[index].astype(np.float32)
-        bp = np.minimum(np.rint(self.image.reshape(-1, 3)[index] * gain.astype(np.float32)), 255)
+        fp = np.take(frame.reshape(-1, 3), index, axis=0).astype(np.float32)     # (take: 2.5x [index])
+        table = np.minimum(np.rint(LEVELS.astype(np.float32) * gain.astype(np.float32)), 255).astype(np.uint8)
+        bp = cv2.LUT(np.take(self.image.reshape(-1, 3), index, axis=0)[None], table[None])[0].astype(np.float32)
         d = fp - bp
         out = np.einsum("ij,ij->i", d, d) > threshold ** 2
         if self.shadows and out.any():
@@ -261,6 +279,11 @@ class Background:
         c = self.coarse
         x, y, w, h = box
         free = cv2.dilate(subject, np.ones((15 // c | 1,) * 2, np.uint8)) == 0
+        if self.model is None:
+            self.model = self.image.astype(np.float32)
+            self.image = self.image.copy()
+            if c == 1:
+                self.small = self.image                        # ``shrink`` by 1 is the image itself
         model = self.model[y:y + h, x:x + w]                   # a view: learnt in place
         f = frame[y:y + h, x:x + w]
         for m, rate in ((free & (rejected == 0), SLOW), (free & (rejected > 0), FAST)):
