@@ -181,6 +181,34 @@ def test_a_two_view_crossing_started_swapped_is_tracked_unswapped(walk):
     assert sum(both) >= 5                                      # the swapped assignment was carried along
 
 
+def test_a_full_set_of_kept_hypotheses_also_proposes_the_first_ones_motion(walk):
+    """Each kept hypothesis proposes itself and its legs swapped; with no room left to fill, the
+    first (cheapest) one's constant-velocity prediction takes the last one's swap's place, so a
+    motion's onset is followed even when K distinct hypotheses are kept; with room, it fills."""
+    model = BodyModel(shape_from_joints(walk.groundtruth[10]))
+    now = pose_from_joints(model, walk.groundtruth[10:13])                      # 3 kept, cheapest first
+    before = pose_from_joints(model, walk.groundtruth[8:11])                    # each one's pose before
+    tracker = Tracker(model, walk.cameras.select(VIEWS), TrackerConfig(), now[0, :3])
+
+    def swap(p):
+        out = p.clone()
+        out[_LEFT_LEG], out[_RIGHT_LEG] = p[_RIGHT_LEG], p[_LEFT_LEG]
+        return out
+    starts, origins = hypotheses.proposals(tracker, now, before, 6, None)
+    moving = now[0].clone()
+    moving[tracker.dofs] += now[0, tracker.dofs] - before[0, tracker.dofs]
+    torch.testing.assert_close(starts[5], model.clamp_to_limits(moving[None])[0])
+    assert not torch.allclose(starts[5], now[0]) and origins == [0, 0, 1, 1, 2, 0]
+    for k in range(3):
+        torch.testing.assert_close(starts[2 * k], now[k])
+    for k in range(2):
+        torch.testing.assert_close(starts[2 * k + 1], swap(now[k]))
+    roomy, origins = hypotheses.proposals(tracker, now, before, 8, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(roomy[5], swap(now[2]))
+    torch.testing.assert_close(roomy[6], starts[5])
+    assert origins == [0, 0, 1, 1, 2, 2, 0, 0]
+
+
 def test_an_interrupted_track_keeps_its_undecided_frames(walk, tmp_path, monkeypatch):
     """Ctrl-C after 20 frames, with 15 of them undecided: track.json holds all 20."""
     real = Sequence.stream

@@ -6,7 +6,9 @@ exchanged explains the silhouettes about as well, and a wrong choice there is ne
 by a tracker that keeps one pose. So each sequence keeps ``K`` hypotheses from frame to frame.
 Every frame each kept hypothesis proposes itself and its legs swapped (``proposals``; where
 fewer than ``K`` are distinct, the first one's constant-velocity prediction and random
-perturbations fill up to ``2 K``), all are fitted in one batch, and the ``K`` cheapest that
+perturbations fill up to ``2 K``; where ``K`` are, the first one's prediction takes the place of
+the last one's swap, so that the onset of a fast motion, a knee raised, is followed from a start
+already moving), all are fitted in one batch, and the ``K`` cheapest that
 differ in where the legs are (``distinct``) are kept. Which of them is written is decided
 ``delay`` frames later by dynamic programming over the kept hypotheses of the frames between
 (``PathWindow``, a fixed-lag Viterbi search): a path's cost is the sum over its frames of the
@@ -119,15 +121,22 @@ def proposals(tracker: Tracker, kept: torch.Tensor, previous: torch.Tensor, coun
               generator: torch.Generator | None) -> tuple[torch.Tensor, list[int]]:
     """The ``count`` starts fitted for one sequence's M kept hypotheses: each one and it with its
     legs swapped, then, filling up, the first one's constant-velocity prediction and random
-    perturbations of it (``Tracker.hypotheses``). kept, previous: (M, 36) the kept poses and
-    each one's pose the frame before (2 M <= count)  ->  (count, 36) and, per start,
-    the kept hypothesis it comes from"""
+    perturbations of it (``Tracker.hypotheses``); with no room to fill (2 M = count), the first
+    one's prediction in place of the last one's swap. kept, previous: (M, 36) the kept poses,
+    cheapest first, and each one's pose the frame before (2 M <= count)  ->  (count, 36) and,
+    per start, the kept hypothesis it comes from"""
     starts = [tracker.hypotheses(p[None], None, kinds=("swap",)) for p in kept]
+    origins = [k // 2 for k in range(2 * len(kept))]
     fill = count - 2 * len(kept)
     if fill > 0:
         starts.append(tracker.hypotheses(kept[:1], generator, previous[:1], kinds=("velocity", "random"),
                                          count=fill + 1)[1:])
-    return torch.cat(starts), [k // 2 if k < 2 * len(kept) else 0 for k in range(count)]
+        origins += [0] * fill
+    else:
+        moving = tracker.hypotheses(kept[:1], None, previous[:1], kinds=("velocity",))[1:]
+        starts[-1] = torch.cat([starts[-1][:1], moving])
+        origins[-1] = 0
+    return torch.cat(starts), origins
 
 
 @dataclass
