@@ -49,18 +49,26 @@ def test_frame_row_times_the_tracking_default(bench, monkeypatch):
                                              fit=[], sequences=[], init=[], select=[], frame=[row]))
 
 
+def test_frame_row_tracks_the_articulated_body(bench):
+    """The articulated body's row runs its own DOFs (the clavicles among them) through the frame."""
+    row = bench.frame_row("auto", "articulated")
+    assert row["model"] == "articulated" and row["dof"] == "body" and row["ms_per_frame"] > 0
+
+
 def test_frame_rows_alternate_and_take_medians(bench, monkeypatch):
-    """Rounds alternate gait, the default set and the default set of the bending body; ms are
-    medians over rounds, ratios are taken within a round and their median reported with their range."""
-    times = iter([4.0, 6.0, 7.0, 5.0, 8.0, 9.0, 6.0, 7.0, 8.0])         # gait, body, bending body, gait, ...
+    """Rounds alternate gait, the default set and the default set of the bending and the
+    articulated body; ms are medians over rounds, ratios are taken within a round and their
+    median reported with their range."""
+    times = iter([4.0, 6.0, 7.0, 8.0, 5.0, 8.0, 9.0, 5.0, 6.0, 7.0, 8.0, 9.0])   # gait, body, bending, articulated, ...
     calls = []
     monkeypatch.setattr(bench, "frame_row", lambda dof, model: calls.append((dof, model)) or dict(
         dof=dof, model=model, end_hypotheses=1, ms_per_frame=next(times)))
-    gait, body, bending = frame_rows(bench, rounds=3)
-    assert calls == [("gait", "paper"), ("auto", "paper"), ("auto", "bending")] * 3
+    gait, body, bending, articulated = frame_rows(bench, rounds=3)
+    assert calls == [("gait", "paper"), ("auto", "paper"), ("auto", "bending"), ("auto", "articulated")] * 3
     assert gait["ms_per_frame"] == 5.0 and body["ms_per_frame"] == 7.0 and gait["x_gait"] == 1.0
     assert body["x_gait"] == 1.5 and body["x_gait_range"] == (1.17, 1.6)     # 6/4, 8/5, 7/6
     assert bending["ms_per_frame"] == 8.0 and bending["x_gait_range"] == (1.33, 1.8)   # 8/6, 9/5, 7/4
+    assert articulated["ms_per_frame"] == 8.0 and articulated["x_gait_range"] == (1.0, 2.0)   # 8/4, 5/5, 9/6
 
 
 def test_bench_needs_ground_truth_and_the_four_views(tmp_path):

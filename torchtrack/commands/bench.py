@@ -15,7 +15,7 @@ are checked equal to the loop's (the reference path) within ``TOLERANCE``.
 - frame: a whole tracking frame as ``torchtrack track`` runs it (``pipeline.track_frame``:
   hypotheses, fit, E_S, frame health, the folded-limb searches and the end-stage refit), 4
   views, the tracking defaults, for ``gait`` and the default DOF set (``auto``) of the paper's
-  body and of the bending one (``--model``), each against ``gait``, in ``FRAME_ROUNDS``
+  body, of the bending and of the articulated one (``--model``), each against ``gait``, in ``FRAME_ROUNDS``
   alternated rounds (``frame_rows``).
 
 DOF set: ``gait`` unless asked (``--dof``), the legs' model. The whole body's (``body``)
@@ -185,7 +185,7 @@ class Bench:
 
 
 #: The frame table's rows: (DOF set, body model).
-FRAME_CONFIGS = (("gait", "paper"), ("auto", "paper"), ("auto", "bending"))
+FRAME_CONFIGS = (("gait", "paper"), ("auto", "paper"), ("auto", "bending"), ("auto", "articulated"))
 
 
 def frame_rows(bench: Bench, rounds: int = FRAME_ROUNDS) -> list[dict]:
@@ -193,7 +193,7 @@ def frame_rows(bench: Bench, rounds: int = FRAME_ROUNDS) -> list[dict]:
     ``rounds`` rounds (on a shared machine one round's ratio varies between runs); each
     row's ms/frame is the median of its rounds', ``x_gait`` the median of the rounds' ratios to
     ``gait``'s of the same round, ``x_gait_range`` their (min, max)."""
-    runs = [[bench.frame_row(*c) for c in FRAME_CONFIGS] for _ in range(rounds)]      # (rounds, 3)
+    runs = [[bench.frame_row(*c) for c in FRAME_CONFIGS] for _ in range(rounds)]      # (rounds, configs)
     rows = []
     for i in range(len(FRAME_CONFIGS)):
         mine = [run[i] for run in runs]
