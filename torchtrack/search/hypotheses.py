@@ -128,12 +128,12 @@ def proposals(tracker: Tracker, kept: torch.Tensor, previous: torch.Tensor, coun
     starts = [tracker.hypotheses(p[None], None, kinds=("swap",)) for p in kept]
     origins = [k // 2 for k in range(2 * len(kept))]
     fill = count - 2 * len(kept)
+    moving = tracker.hypotheses(kept[:1], generator, previous[:1], kinds=("velocity", "random"),
+                                count=max(fill, 1) + 1)[1:]                       # (max(fill, 1), 36)
     if fill > 0:
-        starts.append(tracker.hypotheses(kept[:1], generator, previous[:1], kinds=("velocity", "random"),
-                                         count=fill + 1)[1:])
+        starts.append(moving)
         origins += [0] * fill
     else:
-        moving = tracker.hypotheses(kept[:1], None, previous[:1], kinds=("velocity",))[1:]
         starts[-1] = torch.cat([starts[-1][:1], moving])
         origins[-1] = 0
     return torch.cat(starts), origins
