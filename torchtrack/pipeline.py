@@ -34,6 +34,9 @@ LIMB_SEARCH_EVERY = 10    # frames: limbs (or, carrying hypotheses, the whole bo
 #: E_S fraction by which the whole body searched again must explain a frame better to restart the path:
 #: bodies lost and found again gained 10-13 points on dev sequences, swapped legs at a crossing 2-3
 RESTART_GAIN = 0.05
+#: Carried hypotheses' pull on their legs at the coarse levels, a fraction of the data's stiffness
+#: (``solver.prior_pull``); measured over two-view runs of both development sequences (tracks_through_time.md)
+MOTION_PRIOR = 0.2
 
 
 @dataclass(frozen=True)
@@ -49,7 +52,9 @@ class PipelineConfig:
     seed: of each sequence's random generator (the fit's perturbed hypotheses, the end stage's starts);
     tracks: hypotheses carried from frame to frame (``search.hypotheses``), the written pose
     decided ``delay`` frames later over the path of the frames between; 1: the best of each
-    frame is written at once; 0: by the views (``FEW_VIEWS_TRACKS`` with two views, else 1).
+    frame is written at once; 0: by the views (``FEW_VIEWS_TRACKS`` with two views, else 1);
+    motion_prior: carrying several, the weight of each start's pull on its own legs while it is
+    fitted (``Tracker.fit``'s ``motion``), so that the readings the path chooses among stay apart.
     """
     body_fit: bool = True
     arm_search: bool = True
@@ -58,6 +63,7 @@ class PipelineConfig:
     seed: int = 0
     tracks: int = 0
     delay: int = 15
+    motion_prior: float = MOTION_PRIOR
 
     def tracks_for(self, views: int) -> int:
         """``tracks`` with 0 resolved for ``views`` tracking views."""
@@ -341,7 +347,7 @@ def track_paths(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
     starts, origins = zip(*(proposals(tracker, st.kept, st.parents, N, st.generator) for st in states))
     starts = torch.cat(starts)                                                     # (S N, 36)
     crops = tracker.crops(masks)
-    fitted, _ = tracker.fit(starts, masks, crops)
+    fitted, _ = tracker.fit(starts, masks, crops, settings.motion_prior)
     es = silhouette_error_at(tracker.model, fitted, cams, tracker.parts, masks)    # (S N, V)
     best = [s * N + int(es[s * N:(s + 1) * N].mean(-1).argmin()) for s in range(len(states))]
     if settings.end_hypotheses > 1 and tracker.dofset.stages and tracks(tracker, "arm"):

@@ -2,7 +2,7 @@
 import torch
 
 from torchtrack.body.model import LUMBAR_DOFS
-from torchtrack.fit.solver import LUMBAR_PRIOR, compute_delta, limit_penalty, normal_equations, pose_prior
+from torchtrack.fit.solver import LUMBAR_PRIOR, compute_delta, limit_penalty, normal_equations, pose_prior, with_prior
 from torchtrack.fit.stages import solve_stages
 
 
@@ -105,3 +105,22 @@ def test_the_pose_prior_pulls_only_the_lumbar_angles_towards_0():
     torch.testing.assert_close(delta[0], expected, atol=1e-6, rtol=0)
     torch.testing.assert_close(solve_stages(F, theta, -inf, inf, columns, 10.0, 0.0), torch.ones(1, D,
                                dtype=torch.float64), atol=1e-6, rtol=0)
+
+
+def test_the_prior_pulls_each_hypothesis_towards_its_own_target():
+    """``with_prior`` with a target per hypothesis (the carried hypotheses' starts): the step on a
+    pulled DOF is the minimum of h (D - 1)^2 + p (theta + D - target)^2, so a hypothesis whose
+    target is where the data's step ends takes the full step and one whose target is behind it
+    falls short; the unpulled DOF takes the data's step in both."""
+    h, D = 50.0, 2
+    F = torch.zeros(2, 1, D + 1, D + 1, dtype=torch.float64)
+    F[:, 0, :D, :D] = h * torch.eye(D, dtype=torch.float64)
+    F[:, 0, :D, D] = h                                                  # the data's step is 1 on both DOFs
+    theta = torch.full((2, D), 0.3, dtype=torch.float64)
+    target = torch.tensor([[1.3, 1.3], [0.3, 0.3]], dtype=torch.float64)
+    weights = torch.tensor([0.2, 0.0], dtype=torch.float64)
+    inf = torch.full((D,), float("inf"), dtype=torch.float64)
+    delta = solve_stages(with_prior(F, theta, weights, target), theta, -inf, inf, [torch.arange(D)], 10.0, 0.0)
+    p = 0.2 * (h + 1)
+    expected = torch.tensor([[1.0, 1.0], [h / (h + p), 1.0]], dtype=torch.float64)
+    torch.testing.assert_close(delta, expected, atol=1e-6, rtol=0)

@@ -214,3 +214,20 @@ def test_end_spacing_thins_only_the_last_stage_of_a_staged_set(scene):
     assert bool(((ratio > 0.55) & (ratio < 0.8)).all()), ratio        # 2/3 the samples, rounded up per curve
     assert torch.equal(counts("body", 0, end_spacing=3.0), counts("body", 0, end_spacing=2.0))
     assert torch.equal(counts("gait", end_spacing=3.0), counts("gait", end_spacing=2.0))
+
+
+def test_the_motion_prior_holds_the_legs_at_the_coarse_levels_only(scene):
+    """A start 10 deg off at the right knee: pulled towards it (the carried hypotheses'
+    ``motion``), one Gauss-Newton iteration per level ends farther from the truth than the free
+    fit; with the default iterations the finest level, which refines freely, brings it within a
+    few degrees too; one level alone is the free fit whatever the pull."""
+    _, truth, masks = scene
+    start = truth.clone()
+    start[0, DOF_INDEX["r_knee_flex"]] += math.radians(10)
+    knee = lambda pose: abs(math.degrees(float((pose - truth)[0, DOF_INDEX["r_knee_flex"]])))
+    short = _tracker(scene, iterations=1)
+    assert knee(short.fit(start, masks, motion=0.5)[0]) > knee(short.fit(start, masks)[0]) + 0.3
+    tracker = _tracker(scene)
+    assert knee(tracker.fit(start, masks)[0]) < 1.5 and knee(tracker.fit(start, masks, motion=0.5)[0]) < 3.0
+    one = _tracker(scene, scales=1)
+    torch.testing.assert_close(one.fit(start, masks, motion=0.5)[0], one.fit(start, masks)[0])

@@ -242,8 +242,8 @@ def test_hypotheses_are_carried_by_default_with_two_views_only():
     assert PipelineConfig(tracks=1).asked(TrackerConfig(), 2).resolved(2).dof == "gait_feet"
 
 
-@pytest.mark.parametrize("flag", ["--tracks", "--delay"])
-def test_negative_tracks_or_delay_are_one_line_and_exit_2(walk, tmp_path, capsys, flag):
+@pytest.mark.parametrize("flag", ["--tracks", "--delay", "--motion-prior"])
+def test_negative_tracks_delay_or_motion_prior_are_one_line_and_exit_2(walk, tmp_path, capsys, flag):
     assert main(["track", str(walk.path), "--out", str(tmp_path / "o"), flag, "-1", "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert flag in err and len(err.splitlines()) == 1 and not (tmp_path / "o").exists()

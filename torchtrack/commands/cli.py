@@ -89,6 +89,10 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
                         "(default): 6 with two views (--dof auto then tracks body), else 1")
     p.add_argument("--delay", type=int, default=loop.delay,
                    help="frames the decision among --tracks hypotheses waits for (default %(default)s)")
+    p.add_argument("--motion-prior", type=float, default=loop.motion_prior,
+                   help="with --tracks above 1: each hypothesis' legs pulled towards its start at the coarse levels, "
+                        "a fraction of the data's stiffness, so that a start keeps its reading of the legs "
+                        "(default %(default)s; 0: the paper's free fit)")
     p.add_argument("--no-body-fit", action="store_true",
                    help="with --init auto: keep the anthropometric body of the best height instead of fitting "
                         "its dimensions to the first frames' silhouettes")
@@ -138,12 +142,12 @@ def _check_scales(config: TrackerConfig, size: tuple[int, int]) -> None:
 
 
 def _pipeline_config(args) -> PipelineConfig:
-    for name in ("tracks", "delay"):
+    for name in ("tracks", "delay", "motion_prior"):
         if getattr(args, name) < 0:
-            raise InputError(f"--{name}: must be at least 0, got {getattr(args, name)}")
+            raise InputError(f"--{name.replace('_', '-')}: must be at least 0, got {getattr(args, name)}")
     return PipelineConfig(body_fit=not args.no_body_fit, arm_search=not args.no_arm_search,
                           leg_search=not args.no_leg_search, end_hypotheses=args.end_hypotheses, seed=args.seed,
-                          tracks=args.tracks, delay=args.delay)
+                          tracks=args.tracks, delay=args.delay, motion_prior=args.motion_prior)
 
 
 def _check_device(name: str) -> str:

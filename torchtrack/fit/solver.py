@@ -12,7 +12,9 @@ the upright trunk: ``p (theta + D)^2`` with ``p = LUMBAR_PRIOR (H_kk + 1)``, sca
 term like the limit penalty, so the trunk bends where its silhouettes ask and otherwise stays
 the paper's rigid torso (the bend and the root's orientation explain a stooped trunk alike).
 The articulated body's clavicle angles are pulled the same way (``GIRDLE_PRIOR``): a shoulder's
-elevation and the arm's abduction explain a raised arm alike.
+elevation and the arm's abduction explain a raised arm alike. The same pull towards another
+target, each hypothesis' start, holds the legs of hypotheses carried through time to their own
+reading at the coarse levels (``Tracker.fit``'s ``motion``).
 """
 from __future__ import annotations
 
@@ -46,17 +48,19 @@ def prior_pull(prior: torch.Tensor, diagonal: torch.Tensor) -> torch.Tensor:
     return prior * (diagonal + 1)
 
 
-def with_prior(F: torch.Tensor, theta: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
-    """Normal systems with the pull of ``prior`` towards 0 added (module docstring).
+def with_prior(F: torch.Tensor, theta: torch.Tensor, prior: torch.Tensor,
+               target: torch.Tensor | None = None) -> torch.Tensor:
+    """Normal systems with the pull of ``prior`` towards ``target`` (None: 0) added (module docstring).
 
     F: (B, St, D + 1, D + 1) each stage's ``J^T W J`` with the target as the last column;
-    theta: (B, D);  prior: (D,) weights  ->  a new F, (B, St, D + 1, D + 1)"""
+    theta: (B, D);  prior: (D,) weights;  target: (B, D) or None  ->  a new F, (B, St, D + 1, D + 1)"""
     D = theta.shape[1]
     cols = prior.nonzero()[:, 0]
     F = F.clone()
     p = prior_pull(prior[cols], F[:, :, cols, cols])                    # (B, St, n)
     F[:, :, cols, cols] += p
-    F[:, :, cols, D] -= p * theta[:, None, cols]
+    away = theta[:, cols] if target is None else theta[:, cols] - target[:, cols]
+    F[:, :, cols, D] -= p * away[:, None]
     return F
 
 

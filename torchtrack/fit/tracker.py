@@ -25,13 +25,14 @@ from torchtrack.fit.contour import Contours, ContourTemplate, ProjectedSamples, 
 from torchtrack.fit.edges import ambiguity_weights, sample_chunks, search_edges
 from torchtrack.fit.render import own_sizes, silhouette_error_at
 from torchtrack.fit.shadows import FLOOR_REACH, floor_facing, shadowed
-from torchtrack.fit.solver import pose_prior
+from torchtrack.fit.solver import pose_prior, with_prior
 from torchtrack.fit.stages import solve_stages, stage_blocks, stage_rows
 from torchtrack.geometry.camera import Cameras
 from torchtrack.geometry.pyramid import mask_pyramid
 
 _LEFT_LEG = [i for i, n in enumerate(DOF_NAMES) if n.startswith("l_") and n[2:].split("_")[0] in LEG_JOINTS]
 _RIGHT_LEG = [DOF_INDEX["r_" + DOF_NAMES[i][2:]] for i in _LEFT_LEG]
+_LEG_DOFS = set(_LEFT_LEG + _RIGHT_LEG)
 
 
 @dataclass
@@ -250,6 +251,8 @@ class Tracker:
         self.parts = self.dofset.part_indices
         self.limits = self.model.lower[self.dofs], self.model.upper[self.dofs]   # (D,) each
         self.prior = pose_prior(self.dofset.dofs, model.dtype, model.device)     # (D,) or None
+        self.legs = torch.tensor([i in _LEG_DOFS for i in self.dofset.indices], dtype=model.dtype,
+                                 device=model.device)                             # (D,) 1 on the legs' DOFs
         # the random hypotheses' spread per active DOF (``hypotheses``): 3 cm, 0.15 rad
         self.perturbation = torch.tensor([0.03 if d in ("tx", "ty", "tz") else 0.15 for d in self.dofset.dofs],
                                          dtype=model.dtype, device=model.device)   # (D,)
@@ -310,23 +313,28 @@ class Tracker:
         return cropped_pyramid(flat, [lv.factor for lv in self.levels], np.tile(sizes, (len(flat) // len(sizes), 1)))
 
     def fit(self, pose: torch.Tensor, masks: torch.Tensor,
-            crops: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> tuple[torch.Tensor, FitInfo]:
+            crops: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+            motion: float = 0.0) -> tuple[torch.Tensor, FitInfo]:
         """Coarse-to-fine fit. pose: (B, 36) prediction;  masks: (V, H, W) full-size silhouettes,
         or (S, V, H, W) for S sequences of this rig and body fitted in lockstep (B = S * K,
         sequence-major);  crops: ``crops(masks)`` when the caller has them (a tracker whose
-        levels are the first of another's, ``last_stage``, takes that one's first)
-        ->  fitted pose (B, 36) and FitInfo."""
+        levels are the first of another's, ``last_stage``, takes that one's first);  motion:
+        the weight of the legs' pull towards ``pose`` (``solver.with_prior`` on the hip, knee
+        and ankle DOFs) at every level but the finest, which refines freely: each start keeps
+        its own reading of the legs where the coarse images cannot tell the readings apart
+        (0: no pull, the paper's fit)  ->  fitted pose (B, 36) and FitInfo."""
         lead = masks.shape[:-2]
         pyramid = self.crops(masks) if crops is None else crops
         info = FitInfo()
-        pose = pose.clone()
-        for level, (m, origin) in zip(self.levels, pyramid):
+        start, pose = pose, pose.clone()
+        for n, (level, (m, origin)) in enumerate(zip(self.levels, pyramid)):
+            pull = motion if n < len(self.levels) - 1 else 0.0
             m = m.reshape(*lead, *m.shape[-2:]).to(self.model.dtype)
             S = origin.shape[0] // len(self.cams)                          # per hypothesis: (B, V, 1, 2)
             origin = origin.to(self.model.dtype).reshape(S, 1, len(self.cams), 1, 2).expand(
                 S, pose.shape[0] // S, -1, -1, -1).flatten(0, 1)
             for _ in range(self.config.iterations):
-                pose, used = self.step(pose, m, level, origin)
+                pose, used = self.step(pose, m, level, origin, start, pull)
             info.edgels.append(used)
         return pose, info
 
@@ -425,13 +433,17 @@ class Tracker:
         return torch.stack([Rs.transpose(1, 2) @ Rs for Rs in per_stage], 1), e.used
 
     def step(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level,
-             origin: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+             origin: torch.Tensor | None = None, start: torch.Tensor | None = None,
+             motion: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
         """One Gauss-Newton iteration at one level, stage by stage (``torchtrack.fit.stages``; an
         unstaged set is one stage). pose: (B, 36);  masks: (V, h, w) or (S, V, h, w) (crops at
-        ``origin``: see ``edgels``) -> new pose (B, 36) and the number of edgels used per
+        ``origin``: see ``edgels``);  start: (B, 36) the poses the legs are pulled towards with
+        weight ``motion`` (``fit``) -> new pose (B, 36) and the number of edgels used per
         hypothesis and view (B, V)."""
         F, used = self.normal_systems(pose, masks, level, origin)
         theta = pose[:, self.dofs]
+        if motion and start is not None and bool(self.legs.any()):
+            F = with_prior(F, theta, motion * self.legs, start[:, self.dofs])
         delta = solve_stages(F, theta, *self.limits, self.stage_columns, self.config.limit_stiffness,
                              self.config.damping, self.prior)
         pose = pose.clone()
