@@ -329,11 +329,11 @@ def track_paths(tracker: Tracker, cams: Cameras, pose: torch.Tensor, masks: torc
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[bool]]:
     """``track_frame`` carrying K = ``settings.tracks_for(V)`` hypotheses per sequence
     (``search.hypotheses``): each kept one and it with its legs swapped, S x 2K starts fitted in
-    one batch; frame health, recovery (and the whole body searched again where it fails) and
-    the limbs' searches on each sequence's lowest-E_S fit; the K cheapest distinct by path cost
-    kept (a body searched anew always, as a restart of the path) and pushed to the sequence's
-    ``PathWindow``, which appends the frames it decides to ``decided``. A blank frame keeps the
-    hypotheses.
+    one batch, each start's legs pulled towards it at the coarse levels (``motion_prior``); frame
+    health, recovery (and the whole body searched again where it fails) and the limbs' searches on
+    each sequence's lowest-E_S fit; the K cheapest distinct by path cost kept (a body searched anew
+    always, as a restart of the path) and pushed to the sequence's ``PathWindow``, which appends
+    the frames it decides to ``decided``. A blank frame keeps the hypotheses.
 
     The arguments as ``track_frame`` (``pose`` starts a sequence's hypotheses on its first
     frame)  ->  per sequence its cheapest kept hypothesis now: poses (S, 36), E_S (S, V),

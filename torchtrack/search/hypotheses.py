@@ -8,7 +8,8 @@ Every frame each kept hypothesis proposes itself and its legs swapped (``proposa
 fewer than ``K`` are distinct, the first one's constant-velocity prediction and random
 perturbations fill up to ``2 K``; where ``K`` are, the first one's prediction takes the place of
 the last one's swap, so that the onset of a fast motion, a knee raised, is followed from a start
-already moving), all are fitted in one batch, and the ``K`` cheapest that
+already moving), all are fitted in one batch (each start's legs held to its own reading at the
+coarse levels: ``Tracker.fit``'s ``motion``), and the ``K`` cheapest that
 differ in where the legs are (``distinct``) are kept. Which of them is written is decided
 ``delay`` frames later by dynamic programming over the kept hypotheses of the frames between
 (``PathWindow``, a fixed-lag Viterbi search): a path's cost is the sum over its frames of the
