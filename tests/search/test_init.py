@@ -88,6 +88,25 @@ def test_the_refined_headings_are_the_best_axes_each_facing_both_ways():
     assert _kept_axes(coarse2)[:4] == [(1.7, HEADINGS[4]), (1.7, HEADINGS[0]), (1.75, HEADINGS[4]), (1.75, HEADINGS[0])]
 
 
+def test_another_axis_within_its_margin_is_the_rival_of_the_best_start():
+    """Of the starts refined from the grid's headings, the best one along another walking axis
+    than the best start's (its twin facing the other way does not count), and only where it
+    explains the frame within ``AXIS_RIVAL``; the axis is the grid heading's, not the refined
+    pose's (two starts of one grid axis refined to 94 and 107 deg are not rivals)."""
+    from torchtrack.search.init import AXIS_RIVAL, HEADINGS, Initialization, _other_axis
+    model = BodyModel()
+
+    def start(es: float, degrees: float) -> Initialization:
+        pose = torch.zeros(1, NUM_DOFS)
+        pose[0, DOF_INDEX["rz"]] = math.radians(degrees)
+        return Initialization(model, pose, es)
+    headings = [HEADINGS[2], HEADINGS[6], HEADINGS[2], HEADINGS[0], HEADINGS[4]]     # 90, 270, 90, 0, 180 deg
+    refined = [start(0.358, 94), start(0.392, 281), start(0.369, 107), start(0.379, -7), start(0.508, 180)]
+    assert _other_axis(refined[0], refined, headings) is refined[3]
+    refined[3] = replace(refined[3], es=refined[0].es + AXIS_RIVAL + 0.001)
+    assert _other_axis(refined[0], refined, headings) is None                 # the 90 deg axis only, or too far
+
+
 def test_steadier_keeps_the_initialization_the_next_frames_follow(seq):
     """Of a right start and one with the legs bent wrong on a taller body (models of their own:
     tracked each alone) or on the same body (one batch), the right one, whichever is given first."""

@@ -43,6 +43,7 @@ FIT_DOF = "full"
 HEIGHT_SPREAD = 0.06      # heights searched around the one the silhouettes' top implies (m)
 FIT_WORSE = 0.05          # E_S fraction by which a body fit may explain frame 0 worse before it is rejected
 KEEP = 3                  # (height, heading) pairs of the coarse stage searched in full
+AXIS_RIVAL = 0.03         # E_S fraction within which another axis's start is tracked against the best (``steadier``)
 POSTURE_HEIGHTS = (1.55, 1.70, 1.85)   # body heights (m) of the posture search
 POSTURE_GAIN = 0.05       # E_S fraction by which another posture must explain frame 0 better (any_posture)
 RIVAL = 0.01              # E_S fraction within which a refined start of another height rivals the best one
@@ -105,7 +106,9 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
     """Hypothesize and test (see the module docstring). masks: (V, H, W) of the first frame.
     With ``frame_masks(i)`` (masks of the i-th frame) the heading is checked against the
     opposite one over the first frames (``steadier``), and so is a posture other than standing
-    found by ``any_posture`` that explains the frame better. The search runs as the body
+    found by ``any_posture`` that explains the frame better, and then the best start along another
+    walking axis where it explains the frame within ``AXIS_RIVAL`` as well (``_other_axis``), its
+    posture searched alike. The search runs as the body
     ``body.model.initialization_model`` of ``config.body_model`` (the articulated body's
     clavicles at rest)."""
     config = replace(config, body_model=initialization_model(config.body_model))
@@ -122,8 +125,8 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
         model = BodyModel(default_shape(float(height)), dtype=dtype, device=device)
         es = [float(score.legs(model, centre, h, COARSE_HIP_FLEX, COARSE_KNEE_FLEX).min()) for h in HEADINGS]
         coarse += [(e, float(height), h) for e, h in zip(es, HEADINGS)]
-    refined = []
-    for height, heading in _kept_axes(coarse):
+    refined, kept = [], _kept_axes(coarse)
+    for height, heading in kept:
         model = BodyModel(default_shape(height), dtype=dtype, device=device)
         refined.append(standing_start(model, cams, masks, config, score, centre, heading, starts))
         log.debug("init: height %.2f m, heading %.0f deg: E_S %.1f%% after refining", height,
@@ -134,7 +137,7 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
         height = found.model.shape["height"]
         if found.es <= best.es + RIVAL and height != best.model.shape["height"] and height not in rivals:
             rivals[height] = found
-    standing = best
+    standing, other = best, _other_axis(best, refined, [heading for _, heading in kept])
     if frame_masks is not None and num_frames > 1:
         heading = float(best.pose[0, DOF_INDEX["rz"]]) + np.pi
         opposite = standing_start(best.model, cams, masks, config, score, centre, heading, starts)
@@ -143,6 +146,10 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
     if posed.es < best.es - POSTURE_GAIN:
         best = posed if frame_masks is None or num_frames < 2 else steadier(
             best, posed, cams, frame_masks, num_frames, config)
+    if other is not None and frame_masks is not None and num_frames > 1:
+        posed = any_posture(other, cams, masks, config, centre)
+        best = steadier(best, posed if posed.es < other.es - POSTURE_GAIN else other, cams, frame_masks, num_frames,
+                        config)
     if best is standing and rivals:
         best = replace(best, rivals=list(rivals.values()))
         log.info("init: bodies of %s m explain the frame within %.0f point(s) as well", ", ".join(
@@ -179,13 +186,34 @@ def any_posture(standing: Initialization, cams: Cameras, masks: torch.Tensor, co
 
 def _kept_axes(coarse: list[tuple[float, float, float]]) -> list[tuple[float, float]]:
     """The (height, heading) pairs refined: the ``KEEP`` best (height, walking axis) pairs of the
-    coarse stage, each facing both ways along its axis. coarse: (E_S, height, heading) triples.
-    Facing and its opposite outline alike (the coarse grid tells them apart by noise), so the
-    best pairs of headings alone are often twins, which can leave out the true heading's axis."""
+    coarse stage, then the best pairs of further axes until ``KEEP`` axes are among them, each
+    facing both ways along its axis. coarse: (E_S, height, heading) triples. Facing and its
+    opposite outline alike (the coarse grid tells them apart by noise), so the best pairs of
+    headings alone are often twins, which can leave out the true heading's axis; and the
+    searched heights' best pairs often share their axes (two views of a body leaning on one leg:
+    two heights on one axis 110 deg from the true one, which was never refined)."""
     axis = lambda height, heading: (height, round(heading % np.pi, 3))
     ranked = sorted(coarse)
-    kept = list(dict.fromkeys(axis(h, d) for _, h, d in ranked))[:KEEP]
+    pairs = list(dict.fromkeys(axis(h, d) for _, h, d in ranked))
+    kept = pairs[:KEEP]
+    for pair in pairs[KEEP:]:
+        if len({a for _, a in kept}) >= KEEP:
+            break
+        if pair[1] not in {a for _, a in kept}:
+            kept.append(pair)
     return [(h, d) for a in kept for _, h, d in ranked if axis(h, d) == a]
+
+
+def _other_axis(best: Initialization, refined: list[Initialization], headings: list[float]) -> Initialization | None:
+    """The best refined start along another walking axis of the grid than ``best``'s, where it
+    explains the first frame within ``AXIS_RIVAL`` as well: with two views a body balancing on one
+    leg outlined better standing 90 deg away from its true heading (2 points), which the next
+    frames told apart. refined: the starts refined from ``headings`` (grid values), in order;
+    ``best`` one of them  ->  None where no other axis is that close."""
+    axis = [round(h % np.pi, 3) for h in headings]
+    mine = axis[next(i for i, found in enumerate(refined) if found is best)]
+    others = [found for found, a in zip(refined, axis) if a != mine and found.es <= best.es + AXIS_RIVAL]
+    return min(others, key=lambda found: found.es, default=None)
 
 
 def steadier(a: Initialization, b: Initialization, cams: Cameras, frame_masks, num_frames: int,
