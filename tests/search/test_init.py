@@ -136,7 +136,7 @@ def test_refined_starts_of_other_heights_that_tie_are_kept_as_rivals(seq, monkey
         pose[0, DOF_INDEX["rz"]] = heading
         return init.Initialization(model, pose, es)
     monkeypatch.setattr(init, "standing_start", standing_start)
-    monkeypatch.setattr(init, "any_posture", lambda standing, *a: replace(standing, es=1.0))
+    monkeypatch.setattr(init, "any_posture", lambda standing, *a: (replace(standing, es=1.0), None))
     start = automatic(seq.cameras, seq.masks(0), TrackerConfig())
     assert start.es == 0.20 and start.model.shape["height"] == calls[0]
     expected = {h for h in calls if h != calls[0] and abs(h - calls[0]) < 0.06}

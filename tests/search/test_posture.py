@@ -1,5 +1,7 @@
 """Initialization in any posture (``search.posture``): the widened scoring, the search's level,
 and postures the standing search cannot reach found from one frame."""
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -66,13 +68,25 @@ def test_arms_raised_are_found_where_the_standing_search_fails(monkeypatch):
     # the raised arms also put the silhouettes' top 0.35 m above the head: the standing search's height is wrong
     cams, masks, joints = _frame(ARMS_RAISED, -0.35, seed=11)
     assert _error_mm(init.automatic(cams, masks, TrackerConfig()), joints) < 40
-    monkeypatch.setattr(init, "any_posture", lambda standing, *args: standing)    # the standing search alone
+    monkeypatch.setattr(init, "any_posture", lambda standing, *args: (standing, None))    # the standing search alone
     assert _error_mm(init.automatic(cams, masks, TrackerConfig()), joints) > 150
 
 
 def test_trunk_leaning_far_forward_is_found():
     cams, masks, joints = _frame(LEANING, 2.97, seed=12)
     assert _error_mm(init.automatic(cams, masks, TrackerConfig()), joints) < 50
+
+
+def test_the_posture_search_also_returns_its_best_pose_facing_the_other_way():
+    """``any_posture``'s second result is its best fit facing away from the standing start (a body
+    facing backwards outlines much the same, and ``automatic`` tracks it against the first over
+    the next frames), no better than the first."""
+    from torchtrack.geometry.triangulation import triangulate_centroid
+    cams, masks, _ = _frame(LEANING, 2.97, seed=12)
+    standing = init.automatic(cams, masks, TrackerConfig())
+    posed, backwards = init.any_posture(standing, cams, masks, TrackerConfig(), triangulate_centroid(cams, masks))
+    heading = lambda found: float(found.pose[0, DOF_INDEX["rz"]])
+    assert math.cos(heading(backwards) - heading(standing)) < 0 and backwards.es >= posed.es
 
 
 def test_a_lost_arm_is_found_again_with_the_trunk_kept():

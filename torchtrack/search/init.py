@@ -106,7 +106,8 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
     """Hypothesize and test (see the module docstring). masks: (V, H, W) of the first frame.
     With ``frame_masks(i)`` (masks of the i-th frame) the heading is checked against the
     opposite one over the first frames (``steadier``), and so is a posture other than standing
-    found by ``any_posture`` that explains the frame better, and then the best start along another
+    found by ``any_posture`` that explains the frame better (and, where that is taken, the
+    search's best facing the other way within ``AXIS_RIVAL``), and then the best start along another
     walking axis where it explains the frame within ``AXIS_RIVAL`` as well (``_other_axis``), its
     posture searched alike. The search runs as the body
     ``body.model.initialization_model`` of ``config.body_model`` (the articulated body's
@@ -142,12 +143,14 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
         heading = float(best.pose[0, DOF_INDEX["rz"]]) + np.pi
         opposite = standing_start(best.model, cams, masks, config, score, centre, heading, starts)
         best = steadier(best, opposite, cams, frame_masks, num_frames, config)
-    posed = any_posture(best, cams, masks, config, centre)
+    tracked = frame_masks is not None and num_frames > 1
+    posed, backwards = any_posture(best, cams, masks, config, centre)
     if posed.es < best.es - POSTURE_GAIN:
-        best = posed if frame_masks is None or num_frames < 2 else steadier(
-            best, posed, cams, frame_masks, num_frames, config)
-    if other is not None and frame_masks is not None and num_frames > 1:
-        posed = any_posture(other, cams, masks, config, centre)
+        best = posed if not tracked else steadier(best, posed, cams, frame_masks, num_frames, config)
+        if tracked and backwards is not None and backwards.es <= posed.es + AXIS_RIVAL:
+            best = steadier(best, backwards, cams, frame_masks, num_frames, config)
+    if other is not None and tracked:
+        posed, _ = any_posture(other, cams, masks, config, centre)
         best = steadier(best, posed if posed.es < other.es - POSTURE_GAIN else other, cams, frame_masks, num_frames,
                         config)
     if best is standing and rivals:
@@ -160,18 +163,22 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
 
 
 def any_posture(standing: Initialization, cams: Cameras, masks: torch.Tensor, config: TrackerConfig,
-                centre: torch.Tensor) -> Initialization:
+                centre: torch.Tensor) -> tuple[Initialization, Initialization | None]:
     """The posture search (``search.posture``) from a standing initialization: for its body,
     the standing pose among the search's starts (the search may refine it), and for bodies of
     each height of ``POSTURE_HEIGHTS`` more than 5 cm from it (the standing search's height comes from the
     silhouettes' top, which arms raised, a seat or a lean move); each body's poses fitted
     by the tracker, the lowest E_S kept (at the search's coarse level the limbs' placement
-    varies more between heights than the height's own effect). masks: (V, H, W) of the frame.
+    varies more between heights than the height's own effect), and the lowest facing away from
+    ``standing`` (a body facing backwards outlines much the same: two views of a real recording
+    took it, and the next frames told). masks: (V, H, W) of the frame  ->  the best and the best
+    facing the other way (None if no fit did).
     The caller keeps the result only where it explains the frame ``POSTURE_GAIN`` better than
     standing: the postures standing cannot reach gain 10 points or more on synthetic frames
     (experiments/init_any_pose.md), while on a real recording's masks a gain of 3 came with
     an arm taken into the torso's outline that the tracking then never found again."""
-    best = None
+    best, facing = None, float(standing.pose[0, DOF_INDEX["rz"]])
+    backwards = None                                              # the best facing the other way
     bodies = [standing.model] + [BodyModel(default_shape(h), dtype=standing.model.dtype, device=standing.model.device)
                                  for h in POSTURE_HEIGHTS if abs(h - standing.model.shape["height"]) > 0.05]
     for model in bodies:
@@ -181,7 +188,10 @@ def any_posture(standing: Initialization, cams: Cameras, masks: torch.Tensor, co
         log.debug("init: posture search at %.2f m: E_S %.1f%%", height, 100 * float(es[0]))
         if best is None or float(es[0]) < best.es:
             best = Initialization(model, poses[:1], float(es[0]))
-    return best
+        away = (torch.cos(poses[:, DOF_INDEX["rz"]] - facing) < 0).nonzero()[:, 0]
+        if len(away) and (backwards is None or float(es[away[0]]) < backwards.es):
+            backwards = Initialization(model, poses[away[0]:away[0] + 1], float(es[away[0]]))
+    return best, backwards
 
 
 def _kept_axes(coarse: list[tuple[float, float, float]]) -> list[tuple[float, float]]:
