@@ -251,8 +251,9 @@ class Tracker:
         self.parts = self.dofset.part_indices
         self.limits = self.model.lower[self.dofs], self.model.upper[self.dofs]   # (D,) each
         self.prior = pose_prior(self.dofset.dofs, model.dtype, model.device)     # (D,) or None
-        self.legs = torch.tensor([i in _LEG_DOFS for i in self.dofset.indices], dtype=model.dtype,
-                                 device=model.device)                             # (D,) 1 on the legs' DOFs
+        legs = [i in _LEG_DOFS for i in self.dofset.indices]
+        self.legs = (torch.tensor(legs, dtype=model.dtype, device=model.device)    # (D,) 1 on the legs' DOFs,
+                     if any(legs) else None)                                      # None without any
         # the random hypotheses' spread per active DOF (``hypotheses``): 3 cm, 0.15 rad
         self.perturbation = torch.tensor([0.03 if d in ("tx", "ty", "tz") else 0.15 for d in self.dofset.dofs],
                                          dtype=model.dtype, device=model.device)   # (D,)
@@ -326,15 +327,16 @@ class Tracker:
         lead = masks.shape[:-2]
         pyramid = self.crops(masks) if crops is None else crops
         info = FitInfo()
-        start, pose = pose, pose.clone()
+        held = (motion * self.legs, pose[:, self.dofs].clone()) if motion and self.legs is not None else None
+        pose = pose.clone()
         for n, (level, (m, origin)) in enumerate(zip(self.levels, pyramid)):
-            pull = motion if n < len(self.levels) - 1 else 0.0
+            pull = held if n < len(self.levels) - 1 else None
             m = m.reshape(*lead, *m.shape[-2:]).to(self.model.dtype)
             S = origin.shape[0] // len(self.cams)                          # per hypothesis: (B, V, 1, 2)
             origin = origin.to(self.model.dtype).reshape(S, 1, len(self.cams), 1, 2).expand(
                 S, pose.shape[0] // S, -1, -1, -1).flatten(0, 1)
             for _ in range(self.config.iterations):
-                pose, used = self.step(pose, m, level, origin, start, pull)
+                pose, used = self.step(pose, m, level, origin, pull)
             info.edgels.append(used)
         return pose, info
 
@@ -433,17 +435,17 @@ class Tracker:
         return torch.stack([Rs.transpose(1, 2) @ Rs for Rs in per_stage], 1), e.used
 
     def step(self, pose: torch.Tensor, masks: torch.Tensor, level: _Level,
-             origin: torch.Tensor | None = None, start: torch.Tensor | None = None,
-             motion: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+             origin: torch.Tensor | None = None,
+             pull: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """One Gauss-Newton iteration at one level, stage by stage (``torchtrack.fit.stages``; an
         unstaged set is one stage). pose: (B, 36);  masks: (V, h, w) or (S, V, h, w) (crops at
-        ``origin``: see ``edgels``);  start: (B, 36) the poses the legs are pulled towards with
-        weight ``motion`` (``fit``) -> new pose (B, 36) and the number of edgels used per
-        hypothesis and view (B, V)."""
+        ``origin``: see ``edgels``);  pull: the weights (D,) and targets (B, D) of a pull on the
+        active DOFs (``fit``'s ``motion``), or None -> new pose (B, 36) and the number of edgels
+        used per hypothesis and view (B, V)."""
         F, used = self.normal_systems(pose, masks, level, origin)
         theta = pose[:, self.dofs]
-        if motion and start is not None and bool(self.legs.any()):
-            F = with_prior(F, theta, motion * self.legs, start[:, self.dofs])
+        if pull is not None:
+            F = with_prior(F, theta, *pull)
         delta = solve_stages(F, theta, *self.limits, self.stage_columns, self.config.limit_stiffness,
                              self.config.damping, self.prior)
         pose = pose.clone()
