@@ -102,9 +102,9 @@ def test_another_axis_within_its_margin_is_the_rival_of_the_best_start():
         return Initialization(model, pose, es)
     headings = [HEADINGS[2], HEADINGS[6], HEADINGS[2], HEADINGS[0], HEADINGS[4]]     # 90, 270, 90, 0, 180 deg
     refined = [start(0.358, 94), start(0.392, 281), start(0.369, 107), start(0.379, -7), start(0.508, 180)]
-    assert _other_axis(refined[0], refined, headings) is refined[3]
+    assert _other_axis(refined, headings) is refined[3]
     refined[3] = replace(refined[3], es=refined[0].es + AXIS_RIVAL + 0.001)
-    assert _other_axis(refined[0], refined, headings) is None                 # the 90 deg axis only, or too far
+    assert _other_axis(refined, headings) is None                 # the 90 deg axis only, or too far
 
 
 def test_steadier_keeps_the_initialization_the_next_frames_follow(seq):

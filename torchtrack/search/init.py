@@ -138,21 +138,20 @@ def automatic(cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype=t
         height = found.model.shape["height"]
         if found.es <= best.es + RIVAL and height != best.model.shape["height"] and height not in rivals:
             rivals[height] = found
-    standing, other = best, _other_axis(best, refined, [heading for _, heading in kept])
-    if frame_masks is not None and num_frames > 1:
+    standing, other = best, _other_axis(refined, [heading for _, heading in kept])
+    tracked = frame_masks is not None and num_frames > 1                   # the next frames can tell starts apart
+    steadiest = lambda a, b: steadier(a, b, cams, frame_masks, num_frames, config)
+    if tracked:
         heading = float(best.pose[0, DOF_INDEX["rz"]]) + np.pi
-        opposite = standing_start(best.model, cams, masks, config, score, centre, heading, starts)
-        best = steadier(best, opposite, cams, frame_masks, num_frames, config)
-    tracked = frame_masks is not None and num_frames > 1
+        best = steadiest(best, standing_start(best.model, cams, masks, config, score, centre, heading, starts))
     posed, backwards = any_posture(best, cams, masks, config, centre)
     if posed.es < best.es - POSTURE_GAIN:
-        best = posed if not tracked else steadier(best, posed, cams, frame_masks, num_frames, config)
+        best = steadiest(best, posed) if tracked else posed
         if tracked and backwards is not None and backwards.es <= posed.es + AXIS_RIVAL:
-            best = steadier(best, backwards, cams, frame_masks, num_frames, config)
-    if other is not None and tracked:
+            best = steadiest(best, backwards)
+    if tracked and other is not None:
         posed, _ = any_posture(other, cams, masks, config, centre)
-        best = steadier(best, posed if posed.es < other.es - POSTURE_GAIN else other, cams, frame_masks, num_frames,
-                        config)
+        best = steadiest(best, posed if posed.es < other.es - POSTURE_GAIN else other)
     if best is standing and rivals:
         best = replace(best, rivals=list(rivals.values()))
         log.info("init: bodies of %s m explain the frame within %.0f point(s) as well", ", ".join(
@@ -206,23 +205,26 @@ def _kept_axes(coarse: list[tuple[float, float, float]]) -> list[tuple[float, fl
     ranked = sorted(coarse)
     pairs = list(dict.fromkeys(axis(h, d) for _, h, d in ranked))
     kept = pairs[:KEEP]
+    axes = {a for _, a in kept}
     for pair in pairs[KEEP:]:
-        if len({a for _, a in kept}) >= KEEP:
+        if len(axes) >= KEEP:
             break
-        if pair[1] not in {a for _, a in kept}:
+        if pair[1] not in axes:
             kept.append(pair)
+            axes.add(pair[1])
     return [(h, d) for a in kept for _, h, d in ranked if axis(h, d) == a]
 
 
-def _other_axis(best: Initialization, refined: list[Initialization], headings: list[float]) -> Initialization | None:
-    """The best refined start along another walking axis of the grid than ``best``'s, where it
-    explains the first frame within ``AXIS_RIVAL`` as well: with two views a body balancing on one
-    leg outlined better standing 90 deg away from its true heading (2 points), which the next
-    frames told apart. refined: the starts refined from ``headings`` (grid values), in order;
-    ``best`` one of them  ->  None where no other axis is that close."""
+def _other_axis(refined: list[Initialization], headings: list[float]) -> Initialization | None:
+    """The best refined start along another walking axis of the grid than the best start's, where
+    it explains the first frame within ``AXIS_RIVAL`` as well: with two views a body balancing on
+    one leg outlined better standing 90 deg away from its true heading (2 points), which the next
+    frames told apart. refined: the starts refined from ``headings`` (grid values), in order
+    ->  None where no other axis is that close."""
     axis = [round(h % np.pi, 3) for h in headings]
-    mine = axis[next(i for i, found in enumerate(refined) if found is best)]
-    others = [found for found, a in zip(refined, axis) if a != mine and found.es <= best.es + AXIS_RIVAL]
+    first = min(range(len(refined)), key=lambda i: refined[i].es)             # the best, the first of equals
+    others = [found for found, a in zip(refined, axis)
+              if a != axis[first] and found.es <= refined[first].es + AXIS_RIVAL]
     return min(others, key=lambda found: found.es, default=None)
 
 
