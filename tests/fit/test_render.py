@@ -144,7 +144,8 @@ def test_error_at_equals_rendered_masks_xor(cams, dtype):
 
 def test_product_of_leg_alternatives_equals_scoring_every_pose(cams, dtype):
     """silhouette_error_product (each leg drawn once per alternative) gives exactly the E_S of
-    every combined pose, at full size and at a pyramid level; a part moved by two groups is refused."""
+    every combined pose, at full size and at a pyramid level, for one, two and three groups; a part
+    moved by two groups is refused."""
     import itertools
 
     from torchtrack.fit.render import silhouette_error_at, silhouette_error_product
@@ -166,6 +167,17 @@ def test_product_of_leg_alternatives_equals_scoring_every_pose(cams, dtype):
         assert got.shape == ref.shape
         assert torch.equal(got, ref)
         assert float(ref.std()) > 0.01                      # the alternatives do differ
+    arm = [DOF_INDEX["l_shoulder_flex"], DOF_INDEX["l_elbow_flex"]]
+    av = torch.tensor([(0.0, 0.2), (0.9, 1.4), (-0.5, 0.0)], dtype=dtype)                          # (3, 2)
+    three = poses.repeat_interleave(3, 0)                                 # (left, right, arm) order
+    three[:, arm] = av.repeat(12, 1)
+    ref = silhouette_error_at(model, three, cams, ALL, observed).reshape(6, 2, 3, -1)
+    assert torch.equal(silhouette_error_product(model, base, [(left, lv), (right, rv), (arm, av)], cams, ALL,
+                                                observed), ref)
+    one = base.repeat(6, 1)
+    one[:, left] = lv
+    assert torch.equal(silhouette_error_product(model, base, [(left, lv)], cams, ALL, observed),
+                       silhouette_error_at(model, one, cams, ALL, observed))
     with pytest.raises(ValueError, match="two groups"):
         silhouette_error_product(model, base, [(left, lv), ([DOF_INDEX["l_knee_flex"]], lv[:, :1])], cams, ALL,
                                  observed)

@@ -271,18 +271,57 @@ def silhouette_error_product(model: BodyModel, base: torch.Tensor, groups: list[
         box = (L, y1 - y0, x1 - x0)
         combined = np.zeros((1, *box), np.uint8)
         _draw(combined, rest[:, v], (x0, y0))
-        combined = combined[0]
-        for g, r in enumerate(drawn):
-            layers = np.zeros((len(r), *box), np.uint8)
-            _draw(layers, r[:, v], (x0, y0))
-            shape = [1] * len(groups) + list(box)
-            shape[g] = len(r)
-            combined = combined | layers.reshape(shape)                   # (n_1 or 1, ..., layers, h, w)
+        layers = []
+        for r in drawn:
+            layers.append(np.zeros((len(r), *box), np.uint8))
+            _draw(layers[-1], r[:, v], (x0, y0))
         o = obs[v, y0:y1, x0:x1]
-        xor = np.bitwise_and.reduce(combined, axis=-3) ^ o
-        out[v] = area[v] - cv2.countNonZero(o) + xor.sum(axis=(-1, -2), dtype=np.int64)
+        mismatch = _combined_mismatches if L == 1 else _layered_mismatches
+        out[v] = area[v] - cv2.countNonZero(o) + mismatch(combined[0], layers, o)
     out /= area.clip(min=1).reshape(V, *[1] * len(groups))
     return torch.from_numpy(np.moveaxis(out, 0, -1)).to(base.device)
+
+
+def _combined_mismatches(rest: np.ndarray, layers: list[np.ndarray], observed: np.ndarray) -> np.ndarray:
+    """|rest OR a_1 OR ... OR a_G  XOR  observed| for every combination of one drawing a_g per
+    group, without drawing the combinations. Outside ``rest``, with a' = 1 - a and w = 1 - 2 o,
+    a pixel's mismatch is (1 - o) - w * a'_1 ... a'_G: a sum over pixels of a product of one
+    factor per group, i.e. a chain of matrix products (exact in float32: its terms are -1, 0 or
+    1 and its sums whole numbers far below 2^24). Only pixels that some drawing fills and
+    ``rest`` does not need the product; elsewhere every combination is the same.
+
+    rest: (1, h, w) uint8 {0, 1} (the parts no group moves);  layers: G arrays (n_g, 1, h, w),
+    each group's drawings;  observed: (h, w) uint8 {0, 1}  ->  (n_1, ..., n_G) int64"""
+    rest = rest[0].astype(bool)
+    own = [a.reshape(len(a), -1) for a in layers]                           # (n_g, h * w) each
+    some = np.zeros(rest.size, bool)
+    for a in own:
+        some |= np.bitwise_or.reduce(a, axis=0).astype(bool)
+    rest, obs = rest.ravel(), observed.ravel().astype(bool)
+    free = some & ~rest
+    fixed = int(np.count_nonzero(rest & ~obs) + np.count_nonzero(~rest & ~free & obs)
+                + np.count_nonzero(free & ~obs))
+    idx = np.flatnonzero(free)
+    empty = [1.0 - a[:, idx].astype(np.float32) for a in own]               # a' (n_g, p) each
+    chain = empty[0] * (1.0 - 2.0 * obs[idx]).astype(np.float32)
+    for a in empty[1:-1]:
+        chain = (chain[:, None, :] * a[None]).reshape(-1, len(idx))
+    term = chain @ empty[-1].T if len(empty) > 1 else chain.sum(1)
+    return fixed - np.rint(term).astype(np.int64).reshape([len(a) for a in own])
+
+
+def _layered_mismatches(rest: np.ndarray, layers: list[np.ndarray], observed: np.ndarray) -> np.ndarray:
+    """``_combined_mismatches`` for cv2's four half-pixel layers (L = 4, ``_draw``), whose AND after
+    the groups' OR does not factor: every combination drawn by broadcasting.
+
+    rest: (L, h, w);  layers: G arrays (n_g, L, h, w);  observed: (h, w)  ->  (n_1, ..., n_G) int64"""
+    combined = rest
+    for g, a in enumerate(layers):
+        shape = [1] * len(layers) + list(a.shape[1:])
+        shape[g] = len(a)
+        combined = combined | a.reshape(shape)                             # (n_1 or 1, ..., L, h, w)
+    xor = np.bitwise_and.reduce(combined, axis=-3) ^ observed
+    return xor.sum(axis=(-1, -2), dtype=np.int64)
 
 
 def _binary(mask: torch.Tensor) -> torch.Tensor:
