@@ -11,6 +11,7 @@ from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet
 from torchtrack.fit.render import silhouette_error_at, silhouette_error_product
 from torchtrack.fit.tracker import TrackerConfig
 from torchtrack.geometry.camera import Cameras
+from torchtrack.geometry.pyramid import mask_pyramid
 
 HIP_FLEX = (-0.4, -0.2, 0.0, 0.2, 0.4)
 KNEE_FLEX = (0.05, 0.45, 0.9)
@@ -36,22 +37,26 @@ def leg_hypotheses(model: BodyModel, centre: torch.Tensor, heading: float = 0.0,
 class CoarseScorer:
     """E_S of many poses at the coarsest tracking level, averaged over views, for one frame.
 
-    cams: the tracking views (full size);  masks: (V, H, W) full-size silhouettes of the frame"""
+    cams: the tracking views (full size);  masks: (V, H, W) full-size silhouettes of the frame.
+    The level's silhouettes and cameras are made once (``silhouette_error_at`` at factor 1 on
+    them is the same E_S as at the level's factor on the full-size ones)."""
 
     def __init__(self, cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype, device):
-        self.factor = config.levels()[0]
-        self.masks, self.cams = masks.to(device), cams.to(dtype=dtype, device=device)
+        factor = config.levels()[0]
+        masks, cams = masks.to(device), cams.to(dtype=dtype, device=device)
+        self.masks = masks if factor == 1.0 else (mask_pyramid(masks, [factor])[0] > 0.5).to(torch.uint8)
+        self.cams = cams if factor == 1.0 else cams.scaled(factor)
         self.parts = DofSet.named(config.resolved(len(cams)).dof).part_indices
 
     def __call__(self, model: BodyModel, poses: torch.Tensor) -> torch.Tensor:
         """poses: (B, 36) -> (B,)"""
-        return silhouette_error_at(model, poses, self.cams, self.parts, self.masks, self.factor).mean(-1)
+        return silhouette_error_at(model, poses, self.cams, self.parts, self.masks).mean(-1)
 
     def product(self, model: BodyModel, base: torch.Tensor,
                 groups: list[tuple[list[int], torch.Tensor]]) -> torch.Tensor:
         """Scores of every combination of the groups' alternatives (``silhouette_error_product``):
         base (36,) -> (n_1, ..., n_G)"""
-        return silhouette_error_product(model, base, groups, self.cams, self.parts, self.masks, self.factor).mean(-1)
+        return silhouette_error_product(model, base, groups, self.cams, self.parts, self.masks).mean(-1)
 
     def legs(self, model: BodyModel, centre: torch.Tensor, heading: float, hips=HIP_FLEX,
              knees=KNEE_FLEX) -> torch.Tensor:
