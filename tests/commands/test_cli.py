@@ -1,7 +1,9 @@
 """The command line: track / evaluate outputs (track.json, metrics.json), errors (exit 2, one
 line), Ctrl-C keeping what was tracked, and the metrics (``torchtrack.metrics``)."""
 import json
+import logging
 
+import numpy as np
 import pytest
 import torch
 
@@ -214,6 +216,25 @@ def test_track_options(seq_dir, tmp_path, extra):
             assert track.config[key] == extra[extra.index(flag) + 1]
     assert track.config["ambiguity"] == ("--no-ambiguity" not in extra)
     assert track.config["shadows"] == ("--keep-soles" not in extra)
+
+
+def test_finest_auto_tracks_a_large_person_at_a_lower_resolution(seq_dir, tmp_path, monkeypatch, caplog):
+    """``--finest auto`` (the default) keeps full size for a person under twice ``PERSON_PX``, and
+    halves the finest level while the person stays that tall: here, with the size asked for
+    lowered to just under half the person's height, 1/2; the track records it."""
+    from torchtrack.commands import cli
+    seq = Sequence.open(seq_dir)
+    rows = [np.flatnonzero(seq.mask(f, v).any(1)) for f in range(2) for v in seq.views]
+    fewest = min(int(r[-1] - r[0] + 1) for r in rows)
+    assert fewest < 2 * cli.PERSON_PX                                   # full size by default
+    out = tmp_path / "t"
+    argv = ["track", str(seq_dir), "--out", str(out), "--init", "groundtruth", "--frames", ":2", "--quiet"]
+    assert main(argv) == 0 and read_track(out).config["finest"] == 1.0
+    monkeypatch.setattr(cli, "PERSON_PX", fewest // 2 - 1)
+    with caplog.at_level(logging.INFO, logger="torchtrack.commands.cli"):
+        assert main(argv[:-1]) == 0
+    assert read_track(out).config["finest"] == 0.5
+    assert any("finest level 1/2" in r.getMessage() for r in caplog.records)
 
 
 def test_a_track_interrupted_before_its_first_frame_reads_back(seq_dir, tmp_path, monkeypatch):

@@ -15,11 +15,13 @@ import os
 import signal
 import sys
 import threading
+from dataclasses import replace
 from pathlib import Path
 
 from torchtrack.body.model import DOF_SETS, MODELS
 from torchtrack.checks import InputError
 from torchtrack.fit.tracker import TrackerConfig
+from torchtrack.geometry.pyramid import PERSON_PX, finest_level
 from torchtrack.geometry.hull import DEFAULT_FRAMES
 from torchtrack.io.outputs import WriteError, claim_folder, file_target
 from torchtrack.io.sequence import DEFAULT_VIEWS
@@ -45,9 +47,10 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
             ("--spacing", float, fit.spacing, "pixels between contour samples at every level"),
             ("--seed", int, loop.seed, "seed of the random hypotheses and perturbations")):
         p.add_argument(flag, type=kind, default=default, help=f"{text} (default {default})")
-    p.add_argument("--finest", type=float, default=fit.finest,
-                   help="resolution of the finest level relative to the images: 1, 0.5, 0.25 or 0.125 "
-                        "(default %(default)s)")
+    p.add_argument("--finest", default="auto",
+                   help="resolution of the finest level relative to the images: 1, 0.5, 0.25 or 0.125; auto "
+                        f"(default): the lowest at which the person stays {PERSON_PX} px tall in every view (1 for "
+                        "people of that size or smaller)")
     p.add_argument("--no-ambiguity", action="store_true", help="switch off ambiguous-edge de-weighting")
     p.add_argument("--keep-soles", action="store_true",
                    help="also fit the lower legs' edges that face the floor (dropped by default: background "
@@ -119,15 +122,41 @@ def _tracker_config(args) -> TrackerConfig:
     if args.iterations > MOST_ITERATIONS:
         raise InputError(f"--iterations {args.iterations}: at most {MOST_ITERATIONS} per level (the fit "
                          f"converges within a few; each frame would take minutes)")
-    if args.finest not in (1.0, 0.5, 0.25, 0.125):
-        raise InputError(f"--finest: must be 1, 0.5, 0.25 or 0.125 (the pyramid halves), got {args.finest}")
-    return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=args.finest, window=args.window,
+    finest = _finest(args.finest)
+    return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=finest or 1.0, window=args.window,
                          ambiguity=not args.no_ambiguity, dof=args.dof, residual=args.residual,
                          hypotheses=args.hypotheses, spacing=args.spacing, end_spacing=args.end_spacing,
                          shadows=False if args.keep_soles else None, body_model=args.model)
 
 
+def _finest(text: str) -> float | None:
+    """``--finest``: 1, 0.5, 0.25 or 0.125, or None for auto (``pyramid.finest_level``)."""
+    if text == "auto":
+        return None
+    try:
+        finest = float(text)
+    except ValueError:
+        finest = None
+    if finest not in (1.0, 0.5, 0.25, 0.125):
+        raise InputError(f"--finest: must be 1, 0.5, 0.25, 0.125 (the pyramid halves) or auto, got {text}")
+    return finest
+
+
+def _finest_for(seq, views: list[str], frames: range) -> float:
+    """``--finest auto``: ``pyramid.finest_level`` of ``LEVEL_FRAMES`` frames spread over ``frames``
+    (a mask that cannot be read is left out here and reported where the tracking reaches it)."""
+    import torch
+    sample = []
+    for f in frames[:: max(1, -(-len(frames) // LEVEL_FRAMES))]:
+        try:
+            sample.append(seq.masks(f, views))
+        except InputError:
+            pass
+    return finest_level(torch.stack(sample), PERSON_PX) if sample else 1.0
+
+
 COARSEST_PX = 16       # the coarsest pyramid level keeps at least this many pixels on the image's shorter side
+LEVEL_FRAMES = 5       # frames spread over the tracked ones that --finest auto reads the person's size from
 
 
 def _check_scales(config: TrackerConfig, size: tuple[int, int]) -> None:
@@ -171,8 +200,13 @@ def cmd_track(args) -> int:
     seq = Sequence.open(args.seq)
     views = seq.parse_views(args.views)
     config = _tracker_config(args)
-    _check_scales(config, seq.canvas(views))
     frames = parse_frames(args.frames, seq.num_frames)
+    if _finest(args.finest) is None:
+        config = replace(config, finest=_finest_for(seq, views, frames))
+        if config.finest < 1.0:
+            log.info("finest level 1/%d (--finest auto): the person is at least %d px tall there in every view",
+                     round(1 / config.finest), PERSON_PX)
+    _check_scales(config, seq.canvas(views))
     device = _check_device(args.device)
     settings = _pipeline_config(args)
     _check_hypotheses(config, settings, seq.canvas(views), len(views))

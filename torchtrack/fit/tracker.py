@@ -44,7 +44,8 @@ class TrackerConfig:
     scales, iterations: pyramid levels and Gauss-Newton iterations per level;  finest: resolution
     of the finest level relative to the images (1, 1/2, 1/4, ...). The paper tracked at 1/2 and
     1/4; the default is full size and 1/2, because at 1/4 a calf is 2-3 pixels wide and two views
-    confuse the legs where they cross (README, Method);  window: the edge search's half-length
+    confuse the legs where they cross (README, Method); ``track``'s ``--finest auto`` lowers it
+    for people much larger than that (``geometry.pyramid.finest_level``);  window: the edge search's half-length
     in pixels;  ambiguity: de-weight edgels that other parts could explain (the paper's ambiguity test);
     residual: "line" (one row per sample, along the normal) or "point" (the paper's two rows
     per sample, eq. 9);  dof: a DOF set of ``body.model.DofSet`` or "auto" (``default_dof_set``

@@ -19,6 +19,32 @@ def _halve(m: torch.Tensor) -> torch.Tensor:
     return F.avg_pool2d(m[:, None], 2)[:, 0]
 
 
+#: The person's height in pixels that the tracker's pixel settings (the edge search's window, the
+#: contour samples' spacing) were made for: the paper's MoBo people at 640x486, ~330 px tall.
+PERSON_PX = 300
+LOWEST = 0.125     # the lowest resolution ``finest_level`` chooses
+
+
+def finest_level(masks: torch.Tensor, person_px: int = PERSON_PX) -> float:
+    """The lowest resolution (1, 1/2, ... down to ``LOWEST`` of the images) at which the person is
+    still ``person_px`` tall wherever seen: the rows the silhouettes span, the fewest over the views
+    and frames that see someone; 1 where none does. Cameras of 1080p or 4K see a person 3-10x
+    larger than the tracker needs, and full size there costs time and buys no accuracy.
+    masks: (..., H, W) silhouettes (nonzero = person)"""
+    rows = masks.reshape(-1, *masks.shape[-2:]).ne(0).any(-1)                 # (N, H)
+    seen = rows.any(-1)
+    if not bool(seen.any()):
+        return 1.0
+    index = torch.arange(rows.shape[-1])
+    top = torch.where(rows, index, rows.shape[-1]).min(-1).values
+    bottom = torch.where(rows, index, -1).max(-1).values
+    fewest = int((bottom - top + 1)[seen].min())
+    factor = 1.0
+    while factor > LOWEST and fewest * factor / 2 >= person_px:
+        factor /= 2
+    return factor
+
+
 def mask_pyramid(masks: torch.Tensor, factors: list[float]) -> list[torch.Tensor]:
     """Area-averaged masks at each factor (powers of 1/2). masks: (V, H, W) -> [(V, h, w)] float32"""
     out, cur, f = {}, masks.to(torch.float32), 1.0
