@@ -126,7 +126,8 @@ def test_dev_walk1_ground_truth_pose_fits(dev_seq):
 def test_error_at_equals_rendered_masks_xor(cams, dtype):
     """silhouette_error_at (drawn box by box, never holding B masks) equals rendering the
     masks and xor-ing them, at full size and at a pyramid level, for batched sequences too."""
-    from torchtrack.fit.render import mask_pyramid, silhouette_error_at
+    from torchtrack.fit.render import silhouette_error_at
+    from torchtrack.geometry.pyramid import mask_pyramid
     model = BodyModel(dtype=dtype)
     g = torch.Generator().manual_seed(1)
     pose = model.rest_pose(6)

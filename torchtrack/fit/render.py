@@ -26,7 +26,7 @@ from torchtrack.body.kinematics import forward_kinematics
 from torchtrack.body.model import DOF_INDEX, LUMBAR_DOFS, PART_INDEX, TRUNK_PARTS, BodyModel
 from torchtrack.fit.contour import outline_points
 from torchtrack.geometry.camera import Cameras
-from torchtrack.geometry.pyramid import mask_pyramid
+from torchtrack.geometry.pyramid import binary_level
 
 _SHIFT = 4
 _HALF_PIXEL = np.array([(1, 0), (-1, 0), (0, 1), (0, -1)], np.int32) << (_SHIFT - 1)   # (4, 2) fixed point
@@ -188,10 +188,7 @@ def _observed_at(cams: Cameras, observed: torch.Tensor, factor: float) -> tuple[
     and thresholded at 0.5. observed: (V, H, W) or (S, V, H, W) full size -> cameras, (S, V, h, w)
     uint8 {0, 1} and their areas (S, V) (``_areas``)."""
     if factor != 1.0:
-        lead = observed.shape[:-2]
-        small = mask_pyramid(observed.flatten(0, -3), [factor])[0]
-        observed = (small > 0.5).reshape(*lead, *small.shape[-2:])
-        cams = cams.scaled(factor)
+        observed, cams = binary_level(observed, factor), cams.scaled(factor)
     obs = _binary(observed)
     obs = np.ascontiguousarray(obs.reshape(-1, *obs.shape[-3:]).cpu().numpy())       # (S, V, H, W)
     if len(cams) != obs.shape[1]:

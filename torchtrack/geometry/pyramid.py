@@ -19,6 +19,29 @@ def _halve(m: torch.Tensor) -> torch.Tensor:
     return F.avg_pool2d(m[:, None], 2)[:, 0]
 
 
+def binary_level(masks: torch.Tensor, factor: float) -> torch.Tensor:
+    """Silhouettes at pyramid level ``factor`` (1, 1/2, 1/4, ...): ``mask_pyramid``'s area averages
+    of the binary masks thresholded at 0.5, i.e. a pixel is foreground where more than half of
+    its block is. On the CPU the blocks are counted in integers, by adding strided views (the same
+    pixels, ~4x faster than the float averages for 1080p masks, and no float copy of them).
+    masks: (..., H, W), nonzero = foreground  ->  (..., H >> k, W >> k) uint8 {0, 1}"""
+    binary = masks.ne(0)
+    if factor == 1.0:
+        return binary.to(torch.uint8)
+    if masks.device.type != "cpu":
+        small = mask_pyramid(binary.reshape(-1, *masks.shape[-2:]), [factor])[0]
+        return (small > 0.5).to(torch.uint8).reshape(*masks.shape[:-2], *small.shape[-2:])
+    count, n = binary.numpy().view(np.uint8), 1
+    while n * factor < 1.0 - 1e-9:
+        h, w = count.shape[-2] // 2, count.shape[-1] // 2
+        if n == 8:                                               # 4 x 4 x 16 would overflow uint8
+            count = count.astype(np.uint16)
+        count = ((count[..., 0:2 * h:2, 0:2 * w:2] + count[..., 1:2 * h:2, 0:2 * w:2])
+                 + (count[..., 0:2 * h:2, 1:2 * w:2] + count[..., 1:2 * h:2, 1:2 * w:2]))
+        n *= 2
+    return torch.from_numpy((count > n * n // 2).view(np.uint8))
+
+
 #: The person's height in pixels that the tracker's pixel settings (the edge search's window, the
 #: contour samples' spacing) were made for: the paper's MoBo people at 640x486, ~330 px tall.
 PERSON_PX = 300

@@ -38,7 +38,7 @@ from torchtrack.body.model import DOF_INDEX, GIRTH_KINDS, PART_INDEX, TRUNK_PART
 from torchtrack.fit.render import silhouette_error_at
 from torchtrack.fit.tracker import Tracker, TrackerConfig
 from torchtrack.geometry.camera import Cameras
-from torchtrack.geometry.pyramid import mask_pyramid
+from torchtrack.geometry.pyramid import binary_level
 
 SEARCH_PX = 128           # the person's height in pixels at the search's level (at least)
 BEAM = 6                  # bodies carried from step to step
@@ -95,7 +95,7 @@ class PostureSearch:
         self.parts = DofSet.named(self.config.dof).part_indices
         factor = search_factor(self.cams, centre, model.shape["height"], self.config.levels()[0])
         # the search level's silhouettes and cameras, made once (E_S at factor 1 on them)
-        self.small = (mask_pyramid(self.masks, [factor])[0] > 0.5).to(torch.uint8)
+        self.small = binary_level(self.masks, factor)
         self.small_cams = self.cams.scaled(factor)
         distance = (self.small_cams.centers - centre.to(self.small_cams.K)).norm(dim=-1)
         self.pixels_per_metre = (self.small_cams.K[:, 0, 0] / distance).tolist()    # per view, at the person

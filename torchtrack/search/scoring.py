@@ -11,7 +11,7 @@ from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet
 from torchtrack.fit.render import silhouette_error_at, silhouette_error_product
 from torchtrack.fit.tracker import TrackerConfig
 from torchtrack.geometry.camera import Cameras
-from torchtrack.geometry.pyramid import mask_pyramid
+from torchtrack.geometry.pyramid import binary_level
 
 HIP_FLEX = (-0.4, -0.2, 0.0, 0.2, 0.4)
 KNEE_FLEX = (0.05, 0.45, 0.9)
@@ -44,7 +44,7 @@ class CoarseScorer:
     def __init__(self, cams: Cameras, masks: torch.Tensor, config: TrackerConfig, dtype, device):
         factor = config.levels()[0]
         masks, cams = masks.to(device), cams.to(dtype=dtype, device=device)
-        self.masks = masks if factor == 1.0 else (mask_pyramid(masks, [factor])[0] > 0.5).to(torch.uint8)
+        self.masks = masks if factor == 1.0 else binary_level(masks, factor)
         self.cams = cams if factor == 1.0 else cams.scaled(factor)
         self.parts = DofSet.named(config.resolved(len(cams)).dof).part_indices
 
