@@ -145,8 +145,9 @@ def test_refined_starts_of_other_heights_that_tie_are_kept_as_rivals(seq, monkey
 
 
 def test_of_rival_bodies_the_one_that_explains_the_fitted_frames_best_is_kept(monkeypatch):
-    """``fit_bodies`` fits the start and each rival; the lowest mean E_S over the fitted frames
-    wins whichever explained frame 0 better; a rejected fit (NaN) never wins, unless all are."""
+    """``fit_bodies`` fits the start, its splits of legs and trunk (``LEG_SPLITS``) and each rival;
+    the lowest mean E_S over the fitted frames wins whichever explained frame 0 better; a
+    rejected fit (NaN) never wins, unless all are."""
     from torchtrack.search import init
     bodies = {h: BodyModel(default_shape(h)) for h in (1.60, 1.65, 1.70)}
     made = lambda h, es: init.Initialization(bodies[h], torch.zeros(1, NUM_DOFS), es)
@@ -154,8 +155,9 @@ def test_of_rival_bodies_the_one_that_explains_the_fitted_frames_best_is_kept(mo
 
     def fit_body(start, cams, frame_masks, num_frames, config, track=None):
         assert not start.rivals and track == "tracked"
-        return replace(start, frames_es=frames_es[start.model.shape["height"]])
+        return replace(start, frames_es=frames_es.get(round(start.model.shape["height"], 2), math.nan))
     monkeypatch.setattr(init, "fit_body", fit_body)
+    monkeypatch.setattr(init, "LEG_SPLITS", (0.96, 1.04))      # 1.65 m: bodies of 1.58 and 1.72 m
     start = replace(made(1.65, 0.20), rivals=[made(1.60, 0.205), made(1.70, 0.209)])
     frames_es.update({1.65: 0.22, 1.60: 0.21, 1.70: 0.215})
     assert init.fit_bodies(start, None, None, 30, None, "tracked").model is bodies[1.60]
@@ -163,3 +165,7 @@ def test_of_rival_bodies_the_one_that_explains_the_fitted_frames_best_is_kept(mo
     assert init.fit_bodies(start, None, None, 30, None, "tracked").model is bodies[1.70]
     frames_es.update({1.65: float("nan"), 1.70: float("nan")})
     assert init.fit_bodies(start, None, None, 30, None, "tracked").model is bodies[1.65]
+    frames_es.update({1.72: 0.18})
+    split = init.fit_bodies(start, None, None, 30, None, "tracked").model.shape
+    assert split["thigh_length"] == pytest.approx(1.04 * bodies[1.65].shape["thigh_length"])
+    assert split["torso_length"] < bodies[1.65].shape["torso_length"]

@@ -9,11 +9,11 @@ import torchtrack.search.init as init_module
 from torchtrack.body.fit import shape_from_joints
 from torchtrack.body.kinematics import forward_kinematics, sole_points
 from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet, default_shape
-from torchtrack.body.shape import ARM_DETAIL, SHAPE_NAMES, apply_shape, parameters_for
+from torchtrack.body.shape import ARM_DETAIL, SHAPE_NAMES, apply_shape, parameters_for, split_legs
 from torchtrack.fit.contour import occluding_contours
 from torchtrack.fit.tracker import Tracker, TrackerConfig
 from torchtrack.io.sequence import Sequence
-from torchtrack.search.init import FIT_WORSE, automatic, fit_body, from_groundtruth
+from torchtrack.search.init import FIT_WORSE, automatic, fit_bodies, fit_body, from_groundtruth, split_start
 from torchtrack.search.shapefit import ShapeFit, _shape_rows, select_frames
 from torchtrack.synth.synthesize import synthesize
 
@@ -33,6 +33,23 @@ def test_apply_shape_scales_the_named_keys_and_the_girths_follow_the_legs():
     assert shape["ankle_height"] == pytest.approx(base["ankle_height"] * ratio)
     assert shape["torso_length"] == base["torso_length"]
     assert apply_shape(base, torch.zeros(2), idx) == pytest.approx(base)
+
+
+def test_split_legs_keeps_the_head_top_girths_and_arms_and_its_height_is_the_legs():
+    base = default_shape(1.75)
+    top = lambda m: float(forward_kinematics(m, m.rest_pose()).joints[0, 10, 2]) + m.shape["head_c"]   # head
+    for factor in (0.96, 1.04):
+        shape = split_legs(base, factor)
+        assert shape["thigh_length"] == pytest.approx(factor * base["thigh_length"])
+        assert shape["calf_length"] == pytest.approx(factor * base["calf_length"])
+        assert (shape["torso_length"] < base["torso_length"]) == (factor > 1)
+        shrink = shape["torso_length"] / base["torso_length"]
+        assert shape["neck_to_head"] / base["neck_to_head"] == pytest.approx(shrink)
+        assert top(BodyModel(shape)) == pytest.approx(top(BodyModel(base)), abs=1e-6)
+        assert shape["height"] == pytest.approx(factor * 1.75)
+        for key in ("thigh_a", "torso_b", "head_c", "upper_arm_length", "ankle_height", "shoulder_half_width"):
+            assert shape[key] == base[key], key
+        assert apply_shape(shape, torch.zeros(2), [0, 1]) == pytest.approx(shape)   # s = 0 is that body
 
 
 def test_parameters_for_the_parts_tracked():
@@ -124,6 +141,25 @@ def test_fitted_lengths_come_within_3_cm_of_the_truth(long_legged):
     assert after < 0.5 * before          # measured: 9.5 -> 3.1 cm summed over the three
     assert set(fitted.body_factors) >= {"leg_length", "torso_length"}
     assert fitted.es <= start.es + FIT_WORSE
+
+
+def test_bodies_fitted_from_other_splits_find_a_long_legged_body_the_start_misses(long_legged):
+    """From the anthropometric split the fit leaves a long-legged body's legs short; fitted from
+    longer legs too, the body whose fitted frames are explained best is the longer-legged one."""
+    seq = long_legged
+    cams, cfg = seq.cameras.select(VIEWS), TrackerConfig()
+    frame_masks = lambda i: seq.masks(i, VIEWS)
+    start = automatic(cams, frame_masks(0), cfg, frame_masks=frame_masks, num_frames=seq.num_frames)
+    truth = shape_from_joints(seq.groundtruth)
+    legs = lambda s: s["thigh_length"] + s["calf_length"]
+    one = fit_body(start, cams, frame_masks, seq.num_frames, cfg)
+    best = fit_bodies(start, cams, frame_masks, seq.num_frames, cfg)
+    assert legs(one.model.shape) < legs(truth) - 0.015                # measured: 2.0 cm short
+    assert abs(legs(best.model.shape) - legs(truth)) < 0.6 * (legs(truth) - legs(one.model.shape))   # 0.9 cm
+    assert best.frames_es < one.frames_es
+    moved = split_start(start, 1.04)
+    assert float(moved.pose[0, DOF_INDEX["tz"]] - start.pose[0, DOF_INDEX["tz"]]) == pytest.approx(
+        moved.model.shape["pelvis_height"] - start.model.shape["pelvis_height"])
 
 
 def test_a_body_fit_that_explains_frame_0_worse_is_rejected(long_legged, monkeypatch):

@@ -103,3 +103,20 @@ def apply_shape(base: dict[str, float], s: torch.Tensor, indices: list[int]) -> 
     shape["height"] = height
     shape["pelvis_height"] = standing_pelvis_height(shape)
     return shape
+
+
+def split_legs(shape: dict[str, float], factor: float) -> dict[str, float]:
+    """The body with legs ``factor`` times as long and what lies between the hips and the head's
+    centre (the torso and the head's height above it) shorter by as much, both in proportion:
+    standing, its head's top where it was; girths, arms and feet unchanged; its height the one
+    its legs imply (``height_from_legs``, as ``apply_shape`` has it). The silhouettes place the
+    head and the knees well and the hips, inside the pelvis's outline, hardly (the shape fit
+    stays near the split it starts from: ``search.init.fit_bodies`` starts it from several)."""
+    out = dict(shape)
+    legs = shape["thigh_length"] + shape["calf_length"]
+    shrink = 1 - (factor - 1) * legs / (shape["torso_length"] + shape["neck_to_head"])
+    out["thigh_length"], out["calf_length"] = factor * shape["thigh_length"], factor * shape["calf_length"]
+    out["torso_length"], out["neck_to_head"] = shrink * shape["torso_length"], shrink * shape["neck_to_head"]
+    out["height"] = height_from_legs(out["thigh_length"], out["calf_length"])
+    out["pelvis_height"] = standing_pelvis_height(out)
+    return out

@@ -24,7 +24,7 @@ import torch
 
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
 from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet, default_shape, initialization_model
-from torchtrack.body.shape import ARM_DETAIL_MODELS, parameters_for
+from torchtrack.body.shape import ARM_DETAIL_MODELS, parameters_for, split_legs
 from torchtrack.checks import InputError
 from torchtrack.fit.tracker import Tracker, TrackerConfig
 from torchtrack.geometry.camera import Cameras
@@ -47,6 +47,9 @@ AXIS_RIVAL = 0.03         # E_S fraction within which another axis's start is tr
 POSTURE_HEIGHTS = (1.55, 1.70, 1.85)   # body heights (m) of the posture search
 POSTURE_GAIN = 0.05       # E_S fraction by which another posture must explain frame 0 better (any_posture)
 RIVAL = 0.01              # E_S fraction within which a refined start of another height rivals the best one
+#: The legs' length factors of the bodies the body fit also starts from (``fit_bodies``,
+#: ``body.shape.split_legs``: the head's top kept, the trunk shorter or longer by as much).
+LEG_SPLITS = (0.96, 1.04)
 
 
 @dataclass
@@ -327,20 +330,32 @@ def fit_body(start: Initialization, cams: Cameras, frame_masks, num_frames: int,
     return Initialization(model, first_pose, es, fit.factors, frames_es)
 
 
+def split_start(start: Initialization, factor: float) -> Initialization:
+    """``start`` with the body of ``body.shape.split_legs`` (legs ``factor`` times as long, the
+    head's top kept), its pelvis raised by as much as the legs' length grew; no rivals."""
+    model = BodyModel(split_legs(start.model.shape, factor), dtype=start.model.dtype, device=start.model.device)
+    pose = start.pose.clone()
+    pose[:, DOF_INDEX["tz"]] += model.shape["pelvis_height"] - start.model.shape["pelvis_height"]
+    return replace(start, model=model, pose=pose, rivals=[])
+
+
 def fit_bodies(start: Initialization, cams: Cameras, frame_masks, num_frames: int, config: TrackerConfig,
                track=None) -> Initialization:
-    """``fit_body`` of ``start`` and of each of its ``rivals``: the fitted body whose poses explain
-    the fitted frames best (the lowest ``frames_es``; ``start``'s where no fit was kept). Bodies a
-    few centimetres apart in height explain one frame alike; fitted to six frames of a gait cycle,
-    the one whose proportions the silhouettes hold tells itself apart by a point of E_S or so
-    where the first frame's tie was broken by float rounding. The arguments as ``fit_body``'s."""
-    fitted = [fit_body(replace(s, rivals=[]), cams, frame_masks, num_frames, config, track=track)
-              for s in [start] + start.rivals]
+    """``fit_body`` of ``start``, of ``start`` with its legs longer and shorter and its trunk the
+    other way (``LEG_SPLITS``, ``split_start``) and of each of its ``rivals``: the fitted body
+    whose poses explain the fitted frames best (the lowest ``frames_es``; ``start``'s where no
+    fit was kept). The searched bodies have the anthropometric proportions, and the silhouettes
+    hardly show where the hips lie between the knees and the head, so the fit keeps much of the
+    split it starts from (a long-legged synthetic body fitted from the average split: its legs
+    4 cm short, the trunk long); fitted to six frames of a gait cycle, the right split and
+    bodies a few centimetres apart in height, which explain one frame alike, tell themselves
+    apart by a point of E_S or so. The arguments as ``fit_body``'s."""
+    starts = [start] + [split_start(start, f) for f in LEG_SPLITS] + start.rivals
+    named = lambda s: f"{s.model.shape['height']:.2f} m"
+    names = [named(start)] + [f"{named(start)} with legs x{f}" for f in LEG_SPLITS] + [named(s) for s in start.rivals]
+    fitted = [fit_body(replace(s, rivals=[]), cams, frame_masks, num_frames, config, track=track) for s in starts]
     kept = [f for f in fitted if not math.isnan(f.frames_es)] or fitted[:1]       # NaN: the fit rejected
     best = min(kept, key=lambda f: f.frames_es)
-    if len(fitted) > 1:
-        heights = [s.model.shape["height"] for s in [start] + start.rivals]
-        log.info("bodies fitted from %s m: the fitted frames' mean E_S %s; kept the one from %.2f m",
-                 ", ".join(f"{h:.2f}" for h in heights), ", ".join(f"{100 * f.frames_es:.2f}%" for f in fitted),
-                 heights[fitted.index(best)])
+    log.info("bodies fitted from %s: the fitted frames' mean E_S %s; kept the one from %s", ", ".join(names),
+             ", ".join(f"{100 * f.frames_es:.2f}%" for f in fitted), names[fitted.index(best)])
     return best
