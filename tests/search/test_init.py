@@ -147,7 +147,8 @@ def test_refined_starts_of_other_heights_that_tie_are_kept_as_rivals(seq, monkey
 def test_of_rival_bodies_the_one_that_explains_the_fitted_frames_best_is_kept(monkeypatch):
     """``fit_bodies`` fits the start, its splits of legs and trunk (``LEG_SPLITS``) and each rival;
     the lowest mean E_S over the fitted frames wins whichever explained frame 0 better; a
-    rejected fit (NaN) never wins, unless all are."""
+    rejected fit (NaN) never wins, unless all are; the winner's start with its shoulders dropped
+    below the neck is kept where it explains its frames better still."""
     from torchtrack.search import init
     bodies = {h: BodyModel(default_shape(h)) for h in (1.60, 1.65, 1.70)}
     made = lambda h, es: init.Initialization(bodies[h], torch.zeros(1, NUM_DOFS), es)
@@ -155,7 +156,9 @@ def test_of_rival_bodies_the_one_that_explains_the_fitted_frames_best_is_kept(mo
 
     def fit_body(start, cams, frame_masks, num_frames, config, track=None):
         assert not start.rivals and track == "tracked"
-        return replace(start, frames_es=frames_es.get(round(start.model.shape["height"], 2), math.nan))
+        height = round(start.model.shape["height"], 2)
+        key = ("dropped", height) if start.model.shape["shoulder_drop"] else height
+        return replace(start, frames_es=frames_es.get(key, math.nan))
     monkeypatch.setattr(init, "fit_body", fit_body)
     monkeypatch.setattr(init, "LEG_SPLITS", (0.96, 1.04))      # 1.65 m: bodies of 1.58 and 1.72 m
     start = replace(made(1.65, 0.20), rivals=[made(1.60, 0.205), made(1.70, 0.209)])
@@ -169,3 +172,11 @@ def test_of_rival_bodies_the_one_that_explains_the_fitted_frames_best_is_kept(mo
     split = init.fit_bodies(start, None, None, 30, None, "tracked").model.shape
     assert split["thigh_length"] == pytest.approx(1.04 * bodies[1.65].shape["thigh_length"])
     assert split["torso_length"] < bodies[1.65].shape["torso_length"]
+    frames_es.update({("dropped", 1.60): 0.17})               # the winner's start is not 1.60's
+    assert init.fit_bodies(start, None, None, 30, None, "tracked").model.shape["shoulder_drop"] == 0
+    frames_es.update({("dropped", 1.72): 0.18})               # not better: not kept
+    assert init.fit_bodies(start, None, None, 30, None, "tracked").model.shape["shoulder_drop"] == 0
+    frames_es.update({("dropped", 1.72): 0.175})
+    dropped = init.fit_bodies(start, None, None, 30, None, "tracked").model.shape
+    assert dropped["shoulder_drop"] == pytest.approx(init.SHOULDER_DROP * dropped["height"])
+    assert dropped["thigh_length"] == split["thigh_length"] and dropped["torso_length"] == split["torso_length"]

@@ -8,8 +8,8 @@ import torch
 import torchtrack.search.init as init_module
 from torchtrack.body.fit import shape_from_joints
 from torchtrack.body.kinematics import forward_kinematics, sole_points
-from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet, default_shape
-from torchtrack.body.shape import ARM_DETAIL, SHAPE_NAMES, apply_shape, parameters_for, split_legs
+from torchtrack.body.model import DOF_INDEX, JOINT_INDEX, BodyModel, DofSet, default_shape
+from torchtrack.body.shape import ARM_DETAIL, SHAPE_NAMES, apply_shape, drop_shoulders, parameters_for, split_legs
 from torchtrack.fit.contour import occluding_contours
 from torchtrack.fit.tracker import Tracker, TrackerConfig
 from torchtrack.io.sequence import Sequence
@@ -50,6 +50,15 @@ def test_split_legs_keeps_the_head_top_girths_and_arms_and_its_height_is_the_leg
         for key in ("thigh_a", "torso_b", "head_c", "upper_arm_length", "ankle_height", "shoulder_half_width"):
             assert shape[key] == base[key], key
         assert apply_shape(shape, torch.zeros(2), [0, 1]) == pytest.approx(shape)   # s = 0 is that body
+
+
+def test_dropped_shoulders_hang_the_arms_lower_by_as_much_and_move_nothing_else():
+    base, dropped = BodyModel(default_shape(1.75)), BodyModel(drop_shoulders(default_shape(1.75), 0.03))
+    lower = base.rest_joints[:, 2] - dropped.rest_joints[:, 2]
+    arm = [JOINT_INDEX[f"{s}_{j}"] for s in "lr" for j in ("shoulder", "elbow", "wrist")]
+    assert torch.allclose(lower[arm], torch.full((6,), 0.03 * 1.75), atol=1e-6)
+    assert float(lower[[i for i in range(len(lower)) if i not in arm]].abs().max()) == 0
+    assert torch.equal(base.part_params, dropped.part_params)
 
 
 def test_parameters_for_the_parts_tracked():

@@ -120,3 +120,9 @@ def split_legs(shape: dict[str, float], factor: float) -> dict[str, float]:
     out["height"] = height_from_legs(out["thigh_length"], out["calf_length"])
     out["pelvis_height"] = standing_pelvis_height(out)
     return out
+
+
+def drop_shoulders(shape: dict[str, float], drop: float) -> dict[str, float]:
+    """The body with its shoulder joints ``drop`` of its height below the neck joint (``shoulder_drop``),
+    the rest unchanged: the arms hang from there, as long as they were."""
+    return {**shape, "shoulder_drop": drop * shape["height"]}

@@ -24,7 +24,7 @@ import torch
 
 from torchtrack.body.fit import pose_from_joints, shape_from_joints
 from torchtrack.body.model import DOF_INDEX, BodyModel, DofSet, default_shape, initialization_model
-from torchtrack.body.shape import ARM_DETAIL_MODELS, parameters_for, split_legs
+from torchtrack.body.shape import ARM_DETAIL_MODELS, drop_shoulders, parameters_for, split_legs
 from torchtrack.checks import InputError
 from torchtrack.fit.tracker import Tracker, TrackerConfig
 from torchtrack.geometry.camera import Cameras
@@ -50,6 +50,10 @@ RIVAL = 0.01              # E_S fraction within which a refined start of another
 #: The legs' length factors of the bodies the body fit also starts from (``fit_bodies``,
 #: ``body.shape.split_legs``: the head's top kept, the trunk shorter or longer by as much).
 LEG_SPLITS = (0.96, 1.04)
+#: The shoulder joints' drop below the neck joint (of the height) of the body the body fit also
+#: starts from (``fit_bodies``): in people they lie a few centimetres below the base of the neck;
+#: mocap skeletons put their neck joint between them, as the anthropometric body has it (0).
+SHOULDER_DROP = 0.03
 
 
 @dataclass
@@ -344,10 +348,13 @@ def fit_bodies(start: Initialization, cams: Cameras, frame_masks, num_frames: in
     """``fit_body`` of ``start``, of ``start`` with its legs longer and shorter and its trunk the
     other way (``LEG_SPLITS``, ``split_start``) and of each of its ``rivals``: the fitted body
     whose poses explain the fitted frames best (the lowest ``frames_es``; ``start``'s where no
-    fit was kept). The searched bodies have the anthropometric proportions, and the silhouettes
-    hardly show where the hips lie between the knees and the head, so the fit keeps much of the
-    split it starts from (a long-legged synthetic body fitted from the average split: its legs
-    4 cm short, the trunk long); fitted to six frames of a gait cycle, the right split and
+    fit was kept); then that body's start is fitted once more with its shoulders ``SHOULDER_DROP``
+    below the neck, kept where it explains its frames better still. The searched bodies have the
+    anthropometric proportions, and the fit's rows hardly show where the hips lie between the
+    knees and the head (inside the pelvis's outline), nor the shoulders' height (the arm's top
+    is not outlined: higher shoulders and longer arms reach the same hands), so the fit keeps
+    much of the body it starts from (a long-legged synthetic body fitted from the average split:
+    its legs 2 cm short); fitted to six frames of a gait cycle, the right split and shoulders, and
     bodies a few centimetres apart in height, which explain one frame alike, tell themselves
     apart by a point of E_S or so. The arguments as ``fit_body``'s."""
     starts = [start] + [split_start(start, f) for f in LEG_SPLITS] + start.rivals
@@ -358,4 +365,11 @@ def fit_bodies(start: Initialization, cams: Cameras, frame_masks, num_frames: in
     best = min(kept, key=lambda f: f.frames_es)
     log.info("bodies fitted from %s: the fitted frames' mean E_S %s; kept the one from %s", ", ".join(names),
              ", ".join(f"{100 * f.frames_es:.2f}%" for f in fitted), names[fitted.index(best)])
-    return best
+    chosen = starts[fitted.index(best)]
+    model = BodyModel(drop_shoulders(chosen.model.shape, SHOULDER_DROP), dtype=chosen.model.dtype,
+                      device=chosen.model.device)
+    dropped = fit_body(replace(chosen, model=model, rivals=[]), cams, frame_masks, num_frames, config, track=track)
+    better = not math.isnan(dropped.frames_es) and dropped.frames_es < best.frames_es
+    log.info("with the shoulders %.2f of the height below the neck: the fitted frames' mean E_S %.2f%% (%s)",
+             SHOULDER_DROP, 100 * dropped.frames_es, "kept" if better else "not kept")
+    return dropped if better else best
