@@ -6,10 +6,12 @@ import json
 import re
 
 import cv2
+import pytest
 
 from torchtrack.commands.demo import format_summary, run_demo
 
 
+@pytest.mark.fused_only
 def test_run_demo_writes_everything(tmp_path):
     out = tmp_path / "demo"
     s = run_demo(out, frames=8)
@@ -32,6 +34,7 @@ def test_run_demo_writes_everything(tmp_path):
     assert "E_S" in table and "ms/frame" in table
 
 
+@pytest.mark.fused_only
 def test_demo_command_prints_the_table(tmp_path, capsys):
     from torchtrack.commands.cli import main
     assert main(["demo", "--out", str(tmp_path / "d"), "--frames", "4", "--views", "vr03,vr13", "--quiet"]) == 0

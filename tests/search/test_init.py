@@ -55,6 +55,7 @@ def test_multi_hypothesis_tracking_runs_and_keeps_one_pose_per_frame(seq):
     assert float(err.max()) < 0.05
 
 
+@pytest.mark.fused_only
 def test_automatic_init_finds_a_subject_that_faces_another_way(tmp_path_factory):
     """The same walk in a world turned by 100 deg about z: the subject faces that way."""
     seq = Sequence.open(synthesize(tmp_path_factory.mktemp("turned"), frames=15, views=VIEWS, noise=1.0, seed=7))

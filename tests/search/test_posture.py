@@ -77,6 +77,7 @@ def test_trunk_leaning_far_forward_is_found():
     assert _error_mm(init.automatic(cams, masks, TrackerConfig()), joints) < 50
 
 
+@pytest.mark.fused_only
 def test_the_posture_search_also_returns_its_best_pose_facing_the_other_way():
     """``any_posture``'s second result is its best fit facing away from the standing start (a body
     facing backwards outlines much the same, and ``automatic`` tracks it against the first over
