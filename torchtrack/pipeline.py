@@ -144,7 +144,7 @@ def initialize(seq: Sequence, views: list[str], config: TrackerConfig, init: str
         raise InputError(f"--init {init!r}: expected 'auto' or 'groundtruth'")
     else:
         cams = seq.cameras.select(views)
-        frame_masks = lambda i: first_masks if i == 0 else seq.masks(frames[i], views)
+        frame_masks = _read_once(seq, views, frames, first_masks)
         start = automatic(cams, first_masks, config, dtype, device, frame_masks=frame_masks, num_frames=len(frames))
         if settings.body_fit:                # hypotheses carried: the first frames tracked so, rival bodies fitted
             carried = settings.tracks_for(len(views)) > 1
@@ -152,6 +152,21 @@ def initialize(seq: Sequence, views: list[str], config: TrackerConfig, init: str
             start = fit_bodies(start if carried else replace(start, rivals=[]), cams, frame_masks, len(frames),
                                config, track)
     return replace(start, pose=legs_at_rest(start.pose, config.resolved(len(views)).dof))
+
+
+def _read_once(seq: Sequence, views: list[str], frames: range, first_masks: torch.Tensor):
+    """The initialization's ``frame_masks(i)``: the masks of ``frames[i]`` (V, H, W) uint8 {0, 1},
+    each read from disk once and kept bit-packed (1/8 of their size): the body fit's starts and the
+    rival starts read the same first 30-45 frames several times, a 1080p PNG ~4 ms a view."""
+    packed: dict[int, np.ndarray] = {}
+
+    def frame_masks(i: int) -> torch.Tensor:
+        if i == 0:
+            return first_masks
+        if i not in packed:
+            packed[i] = np.packbits(seq.masks(frames[i], views).numpy(), axis=-1)
+        return torch.from_numpy(np.unpackbits(packed[i], axis=-1, count=first_masks.shape[-1]))
+    return frame_masks
 
 
 def first_frames(settings: PipelineConfig, fps: float, config: TrackerConfig):

@@ -181,3 +181,24 @@ def test_of_rival_bodies_the_one_that_explains_the_fitted_frames_best_is_kept(mo
     dropped = init.fit_bodies(start, None, None, 30, None, "tracked").model.shape
     assert dropped["shoulder_drop"] == pytest.approx(init.SHOULDER_DROP * dropped["height"])
     assert dropped["thigh_length"] == split["thigh_length"] and dropped["torso_length"] == split["torso_length"]
+
+
+def test_the_initialization_reads_each_frames_masks_once(seq, monkeypatch):
+    """``pipeline._read_once``: the masks the body fit and the rival starts ask for again and again are
+    those of ``Sequence.masks`` (bit-packed in between), read from disk once each; frame 0 is the
+    one given."""
+    from torchtrack.pipeline import _read_once
+    views = ["vr03", "vr05", "vr13"]
+    frames = range(3)
+    truth = {i: seq.masks(frames[i], views) for i in range(1, len(frames))}
+    reads = []
+    read = seq.masks
+    monkeypatch.setattr(seq, "masks", lambda f, v: reads.append(f) or read(f, v))
+    first = read(frames[0], views)
+    frame_masks = _read_once(seq, views, frames, first)
+    assert frame_masks(0) is first
+    for _ in range(3):
+        for i, m in truth.items():
+            got = frame_masks(i)
+            assert got.dtype == torch.uint8 and torch.equal(got, m) and int(m.sum()) > 0
+    assert sorted(reads) == [1, 2]
