@@ -122,17 +122,17 @@ def _tracker_config(args) -> TrackerConfig:
     if args.iterations > MOST_ITERATIONS:
         raise InputError(f"--iterations {args.iterations}: at most {MOST_ITERATIONS} per level (the fit "
                          f"converges within a few; each frame would take minutes)")
-    finest = _finest(args.finest)
-    return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=finest or 1.0, window=args.window,
-                         ambiguity=not args.no_ambiguity, dof=args.dof, residual=args.residual,
+    return TrackerConfig(scales=args.scales, iterations=args.iterations, finest=_finest(args.finest),
+                         window=args.window, ambiguity=not args.no_ambiguity, dof=args.dof, residual=args.residual,
                          hypotheses=args.hypotheses, spacing=args.spacing, end_spacing=args.end_spacing,
                          shadows=False if args.keep_soles else None, body_model=args.model)
 
 
-def _finest(text: str) -> float | None:
-    """``--finest``: 1, 0.5, 0.25 or 0.125, or None for auto (``pyramid.finest_level``)."""
+def _finest(text: str) -> float:
+    """``--finest``: 1, 0.5, 0.25 or 0.125; "auto" reads 1 here and is resolved by ``cmd_track``
+    from the sequence (``_finest_for``)."""
     if text == "auto":
-        return None
+        return 1.0
     try:
         finest = float(text)
     except ValueError:
@@ -201,7 +201,7 @@ def cmd_track(args) -> int:
     views = seq.parse_views(args.views)
     config = _tracker_config(args)
     frames = parse_frames(args.frames, seq.num_frames)
-    if _finest(args.finest) is None:
+    if args.finest == "auto":
         config = replace(config, finest=_finest_for(seq, views, frames))
         if config.finest < 1.0:
             log.info("finest level 1/%d (--finest auto): the person is at least %d px tall there in every view",
